@@ -1,0 +1,116 @@
+"""Physical parameters of the pieces: nominal (from the cell file), drawn "true" values for the
+simulated reality (the reality gap), and estimated values for the virtual world (a params file).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.soma.pieces import LETTERS, PIECES
+
+
+class ParamsError(ValueError):
+    """A parameter file was refused."""
+
+
+@dataclass
+class PhysicalParams:
+    """Per-piece masses and frictions, and the restitution coefficients (all SI).
+
+    `friction_piece_table` and `mass_kg` are per piece letter; the rest are shared.
+    """
+
+    mass_kg: dict[str, float]
+    friction_piece_table: dict[str, float]
+    friction_piece_piece: float
+    restitution_piece_piece: float
+    restitution_piece_gripper: float
+    source: str = field(default="<nominal>")
+
+    def mass_ratio(self, letter: str, cube_mass_kg: float) -> float:
+        """Mass of a piece over its nominal mass (cubes x cube mass)."""
+        return self.mass_kg[letter] / (PIECES[letter].n_cubes * cube_mass_kg)
+
+
+def nominal_params(cfg: CellConfig) -> PhysicalParams:
+    """The cell file's nominal values."""
+    ph = cfg.physics
+    return PhysicalParams(
+        mass_kg={k: ph.mass_ratios[k] * PIECES[k].n_cubes * ph.cube_mass_kg for k in LETTERS},
+        friction_piece_table={k: ph.friction_piece_table for k in LETTERS},
+        friction_piece_piece=ph.friction_piece_piece,
+        restitution_piece_piece=ph.restitution_piece_piece,
+        restitution_piece_gripper=ph.restitution_piece_gripper,
+    )
+
+
+def draw_true_params(cfg: CellConfig, seed: int) -> PhysicalParams:
+    """The simulated reality's values: each drawn uniformly in nominal x [1 - gap, 1 + gap]
+    (per piece for mass and table friction), seeded; gap 0 returns the nominal values."""
+    nominal = nominal_params(cfg)
+    gap = cfg.reality.gap
+    rng = np.random.default_rng([seed, 0x50BA])
+
+    def jitter(value: float, hi: float = np.inf) -> float:
+        return float(min(value * (1.0 + rng.uniform(-gap, gap)), hi)) if gap > 0 else value
+
+    return PhysicalParams(
+        mass_kg={k: jitter(v) for k, v in nominal.mass_kg.items()},
+        friction_piece_table={k: jitter(v) for k, v in nominal.friction_piece_table.items()},
+        friction_piece_piece=jitter(nominal.friction_piece_piece),
+        restitution_piece_piece=jitter(nominal.restitution_piece_piece, 0.98),
+        restitution_piece_gripper=jitter(nominal.restitution_piece_gripper, 0.98),
+        source=f"<reality seed={seed} gap={gap}>",
+    )
+
+
+def params_to_toml(params: PhysicalParams, comment: str = "") -> str:
+    """A parameter file (the format `soma-bt estimate` writes and the virtual world reads)."""
+    lines = [f"# {line}" for line in comment.splitlines()]
+    lines.append(f"friction_piece_piece = {params.friction_piece_piece!r}")
+    lines.append(f"restitution_piece_piece = {params.restitution_piece_piece!r}")
+    lines.append(f"restitution_piece_gripper = {params.restitution_piece_gripper!r}")
+    lines.append("")
+    lines.append("[mass_kg]")
+    lines += [f"{k} = {v!r}" for k, v in params.mass_kg.items()]
+    lines.append("")
+    lines.append("[friction_piece_table]")
+    lines += [f"{k} = {v!r}" for k, v in params.friction_piece_table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def load_params(path: str | Path, defaults: PhysicalParams) -> PhysicalParams:
+    """Read a parameter file; keys it omits keep `defaults`. Raises ParamsError naming the key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParamsError(f"{path}: {exc}") from exc
+    out = PhysicalParams(dict(defaults.mass_kg), dict(defaults.friction_piece_table),
+                         defaults.friction_piece_piece, defaults.restitution_piece_piece,
+                         defaults.restitution_piece_gripper, source=str(path))
+    limits = {"friction_piece_piece": (0.0, 2.0), "restitution_piece_piece": (0.0, 1.0),
+              "restitution_piece_gripper": (0.0, 1.0)}
+    for key, value in data.items():
+        if key in limits:
+            _check(path, key, value, *limits[key])
+            setattr(out, key, float(value))
+        elif key in ("mass_kg", "friction_piece_table") and isinstance(value, dict):
+            for letter, v in value.items():
+                if letter not in LETTERS:
+                    raise ParamsError(f"{path}: {key}.{letter}: unknown piece letter")
+                _check(path, f"{key}.{letter}", v, 1e-6 if key == "mass_kg" else 0.0, 10.0)
+                getattr(out, key)[letter] = float(v)
+        else:
+            raise ParamsError(f"{path}: {key}: unknown key")
+    return out
+
+
+def _check(path: Path, key: str, value: object, lo: float, hi: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+        raise ParamsError(f"{path}: {key}: expected a number in [{lo}, {hi}], got {value!r}")

@@ -1,0 +1,158 @@
+"""Distances between pieces as solid cubes, clusters and isolation (DESIGN §6).
+
+A piece is given by its cube centres (N, 3) in metres and its orientation (3x3 rotation; all its
+cubes share it). Distance between two pieces = the minimum Euclidean distance between their
+solid cubes: exact for oriented boxes, computed from vertex-to-box and edge-to-edge distances
+(the closest points of two disjoint convex polyhedra lie on a vertex-face, edge-edge or
+vertex-vertex pair, all of which these cover), with overlap detected by segment clipping.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import combinations
+
+import numpy as np
+
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8)
+                   if np.sum(_CORNERS[i] != _CORNERS[j]) == 1])
+
+
+@dataclass(frozen=True)
+class PieceGeometry:
+    """Cube centres (N, 3) m and orientation (3x3) of one piece; `size_m` is the cube edge."""
+
+    letter: str
+    centres_m: np.ndarray
+    rotation: np.ndarray
+    size_m: float
+
+
+def quaternion_matrix(quat_xyzw: np.ndarray | list[float]) -> np.ndarray:
+    """Rotation matrix of a unit quaternion [x, y, z, w]."""
+    x, y, z, w = np.asarray(quat_xyzw, float) / np.linalg.norm(quat_xyzw)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def geometry_from_block(block: dict, size_m: float) -> PieceGeometry:
+    """A PieceGeometry from a run-summary BLOCK ({"piece", "quaternion", "cubes"})."""
+    return PieceGeometry(block["piece"], np.asarray(block["cubes"], float),
+                         quaternion_matrix(block["quaternion"]), size_m)
+
+
+def _points_to_box(points: np.ndarray, centre: np.ndarray, rot: np.ndarray,
+                   half: float) -> np.ndarray:
+    local = (points - centre) @ rot
+    excess = np.maximum(np.abs(local) - half, 0.0)
+    return np.linalg.norm(excess, axis=-1)
+
+
+def _segment_segment(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray,
+                     q2: np.ndarray) -> np.ndarray:
+    """Distances between segment sets broadcast against each other ((..., 3) arrays)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = np.sum(d1 * d1, -1)
+    e = np.sum(d2 * d2, -1)
+    f = np.sum(d2 * r, -1)
+    c = np.sum(d1 * r, -1)
+    b = np.sum(d1 * d2, -1)
+    denom = a * e - b * b
+    s = np.where(denom > 1e-18, np.clip((b * f - c * e) / np.where(denom > 1e-18, denom, 1), 0, 1),
+                 0.0)
+    t = (b * s + f) / e
+    t_clipped = np.clip(t, 0, 1)
+    s = np.where(t != t_clipped, np.clip((b * t_clipped - c) / a, 0, 1), s)
+    t = t_clipped
+    diff = (p1 + d1 * s[..., None]) - (p2 + d2 * t[..., None])
+    return np.linalg.norm(diff, axis=-1)
+
+
+def _segments_hit_box(p: np.ndarray, q: np.ndarray, centre: np.ndarray, rot: np.ndarray,
+                      half: float) -> bool:
+    """True when any segment (p[i], q[i]) passes through the box (slab clipping)."""
+    a = (p - centre) @ rot
+    d = (q - p) @ rot
+    t0 = np.zeros(len(a))
+    t1 = np.ones(len(a))
+    for k in range(3):
+        dk = d[:, k]
+        small = np.abs(dk) < 1e-15
+        inside = np.abs(a[:, k]) <= half
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta = (-half - a[:, k]) / dk
+            tb = (half - a[:, k]) / dk
+        lo = np.where(small, np.where(inside, -np.inf, np.inf), np.minimum(ta, tb))
+        hi = np.where(small, np.where(inside, np.inf, -np.inf), np.maximum(ta, tb))
+        t0 = np.maximum(t0, lo)
+        t1 = np.minimum(t1, hi)
+    return bool(np.any(t0 <= t1))
+
+
+def cube_distance(c1: np.ndarray, r1: np.ndarray, c2: np.ndarray, r2: np.ndarray,
+                  size_m: float) -> float:
+    """Minimum distance between two solid cubes of edge `size_m` (0 when they overlap)."""
+    half = size_m / 2.0
+    v1 = c1 + (_CORNERS * half) @ r1.T
+    v2 = c2 + (_CORNERS * half) @ r2.T
+    best = min(_points_to_box(v1, c2, r2, half).min(), _points_to_box(v2, c1, r1, half).min())
+    if best <= 0.0:
+        return 0.0
+    e1p, e1q = v1[_EDGES[:, 0]], v1[_EDGES[:, 1]]
+    e2p, e2q = v2[_EDGES[:, 0]], v2[_EDGES[:, 1]]
+    if _segments_hit_box(e1p, e1q, c2, r2, half) or _segments_hit_box(e2p, e2q, c1, r1, half):
+        return 0.0
+    edge = _segment_segment(e1p[:, None], e1q[:, None], e2p[None], e2q[None]).min()
+    return float(min(best, edge))
+
+
+def piece_distance(a: PieceGeometry, b: PieceGeometry) -> float:
+    """Minimum distance between the solid cubes of two pieces (metres)."""
+    size = max(a.size_m, b.size_m)
+    reach = size * np.sqrt(3.0)
+    gaps = np.linalg.norm(a.centres_m[:, None] - b.centres_m[None], axis=-1) - reach
+    lower = max(float(gaps.min()), 0.0)
+    best = np.inf
+    for i, j in sorted(np.ndindex(gaps.shape), key=lambda ij: gaps[ij]):
+        if gaps[i, j] >= best:
+            break
+        best = min(best, cube_distance(a.centres_m[i], a.rotation, b.centres_m[j], b.rotation,
+                                       size))
+        if best <= lower:
+            break
+    return float(best)
+
+
+def pairwise_distances(pieces: list[PieceGeometry]) -> dict[tuple[str, str], float]:
+    """Distance for every unordered pair of pieces, keyed by (letter, letter) sorted."""
+    return {tuple(sorted((a.letter, b.letter))): piece_distance(a, b)
+            for a, b in combinations(pieces, 2)}
+
+
+def clusters(pieces: list[PieceGeometry], clearance_m: float) -> list[list[str]]:
+    """Connected groups of pieces closer than the clearance; singletons are isolated pieces."""
+    letters = [p.letter for p in pieces]
+    parent = {k: k for k in letters}
+
+    def root(k: str) -> str:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for (a, b), d in pairwise_distances(pieces).items():
+        if d < clearance_m:
+            parent[root(a)] = root(b)
+    groups: dict[str, list[str]] = {}
+    for k in letters:
+        groups.setdefault(root(k), []).append(k)
+    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
+
+
+def isolated(pieces: list[PieceGeometry], clearance_m: float) -> list[str]:
+    """Letters of the pieces at least `clearance_m` from every other piece."""
+    return sorted(g[0] for g in clusters(pieces, clearance_m) if len(g) == 1)
