@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.soma.pieces import LETTERS
 
 
@@ -52,14 +53,11 @@ class WorkspaceConfig:
 
 @dataclass
 class RobotConfig:
-    """Where the UR5 stands and where it rests."""
+    """Where the UR5 stands. Its home is the scan pose."""
 
     base_position_m: list[float] = _key([0.0, 0.0, 0.0], "robot base position in the world",
                                         length=3)
     base_yaw_deg: float = _key(0.0, "robot base rotation about the world z axis", lo=-360, hi=360)
-    home_joints_deg: list[float] = _key([90.0, -100.0, 110.0, -100.0, -90.0, 0.0],
-                                        "home joint angles, base to wrist 3", lo=-360, hi=360,
-                                        length=6)
 
 
 @dataclass
@@ -100,7 +98,7 @@ class CameraConfig:
 class ScanConfig:
     """The pose the TCP goes to before every capture."""
 
-    tcp_position_m: list[float] = _key([0.0, 0.365, 0.55],
+    tcp_position_m: list[float] = _key([0.0, 0.535, 0.41],
                                        "TCP position for captures (camera over the workspace)",
                                        length=3)
     tcp_rpy_deg: list[float] = _key([180.0, 0.0, 0.0], "TCP orientation for captures (z down)",
@@ -199,6 +197,16 @@ class CellConfig:
         """4x4 hand-eye transform: the camera optical frame in the flange frame."""
         return pose_matrix(self.camera.in_flange_xyz_m, self.camera.in_flange_rpy_deg)
 
+    def gripper_geometry(self) -> GripperGeometry:
+        """The gripper model of the [gripper] section."""
+        g = self.gripper
+        base = GripperGeometry()
+        return GripperGeometry(stroke_m=g.stroke_m, body_size_m=base.body_size_m,
+                               mass_kg=base.mass_kg,
+                               pad_size_m=(g.finger_thickness_m, g.finger_width_m,
+                                           g.finger_length_m),
+                               finger_mass_kg=base.finger_mass_kg, max_force_n=g.grip_force_n)
+
     def scan_tcp_pose(self) -> np.ndarray:
         """4x4 world pose of the TCP at the scan pose."""
         return pose_matrix(self.scan.tcp_position_m, self.scan.tcp_rpy_deg)
@@ -234,7 +242,8 @@ class ConfigProblem:
     reason: str
 
     def __str__(self) -> str:
-        return f"{self.file}: {self.key}: {self.reason}" if self.key else f"{self.file}: {self.reason}"
+        where = f"{self.file}: {self.key}" if self.key else self.file
+        return f"{where}: {self.reason}"
 
 
 class CellConfigError(ValueError):

@@ -1,0 +1,41 @@
+"""The `soma-bt` command line. Each sub-package registers its own commands."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from soma_bt import __version__
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every sub-command registered."""
+    from soma_bt import demo
+    from soma_bt.cell import cli as cell_cli
+    from soma_bt.soma import cli as formation_cli
+
+    parser = argparse.ArgumentParser(
+        prog="soma-bt", description="Behaviour-tree executive that singulates and picks the "
+                                    "seven Soma-cube pieces on a UR5 cell.")
+    parser.add_argument("--version", action="version", version=f"soma-bt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    formation_cli.register(sub)
+    cell_cli.register(sub)
+    demo.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code (0 ok, 1 task failure, 2 bad input)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

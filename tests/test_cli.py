@@ -1,0 +1,35 @@
+"""The top-level CLI: sub-commands are wired and bad input exits 2 with one clear line."""
+
+import subprocess
+import sys
+
+from soma_bt.cli import main
+
+
+def test_cell_init_writes_a_valid_commented_file(tmp_path, capsys):
+    out = tmp_path / "cell.toml"
+    assert main(["cell", "init", "-o", str(out)]) == 0
+    assert out.read_text().count("# ") > 40
+    assert main(["cell", "check", str(out)]) == 0
+    assert main(["cell", "init", "-o", str(out)]) == 2  # refuses to overwrite
+
+
+def test_cell_check_reports_key_and_reason(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[safety]\nmax_speed_mps = -1\n")
+    assert main(["cell", "check", str(bad)]) == 2
+    assert f"{bad}: safety.max_speed_mps: must be >= " in capsys.readouterr().out
+
+
+def test_demo_refuses_bad_formation_before_anything_runs(tmp_path, capsys):
+    bad = tmp_path / "f.toml"
+    bad.write_text('name = "x"\nlayers = ["""\nVVQ\n"""]\n')
+    assert main(["demo", "--formation", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "Q" in capsys.readouterr().out
+    assert not (tmp_path / "o").exists()
+
+
+def test_console_script_entry_point_runs():
+    proc = subprocess.run([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "seven-a" in proc.stdout
