@@ -1,0 +1,306 @@
+"""The embedded simulated cell: the `Cell` backend over the pybullet reality.
+
+It builds a `SimWorld` with *true* parameters drawn for the run (the reality gap), places the
+formation, stands the UR5 with its gripper and eye-in-hand camera beside the table, and turns
+each `Cell` call into a non-blocking motion of the simulated arm. Every motion is checked by the
+safety envelope before anything moves.
+
+Evaluation hooks (`true_blocks`, `lost`, `picks_log`) expose the simulator's true state for the
+run summary and the tests; behaviours and planners must never read them (DESIGN §2).
+
+A piece placed in the bin is taken out of the simulation once released: it has left the cell,
+and keeping it would only cost contact computations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.frame import Frame
+from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.sim import camera as sim_camera
+from soma_bt.cell.sim import motion as primitives
+from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
+from soma_bt.cell.sim.world import SimWorld
+from soma_bt.physics.params import PhysicalParams, draw_true_params
+from soma_bt.robot.ur5 import UR5Params
+from soma_bt.soma.formation import Formation, piece_poses_world
+
+# Motion parameters of the simulated cell (the caps themselves live in the safety envelope).
+TRANSIT_SPEED_MPS = 0.5
+TRANSIT_ACCEL_MPS2 = 3.0
+PUSH_ACCEL_MPS2 = 1.0
+PUSH_HEIGHT_M = 0.003          # fingertips above the table while pushing
+STRIKE_FOLLOW_THROUGH_M = 0.02
+STRIKE_RETRACT_M = 0.06
+PLACE_HEIGHT_M = 0.06          # release height above the bin floor
+
+
+@dataclass
+class SimOptions:
+    """How the simulated cell runs: physics steps per tick and camera rendering."""
+
+    steps_per_poll: int = 8        # 8 x 1/240 s = 1/30 s of robot motion per tick
+    shadow: bool = False
+    settle_time_s: float = 1.0
+
+
+class SimCellMotion:
+    """A `Motion` of the simulated cell: polls advance the arm's primitive by a tick."""
+
+    def __init__(self, cell: SimCell, motion: primitives.SimMotion, kind: str,
+                 piece: str | None = None) -> None:
+        self._cell = cell
+        self._motion = motion
+        self.kind = kind
+        self.piece = piece
+        self.error: str | None = None
+        self.result: dict = {}
+        self.status = MotionStatus.RUNNING
+
+    def poll(self) -> MotionStatus:
+        """Advance by one tick's worth of physics; returns the status."""
+        if self.status is not MotionStatus.RUNNING:
+            return self.status
+        world = self._cell.world
+        t0 = world.sim_time_s
+        status = self._motion.poll(self._cell.options.steps_per_poll)
+        self._cell._robot_time_s += world.sim_time_s - t0
+        self._cell._tcp_path.append(self._cell.tcp_position())
+        self.status = status
+        if self.status is not MotionStatus.RUNNING:
+            self.result.update(self._motion.result)
+            self.error = self._motion.error
+            self._cell._motion_finished(self)
+        return self.status
+
+    def cancel(self) -> None:
+        """Safe stop: decelerate and hold; the motion ends FAILED."""
+        if self.status is MotionStatus.RUNNING:
+            self._motion.cancel()
+            while self._motion.poll(self._cell.options.steps_per_poll) is MotionStatus.RUNNING:
+                pass
+            self.status = MotionStatus.FAILED
+            self.error = self.error or "cancelled"
+            self._cell._motion_finished(self)
+
+    def run(self, timeout_s: float = 60.0) -> MotionStatus:
+        """Poll to the end (for scripts and tests); FAILED on timeout."""
+        start = self._cell.world.sim_time_s
+        while self.poll() is MotionStatus.RUNNING:
+            if self._cell.world.sim_time_s - start > timeout_s:
+                self.cancel()
+                self.error = f"{self.kind} timed out after {timeout_s} s"
+        return self.status
+
+
+@dataclass
+class _Held:
+    piece: str
+    motion: SimCellMotion | None = None
+
+
+@dataclass
+class SimCell:
+    """The simulated cell (see module docstring). `seed` draws the reality's parameters."""
+
+    config: CellConfig
+    formation: Formation | None = None
+    seed: int = 0
+    true_params: PhysicalParams | None = None
+    options: SimOptions = field(default_factory=SimOptions)
+    backend: str = "sim"
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        self.envelope = SafetyEnvelope.from_config(cfg)
+        if self.true_params is None:
+            self.true_params = draw_true_params(cfg, self.seed)
+        self.world = SimWorld(cfg, self.true_params)
+        self.robot = SimRobot(self.world.client, np.asarray(cfg.robot.base_position_m),
+                              math.radians(cfg.robot.base_yaw_deg), UR5Params(),
+                              cfg.gripper_geometry(), cfg.camera_in_flange())
+        self.world.apply_gripper_contact(self.robot.body_id, self.robot.link_ids)
+        scan = cfg.scan_tcp_pose()
+        self._scan_quat = quat_from_matrix(scan[:3, :3])
+        q_scan = self.robot.ik_tcp(scan[:3, 3], self._scan_quat, self.robot.default_home_q())
+        if q_scan is None:
+            raise CellFault(f"{cfg.source}: scan pose {cfg.scan.tcp_position_m} is out of reach")
+        self.home_q = np.asarray(q_scan)
+        self.robot.reset_joints(self.home_q, opening_m=0.0)
+        self._robot_time_s = 0.0
+        self._tcp_path: list[np.ndarray] = []
+        self.picks_log: list[dict] = []
+        self._lost: set[str] = set()
+        self._held: _Held | None = None
+        self._picked: list[str] = []
+        if self.formation is not None:
+            self.place_formation(self.formation)
+        self.world.settle(self.options.settle_time_s)
+
+    # --- set-up ---------------------------------------------------------------------------
+    def place_formation(self, f: Formation) -> None:
+        """Create the formation's pieces on the table (set-up only, before any motion)."""
+        cfg = self.config
+        size = f.cube_size_m or cfg.task.cube_size_m
+        if abs(size - cfg.task.cube_size_m) > 1e-9:
+            raise ValueError(f"{f.source}: cube_size {size} differs from the cell's "
+                             f"{cfg.task.cube_size_m}")
+        centre = f.centre_xy_m or tuple(cfg.workspace_centre_m())
+        poses = piece_poses_world(f, size, centre, math.radians(f.yaw_deg))
+        for letter, (pos, quat) in poses.items():
+            self.world.add_piece(letter, pos, quat, pitch_m=size + f.gap_m)
+
+    # --- Cell interface ---------------------------------------------------------------------
+    @property
+    def robot_time_s(self) -> float:
+        """Simulated seconds the robot spent moving."""
+        return self._robot_time_s
+
+    @property
+    def sim_time_s(self) -> float:
+        """The simulated clock."""
+        return self.world.sim_time_s
+
+    def capture(self) -> Frame:
+        """Render one RGB-D frame from the eye-in-hand camera at its current pose."""
+        frame, _ = sim_camera.render(self.world.client, self.robot.camera_pose(),
+                                     self.config.camera, self.world.sim_time_s,
+                                     self.options.shadow)
+        return frame
+
+    def capture_with_truth(self) -> tuple[Frame, np.ndarray]:
+        """A frame and its true segmentation (body ids): for evaluation code only."""
+        return sim_camera.render(self.world.client, self.robot.camera_pose(),
+                                 self.config.camera, self.world.sim_time_s, self.options.shadow)
+
+    def tcp_position(self) -> np.ndarray:
+        """Current TCP position in the world."""
+        return np.asarray(self.robot.tcp_pose()[0], float)
+
+    def move_to_scan(self) -> SimCellMotion:
+        """Joint move to the scan pose (also the home pose)."""
+        return self._joint_move(self.home_q, "scan")
+
+    def move_home(self) -> SimCellMotion:
+        """Joint move home (the scan pose)."""
+        return self._joint_move(self.home_q, "home")
+
+    def _joint_move(self, q: np.ndarray, kind: str) -> SimCellMotion:
+        self.envelope.check_points([self.config.scan_tcp_pose()[:3, 3]], kind)
+        return self._start(primitives.move_joints(self.world, self.robot, q, math.pi / 2), kind)
+
+    def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
+               speed_mps: float) -> SimCellMotion:
+        """Scatter strike through the contact point at the commanded speed (envelope-checked)."""
+        contact = np.asarray(contact_point_m, float)
+        d = np.asarray(direction, float)
+        d = np.array([d[0], d[1], 0.0]) / max(np.linalg.norm(d[:2]), 1e-12)
+        accel = self.envelope.max_strike_accel_mps2
+        approach = 1.3 * speed_mps**2 / (2 * accel) + 0.03
+        stop = STRIKE_FOLLOW_THROUGH_M + speed_mps**2 / (2 * accel)
+        waypoints = [contact - d * approach, contact, contact + d * stop,
+                     contact + d * stop + np.array([0, 0, STRIKE_RETRACT_M])]
+        self.envelope.check_strike(waypoints, speed_mps, accel)
+        return self._start(primitives.strike(self.world, self.robot, contact, d, speed_mps, accel,
+                                             approach, stop, STRIKE_RETRACT_M), "strike")
+
+    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> SimCellMotion:
+        """Closed-gripper push along start -> end at fingertip height PUSH_HEIGHT_M."""
+        start, end = np.asarray(start_m, float), np.asarray(end_m, float)
+        lift = np.array([0.0, 0.0, 0.08])
+        self.envelope.check_move([start + lift, start, end, end + lift], speed_mps,
+                                 PUSH_ACCEL_MPS2, "push")
+        return self._start(primitives.push(self.world, self.robot, start, end, speed_mps,
+                                           PUSH_ACCEL_MPS2, PUSH_HEIGHT_M), "push")
+
+    def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
+             opening_m: float) -> SimCellMotion:
+        """Grasp `piece` at grasp_m with the closing axis at yaw_rad (envelope-checked)."""
+        if self._held is not None:
+            raise CellFault(f"pick {piece}: already holding {self._held.piece}")
+        grasp = np.asarray(grasp_m, float)
+        self.envelope.check_move([grasp + np.array([0, 0, 0.1]), grasp], TRANSIT_SPEED_MPS,
+                                 TRANSIT_ACCEL_MPS2, "pick")
+        # The table is recorded the moment the fingers close (the summary's picks[i].table).
+        motion = self._start(primitives.pick(self.world, self.robot, grasp, yaw_rad, opening_m,
+                                             on_grasp=lambda *_: self._log_grasp(piece)),
+                             "pick", piece)
+        self._held = _Held(piece, motion)
+        return motion
+
+    def place(self) -> SimCellMotion:
+        """Carry the held piece over the bin and release it."""
+        if self._held is None:
+            raise CellFault("place: the gripper holds nothing")
+        b = self.config.bin
+        target = np.array([b.centre_m[0], b.centre_m[1], PLACE_HEIGHT_M])
+        self.envelope.check_move([target + np.array([0, 0, 0.1]), target], TRANSIT_SPEED_MPS,
+                                 TRANSIT_ACCEL_MPS2, "place")
+        return self._start(primitives.place(self.world, self.robot, target), "place",
+                           self._held.piece)
+
+    def stop(self) -> None:
+        """Hold the arm where it is (protective stop)."""
+        q = self.robot.joint_positions()
+        self.robot.command_joints(q, np.zeros_like(q))
+
+    def close(self) -> None:
+        """Disconnect the simulator."""
+        self.world.close()
+
+    # --- internals --------------------------------------------------------------------------
+    def _start(self, motion: primitives.SimMotion, kind: str,
+               piece: str | None = None) -> SimCellMotion:
+        return SimCellMotion(self, motion, kind, piece)
+
+    def _log_grasp(self, piece: str) -> None:
+        self.picks_log.append({"piece": piece, "time_s": round(self.world.sim_time_s, 4),
+                               "table": {"blocks": self.world.blocks()}})
+
+    def _motion_finished(self, m: SimCellMotion) -> None:
+        if m.kind == "pick":
+            got = m.result.get("piece")
+            if m.status is MotionStatus.SUCCEEDED and got != m.piece:
+                m.status = MotionStatus.FAILED
+                m.error = f"pick {m.piece}: the fingers closed on {got}"
+            if m.status is not MotionStatus.SUCCEEDED:
+                self._held = None
+                if self.picks_log and self.picks_log[-1]["piece"] == m.piece:
+                    self.picks_log[-1]["failed"] = m.error or "failed"
+        elif m.kind == "place" and m.status is MotionStatus.SUCCEEDED and self._held:
+            letter = self._held.piece
+            self._held = None
+            if letter in self.world.pieces:
+                self.world.remove_piece(letter)
+                self._picked.append(letter)
+        self._update_lost()
+
+    def _update_lost(self) -> None:
+        held = self._held.piece if self._held else None
+        self._lost.update(k for k in self.world.lost_pieces() if k != held)
+
+    # --- evaluation hooks (never for behaviours or planners) ---------------------------------
+    def true_blocks(self) -> list[dict]:
+        """True BLOCKs of every piece still in the cell."""
+        return self.world.blocks()
+
+    def lost(self) -> list[str]:
+        """Pieces that left the table or the workspace other than by being picked."""
+        self._update_lost()
+        return sorted(self._lost - set(self._picked))
+
+    @property
+    def picked(self) -> list[str]:
+        """Pieces placed in the bin, in order."""
+        return list(self._picked)
+
+    @property
+    def tcp_path(self) -> list[np.ndarray]:
+        """TCP positions sampled once per poll (for telemetry)."""
+        return self._tcp_path

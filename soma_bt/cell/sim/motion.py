@@ -1,0 +1,809 @@
+"""Motion primitives of the simulated UR5 as non-blocking motions.
+
+A `SimMotion` wraps a generator that sets the arm's motor targets for one physics step and
+yields; `poll(n)` runs at most n physics steps (so a behaviour tree keeps ticking while the arm
+moves), `run()` runs to the end, `cancel()` switches to a safe stop.
+
+Control: every primitive keeps a kinematic joint reference q_ref (numpy DH model). Each step
+the reference takes one Newton step towards the desired TCP pose at the end of the step
+(J^-1 of the pose error, damped), and the pybullet motors get position target q_ref(now) and
+velocity target (q_ref(next) - q_ref(now)) / dt, within the UR5 torque limits; the motors then
+track the reference deadbeat while they have the torque, and the arm's inertia and limits act
+in every contact.
+
+Physics moves the pieces (DESIGN §2): the robot only touches them. A grasp that holds (both
+finger pads touch the same piece) is completed with a fixed constraint TCP <-> piece at their
+current relative pose; from then on the arm carries the piece through that constraint, and
+`place` removes it. No piece pose is ever set.
+
+Safety envelope checks are the caller's; primitives only refuse what they cannot execute
+(unreachable poses, joint limits or joint speed limits, too short approach for a strike...).
+A refused motion ends FAILED on its first poll without any physics step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Generator
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import pybullet as p
+
+from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
+from soma_bt.robot import ur5
+
+Body = Generator[None, None, None]
+
+
+
+class MotionFailed(Exception):
+    """Raised inside a motion body to end it FAILED with this message."""
+
+
+class World(Protocol):
+    """What the primitives need of the simulated world (`SimWorld` provides it)."""
+
+    client: int
+    dt_s: float
+    sim_time_s: float
+
+    @property
+    def piece_ids(self) -> dict[str, int]: ...
+
+    def step(self, n: int = 1) -> None: ...
+
+    def piece_at_body(self, body_id: int) -> str | None: ...
+
+
+@dataclass(frozen=True)
+class Transit:
+    """How the gripper travels between places: up to `z_m` (TCP height above the table) if
+    lower, straight across (never below `z_m`), then straight down."""
+
+    speed_mps: float = 0.25
+    accel_mps2: float = 1.0
+    z_m: float = 0.15
+    angular_speed_rad_s: float = 1.5
+    angular_accel_rad_s2: float = 4.0
+
+
+DEFAULT_TRANSIT = Transit()
+
+
+@dataclass(frozen=True)
+class Trapezoid:
+    """Trapezoidal (or triangular) speed profile over a distance from rest to rest."""
+
+    length: float
+    v_max: float
+    a_max: float
+
+    @property
+    def v_peak(self) -> float:
+        """Highest speed reached."""
+        return min(self.v_max, math.sqrt(max(self.length, 0.0) * self.a_max))
+
+    @property
+    def t_accel(self) -> float:
+        """Duration of the acceleration (and of the deceleration) phase."""
+        return self.v_peak / self.a_max
+
+    @property
+    def duration(self) -> float:
+        """Total time, s."""
+        if self.length <= 0.0:
+            return 0.0
+        vp = self.v_peak
+        return 2.0 * self.t_accel + (self.length - vp * self.t_accel) / vp
+
+    def at(self, t: float) -> tuple[float, float]:
+        """Distance travelled and speed at time t."""
+        if self.length <= 0.0:
+            return 0.0, 0.0
+        ta, vp, total = self.t_accel, self.v_peak, self.duration
+        t = min(max(t, 0.0), total)
+        if t < ta:
+            return 0.5 * self.a_max * t * t, self.a_max * t
+        if t <= total - ta:
+            return 0.5 * vp * ta + vp * (t - ta), vp
+        rest = total - t
+        return self.length - 0.5 * self.a_max * rest * rest, self.a_max * rest
+
+
+def down_quat(yaw_rad: float) -> np.ndarray:
+    """World quaternion [x, y, z, w] of the TCP pointing down (tool z = -world z) with the
+    finger axis (tool x) at `yaw_rad` in the table plane."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    rot = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+    return quat_from_matrix(rot)
+
+
+def _dls(jac: np.ndarray, vec: np.ndarray, damping: float = 1e-6) -> np.ndarray:
+    """Damped least-squares solution of jac @ x = vec."""
+    return jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(jac.shape[0]), vec)
+
+
+class _Reference:
+    """The kinematic joint reference of the arm and the motor commands derived from it."""
+
+    def __init__(self, robot: SimRobot, dt_s: float) -> None:
+        self.robot = robot
+        self.dt = dt_s
+        self.q = robot.commanded_q.copy()
+        self.qd = robot.commanded_qd.copy()
+        self.lo = np.asarray(robot.params.q_min_rad)
+        self.hi = np.asarray(robot.params.q_max_rad)
+        self.qd_max = np.asarray(robot.params.qd_max_rad_s)
+        self.r_wb = robot.base_pose[:3, :3]
+        self.peak_qd_ratio = 0.0
+
+    def tcp_base(self, q: np.ndarray | None = None) -> np.ndarray:
+        """4x4 base-frame TCP pose of q (default: the reference)."""
+        return ur5.fk(self.q if q is None else q, self.robot.params, self.robot.tcp_offset)
+
+    def tcp_world(self) -> np.ndarray:
+        """4x4 world TCP pose of the reference."""
+        return self.robot.base_pose @ self.tcp_base()
+
+    def newton(self, q: np.ndarray, target_base: np.ndarray) -> np.ndarray:
+        """One damped Newton step from q towards a base-frame TCP pose."""
+        pose, jac = ur5.fk_jacobian(q, self.robot.params, self.robot.tcp_offset)
+        return q + _dls(jac, ur5.pose_error(target_base, pose))
+
+    def command(self, q_next: np.ndarray, command: bool = True) -> None:
+        """Advance the reference to q_next (end of the coming step) and command the motors:
+        position q_ref(now), velocity (q_next - q_ref(now)) / dt."""
+        if np.any(q_next < self.lo - 1e-6) or np.any(q_next > self.hi + 1e-6):
+            i = int(np.argmax(np.maximum(self.lo - q_next, q_next - self.hi)))
+            raise MotionFailed(f"joint {i + 1} would leave its limit "
+                               f"[{self.lo[i]:.3f}, {self.hi[i]:.3f}] rad")
+        qd = (q_next - self.q) / self.dt
+        self.peak_qd_ratio = max(self.peak_qd_ratio, float(np.max(np.abs(qd) / self.qd_max)))
+        if command:
+            self.robot.command_joints(self.q, qd)
+        self.q, self.qd = q_next, qd
+
+    def track_world(self, target_world: np.ndarray, command: bool = True) -> None:
+        """Follow a world TCP pose reached at the end of the coming step."""
+        self.command(self.newton(self.q, self.robot.world_to_base(target_world)), command)
+
+    def hold(self) -> None:
+        """Command the motors to hold the reference at rest."""
+        self.qd = np.zeros(6)
+        self.robot.command_joints(self.q, self.qd)
+
+
+class SimMotion:
+    """One running motion: call `poll(max_steps)` until it is no longer RUNNING.
+
+    `.error` says why it FAILED; `.result` holds what the primitive measured; `.log` lists
+    TCP samples (sim time s, world position (3,)); `.robot_time_s` is the simulated time spent.
+    """
+
+    def __init__(self, world: World, robot: SimRobot, name: str,
+                 body: Callable[[SimMotion], Body], stop_accel_mps2: float = 1.0,
+                 stop_angular_accel_rad_s2: float = 4.0) -> None:
+        self.world = world
+        self.robot = robot
+        self.name = name
+        self.status = MotionStatus.RUNNING
+        self.error: str | None = None
+        self.result: dict[str, Any] = {}
+        self.robot_time_s = 0.0
+        self.log: list[tuple[float, np.ndarray]] = []
+        self.steps = 0
+        self.stop_accel_mps2 = stop_accel_mps2
+        self.stop_angular_accel_rad_s2 = stop_angular_accel_rad_s2
+        self.ref = _Reference(robot, world.dt_s)
+        self.tcp_pos = robot.tcp_pose()[0]
+        self.tcp_vel = np.zeros(3)
+        self._body_factory = body
+        self._gen: Body | None = None
+        self._pending_error: str | None = None
+        self._stopping = False
+
+    # --- driving --------------------------------------------------------------------------
+    def poll(self, max_steps: int = 1) -> MotionStatus:
+        """Run at most `max_steps` physics steps of the motion; returns the status."""
+        if self._gen is None and self.status is MotionStatus.RUNNING:
+            self.ref = _Reference(self.robot, self.world.dt_s)
+            self._gen = self._body_factory(self)
+        for _ in range(max_steps):
+            if self.status is not MotionStatus.RUNNING:
+                break
+            try:
+                next(self._gen)
+            except StopIteration:
+                self._finish(None)
+                break
+            except MotionFailed as exc:
+                if self._moving() and not self._stopping:
+                    self._pending_error = str(exc)
+                    self._gen = self._stop_body()
+                    continue
+                self._finish(str(exc))
+                break
+            except Exception as exc:
+                self._finish(f"{type(exc).__name__}: {exc}")
+                self.ref.hold()
+                raise
+            self.world.step(1)
+            self.steps += 1
+            self.robot_time_s += self.world.dt_s
+            state = p.getLinkState(self.robot.body_id, self.robot.tcp_link,
+                                   computeLinkVelocity=1, computeForwardKinematics=1,
+                                   physicsClientId=self.world.client)
+            self.tcp_pos, self.tcp_vel = np.asarray(state[4]), np.asarray(state[6])
+            self.log.append((self.world.sim_time_s, self.tcp_pos))
+        return self.status
+
+    def run(self, timeout_s: float = 120.0) -> MotionStatus:
+        """Block until the motion ends (cancelling it after `timeout_s` of robot time)."""
+        chunk = 240
+        while self.poll(chunk) is MotionStatus.RUNNING:
+            if self.robot_time_s > timeout_s and self._pending_error is None:
+                self.cancel(f"timeout after {timeout_s:.1f} s")
+        return self.status
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Stop safely: decelerate the TCP to rest within the acceleration cap, hold there;
+        the motion then ends FAILED with `reason` as its error."""
+        if self.status is not MotionStatus.RUNNING or self._pending_error is not None:
+            return
+        self._pending_error = reason
+        if self._gen is None:
+            self.ref = _Reference(self.robot, self.world.dt_s)
+        else:
+            self._gen.close()
+        self._gen = self._stop_body()
+
+    @property
+    def done(self) -> bool:
+        """True once the motion has SUCCEEDED or FAILED."""
+        return self.status is not MotionStatus.RUNNING
+
+    def _moving(self) -> bool:
+        return bool(np.max(np.abs(self.ref.qd)) > 1e-6)
+
+    def _finish(self, error: str | None) -> None:
+        error = self._pending_error if self._pending_error is not None else error
+        self.error = error
+        self.status = MotionStatus.FAILED if error is not None else MotionStatus.SUCCEEDED
+        self.result["robot_time_s"] = self.robot_time_s
+
+    def _stop_body(self) -> Body:
+        self._stopping = True
+        yield from decelerate(self, self.stop_accel_mps2, self.stop_angular_accel_rad_s2)
+        yield from settle_arm(self)
+
+    # --- sensing helpers for bodies ---------------------------------------------------------
+    def piece_contacts(self, links: tuple[int, ...] | None = None) -> dict[str, set[int]]:
+        """Pieces the robot touches now: letter -> robot link ids in contact (optionally only
+        the given links)."""
+        out: dict[str, set[int]] = {}
+        pieces = {b: k for k, b in self.world.piece_ids.items()}
+        for c in p.getContactPoints(bodyA=self.robot.body_id,
+                                    physicsClientId=self.world.client):
+            letter = pieces.get(c[2])
+            if letter is not None and (links is None or c[3] in links):
+                out.setdefault(letter, set()).add(c[3])
+        return out
+
+
+# ----------------------------------------------------------------------------------------
+# Building blocks (generators yielding once per physics step)
+
+
+def decelerate(m: SimMotion, accel_mps2: float, angular_accel_rad_s2: float) -> Body:
+    """Bring the reference TCP twist linearly to zero within the acceleration caps."""
+    ref = m.ref
+    jac = ur5.jacobian(ref.q, m.robot.params, m.robot.tcp_offset)
+    twist = jac @ ref.qd  # base frame
+    t_stop = max(np.linalg.norm(twist[:3]) / accel_mps2,
+                 np.linalg.norm(twist[3:]) / angular_accel_rad_s2)
+    n = math.ceil(t_stop / ref.dt)
+    for k in range(1, n + 1):
+        factor = 1.0 - k / n
+        jac = ur5.jacobian(ref.q, m.robot.params, m.robot.tcp_offset)
+        ref.command(ref.q + _dls(jac, twist * factor) * ref.dt)
+        yield
+    ref.hold()
+
+
+def settle_arm(m: SimMotion, max_time_s: float = 0.5, tol_rad_s: float = 0.01) -> Body:
+    """Hold the reference until the arm's joints are at rest (or the time runs out)."""
+    m.ref.hold()
+    for _ in range(max(1, int(max_time_s / m.ref.dt))):
+        yield
+        if np.max(np.abs(m.robot.joint_velocities())) < tol_rad_s:
+            return
+
+
+def hold(m: SimMotion, time_s: float) -> Body:
+    """Hold the reference for a while."""
+    m.ref.hold()
+    for _ in range(int(round(time_s / m.ref.dt))):
+        yield
+
+
+def linear(m: SimMotion, target_world: np.ndarray, speed_mps: float, accel_mps2: float,
+           angular_speed_rad_s: float = 1.5, angular_accel_rad_s2: float = 4.0,
+           stop_when: Callable[[], bool] | None = None) -> Generator[None, None, bool]:
+    """Straight TCP line from the reference pose to a world pose, trapezoidal profile,
+    orientation slerped. Returns True if `stop_when` ended it early (the arm still moves)."""
+    ref = m.ref
+    start = ref.tcp_world()
+    p0, r0 = start[:3, 3], start[:3, :3]
+    dp = target_world[:3, 3] - p0
+    phi = ur5.rotation_error(target_world[:3, :3], r0)
+    length, angle = float(np.linalg.norm(dp)), float(np.linalg.norm(phi))
+    v_u, a_u = math.inf, math.inf
+    if length > 1e-9:
+        v_u, a_u = speed_mps / length, accel_mps2 / length
+    if angle > 1e-9:
+        v_u = min(v_u, angular_speed_rad_s / angle)
+        a_u = min(a_u, angular_accel_rad_s2 / angle)
+    if not math.isfinite(v_u):
+        return False
+    profile = Trapezoid(1.0, v_u, a_u)
+    n = max(1, math.ceil(profile.duration / ref.dt))
+    goal = np.eye(4)
+    for k in range(1, n + 1):
+        u, _ = profile.at(k * ref.dt)
+        goal[:3, :3] = ur5.rotation_exp(u * phi) @ r0
+        goal[:3, 3] = p0 + u * dp
+        ref.track_world(goal)
+        yield
+        if stop_when is not None and stop_when():
+            return True
+    ref.hold()
+    return False
+
+
+def joint_move(m: SimMotion, q_goal: np.ndarray, speed_rad_s: float,
+               accel_rad_s2: float) -> Body:
+    """Synchronised joint-space trapezoidal move of the reference to q_goal."""
+    ref = m.ref
+    q0 = ref.q.copy()
+    delta = np.asarray(q_goal, float) - q0
+    span = float(np.max(np.abs(delta)))
+    if span < 1e-9:
+        ref.hold()
+        return
+    profile = Trapezoid(span, speed_rad_s, accel_rad_s2)
+    n = max(1, math.ceil(profile.duration / ref.dt))
+    for k in range(1, n + 1):
+        s, _ = profile.at(k * ref.dt)
+        ref.command(q0 + delta * (s / span))
+        yield
+    ref.hold()
+
+
+def transit_path(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
+    """Go up to the transit height if lower, across above the target, then down to it."""
+    ref = m.ref
+    here = ref.tcp_world()
+    z_t = max(tr.z_m, float(target_world[2, 3]))
+    args = (tr.speed_mps, tr.accel_mps2, tr.angular_speed_rad_s, tr.angular_accel_rad_s2)
+    if here[2, 3] < z_t - 1e-4:
+        up = here.copy()
+        up[2, 3] = z_t
+        yield from linear(m, up, *args)
+    above = target_world.copy()
+    above[2, 3] = max(z_t, float(ref.tcp_world()[2, 3]))
+    yield from linear(m, above, *args)
+    yield from linear(m, target_world, *args)
+
+
+def wait_gripper(m: SimMotion, max_time_s: float = 1.0, min_time_s: float = 0.05) -> Body:
+    """Hold the arm while the fingers move; ends when they have stopped."""
+    m.ref.hold()
+    still = 0
+    for k in range(int(max_time_s / m.ref.dt)):
+        yield
+        if np.max(np.abs(m.robot.finger_velocities())) < 2e-3:
+            still += 1
+        else:
+            still = 0
+        if still >= 4 and (k + 1) * m.ref.dt >= min_time_s:
+            return
+
+
+def close_on(m: SimMotion, target: str, force_n: float | None, max_time_s: float = 1.0) -> Body:
+    """Close the fingers at the finger speed (force limit `force_n`) until both pads touch
+    `target` (then the fingers stop there: the pads press no harder than needed, which keeps
+    pybullet's contacts between light pieces and strong motors stable) or they stall."""
+    robot = m.robot
+    robot.command_gripper(0.0, force_n)
+    m.ref.hold()
+    still = 0
+    for _ in range(int(max_time_s / m.ref.dt)):
+        yield
+        left, right = (m.piece_contacts((link,)) for link in robot.finger_link_ids)
+        if target in left and target in right:
+            robot.hold_fingers(force_n)
+            for _ in range(4):
+                yield
+            return
+        still = still + 1 if np.max(np.abs(robot.finger_velocities())) < 2e-3 else 0
+        if still >= 6:
+            return
+
+
+def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = rot
+    t[:3, 3] = pos
+    return t
+
+
+def _down(yaw_rad: float) -> np.ndarray:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _nearest_symmetric_yaw(yaw_rad: float, tcp_world: np.ndarray) -> float:
+    """The parallel gripper is symmetric under a half turn: yaw or yaw + pi, whichever is
+    nearer the current tool yaw."""
+    current = math.atan2(tcp_world[1, 0], tcp_world[0, 0])
+    best = yaw_rad + math.pi * round((current - yaw_rad) / math.pi)
+    return best
+
+
+def _xyz(point: np.ndarray | tuple, z: float | None = None) -> np.ndarray:
+    v = np.asarray(point, float).reshape(-1)
+    if v.shape[0] == 2:
+        return np.array([v[0], v[1], 0.0 if z is None else z])
+    out = v[:3].copy()
+    if z is not None:
+        out[2] = z
+    return out
+
+
+def _min_tcp_z(robot: SimRobot) -> float:
+    """Lowest TCP height keeping the fingertips 2 mm above the table."""
+    return robot.gripper.tcp_above_tip_m + 0.002
+
+
+# ----------------------------------------------------------------------------------------
+# Primitives
+
+
+def move_linear(world: World, robot: SimRobot, pos: np.ndarray, quat: np.ndarray,
+                speed_mps: float = 0.1, accel_mps2: float = 0.5,
+                angular_speed_rad_s: float = 1.5, angular_accel_rad_s2: float = 4.0
+                ) -> SimMotion:
+    """Straight TCP line to a world pose (position (3,), quaternion xyzw) with a trapezoidal
+    speed profile; orientation slerped along the way."""
+    target = pose_matrix(pos, quat)
+
+    def body(m: SimMotion) -> Body:
+        if robot.ik_tcp(target[:3, 3], quat, m.ref.q) is None:
+            raise MotionFailed(f"move_linear: target {np.round(target[:3, 3], 4).tolist()} "
+                               "is unreachable")
+        yield from linear(m, target, speed_mps, accel_mps2, angular_speed_rad_s,
+                          angular_accel_rad_s2)
+        yield from settle_arm(m, 0.2)
+
+    return SimMotion(world, robot, "move_linear", body, accel_mps2, angular_accel_rad_s2)
+
+
+def move_joints(world: World, robot: SimRobot, q: np.ndarray, speed_rad_s: float = 1.0,
+                accel_rad_s2: float = 2.0) -> SimMotion:
+    """Synchronised joint-space move (home / scan poses)."""
+    q_goal = np.asarray(q, float)
+
+    def body(m: SimMotion) -> Body:
+        lo, hi = m.ref.lo, m.ref.hi
+        if q_goal.shape != (6,) or np.any(q_goal < lo) or np.any(q_goal > hi):
+            raise MotionFailed(f"move_joints: target {np.round(q_goal, 3).tolist()} is outside "
+                               "the joint limits")
+        yield from joint_move(m, q_goal, min(speed_rad_s, float(np.min(m.ref.qd_max))),
+                              accel_rad_s2)
+        yield from settle_arm(m, 0.2)
+
+    return SimMotion(world, robot, "move_joints", body, 2.0)
+
+
+@dataclass(frozen=True)
+class StrikePlan:
+    """A checked strike: TCP start, contact and end points (world), tool rotation, profile."""
+
+    start_m: np.ndarray
+    contact_m: np.ndarray
+    end_m: np.ndarray
+    direction: np.ndarray
+    rotation: np.ndarray
+    profile: Trapezoid
+    q_start: np.ndarray
+    peak_joint_speed_ratio: float
+
+
+STRIKE_MARGIN_M = 0.02
+"""The commanded speed is reached at least this far before the contact point."""
+
+
+def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarray,
+                speed_mps: float, accel_mps2: float, approach_m: float,
+                follow_through_m: float, dt_s: float,
+                q_seed: np.ndarray | None = None) -> StrikePlan | str:
+    """Check a strike and plan it; returns the plan or the reason it cannot be executed.
+
+    The TCP moves along the straight line through `contact_point` in `direction`
+    (horizontal), from `approach_m` before it to `follow_through_m` after it, at `speed_mps`
+    from at least STRIKE_MARGIN_M before the contact point, accelerating and stopping at
+    `accel_mps2`. The joint speeds of the whole line are checked against the UR5 limits.
+    """
+    c = _xyz(contact_point)
+    u = np.asarray(direction, float).reshape(-1)[:3]
+    if u.shape[0] == 2:
+        u = np.append(u, 0.0)
+    if np.linalg.norm(u[:2]) < 1e-9 or abs(u[2]) > 1e-6 * np.linalg.norm(u):
+        return f"strike: direction {np.round(u, 4).tolist()} must be horizontal"
+    u = u / np.linalg.norm(u)
+    if speed_mps <= 0 or accel_mps2 <= 0:
+        return "strike: speed and acceleration must be positive"
+    if c[2] < _min_tcp_z(robot):
+        return (f"strike: TCP height {c[2]:.4f} m puts the fingertips into the table "
+                f"(minimum {_min_tcp_z(robot):.4f} m)")
+    d_acc = speed_mps**2 / (2 * accel_mps2)
+    if d_acc > approach_m - STRIKE_MARGIN_M:
+        return (f"strike: reaching {speed_mps:.3f} m/s at {accel_mps2:.2f} m/s^2 takes "
+                f"{d_acc:.3f} m; the approach {approach_m:.3f} m must be at least "
+                f"{d_acc + STRIKE_MARGIN_M:.3f} m")
+    if d_acc > follow_through_m:
+        return (f"strike: stopping from {speed_mps:.3f} m/s at {accel_mps2:.2f} m/s^2 takes "
+                f"{d_acc:.3f} m, more than the follow-through {follow_through_m:.3f} m")
+    seed = robot.commanded_q if q_seed is None else np.asarray(q_seed, float)
+    current = robot.fk_tcp_world(seed)
+    yaw = _nearest_symmetric_yaw(math.atan2(u[1], u[0]), current)
+    rot = _down(yaw)
+    start, end = c - approach_m * u, c + follow_through_m * u
+    quat = quat_from_matrix(rot)
+    q_start = robot.ik_tcp(start, quat, seed)
+    if q_start is None or robot.ik_tcp(end, quat, q_start) is None:
+        return "strike: the start or the end of the strike line is unreachable"
+    profile = Trapezoid(approach_m + follow_through_m, speed_mps, accel_mps2)
+    # Kinematic roll-out of the line: joint speeds and limits.
+    ref = _Reference(robot, dt_s)
+    ref.q, ref.qd = q_start.copy(), np.zeros(6)
+    goal = _pose(start, rot)
+    n = math.ceil(profile.duration / dt_s)
+    try:
+        for k in range(1, n + 1):
+            goal[:3, 3] = start + profile.at(k * dt_s)[0] * u
+            ref.track_world(goal, command=False)
+    except MotionFailed as exc:
+        return f"strike: {exc}"
+    if ref.peak_qd_ratio > 0.98:
+        return (f"strike: at {speed_mps:.3f} m/s in direction "
+                f"{np.round(u[:2], 3).tolist()} a joint would need "
+                f"{ref.peak_qd_ratio * 100:.0f}% of its speed limit (max 98%)")
+    return StrikePlan(start, c, end, u, rot, profile, q_start, ref.peak_qd_ratio)
+
+
+def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: np.ndarray,
+           speed_mps: float, accel_mps2: float = 10.0, approach_m: float = 0.12,
+           follow_through_m: float = 0.08, retract_m: float = 0.08,
+           transit: Transit = DEFAULT_TRANSIT) -> SimMotion:
+    """Scatter strike with the closed gripper (fingers down, finger axis along the strike):
+    transit to the start of the line, accelerate over the approach, cross `contact_point` at
+    `speed_mps`, stop within the follow-through, retract upward by `retract_m`.
+
+    `contact_point` is a point of the TCP path (its z is the TCP height). `.result`:
+    contact (bool), contact_piece, contact_speed_mps (TCP speed just before the first contact
+    with any piece), contact_speed_after_mps, contact_time_s, commanded_speed_mps,
+    peak_joint_speed_ratio."""
+    def body(m: SimMotion) -> Body:
+        plan = plan_strike(robot, contact_point, direction, speed_mps, accel_mps2, approach_m,
+                           follow_through_m, world.dt_s, m.ref.q)
+        if isinstance(plan, str):
+            raise MotionFailed(plan)
+        m.result.update(contact=False, contact_piece=None, contact_speed_mps=None,
+                        commanded_speed_mps=speed_mps,
+                        peak_joint_speed_ratio=plan.peak_joint_speed_ratio)
+        robot.command_gripper(0.0)
+        yield from _transit_to(m, _pose(plan.start_m, plan.rotation), transit)
+        if robot.gripper_opening() > 1e-3:
+            yield from wait_gripper(m)
+        yield from settle_arm(m, 0.3, 0.005)
+        ref = m.ref
+        goal = _pose(plan.start_m, plan.rotation)
+        n = math.ceil(plan.profile.duration / ref.dt)
+        speed_before = float(np.linalg.norm(m.tcp_vel))
+        for k in range(1, n + 1):
+            goal[:3, 3] = plan.start_m + plan.profile.at(k * ref.dt)[0] * plan.direction
+            ref.track_world(goal)
+            speed_before = float(np.linalg.norm(m.tcp_vel))
+            yield
+            if not m.result["contact"]:
+                touched = m.piece_contacts()
+                if touched:
+                    m.result.update(contact=True, contact_piece=sorted(touched)[0],
+                                    contact_speed_mps=speed_before,
+                                    contact_speed_after_mps=float(np.linalg.norm(m.tcp_vel)),
+                                    contact_time_s=world.sim_time_s,
+                                    contact_tcp_m=m.tcp_pos.copy())
+        ref.hold()
+        up = _pose(plan.end_m + np.array([0.0, 0.0, retract_m]), plan.rotation)
+        yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
+        yield from settle_arm(m, 0.2)
+
+    return SimMotion(world, robot, "strike", body, accel_mps2)
+
+
+def _transit_to(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
+    if m.robot.ik_tcp(target_world[:3, 3], quat_from_matrix(target_world[:3, :3]),
+                      m.ref.q) is None:
+        raise MotionFailed(f"{m.name}: pose {np.round(target_world[:3, 3], 4).tolist()} "
+                           "is unreachable")
+    yield from transit_path(m, target_world, tr)
+
+
+def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
+         speed_mps: float = 0.05, accel_mps2: float = 0.5, height_m: float = 0.003,
+         transit: Transit = DEFAULT_TRANSIT) -> SimMotion:
+    """Push with the closed gripper: lower it at `start` (x, y) until the fingertips are
+    `height_m` above the table (the TCP is `tcp_above_tip_m` higher), move slowly along the
+    segment to `end`, lift. `.result["touched"]`: letters of the pieces touched."""
+    tcp_z = height_m + robot.gripper.tcp_above_tip_m
+    a, b = _xyz(start, tcp_z), _xyz(end, tcp_z)
+
+    def body(m: SimMotion) -> Body:
+        if height_m < 0.001:
+            raise MotionFailed(f"push: fingertip height {height_m:.4f} m is below the "
+                               "minimum 0.001 m above the table")
+        d = b - a
+        if np.linalg.norm(d) < 1e-6:
+            raise MotionFailed("push: start and end coincide")
+        yaw = _nearest_symmetric_yaw(math.atan2(d[1], d[0]), m.ref.tcp_world())
+        rot = _down(yaw)
+        if robot.ik_tcp(b, quat_from_matrix(rot), m.ref.q) is None:
+            raise MotionFailed(f"push: end {np.round(b, 4).tolist()} is unreachable")
+        touched: set[str] = set()
+        robot.command_gripper(0.0)
+        yield from _transit_to(m, _pose(a, rot), transit)
+        if robot.gripper_opening() > 1e-3:
+            yield from wait_gripper(m)
+
+        def record() -> bool:
+            touched.update(m.piece_contacts())
+            return False
+
+        yield from linear(m, _pose(b, rot), speed_mps, accel_mps2, stop_when=record)
+        m.result["touched"] = sorted(touched)
+        yield from linear(m, _pose(b + np.array([0.0, 0.0, max(0.0, transit.z_m - b[2])]),
+                                   rot), transit.speed_mps, transit.accel_mps2)
+        yield from settle_arm(m, 0.2)
+
+    return SimMotion(world, robot, "push", body, accel_mps2)
+
+
+def _target_under(world: World, tcp_world: np.ndarray) -> int | None:
+    """Body id of the first thing straight below the TCP (ray to just under the table)."""
+    origin = tcp_world[:3, 3]
+    hit = p.rayTest(origin.tolist(), [origin[0], origin[1], -0.005],
+                    physicsClientId=world.client)[0]
+    return None if hit[0] < 0 else int(hit[0])
+
+
+def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: float,
+         opening_m: float, force_n: float | None = None, approach_m: float = 0.08,
+         descent_speed_mps: float = 0.05, descent_accel_mps2: float = 0.5,
+         transit: Transit = DEFAULT_TRANSIT,
+         on_grasp: Callable[[SimMotion], None] | None = None) -> SimMotion:
+    """Pick the piece under `grasp_pos` (TCP position at the grasp, world): approach above,
+    open to `opening_m`, descend, close with `force_n`, lift.
+
+    The target is the piece straight below the TCP at the start of the descent. If a finger
+    or the gripper touches any other piece during the descent, the arm stops, lifts and the
+    motion FAILS naming that neighbour. After closing, the grasp holds only if both finger
+    pads touch the target (and no finger touches another piece): then a fixed constraint
+    TCP <-> piece is created at their current relative pose (physics carries the piece; no
+    teleport). Otherwise the gripper opens, lifts and the motion FAILS.
+
+    `.result`: piece, grasp_time_s (sim time when the fingers closed), table_at_grasp (the
+    world's `blocks()` at that moment when the world has it). `on_grasp(motion)` is called at
+    that moment too.
+    """
+    g = _xyz(grasp_pos)
+
+    def body(m: SimMotion) -> Body:
+        if g[2] < _min_tcp_z(robot):
+            raise MotionFailed(f"pick: TCP height {g[2]:.4f} m puts the fingertips into the "
+                               f"table (minimum {_min_tcp_z(robot):.4f} m)")
+        if robot.held_piece is not None:
+            raise MotionFailed(f"pick: already holding {robot.held_piece}")
+        if not 0.0 < opening_m <= robot.gripper.stroke_m:
+            raise MotionFailed(f"pick: opening {opening_m:.4f} m outside (0, "
+                               f"{robot.gripper.stroke_m:.3f}] m")
+        yaw = _nearest_symmetric_yaw(grasp_yaw_rad, m.ref.tcp_world())
+        rot = _down(yaw)
+        quat = quat_from_matrix(rot)
+        above = _pose(g + np.array([0.0, 0.0, approach_m]), rot)
+        if robot.ik_tcp(g, quat, m.ref.q) is None:
+            raise MotionFailed(f"pick: grasp {np.round(g, 4).tolist()} is unreachable")
+        robot.command_gripper(opening_m)
+        yield from _transit_to(m, above, transit)
+        yield from wait_gripper(m, 1.0)
+        target_body = _target_under(world, m.ref.tcp_world())
+        target = None if target_body is None else world.piece_at_body(target_body)
+        if target is None:
+            raise MotionFailed(f"pick: no piece under the grasp point "
+                               f"{np.round(g[:2], 4).tolist()}")
+        m.result["target"] = target
+        lift = _pose(g + np.array([0.0, 0.0, max(approach_m, transit.z_m - g[2])]), rot)
+        neighbour: list[str] = []
+
+        def touches_neighbour() -> bool:
+            others = sorted(k for k in m.piece_contacts() if k != target)
+            neighbour.extend(others)
+            return bool(others)
+
+        stopped = yield from linear(m, _pose(g, rot), descent_speed_mps, descent_accel_mps2,
+                                    stop_when=touches_neighbour)
+        if stopped:
+            yield from decelerate(m, 2.0, 8.0)
+            yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+            yield from settle_arm(m, 0.2)
+            raise MotionFailed(f"pick {target}: the gripper touched neighbour "
+                               f"{', '.join(sorted(set(neighbour)))} during the descent; "
+                               "lifted, nothing grasped")
+        yield from settle_arm(m, 0.2, 0.005)
+        yield from close_on(m, target, force_n)
+        left, right = (set(m.piece_contacts((link,))) for link in robot.finger_link_ids)
+        if left == {target} and right == {target}:
+            robot.attach(world.piece_ids[target], target)
+            m.result.update(piece=target, grasp_time_s=world.sim_time_s)
+            blocks = getattr(world, "blocks", None)
+            if callable(blocks):
+                m.result["table_at_grasp"] = blocks()
+            if on_grasp is not None:
+                on_grasp(m)
+            yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+            yield from settle_arm(m, 0.2)
+            return
+        robot.command_gripper(opening_m)
+        yield from wait_gripper(m, 0.5)
+        yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+        yield from settle_arm(m, 0.2)
+
+        def names(s: set[str]) -> str:
+            return ", ".join(sorted(s)) or "nothing"
+
+        raise MotionFailed(f"pick {target}: after closing the fingers touch "
+                           f"left: {names(left)}, right: {names(right)}; no grasp")
+
+    return SimMotion(world, robot, "pick", body, descent_accel_mps2)
+
+
+def place(world: World, robot: SimRobot, place_pos: np.ndarray,
+          transit: Transit = DEFAULT_TRANSIT, release_opening_m: float | None = None
+          ) -> SimMotion:
+    """Carry the held piece to `place_pos` (TCP position at release, world; e.g. above the bin
+    floor) via the transit height, lower, release (remove the constraint, open), lift.
+    `.result["piece"]`: the letter placed."""
+    target_pos = _xyz(place_pos)
+
+    def body(m: SimMotion) -> Body:
+        letter = robot.held_piece
+        if letter is None:
+            raise MotionFailed("place: nothing is held")
+        rot = m.ref.tcp_world()[:3, :3]
+        yield from _transit_to(m, _pose(target_pos, rot), transit)
+        yield from settle_arm(m, 0.2, 0.01)
+        robot.release()
+        opening = robot.gripper_opening() + 0.02 if release_opening_m is None \
+            else release_opening_m
+        robot.command_gripper(min(opening, robot.gripper.stroke_m))
+        yield from wait_gripper(m, 0.5)
+        m.result["piece"] = letter
+        up = _pose(target_pos + np.array([0.0, 0.0, max(0.0, transit.z_m - target_pos[2])]),
+                   rot)
+        yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
+        yield from settle_arm(m, 0.2)
+
+    return SimMotion(world, robot, "place", body, transit.accel_mps2)

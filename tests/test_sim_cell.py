@@ -1,0 +1,81 @@
+"""The simulated cell through its Cell interface: set-up, camera, safety, pick and place."""
+
+import math
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.base import Cell, MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.safety import SafetyError
+from soma_bt.cell.sim.cell import SimCell
+from soma_bt.soma.formation import cube_centres_world, load_formation, parse_formation
+
+CFG = CellConfig()
+S = CFG.task.cube_size_m
+
+
+@pytest.fixture(scope="module")
+def cell():
+    c = SimCell(CFG, load_formation("three-a"), seed=0)
+    yield c
+    c.close()
+
+
+def test_sim_cell_implements_the_cell_interface(cell):
+    assert isinstance(cell, Cell)
+    assert cell.backend == "sim"
+
+
+def test_formation_is_placed_where_the_file_says(cell):
+    f = cell.formation
+    expected = cube_centres_world(f, S, tuple(CFG.workspace_centre_m()), math.radians(f.yaw_deg))
+    for letter, cubes in expected.items():
+        got = cell.world.cube_centres(letter)
+        assert np.max(np.abs(np.sort(got, axis=0) - np.sort(cubes, axis=0))) < 1e-3
+    assert cell.lost() == []
+
+
+def test_scan_camera_looks_down_at_the_workspace(cell):
+    frame = cell.capture()
+    assert frame.rgb.shape == (CFG.camera.height_px, CFG.camera.width_px, 3)
+    centre = np.array([*CFG.workspace_centre_m(), 0.0])
+    u, v = frame.project(centre[None])[0]
+    assert abs(u - CFG.camera.cx_px) < 40 and abs(v - CFG.camera.cy_px) < 40
+    # the camera's optical axis points down: the table is at one depth across the image
+    corners = frame.depth_m[[20, 20, -20], [20, -20, 20]]  # the bin sits in the 4th corner
+    assert np.ptp(corners) < 0.02
+    tcp = cell.tcp_position()
+    assert np.linalg.norm(tcp - np.asarray(CFG.scan.tcp_position_m)) < 1e-3
+
+
+def test_out_of_envelope_strike_is_refused_and_nothing_moves(cell):
+    q0 = cell.robot.joint_positions().copy()
+    blocks0 = cell.true_blocks()
+    with pytest.raises(SafetyError) as err:
+        cell.strike(np.array([0.0, 0.4, 0.027]), np.array([0, 1.0, 0]), 5.0)
+    assert err.value.limit == "max_strike_speed_mps"
+    with pytest.raises(SafetyError) as err:
+        cell.push(np.array([0.0, 0.4, -0.05]), np.array([0, 0.5, 0.02]), 0.1)
+    assert err.value.limit == "tcp_box"
+    assert np.allclose(cell.robot.joint_positions(), q0)
+    assert cell.true_blocks() == blocks0
+
+
+def test_isolated_piece_is_picked_into_the_bin_and_logged():
+    f = parse_formation('name = "lone"\nlayers = ["""\nTTT\n.T.\n"""]\n', "<test>")
+    c = SimCell(CFG, f, seed=0)
+    try:
+        cubes = c.world.cube_centres("T")
+        bar = cubes[np.argsort(cubes[:, 1])][-3:]  # the three-cube bar (far row)
+        grasp = bar.mean(axis=0)
+        grasp[2] = 0.018
+        m = c.pick("T", grasp, math.pi / 2, 0.06)  # closing axis along y, across the bar
+        assert m.run() is MotionStatus.SUCCEEDED, m.error
+        assert c.picks_log and c.picks_log[0]["piece"] == "T"
+        assert [b["piece"] for b in c.picks_log[0]["table"]["blocks"]] == ["T"]
+        assert c.place().run() is MotionStatus.SUCCEEDED
+        assert c.picked == ["T"] and c.true_blocks() == [] and c.lost() == []
+        assert c.robot_time_s > 1.0
+    finally:
+        c.close()
