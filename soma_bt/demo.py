@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--formation", default="seven-a", help="shipped name or TOML file")
     demo.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--speed", type=float, default=0.7, help="strike speed, m/s")
+    demo.add_argument("--speed", type=float, default=0.4, help="strike speed, m/s")
     demo.add_argument("--out", type=Path, default=Path("logs/demo"), help="output directory")
     demo.set_defaults(func=run_demo)
 

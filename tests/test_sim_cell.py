@@ -79,3 +79,28 @@ def test_isolated_piece_is_picked_into_the_bin_and_logged():
         assert c.robot_time_s > 1.0
     finally:
         c.close()
+
+
+def test_struck_piece_slides_as_coulomb_friction_predicts():
+    """A piece struck by the arm slides v^2 / (2 mu g) for its measured post-impact speed."""
+    f = parse_formation('name = "one"\nlayers = ["""\nLLL\nL..\n"""]\n', "<test>")
+    c = SimCell(CFG, f, seed=0)
+    try:
+        cubes = c.world.cube_centres("L")
+        contact = np.array([cubes[:, 0].mean(), cubes[:, 1].min() - S / 2 - 0.012, 0.027])
+        start = c.world.cube_centres("L").mean(axis=0)
+        m = c.strike(contact, np.array([0.0, 1.0, 0.0]), 0.3)
+        peak = 0.0
+        peak_pos = start
+        while m.poll() is MotionStatus.RUNNING:
+            v = np.linalg.norm(c.world.velocities()["L"][0][:2])
+            if v > peak:
+                peak, peak_pos = v, c.world.cube_centres("L").mean(axis=0)
+        assert m.status is MotionStatus.SUCCEEDED, m.error
+        c.world.settle(3.0)
+        travelled = np.linalg.norm((c.world.cube_centres("L").mean(axis=0) - peak_pos)[:2])
+        predicted = peak**2 / (2 * CFG.physics.friction_piece_table * 9.81)
+        assert peak > 0.3  # e > 0: the piece leaves faster than the gripper (scatter)
+        assert abs(travelled - predicted) / predicted < 0.3
+    finally:
+        c.close()

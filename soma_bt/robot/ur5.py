@@ -113,11 +113,14 @@ def fk_jacobian(q: np.ndarray, params: UR5Params = UR5,
     frames = fk_all(q, params)
     end = frames[-1] if tool_offset is None else frames[-1] @ tool_offset
     point = end[:3, 3]
-    jac = np.zeros((6, N_JOINTS))
-    for i in range(N_JOINTS):
-        z = frames[i][:3, 2]
-        jac[:3, i] = np.cross(z, point - frames[i][:3, 3])
-        jac[3:, i] = z
+    # Vectorised over the joints: np.cross per joint dominated the control loop's cost.
+    axes = np.array([f[:3, 2] for f in frames[:N_JOINTS]])       # (6, 3) joint axes
+    arms = point - np.array([f[:3, 3] for f in frames[:N_JOINTS]])  # (6, 3) lever arms
+    jac = np.empty((6, N_JOINTS))
+    jac[0] = axes[:, 1] * arms[:, 2] - axes[:, 2] * arms[:, 1]
+    jac[1] = axes[:, 2] * arms[:, 0] - axes[:, 0] * arms[:, 2]
+    jac[2] = axes[:, 0] * arms[:, 1] - axes[:, 1] * arms[:, 0]
+    jac[3:] = axes.T
     return end, jac
 
 

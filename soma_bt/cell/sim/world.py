@@ -25,6 +25,7 @@ from soma_bt.soma.distance import PieceGeometry, quaternion_matrix
 from soma_bt.soma.pieces import PIECES
 
 TABLE_THICKNESS_M = 0.04
+FLOOR_Z_M = -0.75  # the room's floor: a piece knocked off the table lands there
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,8 @@ class SimWorld:
         self._piece_restitution = float(np.sqrt(params.restitution_piece_piece))
         self.gripper_restitution = (params.restitution_piece_gripper
                                     / max(self._piece_restitution, 1e-6))
+        self.floor_id = self._static_box([3.0, 3.0, 0.05], [0.0, 0.0, FLOOR_Z_M - 0.05],
+                                         [0.35, 0.33, 0.3, 1.0])
         self.table_id = self._make_table()
         self.bin_id = self._make_bin()
         self.pieces: dict[str, PieceBody] = {}
