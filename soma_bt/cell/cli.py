@@ -6,8 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from soma_bt.cell.config import (DEFAULT_HEADER, CellConfig, CellConfigError, config_to_toml,
-                                 load_cell_config)
+from soma_bt.cell.config import (
+    DEFAULT_HEADER,
+    CellConfig,
+    CellConfigError,
+    config_to_toml,
+    load_cell_config,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
