@@ -167,6 +167,38 @@ class SafetyConfig:
 
 
 @dataclass
+class UrConfig:
+    """The real UR5 behind ur_rtde (used by the `ur` backend only)."""
+
+    robot_host: str = _key("192.168.1.10", "robot controller address (RTDE 30004, dashboard "
+                                           "29999, script 30003)")
+    rtde_frequency_hz: float = _key(125.0, "RTDE update rate (CB3: 125)", lo=1.0, hi=500.0)
+    connect_timeout_s: float = _key(5.0, "give up connecting after this long", lo=0.1, hi=60.0)
+    command_timeout_s: float = _key(1.0, "a controller silent for this long is a fault",
+                                    lo=0.05, hi=10.0)
+    watchdog_s: float = _key(0.5, "stop the robot when the executive has not ticked for this "
+                                  "long", lo=0.05, hi=10.0)
+    gripper: str = _key("robotiq", "gripper interface: robotiq (URCap socket) or tool_io "
+                                   "(tool digital output)", choices=("robotiq", "tool_io"))
+    gripper_port: int = _key(63352, "Robotiq URCap socket port", lo=1, hi=65535)
+    gripper_output: int = _key(0, "tool digital output that closes the gripper (tool_io)",
+                               lo=0, hi=1)
+
+
+@dataclass
+class RealCameraConfig:
+    """The real RGB-D camera (an Intel RealSense via pyrealsense2; `ur` backend only)."""
+
+    serial: str = _key("", "device serial number; empty = the first device found")
+    frame_timeout_s: float = _key(1.0, "a frame later than this is dropped", lo=0.05,
+                                  hi=10.0)
+    retries: int = _key(3, "dropped or late frames retried before the capture fails", lo=0,
+                        hi=20)
+    warmup_frames: int = _key(10, "frames skipped after start while auto-exposure settles",
+                              lo=0, hi=300)
+
+
+@dataclass
 class CellConfig:
     """The whole cell: one section per part."""
 
@@ -181,6 +213,8 @@ class CellConfig:
     physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     reality: RealityConfig = field(default_factory=RealityConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    ur: UrConfig = field(default_factory=UrConfig)
+    realsense: RealCameraConfig = field(default_factory=RealCameraConfig)
     source: str = field(default="<defaults>", metadata={"internal": True})
 
     # --- derived quantities, one place each ---------------------------------------------
