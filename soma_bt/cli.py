@@ -12,6 +12,7 @@ from soma_bt import __version__
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command registered."""
     from soma_bt import demo
+    from soma_bt import run as run_cli
     from soma_bt.cell import cli as cell_cli
     from soma_bt.soma import cli as formation_cli
 
@@ -22,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     formation_cli.register(sub)
     cell_cli.register(sub)
+    run_cli.register(sub)
     demo.register(sub)
     return parser
 

@@ -1,1 +1,10 @@
-"""behaviours"""
+"""The soma_bt behaviour-tree leaves (py_trees, typed ports) and the node registry.
+
+- `context`: the TaskContext every leaf is built with (cell, parameters, counters, sinks).
+- `blackboard`: the keys the shipped trees use and the shared port declarations.
+- `actions`: Capture, Perceive, PlanScatter, ExecuteScatter, PickNearestIsolated, PlanPush,
+  ExecutePush, MoveHome.
+- `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated.
+- `control`: the BehaviorTree.CPP control nodes py_trees' XML parser lacks.
+- `registry`: tag -> node for the parser, and node descriptions for the validator.
+"""

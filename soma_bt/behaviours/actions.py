@@ -1,0 +1,350 @@
+"""Action leaves: capture, perceive, plan and execute a scatter, pick the nearest isolated
+piece, plan and execute a push, move home.
+
+Motions never block a tick: a motion leaf starts its motion in `initialise()`, returns RUNNING
+while the cell reports the motion RUNNING, and cancels it (a safe stop) in `terminate()` when
+the tree preempts it. A motion the safety envelope refuses, or a cell fault, makes the leaf
+return FAILURE with the reason in its feedback message and in the task context's errors.
+
+Planning and perception run inside one tick (they are synchronous calls); their wall time goes
+to the context's `compute_s`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import py_trees
+from py_trees.common import Status
+from py_trees.ports import BehaviourWithPorts, PortInformation
+
+from soma_bt.behaviours import blackboard as bb
+from soma_bt.behaviours.context import TaskContext
+from soma_bt.cell.base import CellFault, Motion, MotionStatus
+from soma_bt.cell.frame import Frame
+from soma_bt.cell.safety import SafetyError
+from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
+
+
+class SomaLeaf(BehaviourWithPorts):
+    """Base of the soma_bt leaves: holds the task context the registry binds."""
+
+    def __init__(self, name: str, ctx: TaskContext, **kwargs: Any) -> None:
+        super().__init__(name=name, **kwargs)
+        self.ctx = ctx
+
+    def fail(self, message: str) -> Status:
+        """Record an error and return FAILURE."""
+        self.feedback_message = message
+        self.ctx.error(self.name, message)
+        return Status.FAILURE
+
+
+class MotionLeaf(SomaLeaf):
+    """Base of the leaves that move the robot: subclasses start the first motion in `start()`
+    and may chain another in `finished()`."""
+
+    def __init__(self, name: str, ctx: TaskContext, **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.motion: Motion | None = None
+        self.motion_status: MotionStatus | None = None
+        self._start_error: str | None = None
+
+    def start(self) -> Motion | None:
+        """Return the first motion, or None after `refuse()` (update() then fails)."""
+        raise NotImplementedError
+
+    def finished(self, motion: Motion) -> Motion | Status:
+        """The current motion succeeded: return the next motion or the final status."""
+        return Status.SUCCESS
+
+    def refuse(self, message: str) -> None:
+        """Mark the start as refused (update() then returns FAILURE with this message)."""
+        self._start_error = message
+
+    def initialise(self) -> None:
+        """Start the motion (checked by the safety envelope before anything moves)."""
+        self.motion, self.motion_status, self._start_error = None, None, None
+        try:
+            self.motion = self.start()
+        except (SafetyError, CellFault) as exc:
+            self._start_error = str(exc)
+        if self.motion is not None:
+            self.motion_status = MotionStatus.RUNNING
+            self.feedback_message = "moving"
+
+    def update(self) -> Status:
+        """RUNNING while the robot moves; SUCCESS / FAILURE when the motion(s) end."""
+        if self.motion is None:
+            return self.fail(self._start_error or "no motion started")
+        self.motion_status = self.motion.poll()
+        if self.motion_status is MotionStatus.RUNNING:
+            return Status.RUNNING
+        if self.motion_status is MotionStatus.FAILED:
+            return self.fail(self.motion.error or "motion failed")
+        try:
+            following = self.finished(self.motion)
+        except (SafetyError, CellFault) as exc:
+            return self.fail(str(exc))
+        if isinstance(following, Status):
+            return following
+        self.motion, self.motion_status = following, MotionStatus.RUNNING
+        return Status.RUNNING
+
+    def terminate(self, new_status: Status) -> None:
+        """On preemption (INVALID) cancel a motion still running: the robot stops safely."""
+        if (new_status == Status.INVALID and self.motion is not None
+                and self.motion_status is MotionStatus.RUNNING):
+            self.motion.cancel()
+            self.motion_status = MotionStatus.FAILED
+            self.feedback_message = "cancelled"
+            self.ctx.emit("action", self.name, "cancelled", phase="cancel")
+
+
+class Capture(MotionLeaf, register=False):
+    """Move to the scan pose, then take one RGB-D frame.
+
+    Writes `frame` (Frame). RUNNING while moving; SUCCESS once the frame is written; FAILURE if
+    the move is refused or fails, or the camera delivers nothing.
+    """
+
+    INPUT_PORTS: dict[str, PortInformation] = {}
+    OUTPUT_PORTS = {bb.FRAME: bb.frame_port("the frame taken at the scan pose")}
+
+    def start(self) -> Motion:
+        """Start the move to the scan pose."""
+        self.ctx.emit("action", self.name, "moving to the scan pose", phase="start")
+        return self.ctx.cell.move_to_scan()
+
+    def finished(self, motion: Motion) -> Status:
+        """Capture and write the frame."""
+        try:
+            frame = self.ctx.cell.capture()
+        except CellFault as exc:
+            return self.fail(f"camera: {exc}")
+        self._set_output(bb.FRAME, frame)
+        self.feedback_message = "captured"
+        self.ctx.emit("frame", self.name, "captured a frame", frame=frame)
+        return Status.SUCCESS
+
+
+class Perceive(SomaLeaf, register=False):
+    """Segment the frame into pieces, contacts, clusters and isolated pieces.
+
+    Reads `frame` (Frame); writes `scene` (Scene). SUCCESS when a scene is written; FAILURE
+    when vision raises on the frame. Counts one perception and its wall time.
+    """
+
+    INPUT_PORTS = {bb.FRAME: bb.frame_port("the frame to perceive")}
+    OUTPUT_PORTS = {bb.SCENE: bb.scene_port("the perceived scene")}
+
+    def update(self) -> Status:
+        """Run vision on the frame."""
+        frame: Frame = self.get_input(bb.FRAME)
+        from soma_bt.vision.scene import perceive  # vision loads only when a tree runs
+
+        try:
+            with self.ctx.timed("perception"):
+                scene = perceive(frame, self.ctx.cfg, hsv=self.ctx.hsv)
+        except (ValueError, RuntimeError) as exc:
+            return self.fail(f"vision: {exc}")
+        self.ctx.stats.perceptions += 1
+        letters = [p.letter for p in scene.pieces]
+        self.ctx.seen.update(letters)
+        self._set_output(bb.SCENE, scene)
+        self.feedback_message = (f"{len(letters)} pieces, {len(scene.clusters)} clusters, "
+                                 f"isolated {''.join(scene.isolated) or '-'}")
+        self.ctx.emit("scene", self.name, self.feedback_message, scene=scene, frame=frame)
+        return Status.SUCCESS
+
+
+class PlanScatter(SomaLeaf, register=False):
+    """Plan one scatter strike in the virtual world built from the scene.
+
+    Reads `scene`; writes `scatter_plan` (ScatterPlan). SUCCESS with a plan; FAILURE when no
+    strike is found. Its wall time counts as planning.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port()}
+    OUTPUT_PORTS = {bb.SCATTER_PLAN: PortInformation(ScatterPlan, True, "the planned strike")}
+
+    def update(self) -> Status:
+        """Call the scatter planner."""
+        from soma_bt.planning.scatter import plan_scatter  # planners load only when run
+
+        scene = self.get_input(bb.SCENE)
+        tcp = self.ctx.cell.tcp_position()
+        with self.ctx.timed("planning"):
+            plan = plan_scatter(scene, self.ctx.cfg, self.ctx.params, tcp)
+        if plan is None:
+            return self.fail("no scatter strike found for this scene")
+        self._set_output(bb.SCATTER_PLAN, plan)
+        self.feedback_message = (f"strike {plan.piece} at {plan.speed_mps:.2f} m/s, "
+                                 f"{plan.rollouts} rollouts")
+        self.ctx.emit("scatter_plan", self.name, self.feedback_message, plan=plan, scene=scene)
+        return Status.SUCCESS
+
+
+class ExecuteScatter(MotionLeaf, register=False):
+    """Strike as planned.
+
+    Reads `scatter_plan`. RUNNING during the strike; SUCCESS when it is done; FAILURE when the
+    strike is refused (strike caps, workspace box) or fails. Counts one scatter once it starts.
+    """
+
+    INPUT_PORTS = {bb.SCATTER_PLAN: PortInformation(ScatterPlan, True, "the strike to run")}
+    OUTPUT_PORTS: dict[str, PortInformation] = {}
+
+    def start(self) -> Motion:
+        """Start the strike."""
+        plan: ScatterPlan = self.get_input(bb.SCATTER_PLAN)
+        motion = self.ctx.cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
+        self.ctx.stats.scatters += 1
+        self.ctx.emit("action", self.name, f"striking {plan.piece} at {plan.speed_mps:.2f} m/s",
+                      phase="start", plan=plan)
+        return motion
+
+    def finished(self, motion: Motion) -> Status:
+        """Report the strike as done."""
+        self.ctx.emit("scatter_done", self.name, "strike done")
+        return Status.SUCCESS
+
+
+class PickNearestIsolated(MotionLeaf, register=False):
+    """Pick the isolated piece nearest the gripper that has not been picked yet and place it
+    in the bin.
+
+    Reads `scene` and its own `picked`; writes `picked` (the letter appended) once the piece is
+    in the bin. RUNNING while picking and placing; SUCCESS once placed; FAILURE when no
+    isolated piece can be grasped, or the pick or the place fails. Counts one pick when placed.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port()}
+    OUTPUT_PORTS = {bb.PICKED: bb.picked_port()}
+
+    def __init__(self, name: str, ctx: TaskContext, **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.plan: PickPlan | None = None
+        self.stage = "pick"
+        self._robot_t0 = 0.0
+
+    def start(self) -> Motion | None:
+        """Choose and plan the pick, then start it."""
+        from soma_bt.planning.pick import order_picks, plan_pick  # planners load only when run
+
+        self.plan = None
+        self._robot_t0 = self.ctx.cell.robot_time_s
+        scene = self.get_input(bb.SCENE)
+        picked = list(self.get_last_output(bb.PICKED))
+        with self.ctx.timed("planning"):
+            order = order_picks(scene, self.ctx.cell.tcp_position())
+            for letter in (k for k in order if k not in picked):
+                self.plan = plan_pick(scene, letter, self.ctx.cfg)
+                if self.plan is not None:
+                    break
+        if self.plan is None:
+            self.refuse("no isolated piece left that can be grasped")
+            return None
+        p = self.plan
+        self.ctx.emit("pick_plan", self.name, f"picking {p.piece}", plan=p, scene=scene)
+        self.ctx.emit("action", self.name, f"picking {p.piece}", phase="start", plan=p)
+        return self.ctx.cell.pick(p.piece, p.grasp_m, p.yaw_rad, p.opening_m)
+
+    def finished(self, motion: Motion) -> Motion | Status:
+        """After the grasp, start the place; after the place, record the pick."""
+        assert self.plan is not None
+        if self.stage == "pick":
+            self.stage = "place"
+            self.feedback_message = f"placing {self.plan.piece}"
+            return self.ctx.cell.place()
+        picked = list(self.get_last_output(bb.PICKED)) + [self.plan.piece]
+        self._set_output(bb.PICKED, picked)
+        self.ctx.stats.picks += 1
+        self.feedback_message = f"picked {self.plan.piece}"
+        self.ctx.emit("picked", self.name, self.feedback_message, piece=self.plan.piece,
+                      picked=picked)
+        return Status.SUCCESS
+
+    def initialise(self) -> None:
+        """Start with the grasp."""
+        self.stage = "pick"
+        super().initialise()
+
+    def terminate(self, new_status: Status) -> None:
+        """Cancel on preemption; book the robot time spent picking and placing."""
+        super().terminate(new_status)
+        if self.motion is not None:
+            self.ctx.stats.pick_place_robot_s += self.ctx.cell.robot_time_s - self._robot_t0
+            self._robot_t0 = self.ctx.cell.robot_time_s
+
+
+class PlanPush(SomaLeaf, register=False):
+    """Plan a push along the PCA axis of the contact region nearest the gripper.
+
+    Reads `scene` and `picked` (pieces already picked are left out of the scene); writes
+    `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+
+    def update(self) -> Status:
+        """Call the push planner."""
+        from soma_bt.planning.push import plan_push  # planners load only when run
+
+        scene = without_picked(self.get_input(bb.SCENE), self.get_input(bb.PICKED))
+        with self.ctx.timed("planning"):
+            plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position())
+        if plan is None:
+            return self.fail("no push found for the remaining clusters")
+        self._set_output(bb.PUSH_PLAN, plan)
+        self.feedback_message = f"push {plan.pushed} away from {'/'.join(plan.pair)}"
+        self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
+        return Status.SUCCESS
+
+
+class ExecutePush(MotionLeaf, register=False):
+    """Push as planned, with the closed gripper.
+
+    Reads `push_plan`. RUNNING while pushing; SUCCESS when done; FAILURE when refused or
+    failed. Counts one push once it starts.
+    """
+
+    INPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the push to run")}
+    OUTPUT_PORTS: dict[str, PortInformation] = {}
+
+    def start(self) -> Motion:
+        """Start the push."""
+        plan: PushPlan = self.get_input(bb.PUSH_PLAN)
+        motion = self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+        self.ctx.stats.pushes += 1
+        self.ctx.emit("action", self.name, f"pushing {plan.pushed}", phase="start", plan=plan)
+        return motion
+
+
+class MoveHome(MotionLeaf, register=False):
+    """Move the robot to its home pose.
+
+    Reads and writes nothing. RUNNING while moving; SUCCESS there; FAILURE if refused/failed.
+    """
+
+    INPUT_PORTS: dict[str, PortInformation] = {}
+    OUTPUT_PORTS: dict[str, PortInformation] = {}
+
+    def start(self) -> Motion:
+        """Start the move home."""
+        self.ctx.emit("action", self.name, "moving home", phase="start")
+        return self.ctx.cell.move_home()
+
+
+def without_picked(scene: Any, picked: list[str]) -> Any:
+    """The scene without the pieces already picked (they have left the table)."""
+    if not picked:
+        return scene
+    return scene.without(picked)
+
+
+ACTIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
+    cls.__name__: cls for cls in (Capture, Perceive, PlanScatter, ExecuteScatter,
+                                  PickNearestIsolated, PlanPush, ExecutePush, MoveHome)
+}

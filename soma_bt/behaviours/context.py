@@ -1,0 +1,136 @@
+"""The task context every soma_bt leaf is built with: the cell, the estimated physical
+parameters, the run's counters and times, and the sinks that hear about what happens.
+
+One `TaskContext` serves one tree. Leaves get it through their constructor (the node registry
+binds it), never through a global; the run summary and the telemetry read the same object, so
+the counters accumulate in exactly one place.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from soma_bt.cell.base import Cell
+from soma_bt.cell.config import CellConfig
+from soma_bt.physics.params import PhysicalParams, nominal_params
+
+LOGGER = logging.getLogger("soma_bt.behaviours")
+
+
+@dataclass
+class RunStats:
+    """Counters and times of one run (what the run summary's `counts` and `times` read).
+
+    `perception_s` and `planning_s` are wall-clock seconds; `pick_place_robot_s` is the robot
+    time spent in pick-and-place motions (excluded from the singulation time, DESIGN §5).
+    """
+
+    scatters: int = 0
+    pushes: int = 0
+    picks: int = 0
+    perceptions: int = 0
+    ticks: int = 0
+    perception_s: float = 0.0
+    planning_s: float = 0.0
+    pick_place_robot_s: float = 0.0
+
+    @property
+    def compute_s(self) -> float:
+        """Wall-clock seconds of perception and planning."""
+        return self.perception_s + self.planning_s
+
+    def counts(self) -> dict[str, int]:
+        """The summary's `counts` object."""
+        return {"scatters": self.scatters, "pushes": self.pushes, "picks": self.picks,
+                "perceptions": self.perceptions, "ticks": self.ticks}
+
+    def times(self, robot_s: float) -> dict[str, float]:
+        """The summary's `times` object, given the robot's moving time."""
+        compute = self.compute_s
+        singulation = max(robot_s - self.pick_place_robot_s, 0.0) + compute
+        return {"singulation_s": round(singulation, 4), "robot_s": round(robot_s, 4),
+                "compute_s": round(compute, 4), "total_s": round(robot_s + compute, 4)}
+
+
+@dataclass
+class Event:
+    """Something a leaf did: `kind` (e.g. "frame", "scene", "scatter_plan", "action"), the
+    leaf's name, a one-line message and the data (frames, scenes, plans)."""
+
+    kind: str
+    source: str
+    message: str = ""
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+class EventSink(Protocol):
+    """Anything that wants to hear about events (the Rerun recorder, the progress line)."""
+
+    def on_event(self, event: Event) -> None:
+        """Handle one event; must not raise."""
+        ...
+
+
+@dataclass
+class TaskContext:
+    """What the soma_bt leaves share: see the module docstring.
+
+    `expected` lists the piece letters the task must pick (a task specification, not a
+    measurement); when None, the task is done once every piece ever perceived is picked.
+    `hsv` optionally overrides the vision's colour thresholds.
+    """
+
+    cell: Cell
+    params: PhysicalParams | None = None
+    hsv: dict | None = None
+    expected: list[str] | None = None
+    stats: RunStats = field(default_factory=RunStats)
+    sinks: list[EventSink] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    seen: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        if self.params is None:
+            self.params = nominal_params(self.cell.config)
+
+    @property
+    def cfg(self) -> CellConfig:
+        """The cell's configuration."""
+        return self.cell.config
+
+    def emit(self, kind: str, source: str, message: str = "", **data: Any) -> None:
+        """Tell every sink about an event. A failing sink is logged, never fatal: telemetry
+        must not stop the robot."""
+        event = Event(kind, source, message, data)
+        for sink in self.sinks:
+            try:
+                sink.on_event(event)
+            except Exception:  # noqa: BLE001
+                LOGGER.exception("event sink %r failed on %s", sink, kind)
+
+    def error(self, source: str, message: str) -> None:
+        """Record an error (it goes to the summary and to the sinks as an "error" event)."""
+        self.errors.append(f"{source}: {message}")
+        self.emit("error", source, message)
+
+    def required_letters(self) -> set[str]:
+        """The pieces the task must pick: `expected`, else every piece perceived so far."""
+        return set(self.expected) if self.expected is not None else set(self.seen)
+
+    @contextmanager
+    def timed(self, what: str) -> Iterator[None]:
+        """Add the wall time of the block to `perception_s` or `planning_s`."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            dt = time.perf_counter() - t0
+            if what == "perception":
+                self.stats.perception_s += dt
+            else:
+                self.stats.planning_s += dt

@@ -1,0 +1,232 @@
+"""The pick planner: a grasp for an isolated piece, checked against every neighbour, a place
+pose above the bin, and the order of the picks (paper §5.2.2: nearest to the gripper first).
+
+Grasp candidates. For each of the piece's two horizontal axes a (the finger closing axis) and
+each row of cubes along a (cubes sharing the same coordinate across a, any layer), the fingers
+close on the row's two end faces: the grasp is centred on the row, the width is the row's
+length. Rows whose cubes are not contiguous are skipped. A candidate is kept when
+
+- the open pads, lowered around the row, touch no other cube of the piece itself, and
+- neither open pad (nor the gripper body, for neighbours taller than the pads' top) comes
+  within `margin_m` of any neighbour's footprint (the finger-clearance check),
+- the grasp pose is reachable (UR5 inverse kinematics).
+
+The best candidate is the narrowest grasp nearest the piece's centre of mass (across one cube
+where possible), with the widest finger slack that stays clear of the neighbours.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.planning.plans import PickPlan
+from soma_bt.planning.virtual_world import (
+    PerceivedPiece,
+    perceived_pieces,
+    polygon_distance,
+    rectangle_xy,
+)
+from soma_bt.robot import ur5
+from soma_bt.robot.ur5 import UR5Params
+from soma_bt.soma.pieces import LETTERS
+
+PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
+SLACKS_M = (0.010, 0.008, 0.006, 0.004)   # finger clearance to the piece per side, tried in turn
+_HOME_SEED = np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
+
+
+@dataclass(frozen=True)
+class GraspCandidate:
+    """One way to grasp a piece: closing axis (unit, table plane), centre, width, height."""
+
+    axis_xy: np.ndarray
+    centre_xy: np.ndarray
+    width_m: float
+    offset_m: float              # horizontal distance of the grasp centre from the COM
+    fingertip_z_m: float
+
+    @property
+    def yaw_rad(self) -> float:
+        """Yaw of the closing axis about world z, in (-pi/2, pi/2]."""
+        yaw = math.atan2(self.axis_xy[1], self.axis_xy[0])
+        if yaw <= -math.pi / 2:
+            yaw += math.pi
+        elif yaw > math.pi / 2:
+            yaw -= math.pi
+        return yaw
+
+
+def horizontal_axes(piece: PerceivedPiece) -> list[np.ndarray]:
+    """The piece's two most horizontal canonical axes, as unit vectors in the table plane."""
+    rot = np.asarray(piece.rotation, float)
+    order = np.argsort(np.abs(rot[2, :]))[:2]
+    out = []
+    for k in order:
+        v = rot[:2, k]
+        out.append(v / np.linalg.norm(v))
+    return out
+
+
+def grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandidate]:
+    """Every row grasp of the piece (see the module doc), before any clearance check."""
+    size = piece.cube_size_m
+    pitch = piece.cube_pitch_m
+    g = cfg.gripper_geometry()
+    pad_z = g.pad_size_m[2]
+    com = piece.centroid_m[:2]
+    cubes = piece.cubes_m
+    tip = max(0.004, piece.top_m() + 0.002 - pad_z)
+    out = []
+    for a in horizontal_axes(piece):
+        b = np.array([-a[1], a[0]])
+        along = (cubes[:, :2] - com) @ a
+        across = (cubes[:, :2] - com) @ b
+        rows: dict[int, list[int]] = {}
+        for i, c in enumerate(np.round(across / pitch).astype(int)):
+            rows.setdefault(int(c), []).append(i)
+        for members in rows.values():
+            idx = np.round(along[members] / pitch).astype(int)
+            steps = sorted(set(idx.tolist()))
+            if steps[-1] - steps[0] + 1 != len(steps):
+                continue                                    # a hole in the row
+            lo, hi = along[members].min(), along[members].max()
+            width = float(hi - lo + size)
+            if width > g.stroke_m - 2 * SLACKS_M[-1]:
+                continue
+            mid_along = 0.5 * (lo + hi)
+            mid_across = float(across[members].mean())
+            centre = com + mid_along * a + mid_across * b
+            out.append(GraspCandidate(a, centre, width, float(np.linalg.norm(centre - com)),
+                                      tip))
+    return out
+
+
+def _pad_rects(c: GraspCandidate, opening_m: float, cfg: CellConfig,
+               grow_m: float = 0.0) -> list[np.ndarray]:
+    """Footprints of the two open finger pads (grown by `grow_m`)."""
+    pad_t, pad_w, _ = cfg.gripper_geometry().pad_size_m
+    out = []
+    for sign in (1.0, -1.0):
+        centre = c.centre_xy + sign * (opening_m / 2 + pad_t / 2) * c.axis_xy
+        out.append(rectangle_xy(centre, c.axis_xy, pad_t / 2 + grow_m, pad_w / 2 + grow_m))
+    return out
+
+
+def _body_rect(c: GraspCandidate, cfg: CellConfig, grow_m: float = 0.0) -> np.ndarray:
+    bx, by, _ = cfg.gripper_geometry().body_size_m
+    return rectangle_xy(c.centre_xy, c.axis_xy, bx / 2 + grow_m, by / 2 + grow_m)
+
+
+def finger_clearance(c: GraspCandidate, opening_m: float, piece: PerceivedPiece,
+                     others: list[PerceivedPiece], cfg: CellConfig) -> float:
+    """Smallest distance from the open pads (or the gripper body, over neighbours taller than
+    the pads' top) to a neighbour's footprint; negative when the pads would hit the piece's
+    own cubes outside the grasped row."""
+    pad_z = cfg.gripper_geometry().pad_size_m[2]
+    pads = _pad_rects(c, opening_m, cfg)
+    # Own cubes: the pads sweep from the open position to the row's end faces.
+    pad_t = cfg.gripper_geometry().pad_size_m[0]
+    for sign in (1.0, -1.0):
+        inner = c.width_m / 2
+        outer = opening_m / 2 + pad_t
+        centre = c.centre_xy + sign * 0.5 * (inner + outer) * c.axis_xy
+        sweep = rectangle_xy(centre, c.axis_xy, 0.5 * (outer - inner) - 1e-4,
+                             cfg.gripper_geometry().pad_size_m[1] / 2)
+        for poly in piece.cube_polygons_xy():
+            if polygon_distance(sweep, poly) <= 0.0:
+                return -1.0
+    best = math.inf
+    body = _body_rect(c, cfg)
+    body_bottom = c.fingertip_z_m + pad_z
+    for o in others:
+        tops = o.cube_tops_m()
+        for poly, top in zip(o.cube_polygons_xy(), tops, strict=True):
+            for pad in pads:
+                best = min(best, polygon_distance(pad, poly))
+            if top > body_bottom - 0.002:
+                best = min(best, polygon_distance(body, poly))
+        if best <= 0.0:
+            return 0.0
+    return best
+
+
+def reachable(cfg: CellConfig, grasp_m: np.ndarray, yaw_rad: float) -> bool:
+    """True when the UR5 can put the TCP at the grasp pose (fingers down, closing axis at yaw,
+    or the half turn of it)."""
+    g = cfg.gripper_geometry()
+    base = np.eye(4)
+    yaw_b = math.radians(cfg.robot.base_yaw_deg)
+    base[:3, :3] = np.array([[math.cos(yaw_b), -math.sin(yaw_b), 0.0],
+                             [math.sin(yaw_b), math.cos(yaw_b), 0.0], [0.0, 0.0, 1.0]])
+    base[:3, 3] = cfg.robot.base_position_m
+    for yaw in (yaw_rad, yaw_rad + math.pi):
+        c, s = math.cos(yaw), math.sin(yaw)
+        target = np.eye(4)
+        target[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+        target[:3, 3] = grasp_m
+        if ur5.ik(np.linalg.inv(base) @ target, _HOME_SEED, UR5Params(),
+                  g.tcp_transform()) is not None:
+            return True
+    return False
+
+
+def place_position(cfg: CellConfig, letter: str) -> np.ndarray:
+    """Release point above the bin: one of a 2 x 2 grid of spots (by letter), so pieces land
+    side by side; at the bin walls' height plus `PLACE_ABOVE_FLOOR_M`."""
+    b = cfg.bin
+    k = LETTERS.index(letter) % 4 if letter in LETTERS else 0
+    dx = (b.size_m[0] / 4) * (1 if k % 2 else -1)
+    dy = (b.size_m[1] / 4) * (1 if k // 2 else -1)
+    return np.array([b.centre_m[0] + dx, b.centre_m[1] + dy,
+                     b.wall_height_m + PLACE_ABOVE_FLOOR_M])
+
+
+def plan_pick(scene: object, letter: str, cfg: CellConfig, *,
+              margin_m: float = 0.003) -> PickPlan | None:
+    """Grasp and place for one perceived piece; None when the piece is not in the scene or no
+    grasp keeps both open fingers at least `margin_m` from every neighbour."""
+    start = time.perf_counter()
+    pieces = perceived_pieces(scene)
+    piece = next((pc for pc in pieces if pc.letter == letter), None)
+    if piece is None:
+        return None
+    others = [pc for pc in pieces if pc.letter != letter]
+    tcp_above_tip = cfg.gripper_geometry().tcp_above_tip_m
+    best: tuple[float, GraspCandidate, float] | None = None
+    for c in grasp_candidates(piece, cfg):
+        for slack in SLACKS_M:
+            opening = c.width_m + 2 * slack
+            if opening > cfg.gripper.stroke_m:
+                continue
+            clear = finger_clearance(c, opening, piece, others, cfg)
+            if clear < margin_m:
+                continue
+            grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
+            if not reachable(cfg, grasp, c.yaw_rad):
+                break
+            # Narrow, centred grasps first; then more slack and more clearance.
+            score = (c.offset_m + 0.5 * (c.width_m - piece.cube_size_m)
+                     - 0.2 * slack - 0.05 * min(clear, 0.02))
+            if best is None or score < best[0]:
+                best = (score, c, opening)
+            break
+    if best is None:
+        return None
+    _, c, opening = best
+    grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
+    return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
+                    time.perf_counter() - start)
+
+
+def order_picks(scene: object, tcp_position_m: np.ndarray) -> list[str]:
+    """The scene's isolated pieces, nearest to the gripper (horizontally) first."""
+    tcp = np.asarray(tcp_position_m, float)[:2]
+    iso = set(getattr(scene, "isolated", []))
+    pieces = [pc for pc in perceived_pieces(scene) if pc.letter in iso]
+    return [pc.letter for pc in sorted(
+        pieces, key=lambda pc: (float(np.linalg.norm(pc.centroid_m[:2] - tcp)), pc.letter))]

@@ -1,0 +1,615 @@
+"""The planners' model of the table: the perceived pieces, their footprints, and the virtual
+world — a pybullet `SimWorld` built from what the camera saw and the *estimated* physical
+parameters, with the same UR5 and gripper as the cell, in which scatter strikes are rolled out.
+
+No ground truth enters here (DESIGN §2): pieces come from a vision `Scene`, parameters from the
+caller (an estimate or a parameter file), never from the simulated reality.
+
+Rollouts. A `VirtualWorld` is built once per decision; every rollout rebuilds the pieces at
+their settled perceived poses (bodies removed and re-created, never moved by hand while
+simulating) and puts the arm at the start of the strike. Three ways to drive the strike:
+
+- ``"full"``: the cell's own `motion.strike` primitive from the home pose (transit, settle,
+  line, retract) — the reference, slow (about 3 s of simulated transit before the line).
+- ``"line"`` (default for planning): the arm starts at rest at the start of the strike line
+  (the pose `plan_strike` returns) and follows exactly the primitive's line: the same
+  trapezoidal profile, the same per-step Newton tracking of the kinematic reference and the
+  same motor commands, then the same vertical retract. The only approximation is that the arm
+  starts perfectly at rest instead of after the primitive's 0.3 s settle (residual joint
+  speeds below 0.005 rad/s).
+- ``"near"``: the arm starts 1 cm before the contact point already at the commanded speed
+  (joint velocities J^-1 v); skips the acceleration, about 30 % fewer steps. It neglects the
+  tracking transient of the acceleration phase. `tests/test_planning_virtual_world.py`
+  validates both against ``"full"``.
+
+Every rollout ends when all pieces are at rest (checked every 4 steps after the line, twice in
+a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout in a world
+built from the same `WorldSpec` gives the same result in any process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import pickle
+import time
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+import pybullet as p
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.sim import motion
+from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
+from soma_bt.cell.sim.world import SimWorld
+from soma_bt.physics.params import PhysicalParams
+from soma_bt.robot import ur5
+from soma_bt.robot.ur5 import UR5Params
+from soma_bt.soma.distance import PieceGeometry, isolated, pairwise_distances, quaternion_matrix
+from soma_bt.soma.pieces import PIECES
+
+# How the cell executes a strike (mirrors `SimCell.strike`: approach, follow-through and
+# retract distances; the strike acceleration is the envelope's strike cap).
+STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
+STRIKE_RETRACT_M = 0.06
+NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
+REST_SPEED_MPS = 0.01            # a piece this slow slides < 0.02 mm more (v^2 / 2 mu g)
+REST_SPIN_RAD_S = 0.15
+
+_UNIT_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+
+
+# ----------------------------------------------------------------------------------------
+# Perceived pieces
+
+
+@dataclass(frozen=True, eq=False)
+class PerceivedPiece:
+    """One piece as the planners know it: its canonical-frame pose (cell (0, 0, 0) centred at
+    `origin_m`, rotation canonical -> world) and the cube edge."""
+
+    letter: str
+    origin_m: np.ndarray
+    rotation: np.ndarray
+    cube_size_m: float
+    confidence: float = 1.0
+    pitch_m: float | None = None     # cube spacing inside the piece (default: the cube edge)
+
+    @property
+    def cube_pitch_m(self) -> float:
+        """Spacing of the piece's cubes."""
+        return self.cube_size_m if self.pitch_m is None else float(self.pitch_m)
+
+    @cached_property
+    def cubes_m(self) -> np.ndarray:
+        """World centres (N, 3) of the piece's cubes."""
+        offsets = PIECES[self.letter].cells * self.cube_pitch_m
+        return np.asarray(self.origin_m, float) + offsets @ np.asarray(self.rotation).T
+
+    @property
+    def centroid_m(self) -> np.ndarray:
+        """Centre of mass (3,) (all cubes weigh the same)."""
+        return self.cubes_m.mean(axis=0)
+
+    def quaternion_xyzw(self) -> np.ndarray:
+        """Orientation of the canonical frame as a unit quaternion [x, y, z, w]."""
+        return quat_from_matrix(np.asarray(self.rotation, float))
+
+    def geometry(self) -> PieceGeometry:
+        """The piece as a `PieceGeometry` for exact distances."""
+        return PieceGeometry(self.letter, self.cubes_m, np.asarray(self.rotation, float),
+                             self.cube_size_m)
+
+    def corners_m(self) -> np.ndarray:
+        """World corners (N, 8, 3) of every cube."""
+        half = self.cube_size_m / 2.0
+        return self.cubes_m[:, None, :] + (_UNIT_CORNERS * half) @ np.asarray(self.rotation).T
+
+    def top_m(self) -> float:
+        """Height of the piece's highest point above the table."""
+        return float(self.corners_m()[..., 2].max())
+
+    def cube_polygons_xy(self) -> list[np.ndarray]:
+        """Top-view footprint: one convex polygon (k, 2) per cube."""
+        return self._polygons
+
+    @cached_property
+    def _polygons(self) -> list[np.ndarray]:
+        return [convex_hull_xy(c[:, :2]) for c in self.corners_m()]
+
+    def cube_tops_m(self) -> np.ndarray:
+        """Height of each cube's highest point (N,)."""
+        return self.corners_m()[..., 2].max(axis=1)
+
+    def turned(self, yaw_rad: float) -> PerceivedPiece:
+        """The same piece turned about the vertical through its centre of mass."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        com = self.centroid_m
+        return replace(self, origin_m=com + rz @ (np.asarray(self.origin_m, float) - com),
+                       rotation=rz @ np.asarray(self.rotation, float))
+
+    def translated(self, delta_m: np.ndarray) -> PerceivedPiece:
+        """The same piece moved by a world vector (3,) (or (2,) in the table plane)."""
+        d = np.zeros(3)
+        d[:len(delta_m)] = np.asarray(delta_m, float)
+        return replace(self, origin_m=np.asarray(self.origin_m, float) + d)
+
+
+@dataclass(frozen=True)
+class PerceivedContact:
+    """A contact between two perceived pieces: the overlap region's 3-D centre and the push
+    arrow (3-D start and end on the table) vision derived from it."""
+
+    pair: tuple[str, str]
+    region_centre_m: np.ndarray
+    arrow_start_m: np.ndarray
+    arrow_end_m: np.ndarray
+
+
+def perceived_pieces(scene: Any) -> list[PerceivedPiece]:
+    """The pieces of a vision `Scene` as planner pieces (missing pieces are simply absent)."""
+    out = []
+    for sp in scene.pieces:
+        pose = sp.pose
+        out.append(PerceivedPiece(sp.letter, np.asarray(pose.origin_m, float),
+                                  np.asarray(pose.rotation, float), float(pose.cube_size_m),
+                                  float(getattr(sp, "confidence", 1.0))))
+    return out
+
+
+def perceived_contacts(scene: Any) -> list[PerceivedContact]:
+    """The contacts of a vision `Scene` (pair, overlap-region centre, 3-D push arrow)."""
+    out = []
+    for c in scene.contacts:
+        a, b = c.pair
+        out.append(PerceivedContact((a, b), np.asarray(c.region_centre_m, float),
+                                    np.asarray(c.arrow_start_m, float),
+                                    np.asarray(c.arrow_end_m, float)))
+    return out
+
+
+def min_gap(pieces: list[PerceivedPiece]) -> float:
+    """Smallest distance between any two pieces (inf for fewer than two)."""
+    d = pairwise_distances([pc.geometry() for pc in pieces])
+    return min(d.values()) if d else math.inf
+
+
+# ----------------------------------------------------------------------------------------
+# 2-D footprint geometry (table plane)
+
+
+def convex_hull_xy(points: np.ndarray) -> np.ndarray:
+    """Convex hull (k, 2) of 2-D points, counter-clockwise (monotone chain)."""
+    pts = np.unique(np.round(np.asarray(points, float), 12), axis=0)
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+    lower: list[np.ndarray] = []
+    for q in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], q) <= 0:
+            lower.pop()
+        lower.append(q)
+    upper: list[np.ndarray] = []
+    for q in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], q) <= 0:
+            upper.pop()
+        upper.append(q)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def rectangle_xy(centre_xy: np.ndarray, axis_xy: np.ndarray, half_along_m: float,
+                 half_across_m: float) -> np.ndarray:
+    """Corners (4, 2), counter-clockwise, of a rectangle with one side along `axis_xy`."""
+    a = np.asarray(axis_xy, float)[:2]
+    a = a / np.linalg.norm(a)
+    b = np.array([-a[1], a[0]])
+    c = np.asarray(centre_xy, float)[:2]
+    return np.array([c - half_along_m * a - half_across_m * b,
+                     c + half_along_m * a - half_across_m * b,
+                     c + half_along_m * a + half_across_m * b,
+                     c - half_along_m * a + half_across_m * b])
+
+
+def swept_xy(polygon: np.ndarray, delta_xy: np.ndarray) -> np.ndarray:
+    """Region (convex polygon) a convex polygon covers while translated by `delta_xy`."""
+    poly = np.asarray(polygon, float)
+    return convex_hull_xy(np.vstack([poly, poly + np.asarray(delta_xy, float)[:2]]))
+
+
+def _axes(poly: np.ndarray) -> np.ndarray:
+    edges = np.roll(poly, -1, axis=0) - poly
+    normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+    norms = np.linalg.norm(normals, axis=1)
+    return normals[norms > 1e-15] / norms[norms > 1e-15, None]
+
+
+def polygons_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """True when two convex polygons intersect (separating-axis test; touching counts)."""
+    for axis in np.vstack([_axes(a), _axes(b)]):
+        pa, pb = a @ axis, b @ axis
+        if pa.max() < pb.min() - 1e-12 or pb.max() < pa.min() - 1e-12:
+            return False
+    return True
+
+
+def _point_segment(pts: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
+    d = s1 - s0
+    t = np.clip(((pts - s0) @ d) / max(float(d @ d), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(pts - (s0 + t[:, None] * d), axis=1)
+
+
+def polygon_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Minimum distance between two convex polygons (0 when they intersect)."""
+    if polygons_overlap(a, b):
+        return 0.0
+    best = math.inf
+    for p_, q_ in ((a, b), (b, a)):
+        for i in range(len(q_)):
+            best = min(best, float(_point_segment(p_, q_[i], q_[(i + 1) % len(q_)]).min()))
+    return best
+
+
+def clip_to_strip(polygon: np.ndarray, normal_xy: np.ndarray, lo_m: float,
+                  hi_m: float) -> np.ndarray:
+    """The part (k, 2) of a convex polygon with lo <= x . normal <= hi (may be empty)."""
+    poly = [np.asarray(v, float) for v in polygon]
+    n = np.asarray(normal_xy, float)[:2]
+    for sign, bound in ((1.0, hi_m), (-1.0, -lo_m)):
+        out: list[np.ndarray] = []
+        for i, cur in enumerate(poly):
+            prev = poly[i - 1]
+            fc, fp = sign * (cur @ n) - bound, sign * (prev @ n) - bound
+            if fc <= 0:
+                if fp > 0:
+                    out.append(prev + (cur - prev) * (fp / (fp - fc)))
+                out.append(cur)
+            elif fp <= 0:
+                out.append(prev + (cur - prev) * (fp / (fp - fc)))
+        poly = out
+        if not poly:
+            break
+    return np.array(poly).reshape(-1, 2)
+
+
+# ----------------------------------------------------------------------------------------
+# Strikes and rollouts
+
+
+@dataclass(frozen=True)
+class Strike:
+    """A scatter strike: the TCP crosses `contact_point_m` along the horizontal `direction`
+    at `speed_mps` (the piece it should touch first is `piece`)."""
+
+    piece: str
+    contact_point_m: np.ndarray
+    direction: np.ndarray
+    speed_mps: float
+
+    def with_speed(self, speed_mps: float) -> Strike:
+        """The same strike at another speed."""
+        return replace(self, speed_mps=float(speed_mps))
+
+
+@dataclass(frozen=True)
+class StrikeProfile:
+    """Distances and acceleration of a strike as the cell executes it."""
+
+    approach_m: float
+    follow_through_m: float
+    retract_m: float
+    accel_mps2: float
+
+
+def strike_profile(speed_mps: float, cfg: CellConfig) -> StrikeProfile:
+    """How the cell runs a strike at `speed_mps`: accelerate at the strike cap over
+    1.3 v^2/2a + 3 cm, keep the speed 2 cm past the contact, stop within v^2/2a, retract 6 cm
+    (the same figures as `SimCell.strike`)."""
+    accel = cfg.safety.max_strike_accel_mps2
+    d_acc = speed_mps**2 / (2.0 * accel)
+    return StrikeProfile(1.3 * d_acc + 0.03, STRIKE_FOLLOW_THROUGH_M + d_acc, STRIKE_RETRACT_M,
+                         accel)
+
+
+def strike_waypoints(strike: Strike, cfg: CellConfig) -> list[np.ndarray]:
+    """TCP waypoints of a strike (start, contact, stop, retracted) for the safety envelope."""
+    prof = strike_profile(strike.speed_mps, cfg)
+    c = np.asarray(strike.contact_point_m, float)
+    d = np.asarray(strike.direction, float)
+    stop = c + d * prof.follow_through_m
+    return [c - d * prof.approach_m, c, stop, stop + np.array([0.0, 0.0, prof.retract_m])]
+
+
+def check_strike_envelope(strike: Strike, cfg: CellConfig) -> str | None:
+    """None when the safety envelope accepts the strike, else its refusal message."""
+    envelope = SafetyEnvelope.from_config(cfg)
+    try:
+        envelope.check_strike(strike_waypoints(strike, cfg), strike.speed_mps,
+                              cfg.safety.max_strike_accel_mps2)
+    except Exception as exc:  # SafetyError: the message says which limit
+        return str(exc)
+    return None
+
+
+@dataclass
+class RolloutResult:
+    """What the virtual world predicts for one strike (pieces at rest, or at `max_time_s`)."""
+
+    strike: Strike
+    blocks: list[dict]
+    min_gap_m: float
+    isolated: list[str]
+    lost: list[str]
+    contact_piece: str | None = None     # the piece the gripper touched first
+    contact_speed_mps: float | None = None
+    at_rest: bool = True
+    sim_time_s: float = 0.0
+    steps: int = 0
+    wall_s: float = 0.0
+    error: str | None = None             # the strike was refused (nothing simulated)
+    tag: str = ""                        # caller's label (e.g. parameter sample)
+
+    @property
+    def ok(self) -> bool:
+        """True when the strike ran."""
+        return self.error is None
+
+
+@dataclass(frozen=True, eq=False)
+class WorldSpec:
+    """Everything a virtual world is built from (plain, picklable): cell, parameters, the
+    perceived pieces and the arm's joints when the strike starts (the home pose)."""
+
+    cfg: CellConfig
+    params: PhysicalParams
+    pieces: tuple[PerceivedPiece, ...]
+    home_q: np.ndarray
+    settle_s: float = 0.0            # let the pieces settle once when the world is built
+    key: str = field(default="", compare=False)
+
+    def keyed(self) -> WorldSpec:
+        """This spec with `key` set to a hash of its content."""
+        raw = pickle.dumps((self.cfg, self.params,
+                            [(pc.letter, np.asarray(pc.origin_m), np.asarray(pc.rotation),
+                              pc.cube_size_m, pc.pitch_m) for pc in self.pieces],
+                            np.asarray(self.home_q), self.settle_s))
+        return replace(self, key=hashlib.sha1(raw).hexdigest()[:16])
+
+    def with_params(self, params: PhysicalParams) -> WorldSpec:
+        """The same scene with other physical parameters."""
+        return replace(self, params=params).keyed()
+
+
+def home_joints(cfg: CellConfig, robot: SimRobot, tcp_position_m: np.ndarray | None) -> np.ndarray:
+    """Arm joints with the TCP at `tcp_position_m` in the scan orientation (the cell's home /
+    scan pose when None or unreachable)."""
+    scan = cfg.scan_tcp_pose()
+    quat = quat_from_matrix(scan[:3, :3])
+    q_scan = robot.ik_tcp(scan[:3, 3], quat, robot.default_home_q())
+    if q_scan is None:
+        q_scan = robot.default_home_q()
+    if tcp_position_m is None:
+        return np.asarray(q_scan)
+    q = robot.ik_tcp(np.asarray(tcp_position_m, float), quat, q_scan)
+    return np.asarray(q_scan if q is None else q)
+
+
+class VirtualWorld:
+    """A `SimWorld` (estimated parameters) with the cell's arm and the perceived pieces."""
+
+    def __init__(self, spec: WorldSpec) -> None:
+        cfg = spec.cfg
+        self.spec = spec
+        self.cfg = cfg
+        self.world = SimWorld(cfg, spec.params)
+        self.robot = SimRobot(self.world.client, np.asarray(cfg.robot.base_position_m),
+                              math.radians(cfg.robot.base_yaw_deg), UR5Params(),
+                              cfg.gripper_geometry(), cfg.camera_in_flange())
+        self.world.apply_gripper_contact(self.robot.body_id, self.robot.link_ids)
+        self.home_q = np.asarray(spec.home_q, float)
+        self._order: list[str] = []
+        self._start: tuple[PerceivedPiece, ...] = tuple(spec.pieces)
+        self._place_pieces()
+        if spec.settle_s > 0:
+            self.world.settle(spec.settle_s)
+            self._start = tuple(self.current_pieces())
+
+    @classmethod
+    def from_pieces(cls, pieces: list[PerceivedPiece], cfg: CellConfig, params: PhysicalParams,
+                    tcp_position_m: np.ndarray | None = None,
+                    settle_s: float = 1.0) -> VirtualWorld:
+        """Build from perceived pieces and let them settle once (resolves the small overlaps
+        and hovering of perceived poses). `spec` then holds the settled poses: a world built
+        from it (e.g. in a worker) starts exactly where this one does."""
+        probe = cls(WorldSpec(cfg, params, tuple(pieces), np.zeros(6)))
+        home = home_joints(cfg, probe.robot, tcp_position_m)
+        probe.home_q = home
+        probe.robot.reset_joints(home, opening_m=0.0)
+        probe.world.settle(settle_s)
+        probe._start = tuple(probe.current_pieces())
+        probe.spec = WorldSpec(cfg, params, probe._start, home).keyed()
+        return probe
+
+    @property
+    def start_pieces(self) -> list[PerceivedPiece]:
+        """The pieces' poses every rollout starts from."""
+        return list(self._start)
+
+    # --- pieces -----------------------------------------------------------------------------
+    def _place_pieces(self) -> None:
+        for pc in self._start:
+            self.world.add_piece(pc.letter, np.asarray(pc.origin_m, float), pc.quaternion_xyzw(),
+                                 pitch_m=pc.cube_pitch_m)
+        self._order = [pc.letter for pc in self._start]
+        self.robot.reset_joints(self.home_q, opening_m=0.0)
+
+    def reset(self) -> None:
+        """Pieces back at their start poses (bodies re-created, at rest), arm at home."""
+        for letter in reversed(self._order):
+            if letter in self.world.pieces:
+                self.world.remove_piece(letter)
+            self.world.removed.discard(letter)
+        self._place_pieces()
+
+    def current_pieces(self) -> list[PerceivedPiece]:
+        """The pieces' poses in the virtual world now."""
+        out = []
+        for k in self.world.pieces:
+            origin, rot = self.world.piece_pose(k)
+            body = self.world.pieces[k]
+            out.append(PerceivedPiece(k, origin, rot, body.cube_size_m, pitch_m=body.pitch_m))
+        return out
+
+    def close(self) -> None:
+        """Disconnect the pybullet client."""
+        self.world.close()
+
+    # --- robot models -----------------------------------------------------------------------
+    def plan(self, strike: Strike) -> motion.StrikePlan | str:
+        """The primitive's own check and plan of a strike from the home pose (or the reason
+        it refuses: unreachable line, joint speed limits...)."""
+        prof = strike_profile(strike.speed_mps, self.cfg)
+        return motion.plan_strike(self.robot, strike.contact_point_m, strike.direction,
+                                  strike.speed_mps, prof.accel_mps2, prof.approach_m,
+                                  prof.follow_through_m, self.world.dt_s, q_seed=self.home_q)
+
+    def effective_mass(self, direction: np.ndarray, q: np.ndarray) -> float:
+        """The arm's apparent mass (kg) at the TCP along `direction` at joints q."""
+        return self.robot.effective_mass(direction, q)
+
+    # --- rollouts ---------------------------------------------------------------------------
+    def rollout(self, strike: Strike, mode: str = "line", max_time_s: float = 4.0,
+                tag: str = "") -> RolloutResult:
+        """Simulate one strike from the spec's poses until the pieces rest; see module doc."""
+        t_wall = time.perf_counter()
+        self.reset()
+        world = self.world
+        t0 = world.sim_time_s
+        plan = self.plan(strike)
+        if isinstance(plan, str):
+            return RolloutResult(strike, [], 0.0, [], [], error=plan, tag=tag)
+        contact: dict[str, Any] = {}
+        if mode == "full":
+            prof = strike_profile(strike.speed_mps, self.cfg)
+            m = motion.strike(world, self.robot, strike.contact_point_m, strike.direction,
+                              strike.speed_mps, prof.accel_mps2, prof.approach_m,
+                              prof.follow_through_m, prof.retract_m)
+            m.run()
+            if m.error:
+                return RolloutResult(strike, [], 0.0, [], [], error=m.error, tag=tag)
+            contact = {"piece": m.result.get("contact_piece"),
+                       "speed": m.result.get("contact_speed_mps")}
+            rest = self._until_rest(t0 + max_time_s + m.robot_time_s)
+        elif mode in ("line", "near"):
+            self._drive_line(strike, plan, mode == "near", contact)
+            rest = self._until_rest(t0 + max_time_s)
+        else:
+            raise ValueError(f"unknown rollout mode {mode!r} (full, line or near)")
+        return self._result(strike, contact, rest, t0, t_wall, tag)
+
+    def _drive_line(self, strike: Strike, plan: motion.StrikePlan, near: bool,
+                    contact: dict[str, Any]) -> None:
+        """The primitive's strike line and retract, from rest at its start (or from 1 cm
+        before the contact point at full speed)."""
+        robot, world, dt = self.robot, self.world, self.world.dt_s
+        params, tool = robot.params, robot.tcp_offset
+        prof = strike_profile(strike.speed_mps, self.cfg)
+        rot = plan.rotation
+        goal = np.eye(4)
+        goal[:3, :3] = rot
+        n = math.ceil(plan.profile.duration / dt)
+        k0 = 0
+        q_ref = np.asarray(plan.q_start, float)
+        if near:
+            d_acc = strike.speed_mps**2 / (2 * prof.accel_mps2)
+            s_start = max(prof.approach_m - NEAR_START_M, d_acc)
+            k0 = int(math.floor(self._time_at(plan.profile, s_start) / dt))
+            s0, v0 = plan.profile.at(k0 * dt)
+            goal[:3, 3] = plan.start_m + s0 * plan.direction
+            q = robot.ik_tcp(goal[:3, 3], quat_from_matrix(rot), q_ref)
+            q_ref = q_ref if q is None else q
+            jac = ur5.jacobian(q_ref, params, tool)
+            twist = np.concatenate([robot.base_pose[:3, :3].T @ (v0 * plan.direction),
+                                    np.zeros(3)])
+            qd = np.linalg.solve(jac, twist)
+            robot.reset_joints(q_ref, opening_m=0.0)
+            for j, qv, qdv in zip(robot.arm_joints, q_ref, qd, strict=True):
+                p.resetJointState(robot.body_id, j, float(qv), float(qdv),
+                                  physicsClientId=world.client)
+        else:
+            robot.reset_joints(q_ref, opening_m=0.0)
+        pieces = {b.body_id: k for k, b in world.pieces.items()}
+
+        def track(target_pos: np.ndarray, q: np.ndarray) -> np.ndarray:
+            goal[:3, 3] = target_pos
+            pose, jac = ur5.fk_jacobian(q, params, tool)
+            err = ur5.pose_error(robot.world_to_base(goal), pose)
+            q_next = q + jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+            robot.command_joints(q, (q_next - q) / dt)
+            return q_next
+
+        for k in range(k0 + 1, n + 1):
+            speed_before = float(np.linalg.norm(robot.tcp_velocity()[0])) if not contact else 0.0
+            q_ref = track(plan.start_m + plan.profile.at(k * dt)[0] * plan.direction, q_ref)
+            world.step(1)
+            if not contact:
+                hits = sorted({pieces[c[2]] for c in p.getContactPoints(
+                    bodyA=robot.body_id, physicsClientId=world.client) if c[2] in pieces})
+                if hits:
+                    contact.update(piece=hits[0], speed=speed_before)
+        up = motion.Trapezoid(prof.retract_m, motion.DEFAULT_TRANSIT.speed_mps,
+                              motion.DEFAULT_TRANSIT.accel_mps2)
+        for k in range(1, math.ceil(up.duration / dt) + 1):
+            q_ref = track(plan.end_m + np.array([0.0, 0.0, up.at(k * dt)[0]]), q_ref)
+            world.step(1)
+            if k % 4 == 0 and self._pieces_resting():
+                break
+        robot.command_joints(q_ref, np.zeros(6))
+
+    @staticmethod
+    def _time_at(profile: motion.Trapezoid, distance_m: float) -> float:
+        """Time at which a trapezoidal profile has covered `distance_m` (in its cruise)."""
+        ta, vp = profile.t_accel, profile.v_peak
+        return ta + (distance_m - 0.5 * vp * ta) / vp
+
+    def _pieces_resting(self) -> bool:
+        return self.world.at_rest(REST_SPEED_MPS, REST_SPIN_RAD_S)
+
+    def _until_rest(self, t_end_s: float) -> bool:
+        """Step until the pieces rest (two checks in a row) or the clock reaches t_end_s."""
+        calm = 0
+        while self.world.sim_time_s < t_end_s:
+            if self._pieces_resting():
+                calm += 1
+                if calm >= 2:
+                    return True
+            else:
+                calm = 0
+            self.world.step(4)
+        return False
+
+    def _result(self, strike: Strike, contact: dict[str, Any], rest: bool, t0: float,
+                t_wall: float, tag: str) -> RolloutResult:
+        world = self.world
+        lost = world.lost_pieces()
+        geoms = [g for g in world.geometries() if g.letter not in lost]
+        dists = pairwise_distances(geoms)
+        clearance = self.cfg.task.clearance_m
+        return RolloutResult(
+            strike, world.blocks(), min(dists.values()) if dists else math.inf,
+            isolated(geoms, clearance) if len(geoms) > 1 else [g.letter for g in geoms],
+            sorted(lost), contact.get("piece"), contact.get("speed"), rest,
+            world.sim_time_s - t0, int(round((world.sim_time_s - t0) / world.dt_s)),
+            time.perf_counter() - t_wall, None, tag)
+
+
+def blocks_geometries(blocks: list[dict], size_m: float) -> list[PieceGeometry]:
+    """`PieceGeometry` of run-summary BLOCKs."""
+    return [PieceGeometry(b["piece"], np.asarray(b["cubes"], float),
+                          quaternion_matrix(b["quaternion"]), size_m) for b in blocks]

@@ -1,0 +1,476 @@
+"""Run orchestration and the `soma-bt run` / `soma-bt tree show|check` commands.
+
+`run(options)` validates every input before anything moves (cell file, formation, tree file,
+parameter file), builds the backend's cell, loads the tree, ticks it until it finishes (or the
+tick budget runs out), logs every tick to Rerun and writes the run summary, whatever way the
+run ends: SUCCESS, FAILURE, an exception, Ctrl-C / SIGTERM, or the tick budget.
+
+On the sim backend the summary's true-state fields come from the simulated cell's evaluation
+hooks (`true_blocks`, `lost`, `picks_log`); behaviours never see them. On dry-run they hold the
+perceived state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import secrets
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import py_trees
+from py_trees.common import Status
+
+from soma_bt.behaviours.context import Event, TaskContext
+from soma_bt.cell.base import Cell
+from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
+from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
+from soma_bt.planning.plans import ScatterPlan
+from soma_bt.soma.formation import Formation, FormationError, load_formation
+from soma_bt.soma.generate import random_formation
+from soma_bt.telemetry.recording import Recorder, TreeLogger, perceived_blocks
+from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
+from soma_bt.trees.loader import (
+    TreeError,
+    build_tree,
+    check_tree_file,
+    clean_name,
+    render_tree,
+    tree_path,
+)
+
+BACKENDS = ("sim", "dry-run")
+DEFAULT_MAX_TICKS = 20000
+EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_SIGINT, EXIT_SIGTERM = 130, 143
+
+
+class InputError(ValueError):
+    """Bad input, refused before anything moves; one line per problem."""
+
+
+class Terminated(BaseException):  # noqa: N818 - mirrors KeyboardInterrupt
+    """SIGTERM arrived during a run."""
+
+
+@dataclass
+class RunOptions:
+    """What `soma-bt run` takes (see `register` for the meaning of each)."""
+
+    tree: str = "hybrid"
+    formation: str | None = "seven-a"
+    random_pieces: int | None = None
+    seed: int = 0
+    gap: float | None = None
+    backend: str = "sim"
+    cell: Path | None = None
+    params: Path | None = None
+    summary: Path | None = None
+    recording: Path | None = None
+    record: bool = True
+    images: bool = True
+    max_ticks: int = DEFAULT_MAX_TICKS
+    log_dir: Path = Path("logs")
+    progress: bool = True
+
+
+@dataclass
+class RunResult:
+    """How a run ended and where its files are."""
+
+    status: str
+    exit_code: int
+    summary: dict
+    summary_path: Path
+    recording_path: Path | None
+    context: TaskContext | None = field(default=None, repr=False)
+
+
+@dataclass
+class Inputs:
+    """Validated inputs of a run."""
+
+    cfg: CellConfig
+    formation: Formation
+    tree_file: Path
+    tree_name: str
+    params: PhysicalParams
+
+
+def prepare(options: RunOptions) -> Inputs:
+    """Validate every input; raises InputError listing each problem on its own line."""
+    problems: list[str] = []
+    cfg: CellConfig | None = None
+    try:
+        cfg = load_cell_config(options.cell)
+    except CellConfigError as exc:
+        problems += [str(p) for p in exc.problems]
+    if options.backend not in BACKENDS:
+        problems.append(f"--backend {options.backend}: one of {', '.join(BACKENDS)}")
+    if options.gap is not None and not (0.0 <= options.gap <= 0.9 and math.isfinite(options.gap)):
+        problems.append(f"--gap {options.gap}: the reality gap must be in [0, 0.9]")
+    if options.max_ticks < 1:
+        problems.append(f"--max-ticks {options.max_ticks}: must be at least 1")
+    formation: Formation | None = None
+    try:
+        if options.random_pieces is not None:
+            formation = random_formation(options.random_pieces, options.seed)
+        elif options.formation is not None:
+            formation = load_formation(options.formation)
+        else:
+            problems.append("no formation: give --formation or --random-pieces")
+    except FormationError as exc:
+        problems += [str(p) for p in exc.problems]
+    except ValueError as exc:
+        problems.append(f"--random-pieces {options.random_pieces}: {exc}")
+    tree_file: Path | None = None
+    try:
+        tree_file = tree_path(options.tree)
+        tree_problems, _ = check_tree_file(tree_file)
+        problems += [str(p) for p in tree_problems]
+    except TreeError as exc:
+        problems += [str(p) for p in exc.problems]
+    params: PhysicalParams | None = None
+    if cfg is not None:
+        if options.gap is not None and not problems:
+            cfg.reality.gap = float(options.gap)
+        params = nominal_params(cfg)
+        if options.params is not None:
+            try:
+                params = load_params(options.params, params)
+            except ParamsError as exc:
+                problems.append(str(exc))
+    if problems:
+        raise InputError("\n".join(problems))
+    assert cfg is not None and formation is not None and tree_file is not None
+    assert params is not None
+    return Inputs(cfg, formation, tree_file, tree_file.stem, params)
+
+
+def make_cell(backend: str, inputs: Inputs, seed: int) -> Cell:
+    """The cell of a backend, with the formation on the table."""
+    if backend == "sim":
+        from soma_bt.cell.sim.cell import SimCell
+
+        return SimCell(inputs.cfg, inputs.formation, seed=seed)
+    from soma_bt.cell.dryrun import DryRunCell
+
+    return DryRunCell(inputs.cfg, inputs.formation)
+
+
+# --------------------------------------------------------------------------------------------
+# Event sinks of a run
+
+
+class StateTracker:
+    """Fills the summary's states as the run goes: from the simulator's truth when the cell
+    has evaluation hooks, else from what was perceived."""
+
+    def __init__(self, record: RunRecord, cell: Cell) -> None:
+        self.record = record
+        self.cell = cell
+        self.truth: Callable[[], list[dict]] | None = getattr(cell, "true_blocks", None)
+        self.last_perceived: list[dict] = []
+        self.picked: list[str] = []
+        self._after_scatter_pending = False
+        if self.truth is not None:
+            record.initial = self.truth()
+
+    def on_event(self, event: Event) -> None:
+        """Record initial / after-scatter / per-pick states."""
+        if event.kind == "scene":
+            self.last_perceived = perceived_blocks(event.data["scene"])
+            if self.truth is None and not self.record.initial:
+                self.record.initial = list(self.last_perceived)
+            if self.truth is None and self._after_scatter_pending:
+                self.record.after_scatter = list(self.last_perceived)
+                self._after_scatter_pending = False
+        elif event.kind == "frame" and self._after_scatter_pending and self.truth is not None:
+            # The first look after the strike: the pieces have come to rest by now.
+            self.record.after_scatter = self.truth()
+            self._after_scatter_pending = False
+        elif event.kind == "action" and isinstance(event.data.get("plan"), ScatterPlan):
+            # A strike started: whether it ends well or not, the next look is after_scatter.
+            self._after_scatter_pending = True
+        elif event.kind == "picked":
+            piece = event.data["piece"]
+            if not hasattr(self.cell, "picks_log"):
+                table = [b for b in self.last_perceived if b["piece"] not in self.picked]
+                self.record.picks.append({"piece": piece,
+                                          "time_s": round(self.cell.robot_time_s, 4),
+                                          "table": {"blocks": table}})
+            self.picked.append(piece)
+
+    def finish(self, expected: list[str]) -> None:
+        """Final state, lost pieces and the picks log at the end of the run."""
+        if self._after_scatter_pending:
+            self.record.after_scatter = (self.truth() if self.truth is not None
+                                         else list(self.last_perceived))
+        if self.truth is not None:
+            self.record.final = self.truth()
+            lost = getattr(self.cell, "lost", None)
+            self.record.lost = list(lost()) if callable(lost) else []
+            self.record.picks = list(getattr(self.cell, "picks_log", self.record.picks))
+        else:
+            self.record.final = [b for b in self.last_perceived if b["piece"] not in self.picked]
+            seen = {b["piece"] for b in self.last_perceived}
+            self.record.lost = sorted(set(expected) - seen - set(self.picked))
+
+
+class Progress:
+    """The live progress line: one line per action, pick, plan and error."""
+
+    KINDS = ("action", "picked", "scatter_plan", "push_plan", "scene", "error")
+
+    def __init__(self, ctx: TaskContext, stream: TextIO) -> None:
+        self.ctx = ctx
+        self.stream = stream
+
+    def on_event(self, event: Event) -> None:
+        """Print one line."""
+        if event.kind not in self.KINDS:
+            return
+        if event.kind == "action" and event.data.get("phase") != "start":
+            return
+        source = clean_name(event.source).split(".")[-1]
+        tag = "ERROR " if event.kind == "error" else ""
+        self.stream.write(f"[tick {self.ctx.stats.ticks + 1:5d} | robot "
+                          f"{self.ctx.cell.robot_time_s:6.1f} s] {tag}{source}: "
+                          f"{event.message}\n")
+        self.stream.flush()
+
+
+@contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    """While inside, SIGTERM raises Terminated (so the summary still gets written)."""
+    def handler(signum: int, frame: Any) -> None:
+        raise Terminated()
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def _paths(options: RunOptions, inputs: Inputs) -> tuple[Path | None, Path]:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = (f"{stamp}-{inputs.tree_name}-{inputs.formation.name}-s{options.seed}-"
+            f"{secrets.token_hex(3)}")
+    recording = None
+    if options.record:
+        recording = options.recording or options.log_dir / f"{name}.rrd"
+    if options.summary is not None:
+        summary = options.summary
+    elif recording is not None:
+        summary = recording.with_suffix(".json")
+    else:
+        summary = options.log_dir / f"{name}.json"
+    return recording, summary
+
+
+def run(options: RunOptions, out: TextIO | None = None,
+        cell_factory: Callable[[Inputs], Cell] | None = None) -> RunResult:
+    """Run a tree on a backend; see the module docstring. Raises InputError on bad input.
+
+    `cell_factory` replaces the backend's cell (tests use it to inject a cell).
+    """
+    out = out if out is not None else sys.stdout
+    inputs = prepare(options)
+    recording_path, summary_path = _paths(options, inputs)
+    cell = cell_factory(inputs) if cell_factory else make_cell(options.backend, inputs,
+                                                               options.seed)
+    formation_label = (inputs.formation.name if options.random_pieces is not None
+                       else str(options.formation))
+    record = RunRecord(tree=inputs.tree_name, backend=cell.backend, formation=formation_label,
+                       seed=options.seed,
+                       recording=str(recording_path) if recording_path else None)
+    ctx = TaskContext(cell, params=inputs.params, expected=inputs.formation.letters)
+    recorder: Recorder | None = None
+    tree_logger: TreeLogger | None = None
+    exit_code = EXIT_FAILURE
+    root: py_trees.behaviour.Behaviour | None = None
+    status = Status.INVALID
+    tracker: StateTracker | None = None
+    try:
+        tracker = StateTracker(record, cell)
+        ctx.sinks.append(tracker)
+        if options.record:
+            recorder = Recorder(recording_path, inputs.cfg, images=options.images)
+            recorder.set_time(0, _clock(cell))
+            recorder.log_blocks("true" if tracker.truth else "perceived", record.initial)
+            ctx.sinks.append(recorder)
+        if options.progress:
+            ctx.sinks.append(Progress(ctx, out))
+        py_trees.blackboard.Blackboard.clear()
+        root = build_tree(inputs.tree_file, ctx)
+        tree = py_trees.trees.BehaviourTree(root)
+        if recorder is not None:
+            tree_logger = TreeLogger(recorder, root)
+            tree.visitors.append(tree_logger.visitor)
+        with _sigterm_raises():
+            for _ in range(options.max_ticks):
+                tree.tick()
+                ctx.stats.ticks += 1
+                if recorder is not None and tree_logger is not None:
+                    tree_logger.after_tick(ctx.stats.ticks, _clock(cell))
+                    recorder.log_tcp(cell.tcp_position())
+                    recorder.log_stats(ctx.stats, cell.robot_time_s)
+                    if tracker.truth is not None and ctx.stats.ticks % 30 == 0:
+                        recorder.log_blocks("true", tracker.truth())
+                status = root.status
+                if status in (Status.SUCCESS, Status.FAILURE):
+                    break
+            else:
+                record.error = f"stopped after --max-ticks {options.max_ticks} ticks"
+        exit_code = EXIT_SUCCESS if status == Status.SUCCESS else EXIT_FAILURE
+        if status == Status.FAILURE and ctx.errors:
+            record.error = ctx.errors[-1]
+    except KeyboardInterrupt:
+        record.error, exit_code = "interrupted (SIGINT)", EXIT_SIGINT
+    except Terminated:
+        record.error, exit_code = "terminated (SIGTERM)", EXIT_SIGTERM
+    except Exception as exc:  # noqa: BLE001 - any crash still gets its summary
+        record.error = f"{type(exc).__name__}: {exc}"
+        exit_code = EXIT_FAILURE
+        traceback.print_exc()
+    finally:
+        if root is not None:
+            status = root.status
+        summary = _finish(root, cell, ctx, record, tracker,
+                          recorder, status, inputs, summary_path)
+    if options.progress:
+        out.write(f"{status.value}: {summary['counts']} {summary['times']}\n"
+                  f"summary: {summary_path}\n")
+        if recording_path is not None:
+            out.write(f"recording: {recording_path}\n  view it with: rerun {recording_path}\n")
+    return RunResult(status.value, exit_code, summary, summary_path, recording_path, ctx)
+
+
+def _clock(cell: Cell) -> float:
+    return float(getattr(cell, "sim_time_s", cell.robot_time_s))
+
+
+def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell, ctx: TaskContext,
+            record: RunRecord, tracker: StateTracker | None, recorder: Recorder | None,
+            status: Status, inputs: Inputs, summary_path: Path) -> dict:
+    """Stop the robot, write the summary and the end of the recording, release the cell."""
+    record.status = status.value
+    try:
+        if root is not None and root.status == Status.RUNNING:
+            root.stop(Status.INVALID)   # preempt: running motions are cancelled safely
+        cell.stop()
+    except Exception as exc:  # noqa: BLE001 - keep going: the summary must be written
+        record.error = record.error or f"stopping: {type(exc).__name__}: {exc}"
+    if tracker is not None:
+        try:
+            tracker.finish(inputs.formation.letters)
+        except Exception as exc:  # noqa: BLE001
+            record.error = record.error or f"final state: {type(exc).__name__}: {exc}"
+    summary = build_summary(record, inputs.cfg, ctx.stats, cell.robot_time_s)
+    write_summary(summary_path, summary)
+    if recorder is not None:
+        try:
+            recorder.set_time(ctx.stats.ticks, _clock(cell))
+            if tracker is not None and tracker.truth is not None:
+                recorder.log_blocks("true", record.final)
+            recorder.log_stats(ctx.stats, cell.robot_time_s, force=True)
+            if record.error:
+                recorder.text(f"run: {record.error}", "ERROR")
+        finally:
+            recorder.close()
+    cell.close()
+    return summary
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `run` and `tree` commands."""
+    p = subparsers.add_parser("run", help="run a behaviour tree on a cell")
+    p.add_argument("--tree", default="hybrid",
+                   help="shipped tree (hybrid, pure_push, scatter_once) or a tree file")
+    form = p.add_mutually_exclusive_group()
+    form.add_argument("--formation", default="seven-a", help="shipped formation name or file")
+    form.add_argument("--random-pieces", type=int, metavar="N",
+                      help="a random formation of N pieces (seeded by --seed)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the reality and of --random")
+    p.add_argument("--gap", type=float, help="reality gap (default: the cell file's)")
+    p.add_argument("--backend", choices=BACKENDS, default="sim")
+    p.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
+    p.add_argument("--params", type=Path, help="estimated physical parameters (TOML)")
+    p.add_argument("--summary", type=Path, help="summary JSON (default: beside the .rrd)")
+    p.add_argument("--recording", type=Path, help="the .rrd to write (default: logs/<run>.rrd)")
+    p.add_argument("--no-recording", action="store_true", help="write no .rrd")
+    p.add_argument("--no-images", action="store_true", help="leave camera images out of the "
+                                                             "recording")
+    p.add_argument("--max-ticks", type=int, default=DEFAULT_MAX_TICKS)
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_run_command)
+
+    tree = subparsers.add_parser("tree", help="behaviour tree files: show, check")
+    sub = tree.add_subparsers(dest="tree_command", required=True)
+    show = sub.add_parser("show", help="print a tree as text")
+    show.add_argument("tree", help="shipped tree name or tree file")
+    show.set_defaults(func=_show_command)
+    check = sub.add_parser("check", help="validate tree files")
+    check.add_argument("files", nargs="+")
+    check.set_defaults(func=_check_command)
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    options = RunOptions(
+        tree=args.tree, formation=None if args.random_pieces is not None else args.formation,
+        random_pieces=args.random_pieces, seed=args.seed, gap=args.gap, backend=args.backend,
+        cell=args.cell, params=args.params, summary=args.summary, recording=args.recording,
+        record=not args.no_recording, images=not args.no_images, max_ticks=args.max_ticks,
+        progress=not args.quiet)
+    try:
+        result = run(options)
+    except InputError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return result.exit_code
+
+
+def _show_command(args: argparse.Namespace) -> int:
+    try:
+        root = build_tree(tree_path(args.tree), None)
+    except TreeError as exc:
+        print(exc, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(render_tree(root))
+    return EXIT_SUCCESS
+
+
+def _check_command(args: argparse.Namespace) -> int:
+    code = EXIT_SUCCESS
+    for name in args.files:
+        try:
+            problems, _ = check_tree_file(tree_path(name))
+        except TreeError as exc:
+            problems = exc.problems
+        if problems:
+            code = EXIT_BAD_INPUT
+            for p in problems:
+                print(p)
+        else:
+            print(f"{name}: ok")
+    return code

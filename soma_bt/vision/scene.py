@@ -1,0 +1,297 @@
+"""What vision perceived in one frame (`Scene`) and the one entry point `perceive`.
+
+Pipeline: HSV segmentation -> metric top-down footprints -> 3-D poses (which also fill in the
+footprint parts hidden from the camera) -> thick contours and their pairwise overlaps ->
+clusters / isolated pieces -> PCA push arrows. Only the frame (RGB,
+depth, intrinsics, camera pose) and the cell configuration are used: no simulator state.
+
+`clusters` holds the groups of two or more pieces closer than the clearance; isolated pieces
+are in `isolated`; `missing` lists the letters not seen at all.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.frame import Frame
+from soma_bt.soma.pieces import LETTERS
+from soma_bt.vision.arrows import PushArrow, push_arrow
+from soma_bt.vision.contacts import (
+    ContactResult,
+    Overlap,
+    find_contacts,
+    group,
+    raster_pitch_for,
+)
+from soma_bt.vision.overlay import draw_overlays
+from soma_bt.vision.poses import PiecePose, PoseParams, estimate_pose
+from soma_bt.vision.raster import Footprint, TableGrid, build_footprints, complete_footprint
+from soma_bt.vision.segmentation import (
+    HsvRange,
+    PieceMask,
+    SegmentationParams,
+    load_hsv,
+    segment,
+)
+
+SCENE_SCHEMA = "soma-bt/scene/1"
+
+
+@dataclass
+class VisionParams:
+    """Settings of `perceive` beyond the cell file.
+
+    `raster_pitch_m`: target cell size of the top-down raster (adjusted so the clearance is an
+    even number of cells); `end_effector_length_m`: how far a push arrow runs past its overlap
+    region (None: the gripper's finger width from the cell file); `min_overlap_area_m2`:
+    overlap regions smaller than this get an arrow marked unreliable;
+    `completion_min_confidence`: a pose at least this confident fills in the parts of its
+    footprint the camera cannot see (its cube squares shrunk by `completion_shrink_m` per side),
+    so occluded pieces still touch their neighbours.
+    """
+
+    raster_pitch_m: float = 0.0005
+    end_effector_length_m: float | None = None
+    min_overlap_area_m2: float = 20e-6
+    completion_min_confidence: float = 0.3
+    completion_shrink_m: float = 0.001
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    poses: PoseParams = field(default_factory=PoseParams)
+
+
+@dataclass
+class ScenePiece:
+    """One perceived piece: mask (H, W) bool, external contours (pixels), centroid of its
+    visible surface points (3,), the estimated pose, its confidence, the top-down footprint and
+    whether the image border cuts it."""
+
+    letter: str
+    mask: np.ndarray
+    contours: list[np.ndarray]
+    centroid_m: np.ndarray
+    pose: PiecePose
+    confidence: float
+    footprint: Footprint
+    truncated: bool
+
+    @property
+    def contour(self) -> np.ndarray:
+        """The largest external contour, (N, 1, 2) int32 pixels."""
+        return max(self.contours, key=lambda c: cv2.contourArea(c))
+
+    def block(self) -> dict:
+        """The perceived piece in the run summary's BLOCK form (DESIGN §5)."""
+        return {"piece": self.letter,
+                "quaternion": [round(float(v), 6) for v in quaternion_xyzw(self.pose.rotation)],
+                "cubes": np.round(self.pose.cube_centres_m, 6).tolist()}
+
+
+@dataclass
+class Contact:
+    """Two pieces closer than the clearance: the pair (sorted), the overlap region of their
+    thick contours, its 3-D centre on the table and the push arrow along it."""
+
+    pair: tuple[str, str]
+    region: Overlap
+    region_centre_m: np.ndarray
+    arrow: PushArrow
+
+    @property
+    def arrow_start_m(self) -> np.ndarray:
+        """World start (3,) of the push arrow."""
+        return self.arrow.start_m
+
+    @property
+    def arrow_end_m(self) -> np.ndarray:
+        """World end (3,) of the push arrow."""
+        return self.arrow.end_m
+
+
+@dataclass
+class Scene:
+    """Everything perceived in one frame; see the module docstring."""
+
+    frame: Frame
+    pieces: list[ScenePiece]
+    contacts: list[Contact]
+    clusters: list[list[str]]
+    isolated: list[str]
+    missing: list[str]
+    grid: TableGrid
+    radius_cells: float
+    clearance_m: float
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def piece(self, letter: str) -> ScenePiece | None:
+        """The perceived piece of a letter, or None."""
+        return next((p for p in self.pieces if p.letter == letter), None)
+
+    def without(self, letters: Iterable[str]) -> Scene:
+        """The scene with some pieces removed (e.g. picked): their contacts go, clusters and
+        isolated pieces are regrouped; removed letters are not reported missing."""
+        gone = set(letters)
+        pieces = [p for p in self.pieces if p.letter not in gone]
+        contacts = [c for c in self.contacts if not gone & set(c.pair)]
+        groups = group(sorted(p.letter for p in pieces), [c.pair for c in contacts])
+        return replace(self, pieces=pieces, contacts=contacts,
+                       clusters=[g for g in groups if len(g) > 1],
+                       isolated=sorted(g[0] for g in groups if len(g) == 1),
+                       missing=[k for k in self.missing if k not in gone])
+
+    def to_json(self) -> dict:
+        """JSON-ready summary: pieces with their pose, clusters, isolated, contacts with the
+        3-D (and pixel) push arrows, missing letters."""
+        def vec(a: np.ndarray, nd: int = 5) -> list[float]:
+            return [round(float(v), nd) for v in np.asarray(a).ravel()]
+
+        pieces = []
+        for p in self.pieces:
+            pose = p.pose
+            pieces.append({
+                "piece": p.letter, "position": vec(pose.position_m),
+                "origin": vec(pose.origin_m), "quaternion": vec(quaternion_xyzw(pose.rotation), 6),
+                "yaw_deg": round(math.degrees(pose.yaw_rad), 2), "rest_index": pose.rest_index,
+                "base_level": pose.base_level, "confidence": round(p.confidence, 3),
+                "truncated": p.truncated, "cubes": [vec(c) for c in pose.cube_centres_m]})
+        contacts = []
+        for c in self.contacts:
+            a = c.arrow
+            contacts.append({
+                "pair": list(c.pair), "region_centre": vec(c.region_centre_m),
+                "region_area_m2": round(c.region.n_cells * self.grid.pitch_m ** 2, 8),
+                "arrow": {"start": vec(a.start_m), "end": vec(a.end_m),
+                          "start_px": vec(a.start_px, 1), "end_px": vec(a.end_px, 1),
+                          "direction": vec(a.direction_xy, 4), "reliable": a.reliable}})
+        return {"schema": SCENE_SCHEMA, "time_s": self.frame.time_s,
+                "clearance": self.clearance_m, "pieces": pieces, "clusters": self.clusters,
+                "isolated": self.isolated, "contacts": contacts, "missing": self.missing}
+
+    def overlays(self) -> dict[str, np.ndarray]:
+        """BGR uint8 debug images: `masks`, `thick_contours`, `overlaps`, `arrows` over the
+        camera image, and `topdown`, the metric raster with footprints, thick contours,
+        overlaps and arrows."""
+        return draw_overlays(self)
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix."""
+    m = np.asarray(rotation, float)
+    w = math.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2.0
+    x = math.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2.0
+    y = math.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2.0
+    z = math.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2.0
+    x = math.copysign(x, m[2, 1] - m[1, 2])
+    y = math.copysign(y, m[0, 2] - m[2, 0])
+    z = math.copysign(z, m[1, 0] - m[0, 1])
+    q = np.array([x, y, z, w])
+    return q / np.linalg.norm(q)
+
+
+def _check_frame(frame: Frame) -> None:
+    rgb, depth = np.asarray(frame.rgb), np.asarray(frame.depth_m)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"frame.rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth.shape != rgb.shape[:2]:
+        raise ValueError(f"frame.depth_m shape {depth.shape} differs from rgb {rgb.shape[:2]}")
+    if np.asarray(frame.intrinsics).shape != (3, 3) or \
+            np.asarray(frame.camera_to_world).shape != (4, 4):
+        raise ValueError("frame needs 3x3 intrinsics and a 4x4 camera_to_world")
+
+
+def _resolve_hsv(hsv: Mapping[str, HsvRange] | str | Path | None) -> Mapping[str, HsvRange] | None:
+    if hsv is None or isinstance(hsv, Mapping):
+        return hsv
+    return load_hsv(hsv)
+
+
+def _fallback_arrow(region: Overlap, grid: TableGrid, frame: Frame,
+                    pieces: dict[str, ScenePiece], length_m: float) -> PushArrow:
+    """An unreliable arrow for a region too small for PCA: through its centre, across the line
+    joining the two pieces' centroids, pointing away from the robot (world origin side)."""
+    xy = grid.centres_m(region.rows, region.cols)
+    centre = xy.mean(axis=0)
+    a, b = (pieces[k].centroid_m[:2] for k in region.pair)
+    join = b - a
+    direction = np.array([-join[1], join[0]])
+    norm = float(np.linalg.norm(direction))
+    direction = np.array([0.0, 1.0]) if norm < 1e-9 else direction / norm
+    if float(direction @ centre) < 0:
+        direction = -direction
+    z = grid.table_z_m
+    start = np.array([*centre, z])
+    end = np.array([*(centre + direction * length_m), z])
+    px = frame.project(np.stack([start, end]))
+    return PushArrow(region.pair, start, end, px[0], px[1], direction, start.copy(),
+                     px[0].copy(), len(xy) * grid.pitch_m ** 2, 1.0, False)
+
+
+def perceive(frame: Frame, cfg: CellConfig,
+             hsv: Mapping[str, HsvRange] | str | Path | None = None,
+             params: VisionParams | None = None) -> Scene:
+    """Perceive one RGB-D frame: pieces with masks, contours and poses, contacts with push
+    arrows, clusters, isolated and missing pieces. `hsv` overrides the colour ranges (a dict
+    or an HSV TOML file). Raises ValueError on a malformed frame or HSV file."""
+    _check_frame(frame)
+    params = VisionParams() if params is None else params
+    ranges = _resolve_hsv(hsv)
+    clearance = cfg.task.clearance_m
+    cube = cfg.task.cube_size_m
+    table_z = 0.0
+    t0 = time.perf_counter()
+    seg = segment(frame.rgb, ranges, params.segmentation)
+    t1 = time.perf_counter()
+    pitch = raster_pitch_for(clearance, params.raster_pitch_m)
+    grid, footprints = build_footprints(frame, seg, pitch, clearance + 4 * pitch, table_z)
+    t2 = time.perf_counter()
+
+    pieces: dict[str, ScenePiece] = {}
+    for letter in LETTERS:
+        if letter not in footprints:
+            continue
+        mask: PieceMask = seg.pieces[letter]
+        fp = footprints[letter]
+        pose = estimate_pose(frame, seg, letter, cube, table_z, params.poses,
+                             points_xy=fp.points_m[:, :2])
+        if pose is None:
+            continue
+        if pose.confidence >= params.completion_min_confidence:
+            fp = complete_footprint(fp, grid, pose.cube_centres_m, pose.rotation, cube,
+                                    params.completion_shrink_m)
+            footprints[letter] = fp
+        pieces[letter] = ScenePiece(letter, mask.mask, mask.contours, fp.points_m.mean(axis=0),
+                                    pose, pose.confidence, fp, mask.touches_border)
+    t3 = time.perf_counter()
+    result: ContactResult = find_contacts(grid, {k: footprints[k] for k in pieces}, clearance)
+    t4 = time.perf_counter()
+
+    ee = cfg.gripper.finger_width_m if params.end_effector_length_m is None else \
+        params.end_effector_length_m
+    robot_xy = np.asarray(cfg.robot.base_position_m, float)[:2]
+    contacts = []
+    for region in result.overlaps:
+        arrow = push_arrow(region, grid, frame, ee, params.min_overlap_area_m2, robot_xy)
+        if arrow is None:
+            arrow = _fallback_arrow(region, grid, frame, pieces, ee)
+        row, col = region.centre_cell()
+        centre = grid.centres_world_m(np.array([row]), np.array([col]))[0]
+        contacts.append(Contact(region.pair, region, centre, arrow))
+    t5 = time.perf_counter()
+    timings = {"segmentation_s": t1 - t0, "footprints_s": t2 - t1, "poses_s": t3 - t2,
+               "contacts_s": t4 - t3, "arrows_s": t5 - t4,
+               "seg_contacts_arrows_s": (t2 - t0) + (t5 - t3)}
+
+    letters = sorted(pieces)
+    groups = group(letters, [c.pair for c in contacts])
+    ordered = [pieces[k] for k in LETTERS if k in pieces]
+    return Scene(frame, ordered, contacts, [g for g in groups if len(g) > 1],
+                 sorted(g[0] for g in groups if len(g) == 1),
+                 [k for k in LETTERS if k not in pieces], grid, result.radius_cells, clearance,
+                 timings)

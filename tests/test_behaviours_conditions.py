@@ -1,0 +1,110 @@
+"""Condition leaves and the BT.CPP control nodes."""
+
+from __future__ import annotations
+
+import py_trees
+import pytest
+from py_trees.common import Status
+from test_behaviours_fakes import (  # noqa: F401 - fixture
+    THREE_CLUSTERED,
+    FakeCell,
+    clean_blackboard,
+    perceive_positions,
+)
+
+from soma_bt.behaviours import control
+from soma_bt.behaviours.conditions import AllIsolated, AllPicked, AnyCluster, AnyIsolated
+from soma_bt.behaviours.context import TaskContext
+
+
+def status_of(cls: type, ctx: TaskContext, picked: list[str] | None = None) -> Status:
+    if picked is not None:
+        py_trees.blackboard.Blackboard.set("/picked", picked)
+    node = cls(name=cls.__name__, ctx=ctx)
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    node.tick_once()
+    return node.status
+
+
+@pytest.fixture
+def ctx() -> TaskContext:
+    cell = FakeCell(THREE_CLUSTERED)
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(cell.positions)))
+    return TaskContext(cell)
+
+
+def test_conditions_on_a_clustered_scene(ctx: TaskContext) -> None:
+    assert status_of(AnyCluster, ctx) == Status.SUCCESS
+    assert status_of(AllIsolated, ctx) == Status.FAILURE
+    assert status_of(AnyIsolated, ctx) == Status.SUCCESS
+    assert status_of(AllPicked, ctx) == Status.FAILURE
+
+
+def test_picked_pieces_are_left_out(ctx: TaskContext) -> None:
+    assert status_of(AnyIsolated, ctx, ["T"]) == Status.FAILURE
+    assert status_of(AnyCluster, ctx, ["T", "V"]) == Status.FAILURE
+    assert status_of(AllIsolated, ctx, ["V"]) == Status.SUCCESS
+    assert status_of(AllPicked, ctx, ["T", "V"]) == Status.FAILURE
+    assert status_of(AllPicked, ctx, ["T", "V", "L"]) == Status.SUCCESS
+
+
+def test_all_picked_wants_every_expected_piece(ctx: TaskContext) -> None:
+    ctx.expected = ["V", "L", "T", "Z"]
+    assert status_of(AllPicked, ctx, ["T", "V", "L"]) == Status.FAILURE
+
+
+class Script(py_trees.behaviour.Behaviour):
+    """Returns the statuses of a script, one per tick."""
+
+    def __init__(self, *statuses: Status) -> None:
+        super().__init__("script")
+        self.script = list(statuses)
+        self.ticks = 0
+
+    def update(self) -> Status:
+        self.ticks += 1
+        return self.script.pop(0)
+
+
+def run(node: py_trees.behaviour.Behaviour, ticks: int) -> list[Status]:
+    out = []
+    for _ in range(ticks):
+        node.tick_once()
+        out.append(node.status)
+    return out
+
+
+S, F, R = Status.SUCCESS, Status.FAILURE, Status.RUNNING
+
+
+def test_keep_running_until_failure() -> None:
+    node = control.KeepRunningUntilFailure("k", Script(S, R, S, F))
+    assert run(node, 4) == [R, R, R, F]
+
+
+def test_retry_until_successful() -> None:
+    assert run(control.RetryUntilSuccessful("r", Script(F, F, S), num_attempts=3), 3) == [R, R, S]
+    assert run(control.RetryUntilSuccessful("r", Script(F, F), num_attempts=2), 2) == [R, F]
+
+
+def test_repeat_num_cycles() -> None:
+    assert run(control.Repeat("r", Script(S, S, S), num_cycles=3), 3) == [R, R, S]
+    assert run(control.Repeat("r", Script(S, F), num_cycles=3), 2) == [R, F]
+
+
+def test_force_and_always() -> None:
+    assert run(control.ForceSuccess("f", Script(R, F)), 2) == [R, S]
+    assert run(control.ForceFailure("f", Script(S)), 1) == [F]
+    assert run(control.AlwaysSuccess(name="a"), 1) == [S]
+    assert run(control.AlwaysFailure(name="a"), 1) == [F]
+
+
+def test_reactive_sequence_reticks_from_the_first_child() -> None:
+    first = Script(S, S, S)
+    node = control.ReactiveSequence("rs", children=[first, Script(R, R, S)])
+    assert run(node, 3) == [R, R, S]
+    assert first.ticks == 3
+    memory_first = Script(S, S, S)
+    with_memory = control.SequenceWithMemory("sm", children=[memory_first, Script(R, R, S)])
+    assert run(with_memory, 3) == [R, R, S]
+    assert memory_first.ticks == 1

@@ -1,0 +1,277 @@
+"""Test doubles for the behaviour, tree, telemetry and run tests (imported by them), with tests
+of the doubles themselves.
+
+`FakeCell` implements the Cell protocol over a toy table: pieces are points, motions last a few
+polls, a push moves the piece nearest its start, a strike spreads the pieces, pick + place
+remove one. `install_fakes` swaps vision and the planners for toy versions over that table
+(tests only: the shipped code never sees these).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+import py_trees
+import pytest
+
+from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.frame import Frame
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
+from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
+from soma_bt.vision.scene import Contact, Scene
+
+PIECE_SIZE_M = 0.05   # a toy piece is a 5 cm disc
+
+
+@dataclass
+class FakePiece:
+    """A perceived toy piece (stands in for vision's ScenePiece inside a real Scene)."""
+
+    letter: str
+    position_m: np.ndarray
+    mask: np.ndarray = field(default_factory=lambda: np.zeros((8, 8), bool))
+    contours: list = field(default_factory=list)
+
+    def block(self) -> dict:
+        """The piece as one cube (BLOCK form)."""
+        return {"piece": self.letter, "quaternion": [0.0, 0.0, 0.0, 1.0],
+                "cubes": [self.position_m.tolist()]}
+
+
+def perceive_positions(positions: dict[str, np.ndarray], frame: Frame | None = None,
+                       clearance_m: float = 0.02) -> Scene:
+    """Clusters and isolated pieces of toy pieces at these positions."""
+    letters = sorted(positions)
+    parent = {k: k for k in letters}
+
+    def root(k: str) -> str:
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    contacts = []
+    for a, b in combinations(letters, 2):
+        gap = np.linalg.norm(positions[a][:2] - positions[b][:2]) - PIECE_SIZE_M
+        if gap < clearance_m:
+            parent[root(a)] = root(b)
+            centre = (np.asarray(positions[a]) + np.asarray(positions[b])) / 2
+            contacts.append(Contact(pair=(a, b), region=None, region_centre_m=centre,
+                                    arrow=None))
+    groups: dict[str, list[str]] = {}
+    for k in letters:
+        groups.setdefault(root(k), []).append(k)
+    clusters = sorted((g for g in groups.values() if len(g) > 1), key=len, reverse=True)
+    isolated = sorted(g[0] for g in groups.values() if len(g) == 1)
+    pieces = [FakePiece(k, np.asarray(positions[k], float)) for k in letters]
+    return Scene(frame=frame, pieces=pieces, contacts=contacts, clusters=clusters,  # type: ignore
+                 isolated=isolated, missing=[], grid=None, radius_cells=0.0,
+                 clearance_m=clearance_m)
+
+
+class FakeMotion:
+    """A motion lasting `polls` polls of 0.1 s robot time each."""
+
+    def __init__(self, cell: FakeCell, kind: str, polls: int, effect=None,
+                 fail: str | None = None, target: np.ndarray | None = None) -> None:
+        self.cell, self.kind, self.left, self.effect, self.fail = cell, kind, polls, effect, fail
+        self.target = target
+        self.error: str | None = None
+        self.result: dict = {}
+        self.status = MotionStatus.RUNNING
+
+    def poll(self) -> MotionStatus:
+        if self.status is not MotionStatus.RUNNING:
+            return self.status
+        if self.cell.interrupt_on == self.kind:
+            raise KeyboardInterrupt
+        self.cell.robot_time += 0.1
+        self.left -= 1
+        if self.left <= 0:
+            if self.fail:
+                self.status, self.error = MotionStatus.FAILED, self.fail
+            else:
+                if self.effect is not None:
+                    self.effect()
+                if self.target is not None:
+                    self.cell.tcp = np.asarray(self.target, float)
+                self.status = MotionStatus.SUCCEEDED
+        return self.status
+
+    def cancel(self) -> None:
+        if self.status is MotionStatus.RUNNING:
+            self.status, self.error = MotionStatus.FAILED, "cancelled"
+            self.cell.cancelled.append(self.kind)
+
+
+class FakeCell:
+    """A toy Cell (see the module docstring)."""
+
+    backend = "fake"
+
+    def __init__(self, positions: dict[str, tuple[float, float]], polls: int = 3,
+                 fail: dict[str, str] | None = None) -> None:
+        self.config = CellConfig()
+        self.envelope = SafetyEnvelope.from_config(self.config)
+        self.positions = {k: np.array([x, y, 0.0125]) for k, (x, y) in positions.items()}
+        self.polls = polls
+        self.fail = fail or {}
+        self.robot_time = 0.0
+        self.tcp = np.array(self.config.scan.tcp_position_m, float)
+        self.held: str | None = None
+        self.picked: list[str] = []
+        self.cancelled: list[str] = []
+        self.calls: list[str] = []
+        self.interrupt_on: str | None = None
+        self.closed = False
+
+    @property
+    def robot_time_s(self) -> float:
+        return self.robot_time
+
+    def capture(self) -> Frame:
+        self.calls.append("capture")
+        k = self.config.intrinsics()
+        return Frame(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.float32), k,
+                     self.config.scan_tcp_pose(), self.robot_time)
+
+    def tcp_position(self) -> np.ndarray:
+        return self.tcp.copy()
+
+    def _motion(self, kind: str, effect=None, target=None) -> FakeMotion:
+        self.calls.append(kind)
+        return FakeMotion(self, kind, self.polls, effect, self.fail.get(kind), target)
+
+    def move_to_scan(self) -> FakeMotion:
+        return self._motion("scan", target=self.config.scan.tcp_position_m)
+
+    def move_home(self) -> FakeMotion:
+        return self._motion("home", target=self.config.scan.tcp_position_m)
+
+    def strike(self, contact_point_m, direction, speed_mps) -> FakeMotion:
+        self.envelope.check_strike([np.asarray(contact_point_m, float)], speed_mps, 1.0)
+
+        def spread() -> None:
+            centre = np.mean(list(self.positions.values()), axis=0)
+            for k, p in self.positions.items():
+                self.positions[k] = centre + (p - centre) * 4.0
+        return self._motion("strike", spread)
+
+    def push(self, start_m, end_m, speed_mps) -> FakeMotion:
+        start, end = np.asarray(start_m, float), np.asarray(end_m, float)
+        self.envelope.check_move([start, end], speed_mps, 1.0, "push")
+
+        def move() -> None:
+            k = min(self.positions, key=lambda k: np.linalg.norm(self.positions[k] - start))
+            self.positions[k] = self.positions[k] + (end - start)
+        return self._motion("push", move, end)
+
+    def pick(self, piece, grasp_m, yaw_rad, opening_m) -> FakeMotion:
+        self.envelope.check_points([np.asarray(grasp_m, float)], "pick")
+
+        def grasp() -> None:
+            self.held = piece
+        return self._motion("pick", grasp, grasp_m)
+
+    def place(self) -> FakeMotion:
+        def release() -> None:
+            self.positions.pop(self.held, None)
+            self.picked.append(self.held)
+            self.held = None
+        return self._motion("place", release)
+
+    def stop(self) -> None:
+        self.calls.append("stop")
+
+    def close(self) -> None:
+        self.closed = True
+
+
+# --- toy vision and planners ------------------------------------------------------------------
+
+def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
+    """(module, name) -> toy replacement, reading the fake cell's table (tests only)."""
+
+    def perceive(frame, cfg, hsv=None):
+        return perceive_positions(dict(cell.positions), frame)
+
+    def plan_scatter(scene, cfg, params, tcp_position_m):
+        centre = np.mean([p.position_m for p in scene.pieces], axis=0)
+        return ScatterPlan(piece=scene.pieces[0].letter, contact_point_m=centre,
+                           direction=np.array([0.0, 1.0, 0.0]), speed_mps=0.8,
+                           predicted_min_gap_m=0.03, rollouts=4,
+                           predicted_blocks=[p.block() for p in scene.pieces])
+
+    def plan_push(scene, cfg, tcp_position_m):
+        for cluster in scene.clusters:
+            if len(cluster) >= 2:
+                a, b = cluster[0], cluster[1]
+                pa = next(p.position_m for p in scene.pieces if p.letter == a)
+                pb = next(p.position_m for p in scene.pieces if p.letter == b)
+                d = (pb - pa) / max(np.linalg.norm(pb - pa), 1e-9)
+                return PushPlan(pair=(a, b), pushed=b, start_m=pb, end_m=pb + d * 0.08,
+                                speed_mps=0.1)
+        return None
+
+    def order_picks(scene, tcp_position_m):
+        by = {p.letter: p.position_m for p in scene.pieces}
+        return sorted(scene.isolated, key=lambda k: np.linalg.norm(by[k] - tcp_position_m))
+
+    def plan_pick(scene, letter, cfg):
+        p = next(p for p in scene.pieces if p.letter == letter)
+        return PickPlan(piece=letter, grasp_m=p.position_m, yaw_rad=0.0, opening_m=0.06,
+                        place_m=np.array([0.38, 0.3, 0.1]))
+
+    return {("soma_bt.vision.scene", "perceive"): perceive,
+            ("soma_bt.planning.scatter", "plan_scatter"): plan_scatter,
+            ("soma_bt.planning.push", "plan_push"): plan_push,
+            ("soma_bt.planning.pick", "order_picks"): order_picks,
+            ("soma_bt.planning.pick", "plan_pick"): plan_pick}
+
+
+def install_fakes(monkeypatch: pytest.MonkeyPatch, cell: FakeCell) -> None:
+    """Swap vision and the planners for the toy versions while a test runs."""
+    made: dict[str, types.ModuleType] = {}
+    for (module, name), fn in toy_functions(cell).items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError:
+            mod = made.get(module) or types.ModuleType(module)
+            made[module] = mod
+            monkeypatch.setitem(sys.modules, module, mod)
+        monkeypatch.setattr(mod, name, fn, raising=False)
+
+
+THREE_CLUSTERED = {"V": (0.0, 0.45), "L": (0.052, 0.45), "T": (0.2, 0.35)}
+
+
+@pytest.fixture(autouse=True)
+def clean_blackboard():
+    py_trees.blackboard.Blackboard.clear()
+    yield
+    py_trees.blackboard.Blackboard.clear()
+
+
+# --- tests of the doubles -----------------------------------------------------------------------
+
+def test_toy_perception_finds_the_cluster_and_the_isolated_piece() -> None:
+    scene = perceive_positions({k: np.array([*v, 0.0]) for k, v in THREE_CLUSTERED.items()})
+    assert scene.clusters[0] == ["L", "V"]
+    assert scene.isolated == ["T"]
+
+
+def test_fake_motion_runs_for_its_polls_and_cancels() -> None:
+    cell = FakeCell(THREE_CLUSTERED, polls=2)
+    m = cell.move_home()
+    assert m.poll() is MotionStatus.RUNNING
+    assert m.poll() is MotionStatus.SUCCEEDED
+    m2 = cell.move_to_scan()
+    m2.cancel()
+    assert m2.poll() is MotionStatus.FAILED and cell.cancelled == ["scan"]
+    with pytest.raises(SafetyError):
+        cell.pick("V", np.array([5.0, 0.0, 0.0]), 0.0, 0.05)

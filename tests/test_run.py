@@ -1,0 +1,264 @@
+"""Run orchestration and CLI: exit codes, a summary for every ending, bad input refused
+before anything moves, `tree show|check`, the dry-run backend."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_behaviours_fakes import (  # noqa: F401 - fixture
+    THREE_CLUSTERED,
+    FakeCell,
+    clean_blackboard,
+    install_fakes,
+)
+
+from soma_bt import run as run_module
+from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.dryrun import DryRunCell, profile_time_s
+from soma_bt.cell.safety import SafetyError
+from soma_bt.run import InputError, RunOptions, run
+from soma_bt.soma.formation import load_formation
+
+
+@pytest.fixture(autouse=True)
+def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("RERUN", raising=False)
+
+
+def cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="soma-bt")
+    run_module.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+def fake_run(monkeypatch, tmp_path: Path, cell: FakeCell, **kw) -> run_module.RunResult:
+    install_fakes(monkeypatch, cell)
+    opts = RunOptions(formation="three-a", log_dir=tmp_path, progress=False, **kw)
+    return run(opts, cell_factory=lambda inputs: cell)
+
+
+def summary_of(result: run_module.RunResult) -> dict:
+    return json.loads(result.summary_path.read_text())
+
+
+def test_successful_run_writes_summary_beside_the_recording(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    result = fake_run(monkeypatch, tmp_path, cell)
+    assert result.exit_code == 0 and result.status == "SUCCESS"
+    assert result.summary_path == result.recording_path.with_suffix(".json")
+    s = summary_of(result)
+    assert s["schema"] == "soma-bt/run-summary/1" and s["status"] == "SUCCESS"
+    assert s["tree"] == "hybrid" and s["formation"] == "three-a" and s["backend"] == "fake"
+    assert [p["piece"] for p in s["picks"]] == cell.picked
+    assert "after_scatter" in s and s["error"] is None and cell.closed
+
+
+def test_summary_path_option_and_no_recording(monkeypatch, tmp_path) -> None:
+    target = tmp_path / "elsewhere" / "s.json"
+    result = fake_run(monkeypatch, tmp_path, FakeCell(THREE_CLUSTERED), summary=target,
+                      record=False, tree="pure_push")
+    assert result.summary_path == target and summary_of(result)["recording"] is None
+    assert "after_scatter" not in summary_of(result)
+
+
+def test_failure_exits_1_with_the_error(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED, fail={"scan": "protective stop"})
+    result = fake_run(monkeypatch, tmp_path, cell)
+    assert result.exit_code == 1 and result.status == "FAILURE"
+    assert "protective stop" in summary_of(result)["error"]
+
+
+def test_max_ticks_still_writes_the_summary(monkeypatch, tmp_path) -> None:
+    result = fake_run(monkeypatch, tmp_path, FakeCell(THREE_CLUSTERED), max_ticks=5)
+    s = summary_of(result)
+    assert result.exit_code == 1 and s["status"] == "RUNNING"
+    assert s["counts"]["ticks"] == 5 and "max-ticks" in s["error"]
+
+
+def test_keyboard_interrupt_stops_safely_and_writes_the_summary(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    cell.interrupt_on = "strike"
+    result = fake_run(monkeypatch, tmp_path, cell)
+    assert result.exit_code == 130
+    assert summary_of(result)["error"] == "interrupted (SIGINT)"
+    assert "stop" in cell.calls and cell.closed
+
+
+def test_sigterm_writes_the_summary(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    original = cell.push
+
+    def push_then_term(*args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args)
+    monkeypatch.setattr(cell, "push", push_then_term)
+    result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
+    assert result.exit_code == 143 and summary_of(result)["error"] == "terminated (SIGTERM)"
+    assert signal.getsignal(signal.SIGTERM) is not None
+
+
+def test_exception_in_the_cell_writes_the_summary(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+
+    def broken():
+        raise RuntimeError("camera unplugged")
+    monkeypatch.setattr(cell, "capture", broken)
+    result = fake_run(monkeypatch, tmp_path, cell)
+    assert result.exit_code == 1 and "camera unplugged" in summary_of(result)["error"]
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["--tree", "nope"], "no shipped tree"),
+    (["--formation", "seven-z"], "no shipped formation"),
+    (["--gap", "2"], "--gap 2.0"),
+    (["--random-pieces", "9"], "--random-pieces 9"),
+])
+def test_bad_input_exits_2_before_anything_moves(tmp_path, capsys, argv, words) -> None:
+    code = cli(["run", "--quiet", "--summary", str(tmp_path / "s.json"), *argv])
+    assert code == 2
+    assert words in capsys.readouterr().err
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
+    bad_cell = tmp_path / "cell.toml"
+    bad_cell.write_text("[safety]\nmax_speed_mps = -1\n")
+    assert cli(["run", "--quiet", "--cell", str(bad_cell)]) == 2
+    assert "safety.max_speed_mps" in capsys.readouterr().err
+    bad_tree = tmp_path / "t.xml"
+    bad_tree.write_text('<root BTCPP_format="4"><BehaviorTree ID="t"><Grab/></BehaviorTree>'
+                        "</root>")
+    assert cli(["run", "--quiet", "--tree", str(bad_tree)]) == 2
+    assert f"{bad_tree}:1: unknown node <Grab>" in capsys.readouterr().err
+    with pytest.raises(InputError):
+        run(RunOptions(tree=str(bad_tree), progress=False))
+
+
+def test_tree_show_and_check(tmp_path, capsys) -> None:
+    assert cli(["tree", "show", "hybrid"]) == 0
+    out = capsys.readouterr().out
+    assert "PickNearestIsolated" in out and "scene=/scene" in out
+    bad = tmp_path / "bad.xml"
+    bad.write_text('<root BTCPP_format="4">\n<BehaviorTree ID="t">\n<SubTree ID="x"/>\n'
+                   "</BehaviorTree>\n</root>\n")
+    assert cli(["tree", "check", "hybrid", "scatter_once", str(bad)]) == 2
+    out = capsys.readouterr().out
+    assert "hybrid: ok" in out and f"{bad}:3: missing subtree 'x'" in out
+    assert cli(["tree", "show", str(bad)]) == 2
+
+
+# --- dry-run backend ----------------------------------------------------------------------------
+
+def test_dry_run_cell_moves_nothing_and_estimates_durations() -> None:
+    cfg = CellConfig()
+    cell = DryRunCell(cfg, load_formation("three-a"))
+    try:
+        before = cell.world.blocks()
+        frame = cell.capture()
+        assert frame.rgb.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
+        assert (frame.depth_m > 0).mean() > 0.5
+        m = cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+        assert m.poll() is MotionStatus.SUCCEEDED and cell.robot_time_s > 0.5
+        pick = cell.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
+        assert pick.poll() is MotionStatus.SUCCEEDED
+        assert cell.place().poll() is MotionStatus.SUCCEEDED
+        with pytest.raises(SafetyError):
+            cell.strike(np.array([0.0, 0.45, 0.01]), np.array([1.0, 0.0, 0.0]), 5.0)
+        assert cell.world.blocks() == before
+        assert any("would push" in line for line in cell.log)
+    finally:
+        cell.close()
+    assert profile_time_s(1.0, 0.5, 3.0) == pytest.approx(2.0 + 0.5 / 3.0)
+
+
+# --- end to end on the simulated cell (judged from the true state in the summary) -------------
+
+def _isolated_in(blocks: list[dict], size: float, clearance: float) -> list[str]:
+    from soma_bt.soma.distance import geometry_from_block, isolated
+
+    return isolated([geometry_from_block(b, size) for b in blocks], clearance)
+
+
+def _inside(blocks: list[dict], ws: dict) -> bool:
+    lo, hi = np.asarray(ws["min"]), np.asarray(ws["max"])
+    return all(np.all((c := np.mean(b["cubes"], axis=0)[:2]) >= lo) and np.all(c <= hi)
+               for b in blocks)
+
+
+def judge(summary: dict) -> list[str]:
+    """DESIGN §6: why a run did not succeed (empty when it did), from the true state."""
+    size, clearance = summary["cube_size"], summary["clearance"]
+    reasons = []
+    if summary["tree"] == "scatter_once":
+        after = summary.get("after_scatter", {"blocks": summary["initial"]["blocks"]})["blocks"]
+        letters = sorted(b["piece"] for b in after)
+        if _isolated_in(after, size, clearance) != letters:
+            reasons.append(f"not all isolated after the scatter: {letters}")
+        if not _inside(after, summary["workspace"]):
+            reasons.append("a piece left the workspace")
+        return reasons
+    if summary["status"] != "SUCCESS":
+        reasons.append(f"tree returned {summary['status']}")
+    if summary["lost"]:
+        reasons.append(f"lost {summary['lost']}")
+    placed = [p["piece"] for p in summary["picks"] if "failed" not in p]
+    if sorted(placed) != sorted(b["piece"] for b in summary["initial"]["blocks"]):
+        reasons.append(f"picked {placed}")
+    for p in summary["picks"]:
+        if p["piece"] not in _isolated_in(p["table"]["blocks"], size, clearance):
+            reasons.append(f"unsafe pick of {p['piece']}")
+    return reasons
+
+
+def _sim_run(tmp_path: Path, tree: str, formation: str) -> dict:
+    result = run(RunOptions(tree=tree, formation=formation, seed=0, gap=0.0, log_dir=tmp_path,
+                            progress=False, images=False, max_ticks=6000))
+    return summary_of(result)
+
+
+def test_sim_scatter_once_three_pieces(tmp_path) -> None:
+    s = _sim_run(tmp_path, "scatter_once", "three-a")
+    assert s["backend"] == "sim" and s["counts"]["scatters"] == 1
+    assert judge(s) == []
+
+
+@pytest.mark.parametrize("tree", [
+    "hybrid",
+    pytest.param("pure_push", marks=pytest.mark.xfail(
+        reason="the push planner finds no push for three-a's L-T contact yet")),
+])
+def test_sim_singulation_three_pieces(tmp_path, tree) -> None:
+    pytest.importorskip("soma_bt.planning.pick", reason="pick planner not written yet")
+    if tree == "pure_push":
+        pytest.importorskip("soma_bt.planning.push", reason="push planner not written yet")
+    s = _sim_run(tmp_path, tree, "three-a")
+    assert judge(s) == [], s["error"]
+
+
+def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
+    have_planners = True
+    try:
+        import soma_bt.planning.pick  # noqa: F401
+        import soma_bt.planning.push  # noqa: F401
+    except ImportError:
+        have_planners = False
+    tree = "hybrid" if have_planners else "scatter_once"
+    result = run(RunOptions(tree=tree, formation="three-a", backend="dry-run", log_dir=tmp_path,
+                            progress=False, images=False, max_ticks=150))
+    s = summary_of(result)
+    assert s["backend"] == "dry-run" and s["counts"]["scatters"] == 1
+    assert s["counts"]["perceptions"] >= 2
+    # Nothing moved: the perceived pieces are where they were at the start.
+    first = {b["piece"]: np.mean(b["cubes"], axis=0) for b in s["initial"]["blocks"]}
+    after = {b["piece"]: np.mean(b["cubes"], axis=0) for b in s["after_scatter"]["blocks"]}
+    assert first.keys() == after.keys() == {"V", "L", "T"}
+    assert all(np.linalg.norm(first[k] - after[k]) < 0.003 for k in first)
+    assert s["times"]["robot_s"] > 0

@@ -1,0 +1,240 @@
+"""Tree files: the shipped trees load and run; bad files are refused with file:line: reason;
+a user's file reuses the shipped subtrees; a shipped tree goes into a larger Python tree."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import py_trees
+import pytest
+from py_trees.common import Status
+from py_trees.ports import PortInformation
+from test_behaviours_fakes import (  # noqa: F401 - fixture
+    THREE_CLUSTERED,
+    FakeCell,
+    clean_blackboard,
+    install_fakes,
+)
+
+from soma_bt.behaviours.actions import SomaLeaf
+from soma_bt.behaviours.context import TaskContext
+from soma_bt.trees import SHIPPED_DIR, TreeError, check_tree_file, load_tree, render_tree
+from soma_bt.trees.loader import shipped_tree_names
+
+
+def tick_until_done(root: py_trees.behaviour.Behaviour, max_ticks: int = 3000) -> int:
+    """Tick until SUCCESS or FAILURE; returns the ticks used."""
+    for i in range(1, max_ticks + 1):
+        root.tick_once()
+        if root.status in (Status.SUCCESS, Status.FAILURE):
+            return i
+    raise AssertionError(f"still {root.status} after {max_ticks} ticks")
+
+
+def write(tmp_path: Path, text: str, name: str = "t.xml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+# --- shipped trees ---------------------------------------------------------------------------
+
+def test_shipped_trees_are_listed_and_valid() -> None:
+    assert {"hybrid", "pure_push", "scatter_once"} <= set(shipped_tree_names())
+    for path in SHIPPED_DIR.glob("*.xml"):
+        problems, _ = check_tree_file(path)
+        assert problems == [], path
+
+
+def test_render_shows_nodes_and_wiring() -> None:
+    from soma_bt.trees.loader import build_tree, tree_path
+
+    text = render_tree(build_tree(tree_path("hybrid"), None))
+    assert "PlanScatter  scene=/scene scatter_plan=/scatter_plan" in text
+    assert "PickNearestIsolated" in text and "KeepRunningUntilFailure" in text
+
+
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_singulation_trees_pick_every_piece(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS
+    assert sorted(cell.picked) == ["L", "T", "V"]
+    stats = ctx.stats
+    assert stats.picks == 3
+    assert stats.scatters == (1 if name == "hybrid" else 0)
+    assert stats.pushes == (0 if name == "hybrid" else 1)
+    assert stats.perceptions >= 2
+    assert cell.calls[-1] == "home"
+
+
+def test_scatter_once_strikes_and_picks_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    root = load_tree("scatter_once", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS
+    assert ctx.stats.scatters == 1 and ctx.stats.picks == 0 and cell.picked == []
+
+
+def test_a_lost_piece_makes_the_tree_fail(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35)})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])   # L is nowhere to be seen
+    root = load_tree("pure_push", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.FAILURE
+    assert sorted(cell.picked) == ["T", "V"]
+
+
+# --- refusals -------------------------------------------------------------------------------
+
+HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
+
+
+@pytest.mark.parametrize(("body", "line", "words"), [
+    ('  <BehaviorTree ID="t">\n    <Sequence>\n      <Capture frame="{frame}">\n'
+     '    </Sequence>\n  </BehaviorTree>\n</root>\n', 6, "malformed XML"),
+    ('  <BehaviorTree ID="t">\n    <Sequence>\n      <Captur frame="{frame}"/>\n'
+     '    </Sequence>\n  </BehaviorTree>\n</root>\n', 5, "unknown node <Captur> (did you mean "
+                                                       "<Capture>?)"),
+    ('  <BehaviorTree ID="t">\n    <Capture frame="{frame}" colour="red"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "unknown port 'colour' on <Capture>"),
+    ('  <BehaviorTree ID="t">\n    <Perceive scene="{scene}"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "missing port 'frame' on <Perceive>"),
+    ('  <BehaviorTree ID="t">\n    <RetryUntilSuccessful num_attempts="many">\n'
+     '      <MoveHome/>\n    </RetryUntilSuccessful>\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'num_attempts' of <RetryUntilSuccessful> takes int"),
+    ('  <BehaviorTree ID="t">\n    <Sequence>\n      <Capture frame="{x}"/>\n'
+     '      <Perceive frame="{frame}" scene="{x}"/>\n    </Sequence>\n'
+     '  </BehaviorTree>\n</root>\n', 6, "wrong port type: port 'scene' of <Perceive>"),
+    ('  <BehaviorTree ID="t">\n    <Perceive frame="not a frame" scene="{scene}"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "wrong port type: port 'frame' of <Perceive> takes Frame"),
+    ('  <BehaviorTree ID="t">\n    <SubTree ID="Nowhere"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "missing subtree 'Nowhere'"),
+    ('  <BehaviorTree ID="t">\n    <SubTree ID="a"/>\n  </BehaviorTree>\n'
+     '  <BehaviorTree ID="a">\n    <SubTree ID="b"/>\n  </BehaviorTree>\n'
+     '  <BehaviorTree ID="b">\n    <SubTree ID="a"/>\n  </BehaviorTree>\n</root>\n', 10,
+     "subtree cycle: a -> b -> a"),
+    ('  <include path="singulate.xml"/>\n  <BehaviorTree ID="t">\n    <MoveHome/>\n'
+     '  </BehaviorTree>\n</root>\n', 3, '<include path="..."> is not read'),
+    ('  <BehaviorTree ID="t">\n    <SubTree ID="s" colour="{c}"/>\n  </BehaviorTree>\n'
+     '  <BehaviorTree ID="s">\n    <MoveHome/>\n  </BehaviorTree>\n</root>\n', 4,
+     "unknown port 'colour' of subtree 's'"),
+    ('  <BehaviorTree ID="t">\n    <Inverter/>\n  </BehaviorTree>\n</root>\n', 4,
+     "decorator: it takes exactly one child"),
+])
+def test_bad_files_are_refused_with_file_line_reason(tmp_path: Path, body: str, line: int,
+                                                     words: str) -> None:
+    path = write(tmp_path, HEAD + body)
+    problems, _ = check_tree_file(path)
+    assert problems, "expected a refusal"
+    text = [str(p) for p in problems]
+    assert any(t.startswith(f"{path}:{line}: ") and words in t for t in text), text
+    cell = FakeCell(THREE_CLUSTERED)
+    with pytest.raises(TreeError):
+        load_tree(path, cell)
+
+
+def test_unknown_shipped_name_is_refused() -> None:
+    with pytest.raises(TreeError, match="no shipped tree of that name"):
+        load_tree("hybird", FakeCell(THREE_CLUSTERED))
+
+
+# --- composition ----------------------------------------------------------------------------
+
+class PlaceInRow(SomaLeaf):
+    """A user's leaf: reads `picked` and writes the row it would lay them out in (a test
+    double for "then assemble / lay out the pieces")."""
+
+    INPUT_PORTS = {"picked": PortInformation(list[str], True, "picked letters")}
+    OUTPUT_PORTS = {"row": PortInformation(list[str], True, "the pieces in a row")}
+
+    def update(self) -> Status:
+        self._set_output("row", sorted(self.get_input("picked")))
+        return Status.SUCCESS
+
+
+USER_TREE = """<?xml version="1.0"?>
+<root BTCPP_format="4" main_tree_to_execute="singulate_then_row">
+  <Include file="perceive.xml"/>
+  <Include file="singulate.xml"/>
+  <BehaviorTree ID="LayOut" picked="{picked}" row="{row}">
+    <Sequence name="LayOut">
+      <MoveHome name="HomeBeforeLayout"/>
+      <PlaceInRow picked="{picked}" row="{row}"/>
+    </Sequence>
+  </BehaviorTree>
+  <BehaviorTree ID="singulate_then_row">
+    <Sequence name="singulate_then_row">
+      <SubTree ID="PerceiveScene" name="Look" frame="{frame}" scene="{scene}"/>
+      <SubTree ID="Singulate" name="Singulate" frame="{frame}" scene="{scene}"
+               picked="{picked}" push_plan="{push_plan}"/>
+      <SubTree ID="LayOut" name="Layout" picked="{picked}" row="{row}"/>
+    </Sequence>
+  </BehaviorTree>
+</root>
+"""
+
+
+def test_user_file_reuses_the_shipped_subtrees(monkeypatch: pytest.MonkeyPatch,
+                                               tmp_path: Path) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    path = write(tmp_path, USER_TREE, "mine.xml")
+    assert check_tree_file(path, {"PlaceInRow": PlaceInRow})[0] == []
+    root = load_tree(path, cell, nodes={"PlaceInRow": PlaceInRow}, expected=["V", "L", "T"])
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS
+    assert py_trees.blackboard.Blackboard.get("/row") == ["L", "T", "V"]
+
+
+def test_user_file_with_an_undefined_node_is_refused(tmp_path: Path) -> None:
+    path = write(tmp_path, USER_TREE.replace("PlaceInRow", "PlaceInCircle"), "mine.xml")
+    problems, _ = check_tree_file(path)
+    assert any("unknown node <PlaceInCircle>" in str(p) for p in problems)
+
+
+class Report(py_trees.behaviour.Behaviour):
+    """A plain py_trees leaf of the user's: succeeds once it saw every piece picked."""
+
+    def __init__(self) -> None:
+        super().__init__("Report")
+        self.board = self.attach_blackboard_client("Report")
+        self.board.register_key("/picked", access=py_trees.common.Access.READ)
+        self.seen: list[str] = []
+
+    def update(self) -> Status:
+        self.seen = list(self.board.get("/picked"))
+        return Status.SUCCESS
+
+
+def test_shipped_tree_inserted_into_a_python_tree(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    singulate = load_tree("hybrid", cell, expected=["V", "L", "T"])
+    report = Report()
+    root = py_trees.composites.Sequence("singulate, then report", memory=True,
+                                        children=[singulate, report])
+    tree = py_trees.trees.BehaviourTree(root)
+    for _ in range(3000):
+        tree.tick()
+        if root.status != Status.RUNNING:
+            break
+    assert root.status == Status.SUCCESS
+    assert sorted(report.seen) == ["L", "T", "V"]
+
+
+def test_preempting_the_tree_cancels_the_motion(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell(THREE_CLUSTERED, polls=50)
+    install_fakes(monkeypatch, cell)
+    root = load_tree("hybrid", cell)
+    for _ in range(5):
+        root.tick_once()
+    assert root.status == Status.RUNNING
+    root.stop(Status.INVALID)
+    assert cell.cancelled == ["scan"]
