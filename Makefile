@@ -15,7 +15,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/soma-bt demo
+	$(BIN)/soma-bt run --tree hybrid --formation seven-a --seed 0
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
