@@ -11,10 +11,11 @@ from soma_bt import __version__
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command registered."""
-    from soma_bt import demo
+    from soma_bt import demo, perceive
     from soma_bt import run as run_cli
     from soma_bt.cell import cli as cell_cli
     from soma_bt.soma import cli as formation_cli
+    from soma_bt.vision import cli as vision_cli
 
     parser = argparse.ArgumentParser(
         prog="soma-bt", description="Behaviour-tree executive that singulates and picks the "
@@ -24,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     formation_cli.register(sub)
     cell_cli.register(sub)
     run_cli.register(sub)
+    perceive.register(sub)
+    vision_cli.register(sub)
     demo.register(sub)
     return parser
 

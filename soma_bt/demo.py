@@ -57,7 +57,7 @@ def run_demo(args: argparse.Namespace) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         before = cell.capture()
         cv2.imwrite(str(args.out / "before.png"), before.rgb[:, :, ::-1])
-        contact, direction = _strike_from_formation(cell)
+        contact, direction = strike_from_formation(cell)
         print(f"formation {formation.name}: {len(formation.pieces)} pieces; striking at "
               f"{np.round(contact, 3).tolist()} towards {np.round(direction, 2).tolist()} "
               f"at {args.speed} m/s")
@@ -96,7 +96,7 @@ def run_demo(args: argparse.Namespace) -> int:
         cell.close()
 
 
-def _strike_from_formation(cell: SimCell) -> tuple[np.ndarray, np.ndarray]:
+def strike_from_formation(cell: SimCell) -> tuple[np.ndarray, np.ndarray]:
     """Aim at the middle of the formation's near (-y) side, pushing towards +y, from the
     formation file's own layout (the demo knows what it set up)."""
     f = cell.formation

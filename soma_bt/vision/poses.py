@@ -72,7 +72,9 @@ class PiecePose:
     listed rest orientation; `rest_index` the index into `rest_poses(letter)` (None when the
     orientation is no rest pose, e.g. lying across other pieces); `base_level` the number of
     cube heights below the piece's lowest cubes (0 = on the table); `confidence` in [0, 1];
-    `cube_size_m` the cube edge the cubes were placed with.
+    `cube_size_m` the cube edge the cubes were placed with; `alternative_cubes_m` the cube
+    centres of other poses that explain the image about as well (hidden parts the camera
+    cannot decide between), used to make contacts conservative.
     """
 
     letter: str
@@ -85,6 +87,7 @@ class PiecePose:
     base_level: int
     confidence: float
     cube_size_m: float
+    alternative_cubes_m: tuple[np.ndarray, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -449,7 +452,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
         return None
     index = LETTERS.index(letter)
     if points_xy is None:
-        vs, us = np.nonzero(piece.mask)
+        vs, us = np.nonzero(piece.raw_mask)
         depth = frame.depth_m[vs, us].astype(float)
         ok = depth > 0
         points_xy = frame.deproject(np.stack([us[ok], vs[ok]], axis=1), depth[ok])[:, :2]
@@ -498,6 +501,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     margin = min(1.0, max(0.0, (hyps[0].score - hyps[1].score) / per_column)) \
         if len(hyps) > 1 else 1.0
     chosen = hyps[0]
+    alternatives: tuple[np.ndarray, ...] = ()
     if len(tied) > 1:
         cam_z = (np.column_stack([points_xy, np.zeros(len(points_xy))])
                  - frame.camera_to_world[:3, 3]) @ frame.camera_to_world[:3, 2]
@@ -511,6 +515,12 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
         order = np.argsort(combined, kind="stable")[::-1]
         chosen = tied[int(order[0])]
         gap = combined[int(order[0])] - combined[int(order[1])]
+        # Rivals as plausible as the choice, at its level (lying on the table or on the same
+        # pieces): they differ only in parts the camera cannot see.
+        rivals = [tied[int(k)] for k in order[1:]
+                  if combined[int(k)] >= combined[int(order[0])] - px_per_sample * per_column
+                  and tied[int(k)].base == chosen.base]
+        alternatives = tuple(realise(h)[2] for h in rivals)
         margin = min(1.0, max(0.0, gap / (px_per_sample * per_column)))
     origin, rotation, centres = realise(chosen)
     agree_share = max(0.0, chosen.agree / max(chosen.known, 1.0))
@@ -519,4 +529,5 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     cand, base = chosen.cand, chosen.base
     yaw_total = (yaw + cand.turn * math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
     return PiecePose(letter, origin, rotation, centres, centres.mean(axis=0), yaw_total,
-                     cand.rest_index, int(base), float(min(1.0, confidence)), cube_m)
+                     cand.rest_index, int(base), float(min(1.0, confidence)), cube_m,
+                     alternatives)

@@ -74,9 +74,10 @@ class Footprint:
 
 def mask_points(frame: Frame, piece: PieceMask) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) [u, v] of a piece mask with a depth reading, and their world points
-    (N, 3)."""
+    (N, 3). Only pixels inside the HSV range count: pixels added by closing may belong to
+    whatever lies behind the piece's silhouette (the table, seen far off by perspective)."""
     x, y, w, h = piece.bbox
-    vs, us = np.nonzero(piece.mask[y:y + h, x:x + w])
+    vs, us = np.nonzero(piece.raw_mask[y:y + h, x:x + w])
     us = us + x
     vs = vs + y
     depth = frame.depth_m[vs, us].astype(float)

@@ -55,7 +55,8 @@ class VisionParams:
     overlap regions smaller than this get an arrow marked unreliable;
     `completion_min_confidence`: a pose at least this confident fills in the parts of its
     footprint the camera cannot see (its cube squares shrunk by `completion_shrink_m` per side),
-    so occluded pieces still touch their neighbours.
+    so occluded pieces still touch their neighbours; the squares of equally plausible
+    alternative poses are added too (conservative: a hidden part that may be there counts).
     """
 
     raster_pitch_m: float = 0.0005
@@ -262,8 +263,9 @@ def perceive(frame: Frame, cfg: CellConfig,
                              points_xy=fp.points_m[:, :2])
         if pose is None:
             continue
-        if pose.confidence >= params.completion_min_confidence:
-            fp = complete_footprint(fp, grid, pose.cube_centres_m, pose.rotation, cube,
+        if pose.confidence >= params.completion_min_confidence or pose.alternative_cubes_m:
+            cubes = np.concatenate([pose.cube_centres_m, *pose.alternative_cubes_m])
+            fp = complete_footprint(fp, grid, cubes, pose.rotation, cube,
                                     params.completion_shrink_m)
             footprints[letter] = fp
         pieces[letter] = ScenePiece(letter, mask.mask, mask.contours, fp.points_m.mean(axis=0),

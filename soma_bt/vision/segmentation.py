@@ -72,13 +72,15 @@ class SegmentationParams:
 @dataclass
 class PieceMask:
     """One letter's segmentation: mask (H, W) bool, external contours (each (N, 1, 2) int32,
-    image coordinates), area in pixels and bounding box (x, y, w, h)."""
+    image coordinates), area in pixels, bounding box (x, y, w, h), and `raw_mask` (H, W) bool,
+    the mask's pixels that are inside the HSV range themselves (not added by closing)."""
 
     letter: str
     mask: np.ndarray
     contours: list[np.ndarray]
     area_px: int
     bbox: tuple[int, int, int, int]
+    raw_mask: np.ndarray
 
     @property
     def touches_border(self) -> bool:
@@ -185,9 +187,15 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
     s_min = min(ranges[k].s_lo for k in letters)
     v_min = min(ranges[k].v_lo for k in letters)
     coloured = cv2.inRange(hsv_full, (0, s_min, v_min), (HUE_PERIOD - 1, 255, 255))
-    x, y, w, h = cv2.boundingRect(coloured)
+    # Bounding box of the coloured blobs, found on a 4x smaller image so that isolated noisy
+    # pixels do not stretch it over the whole frame.
+    block = 4
+    small = cv2.resize(coloured, (width // block, height // block),
+                       interpolation=cv2.INTER_AREA)
+    x, y, w, h = cv2.boundingRect((small > 64).astype(np.uint8))
     if w == 0 or h == 0:
         return out
+    x, y, w, h = x * block - block, y * block - block, w * block + 2 * block, h * block + 2 * block
     pad = params.close_kernel_px
     rx0, ry0 = max(x - pad, 0), max(y - pad, 0)
     rx1, ry1 = min(x + w + pad, width), min(y + h + pad, height)
@@ -225,9 +233,11 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
         final[y0:y1, x0:x1][sel] = index
         mask = np.zeros((height, width), bool)
         mask[oy:oy + roi.shape[0], ox:ox + roi.shape[1]] = sel
+        raw_kept = np.zeros((height, width), bool)
+        raw_kept[oy:oy + roi.shape[0], ox:ox + roi.shape[1]] = sel & (raw[y0:y1, x0:x1] > 0)
         cx, cy, cw, ch = cv2.boundingRect(roi)
         out.pieces[letter] = PieceMask(letter, mask, list(contours), int(sel.sum()),
-                                       (cx + ox, cy + oy, cw, ch))
+                                       (cx + ox, cy + oy, cw, ch), raw_kept)
     return out
 
 
