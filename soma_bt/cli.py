@@ -14,6 +14,7 @@ def build_parser() -> argparse.ArgumentParser:
     from soma_bt import demo, perceive
     from soma_bt import run as run_cli
     from soma_bt.cell import cli as cell_cli
+    from soma_bt.physics import cli as estimate_cli
     from soma_bt.soma import cli as formation_cli
     from soma_bt.vision import cli as vision_cli
 
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_cli.register(sub)
     perceive.register(sub)
     vision_cli.register(sub)
+    estimate_cli.register(sub)
     demo.register(sub)
     return parser
 

@@ -33,7 +33,8 @@ NOISE_M = 0.0001  # 3x the rms of the calibration tracker on rendered frames
 
 def _samples(letter, t, xy, rng, noise=NOISE_M):
     xy = xy + rng.normal(0.0, noise, xy.shape)
-    return [TrackPoint(float(ti), letter, float(x), float(y)) for ti, (x, y) in zip(t, xy)]
+    return [TrackPoint(float(ti), letter, float(x), float(y))
+            for ti, (x, y) in zip(t, xy, strict=True)]
 
 
 def _line(start, direction, s):

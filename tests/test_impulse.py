@@ -293,3 +293,45 @@ def test_sliding_distance_and_time_match_eq21(letter, v0):
         assert world.sim_time_s - t0 == pytest.approx(sliding_time(v0, mu), rel=0.15, abs=0.01)
     finally:
         world.close()
+
+
+@pytest.mark.parametrize("letter,speed", [("L", 0.3), ("T", 0.5)])
+def test_ur5_strike_matches_eq20_and_eq6(letter, speed):
+    from soma_bt.cell.sim.cell import SimCell, SimOptions
+    from soma_bt.cell.sim.motion import MotionStatus
+    from soma_bt.physics.calibration import strike_placement
+
+    cell = SimCell(CFG, seed=0, options=SimOptions(steps_per_poll=1, settle_time_s=0.1))
+    try:
+        world, robot = cell.world, cell.robot
+        place = strike_placement(letter, S, robot.gripper.pad_size_m[1] / 2)
+        com = np.array([0.0, 0.37])
+        world.add_piece(letter, place.origin_for(com, S), quaternion_from_matrix(place.rotation()))
+        world.settle(0.3)
+        contact = np.array([com[0], com[1] + place.back_y_m - robot.gripper.pad_size_m[0],
+                            robot.gripper.tcp_above_tip_m + 0.006])
+        direction = np.array([0.0, 1.0, 0.0])
+        motion = cell.strike(contact, direction, speed)
+        peak, q_at_contact = 0.0, None
+        while motion.poll() is MotionStatus.RUNNING:
+            v = float(world.velocities()[letter][0] @ direction)
+            if v > peak:
+                peak, q_at_contact = v, robot.joint_positions()
+        assert motion.status is MotionStatus.SUCCEEDED and motion.result["contact"]
+        v_arm = motion.result["contact_speed_mps"]
+        assert v_arm == pytest.approx(speed, rel=0.05)
+        params = world.params
+        e, m = params.restitution_piece_gripper, params.mass_kg[letter]
+        # the measured peak comes one physics step after the impact: add that step's friction
+        peak += params.friction_piece_table[letter] * 9.81 * world.dt_s
+        assert peak == pytest.approx(post_impact_velocity(0.0, v_arm, e), rel=0.15)
+        # eq (6) with the arm's passive joint-space inertia: a lower bound (the position
+        # servo's motors stiffen the arm during the impact, towards the heavy-arm eq (20))
+        m_arm = robot.effective_mass(direction, q_at_contact)
+        jac, mass = robot.tcp_jacobian(q_at_contact), robot.mass_matrix(q_at_contact)
+        assert effective_mass(jac, mass, direction) == pytest.approx(m_arm, rel=1e-6)
+        _, v_piece = post_impact_speeds(v_arm, 0.0, e, m_arm, m)
+        assert v_piece < post_impact_velocity(0.0, v_arm, e)
+        assert peak == pytest.approx(v_piece, rel=0.15)
+    finally:
+        cell.close()

@@ -151,7 +151,7 @@ def test_moves_that_do_not_touch_pieces_leave_them_where_they_are(cell):
     world, robot = cell
     _add(world, "L", -0.1, 0.40)
     _add(world, "Z", 0.08, 0.50)
-    world.settle(0.3)
+    world.settle(0.3, min_time_s=1.0)  # resting contacts converge slowly at contact ERP 0.02
     before = {k: world.cube_centres(k) for k in ("L", "Z")}
     moves = [
         mo.move_linear(world, robot, np.array([-0.1, 0.42, 0.10]), mo.down_quat(0.3), 0.3, 1.0),

@@ -50,8 +50,9 @@ class CalibrationError(RuntimeError):
 @dataclass(frozen=True)
 class FixedCamera:
     """The calibration camera: fixed at the side of the strike line, looking across it at a low
-    angle (the strikes run along the image rows; the gripper body, which overhangs the struck
-    piece, stays above the piece's top faces in the image); rendered small for speed."""
+    angle: the strikes run along the image rows, and the gripper body, which hangs just above
+    the struck piece, stays above the piece's lower top faces in the image. Rendered small for
+    speed."""
 
     position_m: tuple[float, float, float] = (0.5, 0.41, 0.25)
     look_at_m: tuple[float, float, float] = (0.0, 0.41, 0.0)
@@ -83,14 +84,16 @@ class FixedCamera:
 class SegmentationTracker:
     """Per-frame piece centroids from the vision module's HSV segmentation: each piece's mask
     pixels are deprojected with the depth image, and the mean (x, y) of the points on the top
-    faces of its bottom layer (height one cube) is its centroid. Those faces stay visible from a
-    low side view even under the gripper body (which hangs just above a two-layer piece), and
-    using faces only keeps the centroid free of the side faces that perspective shows more or
-    less of as the piece moves."""
+    faces of its bottom layer (height one cube, locally level in the image) is its centroid.
+    Those faces stay visible from a low side view even under the gripper body (which hangs just
+    above a two-layer piece); faces only, because the side faces show more or less as the piece
+    moves."""
 
-    def __init__(self, cube_size_m: float, band_m: float = 0.003, min_points: int = 15) -> None:
+    def __init__(self, cube_size_m: float, band_m: float = 0.002, level_tol_m: float = 0.0005,
+                 min_points: int = 15) -> None:
         self.cube_size_m = cube_size_m
         self.band_m = band_m
+        self.level_tol_m = level_tol_m
         self.min_points = min_points
 
     def __call__(self, frame: Frame) -> dict[str, np.ndarray]:
@@ -98,8 +101,16 @@ class SegmentationTracker:
         seg = segment(frame.rgb)
         out: dict[str, np.ndarray] = {}
         for letter, piece in seg.pieces.items():
-            _, pts = mask_points(frame, piece)
-            sel = np.abs(pts[:, 2] - self.cube_size_m) < self.band_m
+            uv, pts = mask_points(frame, piece)
+            if len(pts) < self.min_points:
+                continue
+            # a level face: the pixel below in the image is on the same height
+            x0, y0, w, h = piece.bbox
+            z = np.full((h + 1, w), np.nan)
+            z[uv[:, 1] - y0, uv[:, 0] - x0] = pts[:, 2]
+            below = z[uv[:, 1] - y0 + 1, uv[:, 0] - x0]
+            sel = ((np.abs(pts[:, 2] - self.cube_size_m) < self.band_m)
+                   & (np.abs(below - pts[:, 2]) < self.level_tol_m))
             if sel.sum() >= self.min_points:
                 out[letter] = pts[sel, :2].mean(axis=0)
         return out

@@ -524,7 +524,8 @@ def fit_pair(ta: np.ndarray, xya: np.ndarray, tb: np.ndarray, xyb: np.ndarray,
 
 @dataclass
 class Estimate:
-    """Estimated parameters, the fits they came from, standard errors and notes."""
+    """Estimated parameters, the fits they came from, standard errors (absolute; relative for
+    `mass_kg.<letter>`) and notes on what kept its default and why."""
 
     params: PhysicalParams
     strike_fits: list[SlideFit]
@@ -645,6 +646,7 @@ def estimate(tracks: list[TrackPoint], events: CalibrationEvents, defaults: Phys
     for k, (vals, sigs) in mu_samples.items():
         friction[k], sigma[f"friction_piece_table.{k}"] = _weighted_mean(vals, sigs, 0.002)
     pair_fits: list[PairFit] = []
+    mu_from_pairs: set[str] = set()
     for i, ex in enumerate(events.pairs):
         ta, xya = track_of(tracks, ex.striker, ex.t_start_s, ex.t_end_s)
         tb, xyb = track_of(tracks, ex.target, ex.t_start_s, ex.t_end_s)
@@ -659,11 +661,12 @@ def estimate(tracks: list[TrackPoint], events: CalibrationEvents, defaults: Phys
         if ex.gripper_speed_mps is not None:
             corr = 1.0 + defaults.mass_kg[ex.striker] / ex.arm_effective_mass_kg
             e_values.append(fit.striker_speed_mps * corr / ex.gripper_speed_mps - 1.0)
-            e_sigmas.append(0.02)  # short pre-collision slide: a weak sample
+            e_sigmas.append(0.02)  # a short slide before the collision: a weak sample
         if fit.mu_fitted:
             for k, m in ((ex.striker, fit.mu_striker), (ex.target, fit.mu_target)):
-                if k not in mu_samples:
+                if k not in mu_samples and k not in mu_from_pairs:
                     friction[k] = m
+                    mu_from_pairs.add(k)
                     notes.append(f"friction_piece_table.{k} from pair[{i + 1}] only")
     e_pg = defaults.restitution_piece_gripper
     if e_values:
@@ -687,8 +690,7 @@ def estimate(tracks: list[TrackPoint], events: CalibrationEvents, defaults: Phys
             notes.append(f"mass_kg of {', '.join(missing)}: in no pair experiment, default kept")
     else:
         notes.append("restitution_piece_piece and mass_kg: no pair experiment, defaults kept")
-    missing_mu = [k for k in LETTERS if k not in mu_samples and not any(
-        f"friction_piece_table.{k} " in n for n in notes)]
+    missing_mu = [k for k in LETTERS if k not in mu_samples and k not in mu_from_pairs]
     if missing_mu:
         notes.append(f"friction_piece_table of {', '.join(missing_mu)}: no experiment, "
                      "default kept")

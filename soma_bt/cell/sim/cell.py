@@ -47,7 +47,7 @@ class SimOptions:
 
     steps_per_poll: int = 8        # 8 x 1/240 s = 1/30 s of robot motion per tick
     shadow: bool = False
-    settle_time_s: float = 1.0
+    settle_time_s: float = 1.0     # set-up: resting contacts converge within about 1 s
 
 
 class SimCellMotion:
@@ -141,7 +141,7 @@ class SimCell:
         self._picked: list[str] = []
         if self.formation is not None:
             self.place_formation(self.formation)
-        self.world.settle(self.options.settle_time_s)
+        self.world.settle(self.options.settle_time_s, min_time_s=self.options.settle_time_s)
 
     # --- set-up ---------------------------------------------------------------------------
     def place_formation(self, f: Formation) -> None:

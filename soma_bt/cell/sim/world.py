@@ -86,6 +86,10 @@ class SimWorld:
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt_s, numSolverIterations=50,
                                     deterministicOverlappingPairs=1,
                                     restitutionVelocityThreshold=0.02,
+                                    # Bullet's default contact ERP adds separation speed to
+                                    # every impact (restitution read ~0.02-0.06 high); 0.02
+                                    # keeps resting contacts firm (< 0.01 mm sink).
+                                    contactERP=0.02,
                                     physicsClientId=self.client)
         mu_pt = np.array(list(params.friction_piece_table.values()))
         self._table_friction = float(mu_pt.mean() / np.sqrt(max(params.friction_piece_piece,
@@ -271,12 +275,13 @@ class SimWorld:
         return all(np.linalg.norm(v) < lin_mps and np.linalg.norm(w) < ang_rad_s
                    for v, w in self.velocities().values())
 
-    def settle(self, max_time_s: float = 5.0) -> float:
-        """Step until every piece is at rest (or the time runs out); returns sim seconds used."""
+    def settle(self, max_time_s: float = 5.0, min_time_s: float = 0.0) -> float:
+        """Step until every piece is at rest, for at least `min_time_s` and at most
+        `max_time_s` (or min_time_s if larger); returns the sim seconds used."""
         start = self.sim_time_s
-        while self.sim_time_s - start < max_time_s:
+        while self.sim_time_s - start < max(max_time_s, min_time_s):
             self.step(8)
-            if self.at_rest():
+            if self.sim_time_s - start >= min_time_s and self.at_rest():
                 break
         return self.sim_time_s - start
 

@@ -1,0 +1,195 @@
+"""Calibration experiments in the simulated cell, the tracker, and the `estimate` command."""
+
+import argparse
+import math
+
+import numpy as np
+import pytest
+from test_estimation import synthetic_calibration
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.sim import camera as sim_camera
+from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.physics import cli
+from soma_bt.physics.calibration import (
+    CalibrationPlan,
+    FixedCamera,
+    SegmentationTracker,
+    pair_placements,
+    placements,
+    run_calibration,
+    strike_placement,
+    vertex_placement,
+)
+from soma_bt.physics.estimation import (
+    compare_params,
+    estimate,
+    events_path_for,
+    write_events,
+    write_tracks_csv,
+)
+from soma_bt.physics.params import draw_true_params, load_params, nominal_params
+from soma_bt.soma.pieces import LETTERS, PIECES
+
+S = 0.025
+PAD_HALF = 0.012
+
+
+def test_strike_placements_give_the_pad_a_central_back_face():
+    for k in LETTERS:
+        p = strike_placement(k, S, PAD_HALF)
+        assert p.back_half_width_m >= PAD_HALF
+        cells = PIECES[k].cells @ p.rotation().T * S
+        assert np.allclose(cells.mean(axis=0), p.com_m)
+        assert p.back_y_m == pytest.approx(cells[:, 1].min() - S / 2 - p.com_m[1])
+    assert len(placements("L", S)) == 4
+
+
+def test_vertex_placement_puts_an_edge_straight_behind_the_centre_of_mass():
+    for k in LETTERS:
+        p = vertex_placement(k, S)
+        cells = PIECES[k].cells @ p.rotation().T * S
+        h = S / 2
+        corners = np.array([c + np.array([dx, dy, 0.0]) @ p.rotation().T
+                            for c in cells for dx in (-h, h) for dy in (-h, h)])
+        rel = corners[:, :2] - cells.mean(axis=0)[:2]
+        rear = rel[np.argmin(rel[:, 1])]
+        assert abs(rear[0]) < 2e-4 and rear[1] == pytest.approx(p.back_y_m)
+        deg = math.degrees(p.yaw_rad) % 90
+        assert min(deg, 90 - deg) > 20  # a sharp edge, far from a face-to-face contact
+    a, b = pair_placements("T", "A", S, PAD_HALF)
+    assert a.back_half_width_m >= PAD_HALF and a.front_half_width_m > 0.004
+
+
+def _track_once(cfg, letter, com_xy, other=None):
+    world = SimWorld(cfg, nominal_params(cfg))
+    try:
+        place = strike_placement(letter, S, PAD_HALF)
+        world.add_piece(letter, place.origin_for(np.asarray(com_xy), S),
+                        quaternion_from_matrix(place.rotation()))
+        if other is not None:
+            world.add_piece(other, np.array([0.0, 0.47, S / 2]), np.array([0, 0, 0, 1.0]))
+        cam = FixedCamera()
+        frame, _ = sim_camera.render(world.client, cam.camera_to_world(), cam.config(cfg.camera))
+        return SegmentationTracker(S)(frame), world.cube_centres(letter).mean(axis=0)[:2]
+    finally:
+        world.close()
+
+
+def test_tracker_follows_the_piece_centre_on_the_table():
+    cfg = CellConfig()
+    seen, com = _track_once(cfg, "L", (0.01, 0.40), other="V")
+    assert set(seen) == {"L", "V"}
+    # image rows run along world y: sub-millimetre there; x is foreshortened (low view)
+    assert seen["L"][1] == pytest.approx(com[1], abs=5e-4)
+    assert seen["L"][0] == pytest.approx(com[0], abs=2.5e-3)
+    # displacements along the strike line are what the fits use; a two-layer piece's upper
+    # cube hides a view-dependent part of its lower faces (a drift of ~1.5 mm per 10 cm)
+    for letter, tol in (("L", 3e-4), ("T", 3e-4), ("A", 2.5e-3)):
+        a, ca = _track_once(cfg, letter, (0.0, 0.36))
+        b, cb = _track_once(cfg, letter, (0.0, 0.46))
+        assert (b[letter] - a[letter])[1] == pytest.approx((cb - ca)[1], abs=tol)
+
+
+@pytest.fixture(scope="module")
+def calibration():
+    cfg = CellConfig()
+    cfg.reality.gap = 0.15
+    plan = CalibrationPlan(strike_letters=("L", "T", "A"),
+                           pairs=(("T", "L"), ("L", "T"), ("T", "A"), ("A", "T")))
+    return cfg, run_calibration(cfg, seed=1, plan=plan)
+
+
+def test_simulated_calibration_recovers_the_reality(calibration):
+    cfg, rec = calibration
+    assert rec.true_params.mass_kg == draw_true_params(cfg, 1).mass_kg
+    assert len(rec.events.strikes) == 3 and len(rec.events.pairs) == 4
+    for s in rec.events.strikes:  # the arm's measured contact speed, near the commanded one
+        assert s.gripper_speed_mps == pytest.approx(s.commanded_speed_mps, rel=0.03)
+    est = estimate(rec.tracks, rec.events, nominal_params(cfg))
+    for err in compare_params(est.params, rec.true_params, ("L", "T", "A")):
+        limit = 0.03 if err.name.startswith("mass_ratio") else 0.10
+        assert abs(err.relative_error) < limit, (err.name, err.estimated, err.true)
+
+
+def test_calibration_tracks_come_from_frames(calibration):
+    _, rec = calibration
+    t = np.array(sorted({p.time_s for p in rec.tracks}))
+    steps = np.round(np.diff(t) * 240.0)
+    assert set(steps[steps < 10].astype(int)) == {2}  # 120 frames/s within each experiment
+    assert rec.frames >= len(t)
+
+
+# --- the command ------------------------------------------------------------------------------
+
+def _run(argv):
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    cli.register(sub)
+    args = parser.parse_args(["estimate", *argv])
+    return args.func(args)
+
+
+def test_cli_estimates_from_track_files(tmp_path, capsys):
+    cfg = CellConfig()
+    cfg.reality.gap = 0.15
+    true = draw_true_params(cfg, 3)
+    pts, events = synthetic_calibration(true, np.random.default_rng(0))
+    tracks = tmp_path / "tracks.csv"
+    write_tracks_csv(tracks, pts)
+    write_events(events_path_for(tracks), events)
+    out = tmp_path / "params.toml"
+    assert _run(["--tracks", str(tracks), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "restitution_piece_piece" in text and f"wrote {out}" in text
+    loaded = load_params(out, nominal_params(cfg))
+    assert loaded.restitution_piece_gripper == pytest.approx(true.restitution_piece_gripper,
+                                                             rel=0.02)
+    assert loaded.mass_kg["P"] == pytest.approx(true.mass_kg["P"], rel=0.03)
+
+
+def test_cli_simulated_calibration_prints_errors(tmp_path, capsys):
+    out = tmp_path / "p.toml"
+    saved = tmp_path / "rec.csv"
+    assert _run(["--pieces", "L", "--seed", "2", "--gap", "0.1", "--save-tracks", str(saved),
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "gap 0.1" in text and "friction_piece_table.L" in text and "%" in text
+    assert saved.exists() and events_path_for(saved).exists()
+    cfg = CellConfig()
+    cfg.reality.gap = 0.1
+    true = draw_true_params(cfg, 2)
+    est = load_params(out, nominal_params(cfg))
+    assert est.friction_piece_table["L"] == pytest.approx(true.friction_piece_table["L"],
+                                                          rel=0.1)
+    # the saved recording gives the same estimate again
+    assert _run(["--tracks", str(saved), "--out", str(tmp_path / "q.toml")]) == 0
+    again = load_params(tmp_path / "q.toml", nominal_params(cfg))
+    assert again.friction_piece_table["L"] == pytest.approx(est.friction_piece_table["L"],
+                                                            rel=1e-4)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--tracks", "missing.csv"], "missing.csv: cannot read"),
+    (["--events", "e.toml"], "--events needs --tracks"),
+    (["--pieces", "LQ"], "unknown piece letter(s) Q"),
+    (["--gap", "2"], "--gap must be in [0, 0.9]"),
+    (["--cell", "nope.toml"], "nope.toml: cannot read"),
+])
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _run([*argv, "--out", "p.toml"]) == 2
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0]
+
+
+def test_cli_bad_csv_line(tmp_path, capsys):
+    bad = tmp_path / "t.csv"
+    bad.write_text("time_s,piece,x_m,y_m\n0.0,L,0.1,oops\n")
+    assert _run(["--tracks", str(bad), "--out", str(tmp_path / "p.toml")]) == 2
+    assert f"{bad}:2: y_m: not a number" in capsys.readouterr().out
+
+
+def test_cli_missing_out_dir(tmp_path, capsys):
+    assert _run(["--tracks", "x.csv", "--out", str(tmp_path / "no" / "p.toml")]) == 2
+    assert "does not exist" in capsys.readouterr().out
