@@ -13,6 +13,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every sub-command registered."""
     from soma_bt import demo, perceive
     from soma_bt import run as run_cli
+    from soma_bt.bench import cli as bench_cli
     from soma_bt.cell import cli as cell_cli
     from soma_bt.physics import cli as estimate_cli
     from soma_bt.soma import cli as formation_cli
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     perceive.register(sub)
     vision_cli.register(sub)
     estimate_cli.register(sub)
+    bench_cli.register(sub)
     demo.register(sub)
     return parser
 

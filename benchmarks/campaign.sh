@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Regenerate the README "Results" (docs/results/: table.md, table.csv, results.jsonl, plots).
+#
+#   benchmarks/campaign.sh            # resumes if interrupted: just run it again
+#   JOBS=2 OUT=/tmp/res benchmarks/campaign.sh
+#
+# The campaign, on the simulated cell, reality gaps 0 and 0.2, one reality seed per formation:
+#   hybrid and pure_push:  every shipped formation (3, 4 and 7 pieces) and 100 seeded random
+#                          7-piece formations (alternately flat and mixed rest poses)
+#   scatter_once:          every shipped formation and 20 seeded random ones per piece count
+#                          (3, 4 and 7 pieces)
+# 586 runs (420 + 24 + 142). Rows already in $OUT/results.jsonl are skipped, so a stopped
+# campaign resumes; use a fresh OUT after changing the planners, or the old rows are kept.
+#
+# One run at a time by default (JOBS=1): planning and perception are wall-clock time inside
+# singulation_s, and each run's scatter planner already uses every core for its rollouts, so
+# concurrent runs inflate the very times we compare with the paper (measured on 2 cores: same
+# campaign wall time with 1 or 2 workers, planning 2x slower with 2).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-docs/results}
+common=(--seeds 1 --gap 0,0.2 --jobs "${JOBS:-1}" --out "$OUT")
+
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 "${common[@]}"
+"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 20 "${common[@]}"
+echo "results: $OUT/table.md"

@@ -1,0 +1,616 @@
+"""Benchmark campaigns: every tree x formation x seed x reality gap, run in worker processes.
+
+Each worker process (multiprocessing "spawn" context) runs its runs in-process one after
+another, one pybullet DIRECT world per run, and sends back one row per run. The parent alone
+writes `results.jsonl` (one JSON object per line, appended and flushed as each run ends), so an
+interrupted campaign resumes from that file: rows are keyed by tree / formation / seed / gap
+and completed keys are skipped. A run that raises becomes a failed row with its error; a run
+that exceeds the wall-clock timeout is stopped inside its worker (SIGALRM) and becomes a
+TIMEOUT row; a worker that dies or hangs past the timeout is killed and replaced, and its run
+becomes a failed row. Worker stdout/stderr (pybullet's banner, tracebacks) go to
+`DIR/logs/worker-N.log`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field, replace
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any, TextIO
+
+from soma_bt.bench.judge import judge
+from soma_bt.soma.formation import (
+    FormationError,
+    load_formation,
+    save_formation,
+    shipped_formation_names,
+)
+from soma_bt.soma.generate import random_formation
+
+ROW_SCHEMA = "soma-bt/bench-row/1"
+RESULTS_FILE = "results.jsonl"
+DEFAULT_TIMEOUT_S = 1200.0
+KILL_GRACE_S = 60.0
+CRASH_STATUSES = ("ERROR", "TIMEOUT")
+# With several runs in flight, multi-threaded BLAS in every run and rollout process thrashes
+# the cores (measured: 5x slower planning on 2 cores); the workers get one BLAS thread each.
+_ONE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class BenchInputError(ValueError):
+    """Bad campaign input (unknown tree or formation, bad numbers); one line per problem."""
+
+
+class RunTimeoutError(BaseException):
+    """A run exceeded its wall-clock budget (a BaseException so the run does not swallow it)."""
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    """One formation of a campaign: unique label, what `soma-bt run` loads, piece count."""
+
+    label: str
+    source: str
+    pieces: int
+    kind: str  # "shipped", "file" or "random"
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run of a campaign."""
+
+    tree: str
+    tree_source: str
+    formation: FormationSpec
+    seed: int
+    gap: float
+
+    @property
+    def key(self) -> str:
+        """The row key: tree|formation|seed|gap."""
+        return job_key(self.tree, self.formation.label, self.seed, self.gap)
+
+    @property
+    def slug(self) -> str:
+        """A file-name stem for this run's summary and recording."""
+        return f"{self.formation.label}-s{self.seed}-g{self.gap:g}"
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How each run of a campaign is made (the same for every run)."""
+
+    out_dir: Path
+    max_ticks: int = 20000
+    timeout_s: float = DEFAULT_TIMEOUT_S
+    recordings: bool = False
+    runner: str = "soma_bt.run:run"  # module:function taking RunOptions (a seam for tests)
+    concurrency: int = 1  # runs in flight at once (recorded: compute_s is wall time)
+    kill_grace_s: float = KILL_GRACE_S  # past timeout_s + this, the parent kills the worker
+
+
+@dataclass
+class CampaignOutcome:
+    """What a campaign call did: planned runs, those skipped as already done, new rows."""
+
+    planned: int
+    skipped: int
+    new_rows: list[dict] = field(default_factory=list)
+    interrupted: bool = False
+    wall_s: float = 0.0
+
+
+def job_key(tree: str, formation: str, seed: int, gap: float) -> str:
+    """The key of a row (gap printed with %g so 0.2 and 0.20 agree)."""
+    return f"{tree}|{formation}|{int(seed)}|{float(gap):g}"
+
+
+# --------------------------------------------------------------------------------------------
+# Planning a campaign
+
+
+def tree_label(tree: str) -> str:
+    """The label of a tree: its shipped name, or a tree file's stem."""
+    return Path(tree).stem if ("/" in tree or tree.endswith(".xml")) else tree
+
+
+def check_trees(trees: Sequence[str]) -> list[str]:
+    """Problems with the tree names / files (validated like `soma-bt run` does)."""
+    from soma_bt.trees.loader import TreeError, check_tree_file, tree_path
+
+    problems: list[str] = []
+    for tree in trees:
+        try:
+            found, _ = check_tree_file(tree_path(tree))
+            problems += [str(p) for p in found]
+        except TreeError as exc:
+            problems += [str(p) for p in exc.problems]
+    labels = [tree_label(t) for t in trees]
+    if len(set(labels)) != len(labels):
+        problems.append(f"--trees {','.join(trees)}: two trees with the same name")
+    return problems
+
+
+def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_random: int,
+                    out_dir: Path) -> list[FormationSpec]:
+    """The campaign's formations: the given ones (default: the shipped ones with a piece count
+    in `pieces`), plus `n_random` seeded random ones per piece count, alternately flat
+    (flattest rest poses) and mixed (random rest poses), saved under `out_dir/formations/`.
+    Raises BenchInputError."""
+    problems: list[str] = []
+    specs: list[FormationSpec] = []
+    if formations is None:
+        for name in shipped_formation_names():
+            f = load_formation(name)
+            if f.n_pieces in pieces:
+                specs.append(FormationSpec(name, name, f.n_pieces, "shipped"))
+    else:
+        for item in formations:
+            try:
+                f = load_formation(item)
+            except FormationError as exc:
+                problems += [str(p) for p in exc.problems]
+                continue
+            shipped = f.source.startswith("<shipped:")
+            source = item if shipped else str(Path(item).resolve())
+            specs.append(FormationSpec(f.name, source, f.n_pieces, "shipped" if shipped
+                                       else "file"))
+    for n in pieces:
+        for i in range(n_random):
+            try:
+                f = random_formation(n, i, flat=i % 2 == 0)
+            except ValueError as exc:
+                problems.append(f"--random with {n} pieces: {exc}")
+                break
+            path = out_dir / "formations" / f"{f.name}.toml"
+            if not path.is_file():
+                path.parent.mkdir(parents=True, exist_ok=True)
+                save_formation(f, path)
+            specs.append(FormationSpec(f.name, str(path), n, "random"))
+    labels = [s.label for s in specs]
+    twice = sorted({k for k in labels if labels.count(k) > 1})
+    if twice:
+        problems.append(f"formations with the same name: {', '.join(twice)} (rename one)")
+    if problems:
+        raise BenchInputError("\n".join(problems))
+    return specs
+
+
+def plan_jobs(trees: Sequence[str], formations: Sequence[FormationSpec], seeds: int,
+              gaps: Sequence[float]) -> list[Job]:
+    """Every tree x formation x seed x gap; the trees of one formation, seed and gap are
+    neighbours so a partial campaign still pairs them."""
+    return [Job(tree_label(t), t, f, seed, float(gap))
+            for seed in range(seeds) for f in formations for gap in gaps for t in trees]
+
+
+# --------------------------------------------------------------------------------------------
+# Rows
+
+
+def load_rows(path: Path) -> dict[str, dict]:
+    """Rows of a results file by key (the last row of a key wins; torn lines are skipped)."""
+    rows: dict[str, dict] = {}
+    if not path.is_file():
+        return rows
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "key" in row:
+            rows[row["key"]] = row
+    return rows
+
+
+def append_row(path: Path, row: dict) -> None:
+    """Append one row to the results file, flushed to disk."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", encoding="utf-8") as fh:
+        fh.write(json.dumps(row, sort_keys=False) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | None = None,
+             summary_path: Path | None = None, planning_s: float | None = None,
+             perception_s: float | None = None, status: str | None = None,
+             error: str | None = None) -> dict:
+    """The row of one run: key figures, the judged success and the summary path.
+
+    `status` overrides the tree status (ERROR, TIMEOUT); such a row never succeeds.
+    `decisions` = scatters + pushes + picks (each one planned); planning time per decision =
+    planning wall time / decisions.
+    """
+    counts = {"scatters": 0, "pushes": 0, "picks": 0, "perceptions": 0, "ticks": 0}
+    times: dict[str, float | None] = {"singulation_s": None, "robot_s": None,
+                                      "compute_s": None, "total_s": None}
+    verdict = None
+    if summary is not None:
+        counts.update(summary.get("counts", {}))
+        times.update(summary.get("times", {}))
+        verdict = judge(summary)
+        error = error or summary.get("error")
+    decisions = counts["scatters"] + counts["pushes"] + counts["picks"]
+    per_decision = (planning_s / decisions if planning_s is not None and decisions
+                    else None)
+    times.update({"planning_s": _r(planning_s), "perception_s": _r(perception_s),
+                  "wall_s": _r(wall_s)})
+    crashed = status in CRASH_STATUSES
+    return {
+        "schema": ROW_SCHEMA, "key": job.key, "tree": job.tree, "formation": job.formation.label,
+        "formation_kind": job.formation.kind, "formation_source": job.formation.source,
+        "pieces": job.formation.pieces, "seed": job.seed, "gap": job.gap,
+        "status": status or (summary or {}).get("status", "ERROR"),
+        "success": bool(verdict is not None and verdict.success and not crashed),
+        "reasons": (verdict.reasons if verdict is not None else []) + (
+            [f"{status.lower()}: {error}"] if crashed else []),
+        "counts": counts, "times": times,
+        "decisions": decisions, "planning_per_decision_s": _r(per_decision),
+        "concurrency": concurrency,
+        "picked": verdict.picked if verdict else [],
+        "unsafe_picks": verdict.unsafe_picks if verdict else [],
+        "failed_grasps": verdict.failed_grasps if verdict else 0,
+        "lost": verdict.lost if verdict else [],
+        "isolated_after_scatter": verdict.isolated_after_scatter if verdict else None,
+        "error": error,
+        "summary": str(summary_path) if summary_path is not None and summary is not None
+        else None,
+        "recording": (summary or {}).get("recording"),
+    }
+
+
+def _r(x: float | None) -> float | None:
+    return None if x is None else round(float(x), 4)
+
+
+# --------------------------------------------------------------------------------------------
+# One run, inside a worker
+
+
+@contextmanager
+def _deadline(seconds: float) -> Iterator[None]:
+    """Raise RunTimeoutError in this (main) thread after `seconds` of wall time."""
+    def fire(signum: int, frame: Any) -> None:
+        raise RunTimeoutError(f"run exceeded {seconds:g} s of wall time")
+
+    if not (seconds > 0 and math.isfinite(seconds)):
+        yield
+        return
+    try:
+        previous = signal.signal(signal.SIGALRM, fire)
+    except ValueError:  # not the main thread: no in-process deadline (the parent still kills)
+        yield
+        return
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def resolve_runner(spec: str) -> Callable[..., Any]:
+    """The function named "module:function"."""
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def execute_job(job: Job, settings: Settings,
+                runner: Callable[..., Any] | None = None) -> dict:
+    """Run one job in this process and return its row; never raises (bar KeyboardInterrupt)."""
+    from soma_bt.run import RunOptions
+
+    t0 = time.perf_counter()
+    summary_path = settings.out_dir / "summaries" / job.tree / f"{job.slug}.json"
+    recording = (settings.out_dir / "recordings" / job.tree / f"{job.slug}.rrd"
+                 if settings.recordings else None)
+    options = RunOptions(tree=job.tree_source, formation=job.formation.source, seed=job.seed,
+                         gap=job.gap, backend="sim", summary=summary_path, recording=recording,
+                         record=settings.recordings, max_ticks=settings.max_ticks,
+                         log_dir=settings.out_dir / "logs", progress=False)
+    summary_path.unlink(missing_ok=True)
+    base = {"concurrency": settings.concurrency, "summary_path": summary_path}
+    try:
+        run = runner or resolve_runner(settings.runner)
+        with _deadline(settings.timeout_s):
+            result = run(options)
+    except RunTimeoutError as exc:
+        return make_row(job, wall_s=time.perf_counter() - t0, summary=_read(summary_path),
+                        status="TIMEOUT", error=str(exc), **base)
+    except Exception as exc:  # noqa: BLE001 - one bad run must not end the campaign
+        traceback.print_exc()
+        return make_row(job, wall_s=time.perf_counter() - t0, summary=_read(summary_path),
+                        status="ERROR", error=f"{type(exc).__name__}: {exc}", **base)
+    stats = getattr(getattr(result, "context", None), "stats", None)
+    base["summary_path"] = Path(getattr(result, "summary_path", summary_path))
+    return make_row(job, wall_s=time.perf_counter() - t0, summary=result.summary,
+                    planning_s=getattr(stats, "planning_s", None),
+                    perception_s=getattr(stats, "perception_s", None), **base)
+
+
+def _read(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+def _redirect_output(log_path: Path) -> None:
+    """Send this process's stdout and stderr (file descriptors too) to a log file."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+
+
+def worker_main(wid: int, conn: Connection, settings: Settings) -> None:
+    """A worker process: receive jobs, run each in-process, send its row back; None ends."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C means
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    _redirect_output(settings.out_dir / "logs" / f"worker-{wid}.log")
+    while True:
+        try:
+            job = conn.recv()
+        except EOFError:
+            return
+        if job is None:
+            return
+        print(f"--- {time.strftime('%H:%M:%S')} {job.key}", flush=True)
+        conn.send(execute_job(job, settings))
+
+
+# --------------------------------------------------------------------------------------------
+# Progress
+
+
+class ProgressBar:
+    """One progress line with an ETA on stderr: rewritten with \\r on a TTY, else printed every
+    `interval_s` seconds."""
+
+    def __init__(self, total: int, stream: TextIO, tty: bool | None = None,
+                 interval_s: float = 30.0, width: int = 28) -> None:
+        self.total = total
+        self.stream = stream
+        self.tty = stream.isatty() if tty is None else tty
+        self.interval_s = interval_s
+        self.width = width
+        self.t0 = time.monotonic()
+        self._last = -math.inf
+        self._shown = False
+        self._text = ""
+
+    def line(self, done: int, ok: int, running: int) -> str:
+        """The progress text for `done` of `total` runs finished (`ok` of them successes)."""
+        elapsed = time.monotonic() - self.t0
+        frac = done / self.total if self.total else 1.0
+        filled = int(round(frac * self.width))
+        bar = "#" * filled + "." * (self.width - filled)
+        eta = (_hms(elapsed / done * (self.total - done)) if done else "--")
+        return (f"[{bar}] {done}/{self.total} {frac:4.0%}  ok {ok}  fail {done - ok}  "
+                f"running {running}  elapsed {_hms(elapsed)}  ETA {eta}")
+
+    def update(self, done: int, ok: int, running: int, force: bool = False) -> None:
+        """Show the progress (throttled unless `force`)."""
+        now = time.monotonic()
+        text = self.line(done, ok, running)
+        if self.tty:
+            if force or now - self._last >= 0.5:
+                self.stream.write("\r" + text.ljust(110)[:110])
+                self.stream.flush()
+                self._last, self._shown = now, True
+        elif (force and text != self._text) or now - self._last >= self.interval_s:
+            self.stream.write(text + "\n")
+            self.stream.flush()
+            self._last, self._text = now, text
+
+    def note(self, text: str) -> None:
+        """Print a line of its own without garbling the progress line."""
+        if self.tty and self._shown:
+            self.stream.write("\r" + " " * 110 + "\r")
+        self.stream.write(text + "\n")
+        self.stream.flush()
+        self._last = -math.inf
+
+    def close(self) -> None:
+        """End the progress line."""
+        if self.tty and self._shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+# --------------------------------------------------------------------------------------------
+# The parent
+
+
+@dataclass
+class _Worker:
+    wid: int
+    process: Any
+    conn: Connection
+    job: Job | None = None
+    started: float = 0.0
+
+
+def default_jobs() -> int:
+    """All the cores this process may use."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:
+        return max(os.cpu_count() or 1, 1)
+
+
+@contextmanager
+def _child_env(concurrency: int) -> Iterator[None]:
+    """While inside, processes started inherit one BLAS thread each (when runs overlap and the
+    user set nothing); the parent's environment is restored on exit."""
+    saved = {k: os.environ.get(k) for k in _ONE_THREAD_ENV}
+    if concurrency > 1:
+        for k in _ONE_THREAD_ENV:
+            os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    """While inside (main thread only), SIGTERM acts like Ctrl-C."""
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt()
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None = None,
+                 stream: TextIO | None = None, retry_errors: bool = False,
+                 on_row: Callable[[dict], None] | None = None,
+                 progress_interval_s: float = 30.0) -> CampaignOutcome:
+    """Run the jobs not yet in `out_dir/results.jsonl`, in worker processes; see the module
+    docstring. Ctrl-C / SIGTERM stop the campaign (runs in flight are dropped, and redone on
+    resume). `retry_errors` also reruns rows whose status is ERROR or TIMEOUT."""
+    stream = stream if stream is not None else sys.stderr
+    t_start = time.monotonic()
+    results = settings.out_dir / RESULTS_FILE
+    settings.out_dir.mkdir(parents=True, exist_ok=True)
+    done = load_rows(results)
+    todo = [j for j in jobs if j.key not in done
+            or (retry_errors and done[j.key].get("status") in CRASH_STATUSES)]
+    outcome = CampaignOutcome(planned=len(jobs), skipped=len(jobs) - len(todo))
+    if not todo:
+        return outcome
+    n_workers = max(1, min(n_workers or default_jobs(), len(todo)))
+    settings = replace(settings, concurrency=n_workers)
+    mp = multiprocessing.get_context("spawn")
+    bar = ProgressBar(len(todo), stream, interval_s=progress_interval_s)
+    pending = list(reversed(todo))
+    workers: dict[int, _Worker] = {}
+    next_id = 0
+    ok = 0
+
+    def spawn() -> _Worker:
+        nonlocal next_id
+        parent, child = mp.Pipe()
+        proc = mp.Process(target=worker_main, args=(next_id, child, settings), daemon=False,
+                          name=f"soma-bt-bench-{next_id}")
+        with _child_env(n_workers):
+            proc.start()
+        child.close()
+        w = _Worker(next_id, proc, parent)
+        workers[next_id] = w
+        next_id += 1
+        return w
+
+    def record(row: dict) -> None:
+        nonlocal ok
+        append_row(results, row)
+        outcome.new_rows.append(row)
+        ok += bool(row["success"])
+        if row["status"] in CRASH_STATUSES:
+            bar.note(f"{row['status']}: {row['key']}: {row['error']}")
+        if on_row is not None:
+            on_row(row)
+
+    def retire(w: _Worker) -> None:
+        workers.pop(w.wid, None)
+        if w.process.is_alive():
+            w.process.kill()
+        w.process.join(5)
+        w.conn.close()
+
+    try:
+        with _sigterm_interrupts():
+            for _ in range(n_workers):
+                spawn()
+            while pending or any(w.job is not None for w in workers.values()):
+                for w in list(workers.values()):
+                    if w.job is None and pending:
+                        job = pending.pop()
+                        try:
+                            w.conn.send(job)
+                        except OSError:  # the idle worker died: replace it, keep the job
+                            pending.append(job)
+                            retire(w)
+                            spawn()
+                            continue
+                        w.job, w.started = job, time.monotonic()
+                busy = [w for w in workers.values() if w.job is not None]
+                ready = wait([w.conn for w in busy], timeout=0.5)
+                for w in busy:
+                    assert w.job is not None
+                    elapsed = time.monotonic() - w.started
+                    if w.conn in ready:
+                        try:
+                            row = w.conn.recv()
+                        except (EOFError, OSError):
+                            w.process.join(5)
+                            code = w.process.exitcode
+                            row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                           status="ERROR", error=f"worker died (exit code {code})")
+                            retire(w)
+                            if pending:
+                                spawn()
+                        else:
+                            w.job = None
+                        record(row)
+                    elif elapsed > settings.timeout_s + settings.kill_grace_s:
+                        row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                       status="TIMEOUT",
+                                       error=f"worker killed after {elapsed:.0f} s")
+                        retire(w)
+                        record(row)
+                        if pending:
+                            spawn()
+                bar.update(len(outcome.new_rows), ok,
+                           sum(w.job is not None for w in workers.values()))
+    except KeyboardInterrupt:
+        outcome.interrupted = True
+    finally:
+        for w in list(workers.values()):
+            if w.job is None and w.process.is_alive():
+                with suppress(OSError):
+                    w.conn.send(None)
+        for w in list(workers.values()):
+            if w.job is None:
+                w.process.join(10)
+            retire(w)
+        bar.update(len(outcome.new_rows), ok, 0, force=True)
+        bar.close()
+    outcome.wall_s = time.monotonic() - t_start
+    return outcome

@@ -1,0 +1,225 @@
+"""Bench campaigns: a tiny real campaign writes every output, resume skips completed rows,
+a run that raises / dies / hangs becomes a failed row, bad CLI input exits 2."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from soma_bt.bench import cli as bench_cli
+from soma_bt.bench.campaign import (
+    FormationSpec,
+    Job,
+    Settings,
+    execute_job,
+    load_rows,
+    plan_formations,
+    plan_jobs,
+    run_campaign,
+)
+from soma_bt.bench.report import PLOTS
+
+
+def exploding_run(options: object) -> None:
+    """A run function that raises (resolved by name inside a worker process)."""
+    raise RuntimeError("boom inside the run")
+
+
+def dying_run(options: object) -> None:
+    """A run function whose process dies outright."""
+    os._exit(3)
+
+
+def hanging_run(options: object) -> None:
+    """A run function that never returns on its own."""
+    time.sleep(60)
+
+
+def bench(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="soma-bt")
+    bench_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["bench", *argv])
+    return int(args.func(args))
+
+
+JOB = Job("scatter_once", "scatter_once", FormationSpec("three-a", "three-a", 3, "shipped"), 0,
+          0.0)
+
+
+def test_tiny_campaign_writes_everything_and_resumes(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "campaign"
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "--seeds", "2", "--gap", "0",
+            "--jobs", "2", "--out", str(out)]
+    assert bench(argv) == 0
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 2
+    assert sorted(r["key"] for r in rows) == ["scatter_once|three-a|0|0",
+                                              "scatter_once|three-a|1|0"]
+    for r in rows:
+        assert r["status"] not in ("ERROR", "TIMEOUT"), r["error"]
+        assert r["counts"]["scatters"] == 1 and Path(r["summary"]).is_file()
+        assert isinstance(r["success"], bool) and r["recording"] is None
+        assert r["times"]["wall_s"] > 0 and r["concurrency"] == 2
+    table = (out / "table.md").read_text()
+    assert "| scatter_once | 3 | 0 | 2 |" in table
+    assert "30.28 s" in table and "6.71 s" in table and "1 of 7" in table  # the paper beside
+    with (out / "table.csv").open() as fh:
+        lines = list(csv.DictReader(fh))
+    assert len(lines) == 1 and lines[0]["runs"] == "2" and lines[0]["tree"] == "scatter_once"
+    for plot in PLOTS:
+        assert (out / plot).stat().st_size > 1000
+    assert not list(out.rglob("*.rrd"))  # recordings are off by default
+    capsys.readouterr()
+
+    before = (out / "results.jsonl").read_text()
+    assert bench(argv) == 0
+    assert "2 already done, 0 run now" in capsys.readouterr().out
+    assert (out / "results.jsonl").read_text() == before
+
+
+def test_exception_in_a_run_becomes_a_failed_row_in_process(tmp_path: Path) -> None:
+    row = execute_job(JOB, Settings(tmp_path), runner=exploding_run)
+    assert row["status"] == "ERROR" and row["success"] is False
+    assert row["error"] == "RuntimeError: boom inside the run"
+    assert row["key"] == "scatter_once|three-a|0|0"
+
+
+def test_run_over_its_timeout_becomes_a_timeout_row(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    row = execute_job(JOB, Settings(tmp_path, timeout_s=0.3), runner=hanging_run)
+    assert time.monotonic() - t0 < 5
+    assert row["status"] == "TIMEOUT" and not row["success"]
+    assert "exceeded" in row["error"]
+
+
+def test_crashing_runs_in_workers_never_stop_the_campaign(tmp_path: Path) -> None:
+    forms = [FormationSpec("three-a", "three-a", 3, "shipped")]
+    jobs = plan_jobs(["scatter_once"], forms, 2, [0.0])
+    boom = Settings(tmp_path, runner="test_bench_campaign:exploding_run")
+    outcome = run_campaign(jobs, boom, 2)
+    assert [r["status"] for r in outcome.new_rows] == ["ERROR", "ERROR"]
+    assert all("boom inside the run" in r["error"] for r in outcome.new_rows)
+    assert len(load_rows(tmp_path / "results.jsonl")) == 2
+
+    # Completed (even failed) rows are skipped; --retry-errors reruns them.
+    assert run_campaign(jobs, boom, 2).skipped == 2
+    dead = Settings(tmp_path, runner="test_bench_campaign:dying_run")
+    outcome = run_campaign(jobs, dead, 1, retry_errors=True)
+    assert len(outcome.new_rows) == 2  # the dead worker was replaced for the second run
+    assert all(r["status"] == "ERROR" and "worker died" in r["error"]
+               for r in outcome.new_rows)
+
+
+def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:
+    specs = plan_formations([4], [], 3, tmp_path)
+    assert [s.label for s in specs] == ["random-4-s0-flat", "random-4-s1", "random-4-s2-flat"]
+    assert all(Path(s.source).is_file() and s.pieces == 4 for s in specs)
+    shipped = plan_formations([3], None, 0, tmp_path)
+    assert {s.label for s in shipped} == {"three-a", "three-b", "three-c"}
+    jobs = plan_jobs(["hybrid", "pure_push"], shipped, 2, [0.0, 0.2])
+    assert len(jobs) == 3 * 2 * 2 * 2 and len({j.key for j in jobs}) == len(jobs)
+
+
+@pytest.mark.parametrize("argv", [
+    ["--trees", "no_such_tree"],
+    ["--formations", "no-such-formation"],
+    ["--gap", "1.5"],
+    ["--pieces", "9"],
+    ["--seeds", "0"],
+    ["--jobs", "0"],
+    ["--pieces", "5"],  # no formation of 5 pieces shipped and no --random
+    ["--report-only"],  # nothing to report yet
+])
+def test_bad_input_exits_2(tmp_path: Path, argv: list[str], capsys) -> None:
+    assert bench([*argv, "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.strip()
+    assert not (tmp_path / "x" / "results.jsonl").exists()
+
+
+def test_unparsable_numbers_exit_2(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as exc:
+        bench(["--gap", "zero", "--out", str(tmp_path)])
+    assert exc.value.code == 2
+
+
+def stuck_run(options: object) -> None:
+    """A run stuck where the in-process deadline cannot reach it (SIGALRM blocked)."""
+    import signal
+
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+    time.sleep(60)
+
+
+def test_a_hung_worker_is_killed_and_its_run_recorded_as_timeout(tmp_path: Path) -> None:
+    jobs = plan_jobs(["scatter_once"], [FormationSpec("three-a", "three-a", 3, "shipped")], 1,
+                     [0.0])
+    settings = Settings(tmp_path, timeout_s=0.5, kill_grace_s=1.0,
+                        runner="test_bench_campaign:stuck_run")
+    t0 = time.monotonic()
+    outcome = run_campaign(jobs, settings, 1)
+    assert time.monotonic() - t0 < 20
+    (row,) = outcome.new_rows
+    assert row["status"] == "TIMEOUT" and "worker killed" in row["error"]
+
+
+def test_progress_bar_rewrites_one_line_on_a_tty_and_prints_lines_otherwise() -> None:
+    import io
+
+    from soma_bt.bench.campaign import ProgressBar
+
+    tty = io.StringIO()
+    bar = ProgressBar(4, tty, tty=True)
+    bar.update(0, 0, 2, force=True)
+    bar.t0 -= 10.0  # pretend 10 s went by
+    bar.update(2, 1, 2, force=True)
+    bar.close()
+    text = tty.getvalue()
+    assert text.count("\r") == 2 and text.endswith("\n") and text.count("\n") == 1
+    assert "2/4" in text and "ok 1  fail 1" in text and "ETA 10s" in text
+
+    log = io.StringIO()
+    bar = ProgressBar(4, log, tty=False, interval_s=3600)
+    bar.update(0, 0, 1)
+    bar.update(1, 1, 1)  # throttled
+    bar.update(4, 4, 0, force=True)
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2 and "\r" not in log.getvalue() and "4/4" in lines[-1]
+
+
+def quick_run(options: object) -> object:
+    """A run function that returns a made-up scatter_once result at once."""
+    from types import SimpleNamespace
+
+    block = {"piece": "V", "quaternion": [0, 0, 0, 1], "cubes": [[0.0, 0.45, 0.0125]]}
+    summary = {"tree": "scatter_once", "status": "SUCCESS", "cube_size": 0.025,
+               "clearance": 0.02, "workspace": {"min": [-0.22, 0.28], "max": [0.22, 0.62]},
+               "counts": {"scatters": 1, "pushes": 0, "picks": 0, "perceptions": 2, "ticks": 3},
+               "times": {"singulation_s": 1.0, "robot_s": 1.0, "compute_s": 0.1,
+                         "total_s": 1.0},
+               "initial": {"blocks": [block]}, "after_scatter": {"blocks": [block]},
+               "picks": [], "lost": [], "error": None, "recording": None}
+    return SimpleNamespace(summary=summary, summary_path=options.summary, context=None)
+
+
+def test_interrupted_campaign_resumes_where_it_stopped(tmp_path: Path) -> None:
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(4)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    settings = Settings(tmp_path, runner="test_bench_campaign:quick_run")
+
+    def stop(row: dict) -> None:
+        raise KeyboardInterrupt  # Ctrl-C right after the first row was written
+
+    first = run_campaign(jobs, settings, 1, on_row=stop)
+    assert first.interrupted and len(first.new_rows) == 1
+    assert len(load_rows(tmp_path / "results.jsonl")) == 1
+    second = run_campaign(jobs, settings, 2)
+    assert not second.interrupted and second.skipped == 1 and len(second.new_rows) == 3
+    rows = load_rows(tmp_path / "results.jsonl")
+    assert sorted(rows) == sorted(j.key for j in jobs)
+    assert all(r["success"] for r in rows.values())
