@@ -29,7 +29,7 @@ import py_trees
 from py_trees.common import Status
 
 from soma_bt.behaviours.context import Event, TaskContext
-from soma_bt.cell.base import Cell
+from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
 from soma_bt.planning.plans import ScatterPlan
@@ -46,7 +46,7 @@ from soma_bt.trees.loader import (
     tree_path,
 )
 
-BACKENDS = ("sim", "dry-run")
+BACKENDS = ("sim", "dry-run", "ur")
 DEFAULT_MAX_TICKS = 20000
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143
@@ -114,6 +114,11 @@ def prepare(options: RunOptions) -> Inputs:
         problems += [str(p) for p in exc.problems]
     if options.backend not in BACKENDS:
         problems.append(f"--backend {options.backend}: one of {', '.join(BACKENDS)}")
+    if options.backend == "ur" and cfg is not None:
+        # Checked before anything connects.
+        from soma_bt.cell.ur.backend import ur_config_problems
+
+        problems += [str(p) for p in ur_config_problems(cfg)]
     if options.gap is not None and not (0.0 <= options.gap <= 0.9 and math.isfinite(options.gap)):
         problems.append(f"--gap {options.gap}: the reality gap must be in [0, 0.9]")
     if options.max_ticks < 1:
@@ -160,6 +165,10 @@ def make_cell(backend: str, inputs: Inputs, seed: int) -> Cell:
         from soma_bt.cell.sim.cell import SimCell
 
         return SimCell(inputs.cfg, inputs.formation, seed=seed)
+    if backend == "ur":
+        from soma_bt.cell.ur.backend import UrCell
+
+        return UrCell(inputs.cfg)
     from soma_bt.cell.dryrun import DryRunCell
 
     return DryRunCell(inputs.cfg, inputs.formation)
@@ -447,6 +456,9 @@ def _run_command(args: argparse.Namespace) -> int:
     except InputError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
+    except CellFault as exc:            # the cell could not be set up (e.g. no robot, no camera)
+        print(exc, file=sys.stderr)
+        return EXIT_FAILURE
     return result.exit_code
 
 

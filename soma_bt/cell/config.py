@@ -174,7 +174,7 @@ class UrConfig:
                                            "29999, script 30003)")
     rtde_frequency_hz: float = _key(125.0, "RTDE update rate (CB3: 125)", lo=1.0, hi=500.0)
     connect_timeout_s: float = _key(5.0, "give up connecting after this long", lo=0.1, hi=60.0)
-    command_timeout_s: float = _key(1.0, "a controller silent for this long is a fault",
+    command_timeout_s: float = _key(0.5, "a controller silent for this long is a fault",
                                     lo=0.05, hi=10.0)
     watchdog_s: float = _key(0.5, "stop the robot when the executive has not ticked for this "
                                   "long", lo=0.05, hi=10.0)

@@ -1,0 +1,198 @@
+"""The real cell's gripper behind one small interface, two implementations.
+
+- `RobotiqGripper`: a Robotiq 2F-85 through the Robotiq URCap's socket server on the robot
+  (port 63352): `SET ACT 1` activates, `SET POS n SPE s FOR f GTO 1` moves (n: 0 open ...
+  255 closed), `GET OBJ` tells moving (0) / stopped on an object (1 opening, 2 closing) / at
+  the requested position (3), `GET POS` the position, `GET PRE` the echo of the request.
+  The socket is plain Python with timeouts: it cannot hang the executive.
+- `ToolIoGripper`: a gripper switched by one tool digital output (through ur_rtde's
+  RTDEIOInterface in the link process): no feedback but the output bit itself, a fixed
+  actuation time, no object detection.
+
+`command()` starts a move and returns at once; `reading()` says whether it still moves.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from soma_bt.cell.base import CellFault
+
+ROBOTIQ_MAX_FORCE_N = 235.0      # 2F-85: 20 ... 235 N over FOR 0 ... 255
+TOOL_IO_ACTUATION_S = 0.6        # a pneumatic / electric gripper switched by a tool output
+TOOL_OUTPUT_BIT = 16             # actual_digital_output_bits: tool outputs from bit 16
+
+
+@dataclass
+class GripperReading:
+    """What the gripper says now: still moving, its opening (None: unknown), whether it stopped
+    on an object (None: it cannot tell)."""
+
+    moving: bool
+    opening_m: float | None
+    object_detected: bool | None
+
+
+class Gripper(Protocol):
+    """The gripper interface of the `ur` backend."""
+
+    name: str
+
+    def activate(self, timeout_s: float) -> None:
+        """Make the gripper ready (raises CellFault)."""
+        ...
+
+    def command(self, opening_m: float) -> None:
+        """Start moving the fingers to an opening (0 = closed); returns at once."""
+        ...
+
+    def reading(self) -> GripperReading:
+        """The current state (raises CellFault when the gripper does not answer)."""
+        ...
+
+    def close(self) -> None:
+        """Release the connection."""
+        ...
+
+
+class RobotiqGripper:
+    """Robotiq 2F-85 through the URCap socket (see the module docstring)."""
+
+    name = "robotiq"
+
+    def __init__(self, host: str, port: int, stroke_m: float, force_n: float,
+                 timeout_s: float = 1.0, speed: int = 255) -> None:
+        self.host, self.port, self.stroke_m = host, port, stroke_m
+        self.timeout_s = timeout_s
+        self.speed = max(0, min(255, speed))
+        self.force = max(0, min(255, round(255 * force_n / ROBOTIQ_MAX_FORCE_N)))
+        self._sock: socket.socket | None = None
+        self._requested: int | None = None
+        self._commanded_at = 0.0
+
+    def _connect(self) -> socket.socket:
+        if self._sock is None:
+            try:
+                self._sock = socket.create_connection((self.host, self.port),
+                                                      timeout=self.timeout_s)
+            except OSError as exc:
+                raise CellFault(f"gripper: cannot reach the Robotiq URCap at {self.host}:"
+                                f"{self.port}: {exc}") from exc
+            self._sock.settimeout(self.timeout_s)
+        return self._sock
+
+    def _request(self, line: str) -> str:
+        sock = self._connect()
+        try:
+            sock.sendall((line + "\n").encode("ascii"))
+            data = sock.recv(1024)
+        except OSError as exc:
+            self.close()
+            raise CellFault(f"gripper: {line!r} not answered within {self.timeout_s:g} s "
+                            f"({type(exc).__name__})") from exc
+        if not data:
+            self.close()
+            raise CellFault(f"gripper: the URCap closed the connection on {line!r}")
+        return data.decode("ascii", "replace").strip()
+
+    def _set(self, **values: int) -> None:
+        line = "SET " + " ".join(f"{k} {v}" for k, v in values.items())
+        answer = self._request(line)
+        if answer != "ack":
+            raise CellFault(f"gripper: {line!r} answered {answer!r} instead of 'ack'")
+
+    def get(self, name: str) -> int:
+        """One variable (ACT, STA, POS, PRE, OBJ, FLT ...)."""
+        answer = self._request(f"GET {name}")
+        words = answer.split()
+        if len(words) < 2 or words[0] != name:
+            raise CellFault(f"gripper: 'GET {name}' answered {answer!r}")
+        try:
+            return int(words[1])
+        except ValueError as exc:
+            raise CellFault(f"gripper: 'GET {name}' answered {answer!r}") from exc
+
+    def activate(self, timeout_s: float) -> None:
+        """Reset and activate unless already active (STA 3)."""
+        deadline = time.monotonic() + timeout_s
+        if self.get("STA") == 3:
+            return
+        self._set(ACT=0)
+        self._set(ACT=1)
+        while self.get("STA") != 3:
+            if time.monotonic() > deadline:
+                raise CellFault(f"gripper: not active {timeout_s:g} s after SET ACT 1 "
+                                f"(STA {self.get('STA')}, FLT {self.get('FLT')})")
+            time.sleep(0.02)
+
+    def position_of(self, opening_m: float) -> int:
+        """Device position (0 open ... 255 closed) of an opening."""
+        fraction = min(max(opening_m / self.stroke_m, 0.0), 1.0)
+        return round(255 * (1.0 - fraction))
+
+    def command(self, opening_m: float) -> None:
+        """Move to the opening at the configured speed and force."""
+        pos = self.position_of(opening_m)
+        self._set(POS=pos, SPE=self.speed, FOR=self.force, GTO=1)
+        self._requested, self._commanded_at = pos, time.monotonic()
+
+    def reading(self) -> GripperReading:
+        """OBJ, PRE and POS now."""
+        obj = self.get("OBJ")
+        pre = self.get("PRE")
+        pos = self.get("POS")
+        acknowledged = self._requested is None or pre == self._requested
+        return GripperReading(moving=obj == 0 or not acknowledged,
+                              opening_m=self.stroke_m * (1.0 - pos / 255.0),
+                              object_detected=obj in (1, 2))
+
+    def close(self) -> None:
+        """Close the socket."""
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+
+
+class ToolIoGripper:
+    """A gripper closed by setting one tool digital output (see the module docstring)."""
+
+    name = "tool_io"
+
+    def __init__(self, set_output: Callable[[int, bool], object],
+                 read_output_bits: Callable[[], int], output: int, stroke_m: float,
+                 actuation_s: float = TOOL_IO_ACTUATION_S) -> None:
+        self._set_output = set_output
+        self._read_bits = read_output_bits
+        self.output, self.stroke_m, self.actuation_s = output, stroke_m, actuation_s
+        self._level: bool | None = None
+        self._commanded_at = 0.0
+
+    def activate(self, timeout_s: float) -> None:
+        """Nothing to activate; the output must be readable."""
+        self._read_bits()
+
+    def command(self, opening_m: float) -> None:
+        """Close (output high) for an opening below half the stroke, else open (low)."""
+        level = opening_m < self.stroke_m / 2.0
+        if self._set_output(self.output, level) is False:
+            raise CellFault(f"gripper: setting tool output {self.output} failed")
+        self._level, self._commanded_at = level, time.monotonic()
+
+    def reading(self) -> GripperReading:
+        """Moving until the output reads back and the actuation time has passed."""
+        if self._level is None:
+            return GripperReading(False, None, None)
+        bit = bool((self._read_bits() >> (TOOL_OUTPUT_BIT + self.output)) & 1)
+        settled = bit == self._level and \
+            time.monotonic() - self._commanded_at >= self.actuation_s
+        return GripperReading(not settled, 0.0 if self._level else self.stroke_m, None)
+
+    def close(self) -> None:
+        """Forget the commanded state (the IO interface itself lives in the link)."""
+        self._level = None

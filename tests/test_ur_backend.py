@@ -1,0 +1,181 @@
+"""UrCell against the fake UR controller (unmodified ur_rtde clients, simulated camera):
+moves, strike, push, pick and place, the tool-output gripper, the envelope refusing before
+anything is sent, capture extrinsics."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.safety import SafetyError
+from soma_bt.cell.ur.backend import UrCell, ur_config_problems
+from soma_bt.cell.ur.camera import SimulatedCamera
+from soma_bt.soma.formation import load_formation
+
+TIME_SCALE = 3.0
+
+
+def ur_config(**ur: object) -> CellConfig:
+    cfg = CellConfig(source="test")
+    cfg.ur.robot_host = "127.0.0.1"
+    for key, value in ur.items():
+        setattr(cfg.ur, key, value)
+    return cfg
+
+
+def start_fake(**kwargs: object) -> FakeUr:
+    busy = busy_ports()
+    if busy:
+        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
+                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+    return FakeUr(time_scale=TIME_SCALE, **kwargs).start()  # type: ignore[arg-type]
+
+
+def fake_state(fake: FakeUr) -> dict[str, str]:
+    return dict(re.findall(r"(\w+)=(\S+)", fake.dashboard("fake state")))
+
+
+@pytest.fixture(scope="module")
+def rig():
+    fake = start_fake()
+    cfg = ur_config()
+    cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+    yield fake, cell
+    cell.close()
+    fake.stop()
+
+
+@pytest.fixture
+def cell(rig):
+    fake, cell = rig
+    assert cell.fault is None
+    fake.dashboard("fake grip_object 25")
+    return cell
+
+
+def test_moves_to_scan_and_home(rig, cell):
+    fake, _ = rig
+    assert cell.move_to_scan().run(30) is MotionStatus.SUCCEEDED
+    assert np.allclose(cell.tcp_position(), cell.config.scan.tcp_position_m, atol=1e-3)
+    before = cell.robot_time_s
+    m = cell.move_home()
+    assert m.run(30) is MotionStatus.SUCCEEDED and m.result["robot_time_s"] >= 0.0
+    assert cell.robot_time_s >= before
+    assert fake_state(fake)["safety"] == "1"
+
+
+def test_capture_matches_the_simulated_cell_at_the_scan_pose(cell):
+    from soma_bt.cell.dryrun import DryRunCell
+
+    assert cell.move_to_scan().run(30) is MotionStatus.SUCCEEDED
+    frame = cell.capture()
+    reference = DryRunCell(cell.config, load_formation("three-a")).capture()
+    assert np.allclose(frame.camera_to_world, reference.camera_to_world, atol=2e-3)
+    assert np.allclose(frame.intrinsics, reference.intrinsics)
+    valid = (frame.depth_m > 0) & (reference.depth_m > 0)
+    assert valid.mean() > 0.9
+    assert np.median(np.abs(frame.depth_m[valid] - reference.depth_m[valid])) < 2e-3
+
+
+def test_strike_is_one_straight_line_at_the_planned_speed(rig, cell):
+    fake, _ = rig
+    contact = np.array([0.0, 0.42, 0.03])
+    direction = np.array([0.6, 0.8, 0.0])
+    m = cell.strike(contact, direction, 0.8)
+    assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    # Sampled once per RTDE period (robot time runs TIME_SCALE x faster than the wall clock).
+    assert m.result["closest_to_contact_m"] < 0.8 * TIME_SCALE / 125.0
+    assert m.result["speed_at_contact_point_mps"] == pytest.approx(0.8, rel=0.03)
+    assert m.result["peak_tcp_speed_mps"] == pytest.approx(0.8, rel=0.03)
+    d = direction / np.linalg.norm(direction)
+    stop = 0.02 + 0.8**2 / (2 * cell.envelope.max_strike_accel_mps2)
+    assert np.allclose(cell.tcp_position(), contact + d * stop + [0, 0, 0.06], atol=2e-3)
+    assert fake_state(fake)["last"].split(",")[-1] == "3"          # moveL
+
+
+def test_push_runs_at_push_height(cell):
+    start, end = np.array([0.0, 0.45, 0.018]), np.array([0.06, 0.45, 0.018])
+    first = len(cell.tcp_path)
+    m = cell.push(start, end, 0.05)
+    assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    path = np.array(cell.tcp_path[first:])
+    tcp_z = 0.003 + cell.geometry.tcp_above_tip_m
+    low = path[path[:, 2] < tcp_z + 1e-3]
+    assert len(low) > 5 and np.allclose(low[:, 1], 0.45, atol=1e-3)
+    assert low[:, 0].max() == pytest.approx(0.06, abs=2e-3)
+    assert np.allclose(cell.tcp_position(), [0.06, 0.45, 0.15], atol=1e-3)
+
+
+def test_pick_and_place_with_the_robotiq_gripper(rig, cell):
+    fake, _ = rig
+    grasp = np.array([0.02, 0.5, 0.02])
+    m = cell.pick("T", grasp, math.radians(30), 0.05)
+    assert cell.held == "T"
+    assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    assert m.result["grip_opening_m"] == pytest.approx(0.025, abs=1e-3)
+    assert cell.held == "T"
+    with pytest.raises(CellFault, match="already holding T"):
+        cell.pick("V", grasp, 0.0, 0.05)
+    m = cell.place()
+    assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    assert cell.held is None
+    b = cell.config.bin
+    assert np.allclose(cell.tcp_position(), [b.centre_m[0], b.centre_m[1], 0.15], atol=1e-3)
+    with pytest.raises(CellFault, match="holds nothing"):
+        cell.place()
+
+
+def test_a_grasp_on_nothing_fails_after_opening_and_lifting(rig, cell):
+    fake, _ = rig
+    fake.dashboard("fake grip_object none")
+    grasp = np.array([-0.03, 0.5, 0.02])
+    m = cell.pick("L", grasp, 0.0, 0.05)
+    assert m.run(60) is MotionStatus.FAILED
+    assert "closed on nothing" in m.error and cell.held is None
+    assert cell.tcp_position()[2] > grasp[2] + 0.07
+    assert cell.gripper.reading().opening_m == pytest.approx(cell.geometry.stroke_m, abs=1e-3)
+    assert cell.fault is None                                    # not a cell fault
+
+
+def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
+    fake, _ = rig
+    sent = fake_state(fake)["commands"]
+    cap = cell.envelope.max_strike_speed_mps
+    with pytest.raises(SafetyError, match="max_strike_speed_mps"):
+        cell.strike(np.array([0.0, 0.42, 0.03]), np.array([1.0, 0.0, 0.0]), cap * 1.2)
+    with pytest.raises(SafetyError, match="max_speed_mps"):
+        cell.push(np.array([0.0, 0.45, 0.018]), np.array([0.06, 0.45, 0.018]), 5.0)
+    with pytest.raises(SafetyError, match="tcp_box"):
+        cell.pick("V", np.array([0.0, 2.0, 0.02]), 0.0, 0.05)
+    unreachable = cell.strike(np.array([0.0, 0.42, 0.01]), np.array([1.0, 0.0, 0.0]), 0.5)
+    assert unreachable.poll() is MotionStatus.FAILED and "into the table" in unreachable.error
+    assert fake_state(fake)["commands"] == sent
+
+
+def test_cancel_stops_the_arm_on_the_way(rig, cell):
+    fake, _ = rig
+    assert cell.move_to_scan().run(30) is MotionStatus.SUCCEEDED
+    m = cell.push(np.array([0.1, 0.4, 0.018]), np.array([0.15, 0.4, 0.018]), 0.05)
+    while m.poll() is MotionStatus.RUNNING and m.step != "push: across":
+        pass
+    for _ in range(10):
+        m.poll()
+    m.cancel()
+    assert m.status is MotionStatus.FAILED and m.error == "cancelled"
+    assert fake_state(fake)["last"].split(",")[-1] == "33"          # stopL
+    far = cell.tcp_position()
+    assert np.linalg.norm(far[:2] - [0.1, 0.4]) > 0.02
+
+
+def test_ur_config_problems():
+    cfg = ur_config(robot_host="no such host!", connect_timeout_s=0.2, watchdog_s=0.01,
+                    gripper_port=30004)
+    keys = [p.key for p in ur_config_problems(cfg)]
+    assert keys == ["ur.robot_host", "ur.connect_timeout_s", "ur.watchdog_s", "ur.gripper_port"]
+    assert ur_config_problems(ur_config(robot_host="ur5.cell.local")) == []

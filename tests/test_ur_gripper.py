@@ -1,0 +1,115 @@
+"""The real cell's grippers: Robotiq URCap socket client against the fake's URCap server, and
+the tool-output gripper through UrCell and the fake controller."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.ur.backend import UrCell
+from soma_bt.cell.ur.camera import SimulatedCamera
+from soma_bt.cell.ur.gripper import RobotiqGripper, ToolIoGripper
+
+
+def wait_still(gripper: RobotiqGripper, timeout_s: float = 3.0):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        reading = gripper.reading()
+        if not reading.moving:
+            return reading
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+
+
+def test_robotiq_activates_moves_and_detects_an_object():
+    with FakeUr.off_standard_ports() as fake:
+        g = RobotiqGripper("127.0.0.1", fake.gripper_port, stroke_m=0.085, force_n=60.0)
+        try:
+            g.activate(timeout_s=3.0)
+            assert g.get("STA") == 3
+            g.command(0.085)
+            open_ = wait_still(g)
+            assert open_.opening_m == pytest.approx(0.085) and not open_.object_detected
+            g.command(0.0)
+            closed = wait_still(g)
+            assert closed.opening_m == pytest.approx(0.0) and not closed.object_detected
+            fake.dashboard("fake grip_object 30")
+            g.command(0.085)
+            wait_still(g)
+            g.command(0.0)
+            held = wait_still(g)
+            assert held.object_detected and held.opening_m == pytest.approx(0.030, abs=1e-3)
+            assert g.position_of(0.0) == 255 and g.position_of(0.085) == 0
+            assert g.force == round(255 * 60 / 235)
+        finally:
+            g.close()
+
+
+def test_robotiq_faults_are_cell_faults():
+    with pytest.raises(CellFault, match="cannot reach the Robotiq URCap"):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]                 # nothing listens there any more
+        RobotiqGripper("127.0.0.1", port, 0.085, 60.0, timeout_s=0.5).get("STA")
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    accepted: list[socket.socket] = []
+    thread = threading.Thread(target=lambda: accepted.append(server.accept()[0]), daemon=True)
+    thread.start()
+    try:
+        g = RobotiqGripper("127.0.0.1", server.getsockname()[1], 0.085, 60.0, timeout_s=0.3)
+        t0 = time.monotonic()
+        with pytest.raises(CellFault, match="not answered within 0.3 s"):
+            g.reading()                               # accepts, never answers
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        for s in accepted:
+            s.close()
+        server.close()
+
+
+def test_tool_io_reading_follows_the_output_and_the_actuation_time():
+    bits = {"value": 0}
+    calls: list[tuple[int, bool]] = []
+
+    def set_output(output: int, level: bool) -> bool:
+        calls.append((output, level))
+        bits["value"] = (1 << (16 + output)) if level else 0
+        return True
+
+    g = ToolIoGripper(set_output, lambda: bits["value"], output=1, stroke_m=0.085,
+                      actuation_s=0.05)
+    assert not g.reading().moving
+    g.command(0.0)
+    assert calls == [(1, True)] and g.reading().moving
+    time.sleep(0.06)
+    reading = g.reading()
+    assert not reading.moving and reading.opening_m == 0.0 and reading.object_detected is None
+    g.command(0.085)
+    assert calls[-1] == (1, False)
+
+
+def test_tool_io_gripper_through_the_cell_switches_the_tool_output():
+    busy = busy_ports()
+    if busy:
+        pytest.skip(f"standard UR ports busy ({', '.join(busy)}): ur_rtde only talks to them")
+    with FakeUr(time_scale=3.0) as fake:
+        cfg = CellConfig(source="test")
+        cfg.ur.robot_host, cfg.ur.gripper, cfg.ur.gripper_output = "127.0.0.1", "tool_io", 1
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg))
+        try:
+            m = cell.pick("V", np.array([0.0, 0.5, 0.02]), 0.0, 0.05)
+            assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+            assert "do=131072" in fake.dashboard("fake state")     # tool output 1 high
+            assert cell.place().run(60) is MotionStatus.SUCCEEDED
+            assert "do=0 " in fake.dashboard("fake state")
+        finally:
+            cell.close()

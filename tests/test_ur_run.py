@@ -1,0 +1,112 @@
+"""Whole hybrid runs of the `ur` backend through `soma_bt.run.run` against the fake controller:
+a digital twin (pybullet pieces moved by a UR5 that follows the controller's joints) makes the
+run succeed; a protective stop or a dropped connection mid-push fails the tree within 1 s with
+the error in the summary and the recording."""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+import rerun.chunk as rrc
+
+from soma_bt.cell.config import config_to_toml
+from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.ur.backend import UrCell
+from soma_bt.cell.ur.camera import SimulatedCamera
+from soma_bt.cell.ur.twin import DigitalTwin
+from soma_bt.run import RunOptions, run
+
+
+@pytest.fixture(autouse=True)
+def standard_ports(monkeypatch):
+    monkeypatch.delenv("RERUN", raising=False)
+    busy = busy_ports()
+    if busy:
+        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
+                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+
+
+def cell_file(tmp_path: Path) -> Path:
+    from soma_bt.cell.cli import real_cell_config
+
+    cfg = real_cell_config("127.0.0.1")
+    cfg.ur.command_timeout_s = 0.3
+    path = tmp_path / "cell.toml"
+    path.write_text(config_to_toml(cfg), encoding="utf-8")
+    return path
+
+
+def log_texts(rrd: Path) -> list[str]:
+    texts: list[str] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rrc.RrdReader(rrd).stream():
+            if str(chunk.entity_path) == "/log":
+                batch = chunk.to_record_batch()
+                for row in batch.column("TextLog:text").to_pylist():
+                    texts.extend(row or [])
+    return texts
+
+
+def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
+    twins: list[DigitalTwin] = []
+
+    def factory(inputs):
+        twin = DigitalTwin(inputs.cfg, inputs.formation)
+        twins.append(twin)
+        return UrCell(inputs.cfg, camera=twin, gripper=twin.gripper,
+                      state_listeners=[twin.observe])
+
+    with FakeUr(time_scale=5.0):
+        result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
+                                cell=cell_file(tmp_path), summary=tmp_path / "s.json",
+                                recording=tmp_path / "r.rrd", max_ticks=6000),
+                     out=io.StringIO(), cell_factory=factory)
+    s = result.summary
+    assert result.status == "SUCCESS", s["error"]
+    assert s["backend"] == "ur" and s["counts"]["picks"] == 3 and s["counts"]["scatters"] == 1
+    assert sorted(twins[0].placed) == ["L", "T", "V"] and twins[0].lost() == []
+    assert s["times"]["robot_s"] > 10.0 and s["error"] is None
+    assert [p["piece"] for p in s["picks"]] == twins[0].placed
+
+
+@pytest.mark.parametrize("fault, words", [
+    ("protective_stop", "protective stop"),
+    ("drop", "connection to the controller lost"),
+])
+def test_fault_mid_push_fails_the_tree_within_a_second(tmp_path, fault, words):
+    times: dict[str, float] = {}
+    fake = FakeUr(time_scale=5.0)
+
+    class Cell(UrCell):
+        def push(self, *args, **kwargs):
+            motion = super().push(*args, **kwargs)
+            if "push" not in times:
+                def inject() -> None:
+                    times["fault"] = time.monotonic()
+                    fake.inject_now(fault)
+                times["push"] = time.monotonic()
+                threading.Timer(0.4, inject).start()
+            return motion
+
+        def stop(self) -> None:
+            times.setdefault("stopped", time.monotonic())
+            super().stop()
+
+    with fake:
+        result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
+                                cell=cell_file(tmp_path), summary=tmp_path / "s.json",
+                                recording=tmp_path / "r.rrd", max_ticks=6000),
+                     out=io.StringIO(),
+                     cell_factory=lambda inputs: Cell(inputs.cfg, camera=SimulatedCamera(
+                         inputs.cfg, inputs.formation)))
+    assert result.status == "FAILURE" and result.exit_code == 1
+    assert times["stopped"] - times["fault"] < 1.0
+    error = result.summary["error"]
+    assert words in error and result.summary["counts"]["pushes"] == 1
+    assert any(words in text for text in log_texts(tmp_path / "r.rrd"))
