@@ -18,6 +18,15 @@ import numpy as np
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.frame import Frame
+from soma_bt.cell.paths import (
+    PUSH_ACCEL_MPS2,
+    TRANSIT_ACCEL_MPS2,
+    TRANSIT_SPEED_MPS,
+    checked_pick,
+    checked_place,
+    checked_push,
+    checked_strike,
+)
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
@@ -26,13 +35,6 @@ from soma_bt.soma.formation import Formation, piece_poses_world
 
 LOGGER = logging.getLogger("soma_bt.dryrun")
 
-TRANSIT_SPEED_MPS = 0.5
-TRANSIT_ACCEL_MPS2 = 3.0
-PUSH_ACCEL_MPS2 = 1.0
-APPROACH_M = 0.10         # height above a grasp / place / push end the TCP comes from
-STRIKE_RUN_UP_M = 0.05
-STRIKE_RETRACT_M = 0.06
-PLACE_HEIGHT_M = 0.06
 GRIPPER_TIME_S = 0.4      # closing or opening the fingers
 
 
@@ -147,17 +149,10 @@ class DryRunCell:
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> DryRunMotion:
         """Would strike through the contact point (checked against the strike caps)."""
-        contact = np.asarray(contact_point_m, float)
-        d = np.asarray(direction, float)
-        d = np.array([d[0], d[1], 0.0]) / max(float(np.linalg.norm(d[:2])), 1e-12)
-        accel = self.envelope.max_strike_accel_mps2
-        run_up = speed_mps**2 / (2 * accel) + STRIKE_RUN_UP_M
-        stop = speed_mps**2 / (2 * accel) + 0.02
-        points = [contact - d * run_up, contact, contact + d * stop,
-                  contact + d * stop + np.array([0, 0, STRIKE_RETRACT_M])]
-        self.envelope.check_strike(points, speed_mps, accel)
+        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        contact, d, points = path.contact_m, path.direction, path.waypoints
         duration = (path_time_s([self._tcp, points[0]], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
-                    + path_time_s(points[:3], speed_mps, accel)
+                    + path_time_s(points[:3], speed_mps, path.accel_mps2)
                     + path_time_s(points[2:], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2))
         return self._motion("strike", f"strike {np.round(contact, 3).tolist()} towards "
                                       f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s",
@@ -165,10 +160,8 @@ class DryRunCell:
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
         """Would push along start -> end."""
-        start, end = np.asarray(start_m, float), np.asarray(end_m, float)
-        lift = np.array([0.0, 0.0, APPROACH_M])
-        points = [start + lift, start, end, end + lift]
-        self.envelope.check_move(points, speed_mps, PUSH_ACCEL_MPS2, "push")
+        points = checked_push(self.envelope, start_m, end_m, speed_mps)
+        start, end = points[1], points[2]
         duration = (path_time_s([self._tcp, *points[:2]], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
                     + path_time_s(points[1:3], speed_mps, PUSH_ACCEL_MPS2)
                     + path_time_s(points[2:], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2))
@@ -181,9 +174,7 @@ class DryRunCell:
         """Would grasp the piece (it stays where it is: nothing moves)."""
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
-        grasp = np.asarray(grasp_m, float)
-        above = grasp + np.array([0.0, 0.0, APPROACH_M])
-        self.envelope.check_move([above, grasp], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "pick")
+        above, grasp = checked_pick(self.envelope, grasp_m)
         duration = path_time_s([self._tcp, above, grasp, above], TRANSIT_SPEED_MPS,
                                TRANSIT_ACCEL_MPS2) + GRIPPER_TIME_S
         self._held = piece
@@ -195,11 +186,7 @@ class DryRunCell:
         """Would carry the held piece to the bin and release it."""
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        b = self.config.bin
-        target = np.array([b.centre_m[0], b.centre_m[1], PLACE_HEIGHT_M])
-        above = target + np.array([0.0, 0.0, APPROACH_M])
-        self.envelope.check_move([above, target], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
-                                 "place")
+        above, target = checked_place(self.envelope, self.config)
         duration = path_time_s([self._tcp, above, target, above], TRANSIT_SPEED_MPS,
                                TRANSIT_ACCEL_MPS2) + GRIPPER_TIME_S
         piece, self._held = self._held, None

@@ -22,6 +22,15 @@ import numpy as np
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
+from soma_bt.cell.paths import (
+    PUSH_ACCEL_MPS2,
+    PUSH_HEIGHT_M,
+    STRIKE_RETRACT_M,
+    checked_pick,
+    checked_place,
+    checked_push,
+    checked_strike,
+)
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim import motion as primitives
@@ -30,15 +39,6 @@ from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, draw_true_params
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.formation import Formation, piece_poses_world
-
-# Motion parameters of the simulated cell (the caps themselves live in the safety envelope).
-TRANSIT_SPEED_MPS = 0.5
-TRANSIT_ACCEL_MPS2 = 3.0
-PUSH_ACCEL_MPS2 = 1.0
-PUSH_HEIGHT_M = 0.003          # fingertips above the table while pushing
-STRIKE_FOLLOW_THROUGH_M = 0.02
-STRIKE_RETRACT_M = 0.06
-PLACE_HEIGHT_M = 0.06          # release height above the bin floor
 
 
 @dataclass
@@ -198,24 +198,15 @@ class SimCell:
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> SimCellMotion:
         """Scatter strike through the contact point at the commanded speed (envelope-checked)."""
-        contact = np.asarray(contact_point_m, float)
-        d = np.asarray(direction, float)
-        d = np.array([d[0], d[1], 0.0]) / max(np.linalg.norm(d[:2]), 1e-12)
-        accel = self.envelope.max_strike_accel_mps2
-        approach = 1.3 * speed_mps**2 / (2 * accel) + 0.03
-        stop = STRIKE_FOLLOW_THROUGH_M + speed_mps**2 / (2 * accel)
-        waypoints = [contact - d * approach, contact, contact + d * stop,
-                     contact + d * stop + np.array([0, 0, STRIKE_RETRACT_M])]
-        self.envelope.check_strike(waypoints, speed_mps, accel)
-        return self._start(primitives.strike(self.world, self.robot, contact, d, speed_mps, accel,
-                                             approach, stop, STRIKE_RETRACT_M), "strike")
+        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        return self._start(primitives.strike(self.world, self.robot, path.contact_m,
+                                             path.direction, speed_mps, path.accel_mps2,
+                                             path.approach_m, path.stop_m, STRIKE_RETRACT_M),
+                           "strike")
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> SimCellMotion:
         """Closed-gripper push along start -> end at fingertip height PUSH_HEIGHT_M."""
-        start, end = np.asarray(start_m, float), np.asarray(end_m, float)
-        lift = np.array([0.0, 0.0, 0.08])
-        self.envelope.check_move([start + lift, start, end, end + lift], speed_mps,
-                                 PUSH_ACCEL_MPS2, "push")
+        _, start, end, _ = checked_push(self.envelope, start_m, end_m, speed_mps)
         return self._start(primitives.push(self.world, self.robot, start, end, speed_mps,
                                            PUSH_ACCEL_MPS2, PUSH_HEIGHT_M), "push")
 
@@ -224,9 +215,7 @@ class SimCell:
         """Grasp `piece` at grasp_m with the closing axis at yaw_rad (envelope-checked)."""
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held.piece}")
-        grasp = np.asarray(grasp_m, float)
-        self.envelope.check_move([grasp + np.array([0, 0, 0.1]), grasp], TRANSIT_SPEED_MPS,
-                                 TRANSIT_ACCEL_MPS2, "pick")
+        _, grasp = checked_pick(self.envelope, grasp_m)
         # The table is recorded the moment the fingers close (the summary's picks[i].table).
         motion = self._start(primitives.pick(self.world, self.robot, grasp, yaw_rad, opening_m,
                                              on_grasp=lambda *_: self._log_grasp(piece)),
@@ -238,10 +227,7 @@ class SimCell:
         """Carry the held piece over the bin and release it."""
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        b = self.config.bin
-        target = np.array([b.centre_m[0], b.centre_m[1], PLACE_HEIGHT_M])
-        self.envelope.check_move([target + np.array([0, 0, 0.1]), target], TRANSIT_SPEED_MPS,
-                                 TRANSIT_ACCEL_MPS2, "place")
+        _, target = checked_place(self.envelope, self.config)
         return self._start(primitives.place(self.world, self.robot, target), "place",
                            self._held.piece)
 

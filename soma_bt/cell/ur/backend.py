@@ -46,6 +46,14 @@ import numpy as np
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem, pose_matrix
 from soma_bt.cell.frame import Frame
+from soma_bt.cell.paths import (
+    PUSH_ACCEL_MPS2,
+    PUSH_HEIGHT_M,
+    checked_pick,
+    checked_place,
+    checked_push,
+    checked_strike,
+)
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
 from soma_bt.cell.ur.connection import (
@@ -58,14 +66,7 @@ from soma_bt.cell.ur.connection import (
 from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
 
-# Motion parameters: the values SimCell uses (its envelope checks and its primitives).
-TRANSIT_SPEED_MPS = 0.5          # SimCell's envelope-check speed for transit
-TRANSIT_ACCEL_MPS2 = 3.0
-PUSH_ACCEL_MPS2 = 1.0
-PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
-STRIKE_FOLLOW_THROUGH_M = 0.02
-STRIKE_RETRACT_M = 0.06
-PLACE_HEIGHT_M = 0.06            # release height above the bin floor
+# Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
 TRAVEL_SPEED_MPS = 0.25          # the speed transits actually run at (sim: DEFAULT_TRANSIT)
 TRAVEL_ACCEL_MPS2 = 1.0
 TRAVEL_Z_M = 0.15                # transit height of the TCP above the table
@@ -627,15 +628,9 @@ class UrCell:
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> UrMotion:
         """Scatter strike: one straight moveL through the contact point at speed_mps."""
-        contact = np.asarray(contact_point_m, float)
-        d = np.asarray(direction, float)
-        d = np.array([d[0], d[1], 0.0]) / max(float(np.linalg.norm(d[:2])), 1e-12)
-        accel = self.envelope.max_strike_accel_mps2
-        approach = 1.3 * speed_mps**2 / (2 * accel) + 0.03
-        stop = STRIKE_FOLLOW_THROUGH_M + speed_mps**2 / (2 * accel)
-        waypoints = [contact - d * approach, contact, contact + d * stop,
-                     contact + d * stop + np.array([0, 0, STRIKE_RETRACT_M])]
-        self.envelope.check_strike(waypoints, speed_mps, accel)
+        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        contact, d, waypoints, accel = (path.contact_m, path.direction, path.waypoints,
+                                        path.accel_mps2)
         self._checked_state()
         if contact[2] < self._min_tcp_z():
             return self._refused("strike", f"strike: TCP height {contact[2]:.4f} m puts the "
@@ -652,10 +647,7 @@ class UrCell:
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> UrMotion:
         """Closed-gripper push along start -> end, fingertips PUSH_HEIGHT_M above the table."""
-        start, end = np.asarray(start_m, float), np.asarray(end_m, float)
-        lift = np.array([0.0, 0.0, 0.08])
-        self.envelope.check_move([start + lift, start, end, end + lift], speed_mps,
-                                 PUSH_ACCEL_MPS2, "push")
+        _, start, end, _ = checked_push(self.envelope, start_m, end_m, speed_mps)
         self._checked_state()
         tcp_z = PUSH_HEIGHT_M + self.geometry.tcp_above_tip_m
         a = np.array([start[0], start[1], tcp_z])
@@ -675,9 +667,7 @@ class UrCell:
         """Open, approach above, descend, close on the piece (object detected), lift."""
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
-        grasp = np.asarray(grasp_m, float)
-        self.envelope.check_move([grasp + np.array([0, 0, 0.1]), grasp], TRANSIT_SPEED_MPS,
-                                 TRANSIT_ACCEL_MPS2, "pick")
+        _, grasp = checked_pick(self.envelope, grasp_m)
         self._checked_state()
         motion = self._pick_motion(piece, grasp, yaw_rad, opening_m)
         self._held = piece               # until the motion ends (cleared unless it succeeds)
@@ -709,10 +699,7 @@ class UrCell:
         """Carry the held piece over the bin, lower, open, lift."""
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        b = self.config.bin
-        target = np.array([b.centre_m[0], b.centre_m[1], PLACE_HEIGHT_M])
-        self.envelope.check_move([target + np.array([0, 0, 0.1]), target], TRANSIT_SPEED_MPS,
-                                 TRANSIT_ACCEL_MPS2, "place")
+        _, target = checked_place(self.envelope, self.config)
         self._checked_state()
         rot = self._world_tcp()[:3, :3]
         steps = self._transit(pose_of(target, rot), f"place {self._held}")
