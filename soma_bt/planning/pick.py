@@ -34,6 +34,7 @@ from soma_bt.planning.virtual_world import (
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.pieces import LETTERS
+from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
 SLACKS_M = (0.010, 0.008, 0.006, 0.004)   # finger clearance to the piece per side, tried in turn
@@ -186,7 +187,7 @@ def place_position(cfg: CellConfig, letter: str) -> np.ndarray:
                      b.wall_height_m + PLACE_ABOVE_FLOOR_M])
 
 
-def plan_pick(scene: object, letter: str, cfg: CellConfig, *,
+def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
               margin_m: float = 0.003) -> PickPlan | None:
     """Grasp and place for one perceived piece; None when the piece is not in the scene or no
     grasp keeps both open fingers at least `margin_m` from every neighbour."""
@@ -223,10 +224,10 @@ def plan_pick(scene: object, letter: str, cfg: CellConfig, *,
                     time.perf_counter() - start)
 
 
-def order_picks(scene: object, tcp_position_m: np.ndarray) -> list[str]:
+def order_picks(scene: Scene, tcp_position_m: np.ndarray) -> list[str]:
     """The scene's isolated pieces, nearest to the gripper (horizontally) first."""
     tcp = np.asarray(tcp_position_m, float)[:2]
-    iso = set(getattr(scene, "isolated", []))
+    iso = set(scene.isolated)
     pieces = [pc for pc in perceived_pieces(scene) if pc.letter in iso]
     return [pc.letter for pc in sorted(
         pieces, key=lambda pc: (float(np.linalg.norm(pc.centroid_m[:2] - tcp)), pc.letter))]

@@ -7,15 +7,16 @@ the pair in contact nearest to the end effector.
    `soma_bt.vision.arrows`) first, then the reverse, then the arrow turned by +-30 and +-60
    degrees (fallbacks when the arrow's path is blocked).
 3. For a direction u and each piece of the pair as the pushed one, the push runs through the
-   pushed piece's centre of mass: the TCP starts behind it (its leading pad face `gap_m`
-   from the piece), at push height (fingertips `push_tip_height_m` above the table), and
+   pushed piece's centre of mass (or up to 9 mm beside it, away from the partner, when the
+   gripper would otherwise graze the partner): the TCP starts behind it (its leading pad face
+   `gap_m` from the piece), at push height (fingertips `push_tip_height_m` above the table), and
    drives it by the shortest length L (searched in 2 mm steps) after which the pair is at
    least clearance + margin apart, without the pushed piece coming closer to a third piece
    than it was (or than the clearance) anywhere along the way.
 4. The gripper's swept footprint (closed pads, plus the gripper body over pieces taller than
    the pads' top, grown by `sweep_margin_m`) must not touch any piece but the pushed one, the
    pushed piece must stay in the workspace, and the path must be inside the safety box.
-Among the feasible pushes of the best direction the shortest one is taken.
+Among the feasible pushes of the best direction the most central, then the shortest, is taken.
 """
 
 from __future__ import annotations
@@ -40,15 +41,16 @@ from soma_bt.planning.virtual_world import (
     swept_xy,
 )
 from soma_bt.soma.distance import piece_distance
+from soma_bt.vision.scene import Scene
 
-FALLBACK_TURNS_DEG = (180.0, 30.0, -30.0, 60.0, -60.0)
+FALLBACK_TURNS_DEG = (180.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0)
 
 
 @dataclass
 class PushOptions:
     """Knobs of the push planner."""
 
-    margin_m: float = 0.008          # the pair ends at least clearance + margin apart
+    margin_m: float = 0.012          # the pair ends at least clearance + margin apart
     speed_mps: float = 0.08
     push_tip_height_m: float = 0.003  # fingertips above the table while pushing
     gap_m: float = 0.006             # leading pad face to the pushed piece at the start
@@ -56,6 +58,7 @@ class PushOptions:
     max_length_m: float = 0.15
     step_m: float = 0.002
     workspace_margin_m: float = 0.01
+    line_offsets_m: tuple[float, ...] = (0.0, 0.003, 0.006, 0.009)  # away from the partner
 
 
 @dataclass
@@ -69,6 +72,7 @@ class PushCandidate:
     end_m: np.ndarray
     length_m: float                 # how far the pushed piece moves
     rank: int                       # 0 = the arrow, then the fallbacks in order
+    offset_m: float = 0.0           # push line's shift from the COM, away from the partner
 
 
 def _rear_face(piece: PerceivedPiece, u: np.ndarray, n: np.ndarray, w: float,
@@ -85,24 +89,39 @@ def _rear_face(piece: PerceivedPiece, u: np.ndarray, n: np.ndarray, w: float,
 def push_length(pushed: PerceivedPiece, partner: PerceivedPiece, others: list[PerceivedPiece],
                 u: np.ndarray, target_m: float, clearance_m: float,
                 opts: PushOptions) -> float | None:
-    """Shortest displacement of `pushed` along u (2,) that leaves it `target_m` from the
-    partner without approaching any other piece (below its start distance or the clearance)
-    on the way; None when no length up to `max_length_m` works."""
-    d0 = {o.letter: piece_distance(pushed.geometry(), o.geometry()) for o in others}
-    d_partner0 = piece_distance(pushed.geometry(), partner.geometry())
-    steps = int(opts.max_length_m / opts.step_m)
-    for k in range(1, steps + 1):
-        moved = pushed.translated(u * k * opts.step_m)
-        geo = moved.geometry()
+    """Shortest displacement of `pushed` along u (2,) (to `step_m`) that leaves it `target_m`
+    from the partner without approaching any other piece (below its start distance or the
+    clearance) on the way; None when no length up to `max_length_m` works. Coarse steps of
+    4 x `step_m` first, then the last coarse interval refined."""
+    geo0 = pushed.geometry()
+    near = [o for o in others if piece_distance(geo0, o.geometry()) < opts.max_length_m + 0.05]
+    floors = {o.letter: min(piece_distance(geo0, o.geometry()), clearance_m) - 5e-4
+              for o in near}
+    d_partner0 = piece_distance(geo0, partner.geometry())
+
+    def state(length: float) -> str:
+        geo = pushed.translated(u * length).geometry()
         d_partner = piece_distance(geo, partner.geometry())
         if d_partner < d_partner0 - 5e-4:
-            return None                    # the push drives the piece into its partner
-        for o in others:
-            floor = min(d0[o.letter], clearance_m) - 5e-4
-            if piece_distance(geo, o.geometry()) < floor:
-                return None
-        if d_partner >= target_m:
-            return k * opts.step_m
+            return "blocked"              # the push drives the piece into its partner
+        if any(piece_distance(geo, o.geometry()) < floors[o.letter] for o in near):
+            return "blocked"
+        return "done" if d_partner >= target_m else "short"
+
+    coarse = 4 * opts.step_m
+    prev = 0.0
+    for k in range(1, int(opts.max_length_m / coarse) + 1):
+        length = k * coarse
+        st = state(length)
+        if st == "blocked":
+            return None
+        if st == "done":
+            for j in range(1, 4):
+                fine = prev + j * opts.step_m
+                if state(fine) == "done":
+                    return fine
+            return length
+        prev = length
     return None
 
 
@@ -149,8 +168,9 @@ def _directions(contact: PerceivedContact) -> list[tuple[int, np.ndarray]]:
 
 
 def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg: CellConfig,
-                    opts: PushOptions) -> list[PushCandidate]:
-    """Every feasible push separating one contact's pair (see the module doc), arrow first."""
+                    opts: PushOptions, first_only: bool = False) -> list[PushCandidate]:
+    """Every feasible push separating one contact's pair (see the module doc), arrow first;
+    with `first_only`, only those of the first direction that has any."""
     by_letter = {pc.letter: pc for pc in pieces}
     if not set(contact.pair) <= set(by_letter):
         return []
@@ -161,40 +181,47 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
     envelope = SafetyEnvelope.from_config(cfg)
     out = []
     for rank, u in _directions(contact):
+        if first_only and out:
+            break
         n = np.array([-u[1], u[0]])
         for name in contact.pair:
             pushed = by_letter[name]
             partner = by_letter[contact.pair[1] if name == contact.pair[0] else contact.pair[0]]
-            com = pushed.centroid_m[:2]
-            w = float(com @ n)
-            rear = _rear_face(pushed, u, n, w, pad_w / 2)
-            if not math.isfinite(rear):
-                continue
-            start_s = rear - pad_t - opts.gap_m          # TCP coordinate along u
-            start_xy = com + (start_s - float(com @ u)) * u
             others = [o for o in pieces if o.letter not in contact.pair]
-            length = push_length(pushed, partner, others, u, target, cfg.task.clearance_m,
-                                 opts)
-            if length is None:
-                continue
-            end_xy = start_xy + (opts.gap_m + length) * u
-            if not _inside_workspace(pushed.translated(u * length), cfg,
-                                     opts.workspace_margin_m):
-                continue
-            if not _sweep_clear(start_xy, end_xy, u, pushed, pieces, cfg, opts):
-                continue
-            start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
-            lift = np.array([0.0, 0.0, 0.08])
-            try:
-                envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
-                                    min(1.0, cfg.safety.max_accel_mps2), "push")
-            except SafetyError:
-                continue
-            out.append(PushCandidate(contact, name, u, start, end, length, rank))
+            com = pushed.centroid_m[:2]
+            away = 1.0 if float((com - partner.centroid_m[:2]) @ n) >= 0 else -1.0
+            length = None
+            for offset in opts.line_offsets_m:
+                w = float(com @ n) + away * offset
+                rear = _rear_face(pushed, u, n, w, pad_w / 2)
+                if not math.isfinite(rear):
+                    break
+                start_s = rear - pad_t - opts.gap_m      # TCP coordinate along u
+                start_xy = w * n + start_s * u
+                if length is None:
+                    length = push_length(pushed, partner, others, u, target,
+                                         cfg.task.clearance_m, opts)
+                    if length is None:
+                        break
+                end_xy = start_xy + (opts.gap_m + length) * u
+                if not _inside_workspace(pushed.translated(u * length), cfg,
+                                         opts.workspace_margin_m):
+                    break
+                if not _sweep_clear(start_xy, end_xy, u, pushed, pieces, cfg, opts):
+                    continue
+                start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
+                lift = np.array([0.0, 0.0, 0.08])
+                try:
+                    envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
+                                        min(1.0, cfg.safety.max_accel_mps2), "push")
+                except SafetyError:
+                    break
+                out.append(PushCandidate(contact, name, u, start, end, length, rank, offset))
+                break
     return out
 
 
-def plan_push(scene: object, cfg: CellConfig, tcp_position_m: np.ndarray, *,
+def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
               options: PushOptions | None = None) -> PushPlan | None:
     """The push for the contact nearest the end effector (the next ones when its pushes are
     all blocked); None when no contact has a feasible push."""
@@ -206,10 +233,10 @@ def plan_push(scene: object, cfg: CellConfig, tcp_position_m: np.ndarray, *,
                       key=lambda c: float(np.linalg.norm(np.asarray(c.region_centre_m)[:2]
                                                          - tcp)))
     for contact in contacts:
-        cands = push_candidates(contact, pieces, cfg, opts)
+        cands = push_candidates(contact, pieces, cfg, opts, first_only=True)
         if not cands:
             continue
-        best = min(cands, key=lambda c: (c.rank, c.length_m))
+        best = min(cands, key=lambda c: (c.rank, c.offset_m, c.length_m))
         return PushPlan(tuple(contact.pair), best.pushed, best.start_m, best.end_m,
                         opts.speed_mps, time.perf_counter() - start)
     return None

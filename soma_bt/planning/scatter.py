@@ -1,27 +1,41 @@
 """The scatter planner (paper §4.3, §5.1): one dynamic strike chosen in the virtual world.
 
-1. Candidates. For each of `directions` horizontal directions u and each perceived piece, a
-   central strike: the TCP line runs through the piece's centre of mass along u, at a fingertip
-   height that clears every piece the gripper body would pass over. A candidate is kept when
-   the closed fingers reach that piece first (no other piece lies in the fingers' path before
-   it), the contact pose is reachable, and the strike fits the safety envelope. The contact
-   point is the TCP position at which the leading finger pad touches the piece.
-2. Ranking. The paper's rule is the baseline: the direction of maximum impulse, i.e. the
-   largest arm effective mass 1 / (n^T J M^-1 J^T n) at the contact pose. Beyond the paper,
-   candidates are also ranked by the open workspace ahead of the formation along u and by how
-   squarely the line crosses the formation; the baseline and the best others (different
-   pieces or directions) are simulated.
-3. Speed (the paper's feedback routine). Start from the analytic speed of eqs (20)-(21) that
-   makes the struck piece slide the spread the formation needs; roll the strike out in the
-   virtual world; raise the speed from the error between the desired and the predicted minimum
-   gap (gap grows about as v^2, so v <- v sqrt(g* / g), limited to x1.15..x1.8), back off by
-   bisection when a piece leaves the workspace or the arm refuses the speed, stop when the
-   desired gap (clearance + margin) is reached. Otherwise the best speed that loses no piece.
-4. Robustness. The best few candidates are re-run with parameters drawn around the estimate
-   (the estimate's uncertainty); the strike with the best mean outcome wins — most isolated
-   pieces, then the largest minimum gap, and no piece lost.
+1. Candidates. Along `directions` horizontal directions u (a grid turned `direction_offset_deg`
+   from the formation's face normals: face-on impacts on several faces at once are the least
+   predictable) and for each perceived piece, a central strike: the TCP line runs through the
+   piece's centre of mass along u, at a fingertip height that lets the gripper body pass over
+   every piece it meets first. A candidate is kept when the closed fingers reach that piece
+   first, the contact pose is reachable (IK), and — at its speed — the strike fits the safety
+   envelope and the primitive's own check (`motion.plan_strike`: reach, joint speeds). The
+   contact point is the TCP position at which the leading finger pad touches the piece.
+2. Ranking. The paper's rule is the baseline and always searched first: the direction of
+   maximum impulse, i.e. the largest arm effective mass 1 / (n^T J M^-1 J^T n) at the contact
+   pose. The others follow by a prior that favours open workspace ahead of the formation
+   (measured on the shipped formations, the effective mass barely predicts success).
+3. Speed: the paper's feedback routine, per candidate. Start from the analytic speed of eqs
+   (20)-(21) (`physics.impulse.strike_speed_for_distance`) at which the struck piece would
+   slide the spread the formation needs (capped below the speed that would slide it out of
+   the open space); roll out; raise the speed from the error between the desired and the
+   predicted minimum gap (the gap grows about as v^2: v <- v sqrt(g*/g), limited to
+   x1.15..x1.8), bisect back when a piece is lost (or rests within `border_m` of the
+   workspace border) or the arm refuses the speed; stop when the desired gap (clearance +
+   margin) is reached.
+4. Robustness, beyond the paper. Rollouts do not run on the estimate alone: iteration k of
+   every candidate runs on uncertainty sample k (common random numbers) — parameters drawn
+   around the estimate, poses jittered by the perception noise, the cube pitch spread by
+   `pitch_spread_m` around the modelled one (vision reports solid cubes of the nominal edge;
+   the modelled piece has a `cube_joint_m` joint between its cubes, as the cell's pieces).
+   The best (candidate, speed) arms then go through successive halving on further samples.
+   The winner: no piece lost in any sample (nor within 10 % of a speed that lost one), then
+   the best mean outcome — isolated pieces, a bonus for all of them, the minimum gap up to
+   the desired one.
+5. The plan reports the rollout of the chosen strike in the virtual world of the scene (the
+   estimate, no jitter) as its prediction.
 
-All rollouts of one step run in parallel in `RolloutWorkers` (one process per core).
+All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the rollout
+budget (`rollout_budget`: 18 for 6-7 pieces) keeps a decision near 2 s on this machine. The outcome
+of a strike on a packed formation is chaotic (sub-millimetre differences change which pieces
+separate), so a prediction is a distribution, not a certainty: see benchmarks/planning.py.
 """
 
 from __future__ import annotations
@@ -49,6 +63,10 @@ from soma_bt.planning.virtual_world import (
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
 from soma_bt.soma.distance import clusters
+from soma_bt.vision.scene import Scene
+
+LOST_PENALTY = 6.0   # value of one lost piece (a lost piece fails the whole run)
+LOSS_SPEED_MARGIN = 0.9  # a strike within 10 % of a speed that lost a piece counts as risky
 
 
 @dataclass
@@ -57,22 +75,31 @@ class ScatterOptions:
 
     margin_m: float = 0.01            # desired gap = clearance + margin
     directions: int = 16              # strike directions tried around the formation
-    candidates: int = 4               # candidates simulated
-    iterations: int = 4               # feedback rounds per candidate
-    finalists: int = 2                # candidates re-run under parameter uncertainty
-    samples: int = 2                  # parameter samples per finalist
+    direction_offset_deg: float = 7.5  # grid offset from the pieces' face normals (face-on
+                                       # impacts on several faces at once are the least
+                                       # predictable)
+    offsets: tuple[float, ...] = (0.0,)  # strike lines' sideways offsets (cube sizes)
+    iterations: int = 3               # feedback rounds per candidate
+    rollouts: int | None = None       # rollout budget (None: see `rollout_budget`)
+    search_share: float = 0.5         # share of the budget for the feedback search
+    samples: int = 8                  # uncertainty samples (0: plan on the estimate alone)
     param_spread: float = 0.1         # relative half-width of the parameter samples
-    pose_sigma_m: float = 0.001       # perceived-position noise of the samples (per axis)
-    yaw_sigma_rad: float = 0.01       # perceived-yaw noise of the samples
-    border_m: float = 0.015           # a predicted rest this close to the workspace border
+    pose_sigma_m: float = 0.0005      # perceived-position noise of the samples (per axis)
+    yaw_sigma_rad: float = 0.004      # perceived-yaw noise of the samples
+    cube_joint_m: float = 0.0005      # modelled joint between a piece's cubes: pitch =
+                                      # edge + joint (vision reports solid edge-size cubes)
+    pitch_spread_m: float = 0.001     # the samples' pitch spread around that (full width)
+    border_m: float = 0.03            # a predicted rest this close to the workspace border
                                       # counts as half lost
     tip_height_m: float = 0.004       # fingertips above the table while striking
     min_speed_mps: float = 0.15
+    spread_per_piece: float = 2.0     # seed: the struck piece slides this many desired gaps
+                                      # per piece of the formation
     mode: str = "line"                # rollout mode (see virtual_world)
     seed: int = 0
 
 
-@dataclass
+@dataclass(eq=False)
 class StrikeCandidate:
     """A geometrically possible central strike and its ranking features."""
 
@@ -163,17 +190,32 @@ def _line_candidate(pieces: list[PerceivedPiece], u: np.ndarray, w: float, cfg: 
     return hit, np.array([*contact_xy, tip + g.tcp_above_tip_m])
 
 
+def formation_yaw(pieces: list[PerceivedPiece]) -> float:
+    """Dominant yaw (rad, modulo a quarter turn) of the pieces' faces: the circular mean of
+    their most horizontal axes' directions with period pi/2."""
+    acc = 0j
+    for pc in pieces:
+        rot = np.asarray(pc.rotation, float)
+        k = int(np.argmin(np.abs(rot[2, :])))
+        acc += complex(math.cos(4 * math.atan2(rot[1, k], rot[0, k])),
+                       math.sin(4 * math.atan2(rot[1, k], rot[0, k])))
+    return math.atan2(acc.imag, acc.real) / 4.0 if abs(acc) > 1e-9 else 0.0
+
+
 def strike_candidates(pieces: list[PerceivedPiece], cfg: CellConfig, vw: VirtualWorld,
                       n_directions: int = 16, tip_height_m: float = 0.004,
-                      offsets: tuple[float, ...] = (0.0,)) -> list[StrikeCandidate]:
-    """Strikes the fingers can deliver (see module doc) along `n_directions` directions, on
-    lines through each piece's centre of mass shifted sideways by `offsets` (fractions of a
-    cube; 0 = the paper's central impact), with the effective arm mass and the open space;
-    sorted by the ranking prior (best first)."""
+                      offsets: tuple[float, ...] = (0.0,),
+                      direction_offset_deg: float = 7.5) -> list[StrikeCandidate]:
+    """Strikes the fingers can deliver (see module doc) along `n_directions` directions
+    (a grid turned `direction_offset_deg` from the formation's face normals), on lines
+    through each piece's centre of mass shifted sideways by `offsets` (fractions of a cube;
+    0 = the paper's central impact), with the effective arm mass and the open space; sorted
+    by the ranking prior (best first)."""
     centre = np.vstack([pc.cubes_m for pc in pieces])[:, :2].mean(axis=0)
+    base = formation_yaw(pieces) + math.radians(direction_offset_deg)
     out: list[StrikeCandidate] = []
     for k in range(n_directions):
-        ang = 2.0 * math.pi * k / n_directions
+        ang = base + 2.0 * math.pi * k / n_directions
         u = np.array([math.cos(ang), math.sin(ang)])
         n = np.array([-u[1], u[0]])
         open_space = _open_space(pieces, u, cfg)
@@ -207,7 +249,7 @@ def strike_candidates(pieces: list[PerceivedPiece], cfg: CellConfig, vw: Virtual
     m_max = max(c.effective_mass_kg for c in out)
     s_max = max(max(c.open_space_m for c in out), 1e-6)
     for c in out:
-        c.prior = (0.4 * c.effective_mass_kg / m_max + 0.4 * max(c.open_space_m, 0.0) / s_max
+        c.prior = (0.2 * c.effective_mass_kg / m_max + 0.6 * max(c.open_space_m, 0.0) / s_max
                    + 0.2 * c.squareness)
     central = [c for c in out if abs(c.offset_m) < 1e-3] or out
     max(central, key=lambda c: c.effective_mass_kg).baseline = True
@@ -256,10 +298,11 @@ def outcome_value(r: RolloutResult, n_pieces: int, desired_gap_m: float,
     done = not r.lost and len(r.isolated) == n_pieces
     gap = min(max(r.min_gap_m, 0.0), desired_gap_m) / desired_gap_m
     risk = border_risk(r, cfg, border_m) if cfg is not None and border_m > 0 else 0
-    return len(r.isolated) + (1.0 if done else 0.0) + 0.5 * gap - 3.0 * len(r.lost) - 1.5 * risk
+    return (len(r.isolated) + (1.0 if done else 0.0) + 0.5 * gap
+            - LOST_PENALTY * len(r.lost) - 0.5 * LOST_PENALTY * risk)
 
 
-@dataclass
+@dataclass(eq=False)
 class _Search:
     """The feedback speed search of one candidate."""
 
@@ -272,17 +315,18 @@ class _Search:
     border_m: float
     v_ok: float = 0.0
     v_bad: float = math.inf
-    best: RolloutResult | None = None
-    best_value: float = -math.inf
+    v_lost_seen: float = math.inf     # lowest speed at which a rollout lost a piece
     done: bool = False
     history: list[tuple[float, float, int, int]] = field(default_factory=list)
 
     def update(self, r: RolloutResult, v_min: float) -> None:
+        """The paper's feedback step: the next speed from this rollout's outcome (raise from
+        the gap error, bisect back after a loss or a refusal); sets `done` when the desired
+        gap is reached or the speed stops changing."""
         v = self.speed
-        value = outcome_value(r, self.n_pieces, self.desired, self.cfg, self.border_m)
         self.history.append((round(v, 3), round(r.min_gap_m, 4), len(r.isolated), len(r.lost)))
-        if value > self.best_value:
-            self.best, self.best_value = r, value
+        if r.lost:
+            self.v_lost_seen = min(self.v_lost_seen, v)
         if not r.ok or r.lost or border_risk(r, self.cfg, self.border_m):
             self.v_bad = min(self.v_bad, v)
             nxt = 0.5 * (self.v_ok + v) if self.v_ok > 0 else 0.7 * v
@@ -303,10 +347,11 @@ class _Search:
 
 
 def seed_speed(cand: StrikeCandidate, pieces: list[PerceivedPiece], params: PhysicalParams,
-               desired_gap_m: float) -> tuple[float, float]:
+               desired_gap_m: float, spread_per_piece: float = 2.0) -> tuple[float, float]:
     """Analytic speeds (eqs (20)-(21), finite arm mass): the first guess, at which the struck
-    piece alone would slide the spread the formation needs (about one desired gap per piece),
-    and the bound at which it would slide the whole open space ahead (a piece would be lost)."""
+    piece alone would slide the spread the formation needs (`spread_per_piece` desired gaps
+    per piece: the impulse is shared along the formation), and the bound at which it would
+    slide the whole open space ahead (a piece would be lost)."""
     mu = float(np.mean(list(params.friction_piece_table.values())))
 
     def speed(distance_m: float) -> float:
@@ -315,7 +360,8 @@ def seed_speed(cand: StrikeCandidate, pieces: list[PerceivedPiece], params: Phys
                                          m_arm_eff=cand.effective_mass_kg,
                                          m_piece=params.mass_kg[cand.piece])
 
-    return speed(desired_gap_m * len(pieces)), speed(cand.open_space_m + 0.05)
+    return (speed(spread_per_piece * desired_gap_m * len(pieces)),
+            speed(cand.open_space_m + 0.05))
 
 
 def perturbed_params(params: PhysicalParams, spread: float,
@@ -334,8 +380,11 @@ def perturbed_params(params: PhysicalParams, spread: float,
 
 def perturbed_spec(spec: WorldSpec, opts: ScatterOptions, rng: np.random.Generator) -> WorldSpec:
     """A sample of what the scene may really be: parameters drawn around the estimate, every
-    piece moved and turned by the perception noise; the pieces settle when it is built."""
-    pieces = tuple(pc.translated(rng.normal(0.0, opts.pose_sigma_m, 2))
+    piece moved and turned by the perception noise and its cube spacing drawn in
+    modelled pitch +- pitch_spread / 2; the pieces settle when it is built."""
+    delta = float(rng.uniform(-0.5, 0.5)) * opts.pitch_spread_m
+    pieces = tuple(pc.with_pitch(pc.cube_pitch_m + delta)
+                   .translated(rng.normal(0.0, opts.pose_sigma_m, 2))
                    .turned(float(rng.normal(0.0, opts.yaw_sigma_rad))) for pc in spec.pieces)
     params = perturbed_params(spec.params, opts.param_spread, rng)
     return WorldSpec(spec.cfg, params, pieces, spec.home_q, settle_s=0.5).keyed()
@@ -356,7 +405,7 @@ def _max_safe_speed(cand: StrikeCandidate, cfg: CellConfig, vw: VirtualWorld) ->
 # The planner
 
 
-def plan_scatter(scene: object, cfg: CellConfig, params: PhysicalParams,
+def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                  tcp_position_m: np.ndarray, *, options: ScatterOptions | None = None,
                  workers: RolloutWorkers | None = None) -> ScatterPlan | None:
     """Plan one scatter strike for a perceived scene with estimated parameters (never the
@@ -364,7 +413,8 @@ def plan_scatter(scene: object, cfg: CellConfig, params: PhysicalParams,
     or no strike is possible. `workers`: a pool to reuse (default: one for this call)."""
     opts = options or ScatterOptions()
     start = time.perf_counter()
-    pieces = perceived_pieces(scene)
+    pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
+              for pc in perceived_pieces(scene)]
     if len(pieces) < 2 or all(len(c) == 1 for c in clusters(
             [pc.geometry() for pc in pieces], cfg.task.clearance_m)):
         return None
@@ -379,65 +429,143 @@ def plan_scatter(scene: object, cfg: CellConfig, params: PhysicalParams,
             pool.close()
 
 
+def rollout_budget(opts: ScatterOptions, n_pieces: int) -> int:
+    """Rollouts per decision: the option, else 18 for 6-7 pieces (about 2 s on this 2-core
+    machine) and 160 / pieces for fewer (their one-strike singulation is within reach, and
+    their rollouts are cheaper)."""
+    if opts.rollouts:
+        return opts.rollouts
+    return 18 if n_pieces >= 6 else max(18, int(160 / max(n_pieces, 1)))
+
+
+@dataclass(eq=False)
+class _Arm:
+    """One strike (candidate at a speed) and its values on the uncertainty samples."""
+
+    search: _Search
+    result: RolloutResult
+    values: dict[int, float] = field(default_factory=dict)   # sample index -> value
+    losses: int = 0                                           # samples that lost a piece
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(list(self.values.values()))) if self.values else -math.inf
+
+    def record(self, sample: int, r: RolloutResult, value: float) -> None:
+        """Add one sample's outcome."""
+        self.values[sample] = value
+        self.losses += int(bool(r.lost) or not r.ok)
+
+    def key(self) -> tuple[bool, float, int]:
+        """Ranking: no piece lost in any sample (and not within 10 % of a speed that lost
+        one) first, then the mean value."""
+        safe = (self.losses == 0 and self.result.strike.speed_mps
+                <= LOSS_SPEED_MARGIN * self.search.v_lost_seen)
+        return (safe, self.mean, len(self.values))
+
+
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
           pool: RolloutWorkers, start: float) -> ScatterPlan | None:
     spec: WorldSpec = vw.spec
     pieces = list(spec.pieces)
     n = len(pieces)
     desired = cfg.task.clearance_m + opts.margin_m
-    cands = strike_candidates(pieces, cfg, vw, opts.directions, opts.tip_height_m)
+    budget = rollout_budget(opts, n)
+    cands = strike_candidates(pieces, cfg, vw, opts.directions, opts.tip_height_m, opts.offsets,
+                              opts.direction_offset_deg)
+    queue = _select(cands, len(cands))
+    rng = np.random.default_rng(opts.seed)
+    n_specs = max(opts.samples, opts.iterations)
+    samples = ([perturbed_spec(spec, opts, rng) for _ in range(n_specs)] if opts.samples
+               else [spec])
+
+    def value(r: RolloutResult) -> float:
+        return outcome_value(r, n, desired, cfg, opts.border_m)
+
+    # Phase 1: the paper's feedback routine, candidates side by side; iteration k of every
+    # candidate runs on uncertainty sample k (common random numbers).
     searches: list[_Search] = []
-    for c in _select(cands, max(opts.candidates * 2, opts.candidates)):
+    arms: list[_Arm] = []
+    used = 0
+    phase1 = max(1, int(budget * opts.search_share))
+    n_cands = max(1, phase1 // opts.iterations)
+    while len(searches) < n_cands and queue:
+        c = queue.pop(0)
         cap = _max_safe_speed(c, cfg, vw)
         if cap < opts.min_speed_mps:
             continue
-        v_seed, v_open = seed_speed(c, pieces, params, desired)
+        v_seed, v_open = seed_speed(c, pieces, params, desired, opts.spread_per_piece)
         v0 = min(max(min(v_seed, 0.8 * v_open), opts.min_speed_mps), cap)
         search = _Search(c, v0, cap, desired, n, cfg, opts.border_m)
         search.v_bad = max(1.2 * v_open, 1.15 * v0)
         searches.append(search)
-        if len(searches) >= opts.candidates:
-            break
-    if not searches:
-        return None
-    rollouts = 0
-    for _ in range(opts.iterations):
-        active = [s for s in searches if not s.done]
+    for k in range(opts.iterations):
+        active = [s for s in searches if not s.done][:max(0, phase1 - used)]
         if not active:
             break
-        results = pool.run([RolloutJob(spec, s.cand.strike(s.speed), opts.mode)
-                            for s in active])
-        rollouts += len(results)
+        sample = samples[k % len(samples)]
+        results = pool.run([RolloutJob(sample, s.cand.strike(s.speed), opts.mode,
+                                       tag=f"sample{k % len(samples)}") for s in active])
+        used += len(results)
         for s, r in zip(active, results, strict=True):
+            if r.ok:
+                arm = _Arm(s, r)
+                arm.record(k % len(samples), r, value(r))
+                arms.append(arm)
             s.update(r, opts.min_speed_mps)
-    ranked = sorted((s for s in searches if s.best is not None and s.best.ok),
-                    key=lambda s: -s.best_value)
-    if not ranked:
+    arms = [a for a in arms if math.isfinite(a.mean)]
+    if not arms:
         return None
-    finalists = ranked[:max(1, opts.finalists)]
-    robust = {id(s): [s.best_value] for s in finalists}
-    if opts.samples > 0:
-        rng = np.random.default_rng(opts.seed)
-        sample_specs = [perturbed_spec(spec, opts, rng) for _ in range(opts.samples)]
-        jobs = [RolloutJob(sp, s.best.strike, opts.mode, tag=f"sample{i}")
-                for s in finalists for i, sp in enumerate(sample_specs)]
-        results = pool.run(jobs)
-        rollouts += len(results)
-        for k, s in enumerate(finalists):
-            for r in results[k * opts.samples:(k + 1) * opts.samples]:
-                robust[id(s)].append(outcome_value(r, n, desired, cfg, opts.border_m))
-    chosen = max(finalists, key=lambda s: (float(np.mean(robust[id(s)])), s.best_value))
-    best = chosen.best
+    # Phase 2: successive halving of the best strikes on further samples.
+    arms.sort(key=lambda a: a.key(), reverse=True)
+    pool_arms: list[_Arm] = []
+    for a in arms:
+        if not any(a.search is b.search and abs(a.result.strike.speed_mps
+                                                - b.result.strike.speed_mps) < 0.03
+                   for b in pool_arms):
+            pool_arms.append(a)
+    left = budget - used - 1
+    width = max(1, min(len(pool_arms), left // max(1, (len(samples) + 1) // 2)))
+    pool_arms = pool_arms[:width]
+    while len(samples) > 1 and left > 0 and pool_arms:
+        jobs, owners = [], []
+        per_arm = max(1, min(left // len(pool_arms), (len(samples) + 1) // 2))
+        for i, sample in enumerate(samples):
+            for a in pool_arms:
+                if i not in a.values and sum(1 for o in owners if o[0] is a) < per_arm:
+                    jobs.append(RolloutJob(sample, a.result.strike, opts.mode,
+                                           tag=f"sample{i}"))
+                    owners.append((a, i))
+        jobs, owners = jobs[:left], owners[:left]
+        if not jobs:
+            break
+        for (a, i), r in zip(owners, pool.run(jobs), strict=True):
+            a.record(i, r, value(r))
+            if r.lost:
+                a.search.v_lost_seen = min(a.search.v_lost_seen, r.strike.speed_mps)
+        used += len(jobs)
+        left = budget - used - 1
+        if len(pool_arms) == 1:
+            break
+        pool_arms.sort(key=lambda a: a.key(), reverse=True)
+        pool_arms = pool_arms[:max(1, len(pool_arms) // 2)]
+    chosen = max(pool_arms or arms, key=lambda a: a.key())
+    # The prediction reported with the plan: the strike in the virtual world of the scene.
+    best = pool.run([RolloutJob(spec, chosen.result.strike, opts.mode, tag="nominal")])[0]
+    used += 1
+    if not best.ok:
+        best = chosen.result
     described = []
     for s in searches:
         d = s.cand.describe()
-        d.update(history=s.history, value=round(s.best_value, 3),
-                 robust_value=(round(float(np.mean(robust[id(s)])), 3)
-                               if id(s) in robust else None),
-                 speed_mps=round(s.best.strike.speed_mps, 4) if s.best else None,
-                 chosen=s is chosen)
+        mine = [a for a in arms if a.search is s]
+        d.update(history=s.history,
+                 arms=[{"speed_mps": round(a.result.strike.speed_mps, 3),
+                        "mean_value": round(a.mean, 3), "samples": len(a.values)}
+                       for a in mine],
+                 chosen=s is chosen.search)
         described.append(d)
     return ScatterPlan(best.strike.piece, np.asarray(best.strike.contact_point_m, float),
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
-                       float(best.min_gap_m), list(best.isolated), list(best.lost), rollouts,
+                       float(best.min_gap_m), list(best.isolated), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described)

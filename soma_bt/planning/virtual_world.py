@@ -5,9 +5,12 @@ parameters, with the same UR5 and gripper as the cell, in which scatter strikes 
 No ground truth enters here (DESIGN §2): pieces come from a vision `Scene`, parameters from the
 caller (an estimate or a parameter file), never from the simulated reality.
 
-Rollouts. A `VirtualWorld` is built once per decision; every rollout rebuilds the pieces at
-their settled perceived poses (bodies removed and re-created, never moved by hand while
-simulating) and puts the arm at the start of the strike. Three ways to drive the strike:
+Rollouts. A `VirtualWorld` is built once per decision from a `WorldSpec`; every rollout starts
+from a fresh pybullet client with the pieces at their settled perceived poses (never moved by
+hand while simulating) and the arm at the start of the strike. (Re-creating only the bodies
+in the same client is not enough: Bullet keeps contact and solver caches across steps, and
+such a rollout depends on the ones before it; pybullet's saveState/restoreState is not
+bit-identical either.) Three ways to drive the strike:
 
 - ``"full"``: the cell's own `motion.strike` primitive from the home pose (transit, settle,
   line, retract) — the reference, slow (about 3 s of simulated transit before the line).
@@ -23,8 +26,8 @@ simulating) and puts the arm at the start of the strike. Three ways to drive the
   validates both against ``"full"``.
 
 Every rollout ends when all pieces are at rest (checked every 4 steps after the line, twice in
-a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout in a world
-built from the same `WorldSpec` gives the same result in any process.
+a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout of the same
+`WorldSpec` gives the same result in any process and in any order.
 """
 
 from __future__ import annotations
@@ -48,16 +51,17 @@ from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.distance import PieceGeometry, isolated, pairwise_distances, quaternion_matrix
+from soma_bt.soma.distance import PieceGeometry, isolated, pairwise_distances
 from soma_bt.soma.pieces import PIECES
+from soma_bt.vision.scene import Scene
 
 # How the cell executes a strike (mirrors `SimCell.strike`: approach, follow-through and
 # retract distances; the strike acceleration is the envelope's strike cap).
 STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
 STRIKE_RETRACT_M = 0.06
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
-REST_SPEED_MPS = 0.01            # a piece this slow slides < 0.02 mm more (v^2 / 2 mu g)
-REST_SPIN_RAD_S = 0.15
+REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
+REST_SPIN_RAD_S = 0.2
 
 _UNIT_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 
@@ -132,6 +136,13 @@ class PerceivedPiece:
         return replace(self, origin_m=com + rz @ (np.asarray(self.origin_m, float) - com),
                        rotation=rz @ np.asarray(self.rotation, float))
 
+    def with_pitch(self, pitch_m: float) -> PerceivedPiece:
+        """The same piece with another cube spacing, its centre of mass kept in place."""
+        cells_mean = PIECES[self.letter].cells.mean(axis=0)
+        rot = np.asarray(self.rotation, float)
+        origin = self.centroid_m - rot @ (cells_mean * pitch_m)
+        return replace(self, origin_m=origin, pitch_m=float(pitch_m))
+
     def translated(self, delta_m: np.ndarray) -> PerceivedPiece:
         """The same piece moved by a world vector (3,) (or (2,) in the table plane)."""
         d = np.zeros(3)
@@ -150,18 +161,18 @@ class PerceivedContact:
     arrow_end_m: np.ndarray
 
 
-def perceived_pieces(scene: Any) -> list[PerceivedPiece]:
+def perceived_pieces(scene: Scene) -> list[PerceivedPiece]:
     """The pieces of a vision `Scene` as planner pieces (missing pieces are simply absent)."""
     out = []
     for sp in scene.pieces:
         pose = sp.pose
         out.append(PerceivedPiece(sp.letter, np.asarray(pose.origin_m, float),
                                   np.asarray(pose.rotation, float), float(pose.cube_size_m),
-                                  float(getattr(sp, "confidence", 1.0))))
+                                  float(sp.confidence)))
     return out
 
 
-def perceived_contacts(scene: Any) -> list[PerceivedContact]:
+def perceived_contacts(scene: Scene) -> list[PerceivedContact]:
     """The contacts of a vision `Scene` (pair, overlap-region centre, 3-D push arrow)."""
     out = []
     for c in scene.contacts:
@@ -170,12 +181,6 @@ def perceived_contacts(scene: Any) -> list[PerceivedContact]:
                                     np.asarray(c.arrow_start_m, float),
                                     np.asarray(c.arrow_end_m, float)))
     return out
-
-
-def min_gap(pieces: list[PerceivedPiece]) -> float:
-    """Smallest distance between any two pieces (inf for fewer than two)."""
-    d = pairwise_distances([pc.geometry() for pc in pieces])
-    return min(d.values()) if d else math.inf
 
 
 # ----------------------------------------------------------------------------------------
@@ -404,21 +409,22 @@ class VirtualWorld:
     """A `SimWorld` (estimated parameters) with the cell's arm and the perceived pieces."""
 
     def __init__(self, spec: WorldSpec) -> None:
-        cfg = spec.cfg
         self.spec = spec
-        self.cfg = cfg
-        self.world = SimWorld(cfg, spec.params)
-        self.robot = SimRobot(self.world.client, np.asarray(cfg.robot.base_position_m),
-                              math.radians(cfg.robot.base_yaw_deg), UR5Params(),
-                              cfg.gripper_geometry(), cfg.camera_in_flange())
-        self.world.apply_gripper_contact(self.robot.body_id, self.robot.link_ids)
+        self.cfg = spec.cfg
         self.home_q = np.asarray(spec.home_q, float)
-        self._order: list[str] = []
         self._start: tuple[PerceivedPiece, ...] = tuple(spec.pieces)
-        self._place_pieces()
+        self._build()
         if spec.settle_s > 0:
             self.world.settle(spec.settle_s)
             self._start = tuple(self.current_pieces())
+            self._clean = False
+
+    def _build(self) -> None:
+        """A fresh pybullet client with the table, the arm at home and the start pieces."""
+        self.world = SimWorld(self.cfg, self.spec.params)
+        self.robot = self._load_robot()
+        self._place_pieces()
+        self._clean = True
 
     @classmethod
     def from_pieces(cls, pieces: list[PerceivedPiece], cfg: CellConfig, params: PhysicalParams,
@@ -433,6 +439,7 @@ class VirtualWorld:
         probe.robot.reset_joints(home, opening_m=0.0)
         probe.world.settle(settle_s)
         probe._start = tuple(probe.current_pieces())
+        probe._clean = False
         probe.spec = WorldSpec(cfg, params, probe._start, home).keyed()
         return probe
 
@@ -441,21 +448,30 @@ class VirtualWorld:
         """The pieces' poses every rollout starts from."""
         return list(self._start)
 
+    def _load_robot(self) -> SimRobot:
+        cfg = self.cfg
+        robot = SimRobot(self.world.client, np.asarray(cfg.robot.base_position_m),
+                         math.radians(cfg.robot.base_yaw_deg), UR5Params(),
+                         cfg.gripper_geometry(), cfg.camera_in_flange())
+        self.world.apply_gripper_contact(robot.body_id, robot.link_ids)
+        return robot
+
     # --- pieces -----------------------------------------------------------------------------
     def _place_pieces(self) -> None:
         for pc in self._start:
             self.world.add_piece(pc.letter, np.asarray(pc.origin_m, float), pc.quaternion_xyzw(),
                                  pitch_m=pc.cube_pitch_m)
-        self._order = [pc.letter for pc in self._start]
         self.robot.reset_joints(self.home_q, opening_m=0.0)
 
     def reset(self) -> None:
-        """Pieces back at their start poses (bodies re-created, at rest), arm at home."""
-        for letter in reversed(self._order):
-            if letter in self.world.pieces:
-                self.world.remove_piece(letter)
-            self.world.removed.discard(letter)
-        self._place_pieces()
+        """Start over: a fresh client with the pieces at their start poses and the arm at
+        home. Bullet keeps internal state across steps (contact and solver caches) that
+        removing and re-creating bodies does not clear, so a rollout rebuilt that way would
+        depend on the ones before it; a fresh client makes every rollout reproducible."""
+        if self._clean:
+            return
+        self.world.close()
+        self._build()
 
     def current_pieces(self) -> list[PerceivedPiece]:
         """The pieces' poses in the virtual world now."""
@@ -489,6 +505,7 @@ class VirtualWorld:
         """Simulate one strike from the spec's poses until the pieces rest; see module doc."""
         t_wall = time.perf_counter()
         self.reset()
+        self._clean = False
         world = self.world
         t0 = world.sim_time_s
         plan = self.plan(strike)
@@ -607,9 +624,3 @@ class VirtualWorld:
             sorted(lost), contact.get("piece"), contact.get("speed"), rest,
             world.sim_time_s - t0, int(round((world.sim_time_s - t0) / world.dt_s)),
             time.perf_counter() - t_wall, None, tag)
-
-
-def blocks_geometries(blocks: list[dict], size_m: float) -> list[PieceGeometry]:
-    """`PieceGeometry` of run-summary BLOCKs."""
-    return [PieceGeometry(b["piece"], np.asarray(b["cubes"], float),
-                          quaternion_matrix(b["quaternion"]), size_m) for b in blocks]

@@ -13,6 +13,7 @@ With `n_workers=0` the pool runs the jobs in the calling process (same code, no 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -23,6 +24,7 @@ from multiprocessing.connection import Connection, wait
 from soma_bt.planning.virtual_world import RolloutResult, Strike, VirtualWorld, WorldSpec
 
 _PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
+CACHE_WORLDS = 10   # virtual worlds a worker keeps (a decision's scene and its samples)
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class RolloutJob:
 class WorldCache:
     """The last `capacity` virtual worlds built, by spec key (least recently used dropped)."""
 
-    def __init__(self, capacity: int = 4) -> None:
+    def __init__(self, capacity: int = CACHE_WORLDS) -> None:
         self.capacity = capacity
         self._worlds: OrderedDict[str, VirtualWorld] = OrderedDict()
 
@@ -73,17 +75,14 @@ class WorldCache:
 def _worker_main(conn: Connection) -> None:
     """Worker loop: receive jobs, send results, stop on None."""
     cache = WorldCache()
-    try:
+    with contextlib.suppress(EOFError, KeyboardInterrupt):   # the pool went away: just stop
         while True:
             job = conn.recv()
             if job is None:
                 break
             conn.send(cache.run(job))
-    except (EOFError, KeyboardInterrupt):
-        pass
-    finally:
-        cache.close()
-        conn.close()
+    cache.close()
+    conn.close()
 
 
 class RolloutWorkers:
@@ -95,6 +94,7 @@ class RolloutWorkers:
         self.rollouts = 0
         self.busy_s = 0.0
         self.fallback_reason: str | None = None
+        self._held: dict[int, OrderedDict[str, None]] = {}
         self._local = WorldCache() if self.n_workers == 0 else None
         self._procs: list[mp.process.BaseProcess] = []
         self._conns: list[Connection] = []
@@ -137,32 +137,40 @@ class RolloutWorkers:
         return [r for r in results if r is not None]
 
     def _run_parallel(self, jobs: list[RolloutJob], results: list[RolloutResult | None]) -> None:
-        pending = list(enumerate(jobs))[::-1]
+        """Keep every worker busy; a free worker takes the next job whose world it already
+        holds (so each sample world is built once), else the next job."""
+        pending = list(enumerate(jobs))
         running: dict[Connection, int] = {}
+
+        def give(conn: Connection) -> None:
+            held = self._held.setdefault(id(conn), OrderedDict())
+            pick = next((k for k, (_, job) in enumerate(pending) if job.spec.key in held), 0)
+            i, job = pending.pop(pick)
+            held[job.spec.key] = None
+            held.move_to_end(job.spec.key)
+            while len(held) > CACHE_WORLDS:
+                held.popitem(last=False)
+            conn.send(job)
+            running[conn] = i
+
         for conn in self._conns:
             if pending:
-                i, job = pending.pop()
-                conn.send(job)
-                running[conn] = i
+                give(conn)
         while running:
             for conn in wait(list(running)):
                 i = running.pop(conn)
                 results[i] = conn.recv()
                 if pending:
-                    j, job = pending.pop()
-                    conn.send(job)
-                    running[conn] = j
+                    give(conn)
 
     def close(self) -> None:
         """Stop the workers (or drop the in-process worlds)."""
         if self._local is not None:
             self._local.close()
         for conn in self._conns:
-            try:
+            with contextlib.suppress(BrokenPipeError, OSError):   # the worker is already gone
                 conn.send(None)
                 conn.close()
-            except (BrokenPipeError, OSError):
-                pass
         for proc in self._procs:
             proc.join(timeout=2.0)
             if proc.is_alive():
@@ -170,3 +178,4 @@ class RolloutWorkers:
                 proc.join(timeout=1.0)
         self._conns.clear()
         self._procs.clear()
+        self._held.clear()

@@ -1,0 +1,108 @@
+"""Shared set-up for the planning tests (scenes come from rendered frames through `perceive`)
+and the planners' 2-D footprint geometry."""
+
+import math
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.sim.cell import SimCell
+from soma_bt.planning.virtual_world import (
+    PerceivedPiece,
+    clip_to_strip,
+    convex_hull_xy,
+    perceived_pieces,
+    polygon_distance,
+    polygons_overlap,
+    rectangle_xy,
+    swept_xy,
+)
+from soma_bt.soma.distance import isolated, pairwise_distances
+from soma_bt.soma.formation import load_formation
+from soma_bt.vision.scene import perceive
+
+CFG = CellConfig()
+S = CFG.task.cube_size_m
+
+
+def yaw_quat(yaw_rad: float) -> np.ndarray:
+    """Quaternion [x, y, z, w] of a turn about z."""
+    return np.array([0.0, 0.0, math.sin(yaw_rad / 2), math.cos(yaw_rad / 2)])
+
+
+def cell_with(cfg: CellConfig, placements: list[tuple[str, float, float, float]],
+              seed: int = 0) -> SimCell:
+    """A simulated cell with flat pieces placed at (letter, x, y, yaw) (set-up only)."""
+    cell = SimCell(cfg, None, seed=seed)
+    for letter, x, y, yaw in placements:
+        cell.world.add_piece(letter, np.array([x, y, S / 2]), yaw_quat(yaw))
+    cell.world.settle(1.0)
+    return cell
+
+
+def formation_cell(name: str, cfg: CellConfig = CFG, seed: int = 0) -> SimCell:
+    """A simulated cell with a shipped formation."""
+    return SimCell(cfg, load_formation(name), seed=seed)
+
+
+def perceived(cell: SimCell, cfg: CellConfig = CFG):
+    """The scene vision perceives in a frame rendered at the cell's current pose."""
+    return perceive(cell.capture(), cfg)
+
+
+def true_outcome(cell: SimCell, cfg: CellConfig = CFG) -> tuple[float, list[str], list[str]]:
+    """Evaluation only: true minimum gap, isolated pieces and lost pieces."""
+    geoms = cell.world.geometries()
+    lost = cell.world.lost_pieces()
+    d = pairwise_distances([g for g in geoms if g.letter not in lost])
+    return (min(d.values()) if d else math.inf,
+            isolated([g for g in geoms if g.letter not in lost], cfg.task.clearance_m), lost)
+
+
+# --- geometry ------------------------------------------------------------------------------
+
+def test_hull_rectangle_and_distance():
+    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float)
+    hull = convex_hull_xy(pts)
+    assert len(hull) == 4
+    a = rectangle_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.5, 0.25)
+    b = rectangle_xy(np.array([2.0, 0.0]), np.array([0.0, 1.0]), 0.5, 0.5)
+    assert polygon_distance(a, b) == pytest.approx(1.0)
+    assert not polygons_overlap(a, b)
+    c = rectangle_xy(np.array([0.9, 0.2]), np.array([1.0, 1.0]), 0.5, 0.5)
+    assert polygons_overlap(a, c) and polygon_distance(a, c) == 0.0
+
+
+def test_sweep_and_strip_clipping():
+    sq = rectangle_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.5, 0.5)
+    swept = swept_xy(sq, np.array([3.0, 0.0]))
+    assert np.ptp(swept[:, 0]) == pytest.approx(4.0)
+    part = clip_to_strip(sq, np.array([0.0, 1.0]), 0.25, 1.0)
+    assert part[:, 1].min() == pytest.approx(0.25) and part[:, 1].max() == pytest.approx(0.5)
+    assert len(clip_to_strip(sq, np.array([0.0, 1.0]), 0.6, 1.0)) == 0
+
+
+def test_perceived_piece_geometry_follows_its_pose():
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    pc = PerceivedPiece("L", np.array([0.0, 0.4, S / 2]), rot, S)
+    assert pc.cubes_m.shape == (4, 3)
+    assert pc.top_m() == pytest.approx(S)
+    moved = pc.translated(np.array([0.01, 0.0]))
+    assert np.allclose(moved.cubes_m - pc.cubes_m, [0.01, 0.0, 0.0])
+    turned = pc.turned(math.pi / 2)
+    assert np.allclose(turned.centroid_m, pc.centroid_m)
+    assert len(pc.cube_polygons_xy()) == 4
+
+
+def test_scene_adapter_reads_what_vision_perceived():
+    cell = formation_cell("three-a")
+    try:
+        scene = perceived(cell)
+        pieces = perceived_pieces(scene)
+        assert sorted(pc.letter for pc in pieces) == ["L", "T", "V"]
+        truth = {g.letter: g.centres_m.mean(axis=0) for g in cell.world.geometries()}
+        for pc in pieces:      # evaluation only: vision's poses are close to the truth
+            assert np.linalg.norm(pc.centroid_m - truth[pc.letter]) < 0.004
+    finally:
+        cell.close()

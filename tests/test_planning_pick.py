@@ -1,0 +1,105 @@
+"""The pick planner: grasps across a narrow side, centred over the piece, refused when a
+finger would touch a neighbour; place above the bin; nearest pieces first; grasps planned
+from frames work in the simulated cell."""
+
+import math
+
+import numpy as np
+import pytest
+from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived
+
+from soma_bt.planning.pick import (
+    finger_clearance,
+    grasp_candidates,
+    order_picks,
+    place_position,
+    plan_pick,
+)
+from soma_bt.planning.virtual_world import perceived_pieces
+
+
+def test_grasp_is_across_one_cube_and_near_the_centre_of_mass():
+    cell = cell_with(CFG, [("L", -0.05, 0.45, 0.3)])
+    try:
+        scene = perceived(cell)
+        plan = plan_pick(scene, "L", CFG)
+        assert plan is not None
+        piece = perceived_pieces(scene)[0]
+        assert S + 0.004 < plan.opening_m <= S + 0.021          # across one cube
+        com = piece.centroid_m[:2]
+        assert np.linalg.norm(plan.grasp_m[:2] - com) < 0.75 * S
+        # the closing axis is one of the piece's horizontal axes
+        axis = np.array([math.cos(plan.yaw_rad), math.sin(plan.yaw_rad)])
+        rot = piece.rotation
+        assert max(abs(axis @ rot[:2, 0]), abs(axis @ rot[:2, 1])) > 0.999
+        z_tip = plan.grasp_m[2] - CFG.gripper_geometry().tcp_above_tip_m
+        assert 0.002 < z_tip < S / 2
+        # evaluation: the grasp holds in the simulated cell, and the piece goes to the bin
+        m = cell.pick("L", plan.grasp_m, plan.yaw_rad, plan.opening_m)
+        assert m.run().value == "SUCCEEDED", m.error
+        assert cell.place().run().value == "SUCCEEDED"
+    finally:
+        cell.close()
+
+
+def test_pick_refuses_a_grasp_whose_finger_would_touch_a_neighbour():
+    cell = formation_cell("seven-a")       # T is boxed in by A, Z, V and L
+    try:
+        scene = perceived(cell)
+        assert plan_pick(scene, "T", CFG) is None
+        pieces = {pc.letter: pc for pc in perceived_pieces(scene)}
+        others = [pc for k, pc in pieces.items() if k != "T"]
+        for c in grasp_candidates(pieces["T"], CFG):
+            assert finger_clearance(c, c.width_m + 0.008, pieces["T"], others, CFG) < 0.003
+    finally:
+        cell.close()
+
+
+def test_close_neighbour_steers_the_grasp_and_the_fingers_stay_clear():
+    # V alone would be grasped across its corner cube; an L 8 mm away blocks that side.
+    cell = cell_with(CFG, [("V", 0.0, 0.45, 0.0), ("L", 0.0 + 2 * S + 0.008, 0.45, 0.0)])
+    try:
+        scene = perceived(cell)
+        plan = plan_pick(scene, "V", CFG)
+        assert plan is not None
+        pieces = {pc.letter: pc for pc in perceived_pieces(scene)}
+        blocked = [c for c in grasp_candidates(pieces["V"], CFG)
+                   if finger_clearance(c, c.width_m + 0.008, pieces["V"], [pieces["L"]],
+                                       CFG) < 0.003]
+        assert blocked, "the neighbour should block some grasps"
+        for c in blocked:   # the plan is none of the blocked grasps
+            assert np.linalg.norm(c.centre_xy - plan.grasp_m[:2]) > 1e-3 or \
+                abs(math.sin(c.yaw_rad - plan.yaw_rad)) > 0.5
+        m = cell.pick("V", plan.grasp_m, plan.yaw_rad, plan.opening_m)
+        assert m.run().value == "SUCCEEDED", m.error     # no neighbour touched on descent
+    finally:
+        cell.close()
+
+
+def test_picks_nearest_to_the_gripper_first_and_place_above_the_bin():
+    cell = cell_with(CFG, [("V", -0.12, 0.36, 0.0), ("T", 0.10, 0.56, 0.0),
+                           ("Z", 0.0, 0.45, 0.5)])
+    try:
+        scene = perceived(cell)
+        assert order_picks(scene, np.array([-0.12, 0.30, 0.3])) == ["V", "Z", "T"]
+        assert order_picks(scene, np.array([0.15, 0.60, 0.3]))[0] == "T"
+    finally:
+        cell.close()
+    b = CFG.bin
+    for letter in "VLTZABP":
+        pos = place_position(CFG, letter)
+        assert abs(pos[0] - b.centre_m[0]) < b.size_m[0] / 2 - 0.02
+        assert abs(pos[1] - b.centre_m[1]) < b.size_m[1] / 2 - 0.02
+        assert pos[2] > b.wall_height_m
+
+
+@pytest.mark.parametrize("letter", ["V", "Z", "P"])
+def test_planned_grasps_of_scattered_pieces_hold(letter):
+    cell = cell_with(CFG, [(letter, 0.02, 0.44, 0.7)])
+    try:
+        plan = plan_pick(perceived(cell), letter, CFG)
+        assert plan is not None
+        m = cell.pick(letter, plan.grasp_m, plan.yaw_rad, plan.opening_m)
+        assert m.run().value == "SUCCEEDED", m.error
+    finally:
+        cell.close()

@@ -1,0 +1,123 @@
+"""The scatter planner: candidates (the paper's max-impulse baseline among them), safe and
+reachable strikes, and strikes planned from rendered frames that, executed in the simulated
+reality, lose no piece and singulate formations in one strike (judged with the true state)."""
+
+import numpy as np
+import pytest
+from test_planning_helpers import CFG, formation_cell, perceived, true_outcome
+
+from soma_bt.physics.params import nominal_params
+from soma_bt.planning.scatter import (
+    ScatterOptions,
+    outcome_value,
+    plan_scatter,
+    seed_speed,
+    strike_candidates,
+)
+from soma_bt.planning.virtual_world import (
+    RolloutResult,
+    VirtualWorld,
+    check_strike_envelope,
+    perceived_pieces,
+)
+from soma_bt.planning.workers import RolloutWorkers
+
+SHIPPED = ["three-a", "three-b", "three-c", "four-a", "four-b", "four-c"]
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with RolloutWorkers() as workers:
+        yield workers
+
+
+def test_candidates_reach_their_piece_first_and_the_baseline_has_max_impulse():
+    cell = formation_cell("four-a")
+    scene = perceived(cell)
+    tcp = cell.tcp_position()
+    cell.close()
+    vw = VirtualWorld.from_pieces(perceived_pieces(scene), CFG, nominal_params(CFG), tcp)
+    try:
+        cands = strike_candidates(vw.start_pieces, CFG, vw)
+        assert len(cands) >= 8
+        baseline = [c for c in cands if c.baseline]
+        assert len(baseline) == 1
+        assert baseline[0].effective_mass_kg == max(c.effective_mass_kg for c in cands)
+        for c in cands[:6]:
+            r = vw.rollout(c.strike(0.4))
+            assert r.ok and r.contact_piece == c.piece
+            assert abs(np.linalg.norm(c.direction) - 1.0) < 1e-9 and c.direction[2] == 0.0
+        v_seed, v_open = seed_speed(cands[0], vw.start_pieces, nominal_params(CFG), 0.03)
+        assert 0.1 < v_seed < v_open < 3.0
+    finally:
+        vw.close()
+
+
+def test_outcome_value_prefers_isolation_and_punishes_losses():
+    def result(iso: list[str], lost: list[str], gap: float) -> RolloutResult:
+        return RolloutResult(None, [], gap, iso, lost)
+
+    a = outcome_value(result(["A", "B", "C"], [], 0.03), 3, 0.03)
+    b = outcome_value(result(["A"], [], 0.001), 3, 0.03)
+    c = outcome_value(result(["A", "B"], ["C"], 0.05), 3, 0.03)
+    assert a > b > c
+
+
+def test_plan_is_safe_reachable_and_explained(pool):
+    cell = formation_cell("three-a")
+    try:
+        scene = perceived(cell)
+        plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
+                            workers=pool)
+        assert plan is not None and plan.rollouts > 10
+        assert 0.0 < plan.speed_mps <= CFG.safety.max_strike_speed_mps
+        from soma_bt.planning.virtual_world import Strike
+        strike = Strike(plan.piece, plan.contact_point_m, plan.direction, plan.speed_mps)
+        assert check_strike_envelope(strike, CFG) is None
+        assert plan.predicted_blocks and plan.planning_time_s > 0
+        assert any(d["chosen"] for d in plan.candidates)
+        assert any(d["baseline"] for d in plan.candidates)
+        # the same scene, the same plan: rollouts are deterministic in any worker
+        again = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
+                             workers=pool)
+        assert np.allclose(again.contact_point_m, plan.contact_point_m)
+        assert again.speed_mps == plan.speed_mps
+    finally:
+        cell.close()
+
+
+def test_no_plan_when_nothing_is_clustered(pool):
+    from test_planning_helpers import cell_with
+    cell = cell_with(CFG, [("V", -0.08, 0.45, 0.0), ("T", 0.06, 0.45, 0.3)])
+    try:
+        assert plan_scatter(perceived(cell), CFG, nominal_params(CFG), cell.tcp_position(),
+                            workers=pool) is None
+    finally:
+        cell.close()
+
+
+def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
+    """Each shipped 3- and 4-piece formation: perceive, plan, strike the real (simulated)
+    cell, judge with the true distances. No strike may lose a piece; one strike must
+    singulate at least two of the six formations (the one-strike outcome of a packed
+    formation is chaotic: benchmarks/planning.py measures the rates)."""
+    singulated, report = [], []
+    for name in SHIPPED:
+        cell = formation_cell(name)
+        try:
+            plan = plan_scatter(perceived(cell), CFG, nominal_params(CFG),
+                                cell.tcp_position(), options=ScatterOptions(), workers=pool)
+            assert plan is not None, name
+            motion = cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
+            motion.run()
+            assert motion.error is None, f"{name}: {motion.error}"
+            assert motion.result["contact_piece"] == plan.piece
+            cell.world.settle(3.0)
+            gap, iso, lost = true_outcome(cell)
+            report.append(f"{name}: isolated {''.join(iso) or '-'} lost {lost}")
+            assert not lost, f"{name}: the strike lost {lost}"
+            if len(iso) == len(cell.world.pieces):
+                singulated.append(name)
+        finally:
+            cell.close()
+    assert len(singulated) >= 2, "; ".join(report)

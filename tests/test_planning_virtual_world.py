@@ -1,0 +1,108 @@
+"""The virtual world: built from a perceived scene and estimated parameters, its rollouts
+agree with the cell's strike primitive, are deterministic across processes, and predict the
+simulated reality (gap 0) within 2 cm on average."""
+
+import numpy as np
+import pybullet as p
+import pytest
+from test_planning_helpers import CFG, formation_cell, perceived
+
+from soma_bt.physics.params import nominal_params
+from soma_bt.planning.scatter import plan_scatter, strike_candidates
+from soma_bt.planning.virtual_world import (
+    Strike,
+    VirtualWorld,
+    check_strike_envelope,
+    perceived_pieces,
+    strike_profile,
+    strike_waypoints,
+)
+from soma_bt.planning.workers import RolloutJob, RolloutWorkers
+
+
+def centres(blocks: list[dict]) -> dict[str, np.ndarray]:
+    return {b["piece"]: np.mean(np.asarray(b["cubes"], float), axis=0) for b in blocks}
+
+
+@pytest.fixture(scope="module")
+def three_a():
+    """The perceived three-a formation, its virtual world and a strike on it."""
+    cell = formation_cell("three-a")
+    scene = perceived(cell)
+    tcp = cell.tcp_position()
+    cell.close()
+    pieces = [pc.with_pitch(pc.cube_size_m + 0.0005) for pc in perceived_pieces(scene)]
+    vw = VirtualWorld.from_pieces(pieces, CFG, nominal_params(CFG), tcp)
+    cands = strike_candidates(vw.start_pieces, CFG, vw)
+    yield scene, vw, cands
+    vw.close()
+
+
+def test_world_uses_the_given_parameters_and_perceived_poses(three_a):
+    scene, vw, _ = three_a
+    params = nominal_params(CFG)
+    for letter, body in vw.world.piece_ids.items():
+        mass = p.getDynamicsInfo(body, -1, physicsClientId=vw.world.client)[0]
+        assert mass == pytest.approx(params.mass_kg[letter])
+    seen = {pc.letter: pc.centroid_m for pc in perceived_pieces(scene)}
+    for pc in vw.start_pieces:      # settled once: the perceived poses, to a millimetre
+        assert np.linalg.norm(pc.centroid_m[:2] - seen[pc.letter][:2]) < 1e-3
+
+
+def test_short_rollouts_agree_with_the_full_strike_primitive(three_a):
+    _, vw, cands = three_a
+    strike = cands[0].strike(0.6)
+    full = vw.rollout(strike, "full")
+    assert full.ok and full.contact_piece == strike.piece
+    for mode in ("line", "near"):
+        r = vw.rollout(strike, mode)
+        assert r.ok and r.contact_piece == strike.piece and r.at_rest
+        a, b = centres(full.blocks), centres(r.blocks)
+        err = np.mean([np.linalg.norm(a[k] - b[k]) for k in a])
+        assert err < 0.003, f"{mode} rollout differs from the full strike by {err:.4f} m"
+        assert r.steps < full.steps / 3
+
+
+def test_rollouts_are_deterministic_in_workers(three_a):
+    _, vw, cands = three_a
+    jobs = [RolloutJob(vw.spec, c.strike(v)) for c in cands[:2] for v in (0.5, 0.8)]
+    here = [vw.rollout(j.strike) for j in jobs]
+    with RolloutWorkers(2) as pool:
+        there = pool.run(jobs)
+        assert pool.fallback_reason is None
+    assert [r.blocks for r in here] == [r.blocks for r in there]
+
+
+def test_strike_waypoints_follow_the_cell_and_the_envelope():
+    s = Strike("V", np.array([0.0, 0.40, 0.02]), np.array([1.0, 0.0, 0.0]), 1.0)
+    prof = strike_profile(1.0, CFG)
+    pts = strike_waypoints(s, CFG)
+    assert np.allclose(pts[0], s.contact_point_m - prof.approach_m * s.direction)
+    assert check_strike_envelope(s, CFG) is None
+    assert "max_strike_speed_mps" in check_strike_envelope(s.with_speed(2.0), CFG)
+
+
+def test_virtual_world_predicts_the_reality_at_gap_zero():
+    """The planner's strike for two shipped formations (perceived from frames, nominal
+    parameters = the truth at gap 0): predicted rest positions vs the real ones."""
+    errors = []
+    with RolloutWorkers() as pool:
+        for name in ("three-b", "four-a"):
+            cell = formation_cell(name)
+            try:
+                scene = perceived(cell)
+                start = {pc.letter: pc.centroid_m for pc in perceived_pieces(scene)}
+                plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
+                                    workers=pool)
+                motion = cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
+                motion.run()
+                assert motion.error is None
+                cell.world.settle(3.0)
+                pred, real = centres(plan.predicted_blocks), centres(cell.true_blocks())
+                moved = np.mean([np.linalg.norm(real[k][:2] - start[k][:2]) for k in real])
+                assert moved > 0.02, f"{name}: the strike should move the pieces"
+                errors.append(np.mean([np.linalg.norm(pred[k][:2] - real[k][:2])
+                                       for k in pred]))
+            finally:
+                cell.close()
+    assert np.mean(errors) < 0.02, f"mean predicted-vs-real position errors {errors} m"
