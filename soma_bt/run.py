@@ -8,6 +8,11 @@ run ends: SUCCESS, FAILURE, an exception, Ctrl-C / SIGTERM, or the tick budget.
 On the sim backend the summary's true-state fields come from the simulated cell's evaluation
 hooks (`true_blocks`, `lost`, `picks_log`); behaviours never see them. On dry-run they hold the
 perceived state.
+
+`--inject FAULT@N` (sim backend only, repeatable) injects simulated faults: `slip@N` (the N-th
+grasp slips during the lift), `knock@N[:PIECE]` (during the N-th push a piece is knocked off the
+table), `drop-frame@N` (the N-th capture delivers no frame); `@N-M` covers a range. See
+`soma_bt.cell.sim.faults`.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from py_trees.common import Status
 from soma_bt.behaviours.context import Event, TaskContext
 from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
+from soma_bt.cell.sim.faults import EVENT_OF, FaultPlan, FaultSyntaxError, parse_faults
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
 from soma_bt.planning.plans import ScatterPlan
 from soma_bt.soma.formation import Formation, FormationError, load_formation
@@ -79,6 +85,7 @@ class RunOptions:
     max_ticks: int = DEFAULT_MAX_TICKS
     log_dir: Path = Path("logs")
     progress: bool = True
+    inject: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -102,6 +109,7 @@ class Inputs:
     tree_file: Path
     tree_name: str
     params: PhysicalParams
+    faults: FaultPlan = field(default_factory=FaultPlan)
 
 
 def prepare(options: RunOptions) -> Inputs:
@@ -135,6 +143,17 @@ def prepare(options: RunOptions) -> Inputs:
         problems += [str(p) for p in exc.problems]
     except ValueError as exc:
         problems.append(f"--random-pieces {options.random_pieces}: {exc}")
+    faults = FaultPlan()
+    try:
+        faults = parse_faults(options.inject)
+    except FaultSyntaxError as exc:
+        problems += str(exc).splitlines()
+    if faults.faults and options.backend != "sim":
+        problems.append(f"--inject: faults are injected on the sim backend only, not "
+                        f"--backend {options.backend}")
+    if formation is not None:
+        problems += [f"--inject {f}: {f.piece} is not in formation {formation.name}"
+                     for f in faults.faults if f.piece and f.piece not in formation.letters]
     tree_file: Path | None = None
     try:
         tree_file = tree_path(options.tree)
@@ -156,7 +175,7 @@ def prepare(options: RunOptions) -> Inputs:
         raise InputError("\n".join(problems))
     assert cfg is not None and formation is not None and tree_file is not None
     assert params is not None
-    return Inputs(cfg, formation, tree_file, tree_file.stem, params)
+    return Inputs(cfg, formation, tree_file, tree_file.stem, params, faults)
 
 
 def make_cell(backend: str, inputs: Inputs, seed: int) -> Cell:
@@ -164,7 +183,7 @@ def make_cell(backend: str, inputs: Inputs, seed: int) -> Cell:
     if backend == "sim":
         from soma_bt.cell.sim.cell import SimCell
 
-        return SimCell(inputs.cfg, inputs.formation, seed=seed)
+        return SimCell(inputs.cfg, inputs.formation, seed=seed, faults=inputs.faults)
     if backend == "ur":
         from soma_bt.cell.ur.backend import UrCell
 
@@ -193,7 +212,8 @@ class StateTracker:
             record.initial = self.truth()
 
     def on_event(self, event: Event) -> None:
-        """Record initial / after-scatter / per-pick states."""
+        """Record initial / after-scatter / per-pick states (a pick seen undone is marked
+        failed)."""
         if event.kind == "scene":
             self.last_perceived = perceived_blocks(event.data["scene"])
             if self.truth is None and not self.record.initial:
@@ -216,6 +236,15 @@ class StateTracker:
                                           "time_s": round(self.cell.robot_time_s, 4),
                                           "table": {"blocks": table}})
             self.picked.append(piece)
+        elif event.kind == "unpicked":   # a look saw a placed piece back on the table
+            piece = event.data["piece"]
+            if piece in self.picked:
+                self.picked.remove(piece)
+            if not hasattr(self.cell, "picks_log"):
+                entry = next((p for p in reversed(self.record.picks)
+                              if p["piece"] == piece and "failed" not in p), None)
+                if entry is not None:
+                    entry["failed"] = "seen on the table again after the place"
 
     def finish(self, expected: list[str]) -> None:
         """Final state, lost pieces and the picks log at the end of the run."""
@@ -246,7 +275,8 @@ class Progress:
         """Print one line."""
         if event.kind not in self.KINDS:
             return
-        if event.kind == "action" and event.data.get("phase") != "start":
+        if event.kind == "action" and event.data.get("phase") not in ("start", "retry",
+                                                                      "fault"):
             return
         source = clean_name(event.source).split(".")[-1]
         tag = "ERROR " if event.kind == "error" else ""
@@ -310,6 +340,9 @@ def run(options: RunOptions, out: TextIO | None = None,
                        seed=options.seed,
                        recording=str(recording_path) if recording_path else None)
     ctx = TaskContext(cell, params=inputs.params, expected=inputs.formation.letters)
+    injector = getattr(cell, "injector", None)
+    if injector is not None:     # injected faults show in the progress lines and the recording
+        injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
     recorder: Recorder | None = None
     tree_logger: TreeLogger | None = None
     exit_code = EXIT_FAILURE
@@ -364,6 +397,10 @@ def run(options: RunOptions, out: TextIO | None = None,
         summary = _finish(root, cell, ctx, record, tracker,
                           recorder, status, inputs, summary_path)
     if options.progress:
+        for fault in injector.unfired() if injector is not None else []:
+            event = EVENT_OF[fault.kind]
+            out.write(f"note: --inject {fault}: not (fully) applied, the run had "
+                      f"{injector.counts[event]} {event}(s)\n")
         out.write(f"{status.value}: {summary['counts']} {summary['times']}\n"
                   f"summary: {summary_path}\n")
         if recording_path is not None:
@@ -432,6 +469,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                                              "recording")
     p.add_argument("--max-ticks", type=int, default=DEFAULT_MAX_TICKS)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--inject", action="append", default=[], metavar="FAULT@N",
+                   help="sim backend: inject a fault (repeatable): slip@N = the N-th grasp "
+                        "slips during the lift; knock@N[:PIECE] = during the N-th push a piece "
+                        "is knocked off the table; drop-frame@N = the N-th capture delivers no "
+                        "frame; @N-M = a range")
     p.set_defaults(func=_run_command)
 
     tree = subparsers.add_parser("tree", help="behaviour tree files: show, check")
@@ -450,7 +492,7 @@ def _run_command(args: argparse.Namespace) -> int:
         random_pieces=args.random_pieces, seed=args.seed, gap=args.gap, backend=args.backend,
         cell=args.cell, params=args.params, summary=args.summary, recording=args.recording,
         record=not args.no_recording, images=not args.no_images, max_ticks=args.max_ticks,
-        progress=not args.quiet)
+        progress=not args.quiet, inject=list(args.inject))
     try:
         result = run(options)
     except InputError as exc:

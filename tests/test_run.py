@@ -230,11 +230,7 @@ def test_sim_scatter_once_three_pieces(tmp_path) -> None:
     assert judge(s) == []
 
 
-@pytest.mark.parametrize("tree", [
-    "hybrid",
-    pytest.param("pure_push", marks=pytest.mark.xfail(
-        reason="the push planner finds no push for three-a's L-T contact yet")),
-])
+@pytest.mark.parametrize("tree", ["hybrid", "pure_push"])
 def test_sim_singulation_three_pieces(tmp_path, tree) -> None:
     pytest.importorskip("soma_bt.planning.pick", reason="pick planner not written yet")
     if tree == "pure_push":

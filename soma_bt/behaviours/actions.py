@@ -8,6 +8,11 @@ return FAILURE with the reason in its feedback message and in the task context's
 
 Planning and perception run inside one tick (they are synchronous calls); their wall time goes
 to the context's `compute_s`.
+
+Faults the tree recovers from: a dropped frame is captured again on the next tick (`Capture`'s
+`retries`); a piece whose place failed (the gripper was empty: the grasp slipped) is not picked,
+and a piece recorded as picked that a later look sees on the table again stops counting as
+picked (`Perceive`), so the tree picks it again.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from typing import Any
 
 import py_trees
 from py_trees.common import Status
-from py_trees.ports import BehaviourWithPorts, PortInformation
+from py_trees.ports import BehaviourWithPorts, PortInformation, convert_str_to_type
 
 from soma_bt.behaviours import blackboard as bb
 from soma_bt.behaviours.context import TaskContext
@@ -24,6 +29,16 @@ from soma_bt.cell.base import CellFault, Motion, MotionStatus
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.safety import SafetyError
 from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
+
+
+def parameter(value: Any, tp: type) -> Any:
+    """A constructor parameter as `tp`: from a tree file it arrives as a string (converted the
+    way the tree validator checks it), from Python as a value."""
+    if isinstance(value, str):
+        ok, converted = convert_str_to_type(value, tp)
+        if ok:
+            return converted
+    return tp(value)
 
 
 class SomaLeaf(BehaviourWithPorts):
@@ -38,6 +53,10 @@ class SomaLeaf(BehaviourWithPorts):
         self.feedback_message = message
         self.ctx.error(self.name, message)
         return Status.FAILURE
+
+    def picked_input(self) -> list[str]:
+        """The `picked` input without the pieces seen back on the table since their pick."""
+        return self.ctx.confirmed(self.get_input(bb.PICKED))
 
 
 class MotionLeaf(SomaLeaf):
@@ -102,26 +121,57 @@ class MotionLeaf(SomaLeaf):
 
 
 class Capture(MotionLeaf, register=False):
-    """Move to the scan pose, then take one RGB-D frame.
+    """Move to the scan pose, then take one RGB-D frame; a dropped (or late) frame is tried
+    again on the next tick, `retries` times (parameter, default 2; below 0 counts as 0).
 
-    Writes `frame` (Frame). RUNNING while moving; SUCCESS once the frame is written; FAILURE if
-    the move is refused or fails, or the camera delivers nothing.
+    Writes `frame` (Frame). RUNNING while moving and retrying; SUCCESS once the frame is
+    written; FAILURE if the move is refused or fails, or the camera delivered nothing
+    `retries` + 1 times in a row.
     """
 
     INPUT_PORTS: dict[str, PortInformation] = {}
     OUTPUT_PORTS = {bb.FRAME: bb.frame_port("the frame taken at the scan pose")}
+
+    def __init__(self, name: str, ctx: TaskContext, retries: int = 2, **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.retries = max(0, parameter(retries, int))
+        self.attempts = 0
+        self._at_scan = False
+
+    def initialise(self) -> None:
+        """Start the move to the scan pose, with no capture attempt yet."""
+        self.attempts, self._at_scan = 0, False
+        super().initialise()
 
     def start(self) -> Motion:
         """Start the move to the scan pose."""
         self.ctx.emit("action", self.name, "moving to the scan pose", phase="start")
         return self.ctx.cell.move_to_scan()
 
+    def update(self) -> Status:
+        """Move (see MotionLeaf), then capture; at the scan pose, capture again."""
+        if self._at_scan:
+            return self._capture()
+        return super().update()
+
     def finished(self, motion: Motion) -> Status:
-        """Capture and write the frame."""
+        """At the scan pose: capture."""
+        self._at_scan = True
+        return self._capture()
+
+    def _capture(self) -> Status:
+        """One capture attempt: SUCCESS with the frame written, RUNNING to retry, FAILURE."""
+        self.attempts += 1
         try:
             frame = self.ctx.cell.capture()
         except CellFault as exc:
-            return self.fail(f"camera: {exc}")
+            reason = str(exc) if str(exc).startswith("camera") else f"camera: {exc}"
+            if self.attempts > self.retries:
+                return self.fail(f"{reason}; no frame in {self.attempts} attempt(s), giving up")
+            self.feedback_message = (f"{reason}; retrying (retry {self.attempts} of "
+                                     f"{self.retries})")
+            self.ctx.emit("action", self.name, self.feedback_message, phase="retry")
+            return Status.RUNNING
         self._set_output(bb.FRAME, frame)
         self.feedback_message = "captured"
         self.ctx.emit("frame", self.name, "captured a frame", frame=frame)
@@ -150,7 +200,10 @@ class Perceive(SomaLeaf, register=False):
             return self.fail(f"vision: {exc}")
         self.ctx.stats.perceptions += 1
         letters = [p.letter for p in scene.pieces]
-        self.ctx.seen.update(letters)
+        for k in self.ctx.looked(letters):
+            self.ctx.error(self.name, f"{k} is on the table again after its place (it slipped "
+                                      "or fell out): not picked, it will be picked again")
+            self.ctx.emit("unpicked", self.name, f"{k} back on the table", piece=k)
         self._set_output(bb.SCENE, scene)
         self.feedback_message = (f"{len(letters)} pieces, {len(scene.clusters)} clusters, "
                                  f"isolated {''.join(scene.isolated) or '-'}")
@@ -215,8 +268,10 @@ class PickNearestIsolated(MotionLeaf, register=False):
     in the bin.
 
     Reads `scene` and its own `picked`; writes `picked` (the letter appended) once the piece is
-    in the bin. RUNNING while picking and placing; SUCCESS once placed; FAILURE when no
-    isolated piece can be grasped, or the pick or the place fails. Counts one pick when placed.
+    in the bin, and rewrites it without the pieces seen back on the table since their pick.
+    RUNNING while picking and placing; SUCCESS once placed; FAILURE when no isolated piece can
+    be grasped, or the pick or the place fails (e.g. the gripper is empty at the place: the
+    grasp slipped; the piece is then not picked). Counts one pick when placed.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
@@ -235,7 +290,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self.plan = None
         self._robot_t0 = self.ctx.cell.robot_time_s
         scene = self.get_input(bb.SCENE)
-        picked = list(self.get_last_output(bb.PICKED))
+        picked = self._picked_so_far()
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
             for letter in (k for k in order if k not in picked):
@@ -257,9 +312,10 @@ class PickNearestIsolated(MotionLeaf, register=False):
             self.stage = "place"
             self.feedback_message = f"placing {self.plan.piece}"
             return self.ctx.cell.place()
-        picked = list(self.get_last_output(bb.PICKED)) + [self.plan.piece]
+        picked = self._picked_so_far() + [self.plan.piece]
         self._set_output(bb.PICKED, picked)
         self.ctx.stats.picks += 1
+        self.ctx.placed_piece(self.plan.piece)
         self.feedback_message = f"picked {self.plan.piece}"
         self.ctx.emit("picked", self.name, self.feedback_message, piece=self.plan.piece,
                       picked=picked)
@@ -269,6 +325,15 @@ class PickNearestIsolated(MotionLeaf, register=False):
         """Start with the grasp."""
         self.stage = "pick"
         super().initialise()
+
+    def _picked_so_far(self) -> list[str]:
+        """`picked` as written so far, rewritten without the pieces seen back on the table."""
+        written = list(self.get_last_output(bb.PICKED))
+        picked = self.ctx.confirmed(written)
+        if picked != written:
+            self._set_output(bb.PICKED, picked)
+            self.ctx.back_on_table.difference_update(written)
+        return picked
 
     def terminate(self, new_status: Status) -> None:
         """Cancel on preemption; book the robot time spent picking and placing."""
@@ -292,7 +357,7 @@ class PlanPush(SomaLeaf, register=False):
         """Call the push planner."""
         from soma_bt.planning.push import plan_push  # planners load only when run
 
-        scene = without_picked(self.get_input(bb.SCENE), self.get_input(bb.PICKED))
+        scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
         with self.ctx.timed("planning"):
             plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position())
         if plan is None:

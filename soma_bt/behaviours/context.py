@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -83,6 +83,12 @@ class TaskContext:
     `expected` lists the piece letters the task must pick (a task specification, not a
     measurement); when None, the task is done once every piece ever perceived is picked.
     `hsv` optionally overrides the vision's colour thresholds.
+
+    What the looks so far say (kept by Perceive and the picking leaf through `looked` and
+    `placed_piece`): `seen`, every letter ever perceived; `unseen_looks`, per letter seen
+    before, how many looks in a row have missed it; `placed`, the letters placed in the bin and
+    not seen since; `back_on_table`, letters recorded as picked that a later look saw on the
+    table again (the grasp slipped): they are not picked.
     """
 
     cell: Cell
@@ -93,6 +99,9 @@ class TaskContext:
     sinks: list[EventSink] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     seen: set[str] = field(default_factory=set)
+    unseen_looks: dict[str, int] = field(default_factory=dict)
+    placed: list[str] = field(default_factory=list)
+    back_on_table: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -121,6 +130,37 @@ class TaskContext:
     def required_letters(self) -> set[str]:
         """The pieces the task must pick: `expected`, else every piece perceived so far."""
         return set(self.expected) if self.expected is not None else set(self.seen)
+
+    def looked(self, letters: Iterable[str]) -> list[str]:
+        """Book one look that saw `letters`. Returns the placed letters it saw on the table
+        again: from now on they are not picked (`confirmed` leaves them out)."""
+        now = set(letters)
+        for k in self.seen - now:
+            self.unseen_looks[k] = self.unseen_looks.get(k, 0) + 1
+        for k in now:
+            self.unseen_looks[k] = 0
+        self.seen |= now
+        back = [k for k in self.placed if k in now]
+        for k in back:
+            self.placed.remove(k)
+            self.back_on_table.add(k)
+            self.stats.picks -= 1
+        return back
+
+    def placed_piece(self, letter: str) -> None:
+        """Book a piece placed in the bin (the picking leaf has just counted the pick)."""
+        self.placed.append(letter)
+        self.back_on_table.discard(letter)
+
+    def confirmed(self, picked: Iterable[str]) -> list[str]:
+        """The picked letters without those seen back on the table since."""
+        return [k for k in picked if k not in self.back_on_table]
+
+    def missing(self, picked: Iterable[str], looks: int) -> list[str]:
+        """Pieces the task needs, not picked, seen before and missed by the last `looks` looks
+        in a row (a piece hidden from the first look on is not missing: it was never seen)."""
+        left = self.required_letters() - set(self.confirmed(picked))
+        return sorted(k for k in left if self.unseen_looks.get(k, 0) >= max(1, looks))
 
     @contextmanager
     def timed(self, what: str) -> Iterator[None]:

@@ -3,12 +3,14 @@
   <Include file="perceive.xml"/>
   <Include file="scatter.xml"/>
 
-  <!-- One strike and a look: SUCCESS when every piece is then isolated. Picks nothing. -->
+  <!-- One strike and a look: SUCCESS when every piece is then isolated and none has gone
+       missing from view (off the table). Picks nothing. -->
   <BehaviorTree ID="scatter_once">
     <Sequence name="scatter_once">
       <SubTree ID="PerceiveScene" name="PerceiveFirst" frame="{frame}" scene="{scene}"/>
       <SubTree ID="ScatterOnce" name="ScatterOnce" frame="{frame}" scene="{scene}"
                picked="{picked}" scatter_plan="{scatter_plan}"/>
+      <NoneMissing name="NoneLost" picked="{picked}" looks="1"/>
       <AllIsolated name="AllIsolated" scene="{scene}" picked="{picked}"/>
     </Sequence>
   </BehaviorTree>

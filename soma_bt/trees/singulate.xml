@@ -35,7 +35,9 @@
     </Fallback>
   </BehaviorTree>
 
-  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2). -->
+  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2).
+       A piece that has gone missing from view (knocked off the table) ends the rounds; the
+       final check then fails the tree, naming each piece left and where it is. -->
   <BehaviorTree ID="Singulate" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="Singulate">
@@ -44,12 +46,13 @@
           <Inverter name="NotAllPicked">
             <AllPicked scene="{scene}" picked="{picked}"/>
           </Inverter>
+          <NoneMissing name="NoneLost" picked="{picked}"/>
           <SubTree ID="PickAllIsolated" name="PickIsolated" scene="{scene}" picked="{picked}"/>
           <SubTree ID="PushNearestCluster" name="PushCluster" frame="{frame}" scene="{scene}"
                    picked="{picked}" push_plan="{push_plan}"/>
         </Sequence>
       </KeepRunningUntilFailure>
-      <AllPicked name="Done" scene="{scene}" picked="{picked}"/>
+      <AllPicked name="Done" scene="{scene}" picked="{picked}" report="true"/>
     </Fallback>
   </BehaviorTree>
 </root>

@@ -9,7 +9,11 @@ Evaluation hooks (`true_blocks`, `lost`, `picks_log`) expose the simulator's tru
 run summary and the tests; behaviours and planners must never read them (DESIGN §2).
 
 A piece placed in the bin is taken out of the simulation once released: it has left the cell,
-and keeping it would only cost contact computations.
+and keeping it would only cost contact computations. A place counts as a pick only when the
+piece ends in the bin; a place with an empty gripper (the grasp slipped) is refused.
+
+Injected faults (`faults`, a `FaultPlan`: slipped grasps, knocked pieces, dropped frames) are
+applied through small hooks by a `soma_bt.cell.sim.faults.FaultInjector`.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from soma_bt.cell.paths import (
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim import motion as primitives
+from soma_bt.cell.sim.faults import FaultInjector, FaultPlan
 from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, draw_true_params
@@ -69,7 +74,16 @@ class SimCellMotion:
             return self.status
         world = self._cell.world
         t0 = world.sim_time_s
-        status = self._motion.poll(self._cell.options.steps_per_poll)
+        faults = self._cell.injector
+        if faults is None:
+            status = self._motion.poll(self._cell.options.steps_per_poll)
+        else:  # one physics step at a time, so that a fault can act between steps
+            status = MotionStatus.RUNNING
+            for _ in range(self._cell.options.steps_per_poll):
+                faults.before_step(self._cell, self)
+                status = self._motion.poll(1)
+                if status is not MotionStatus.RUNNING:
+                    break
         self._cell._robot_time_s += world.sim_time_s - t0
         self._cell._tcp_path.append(self._cell.tcp_position())
         self.status = status
@@ -115,6 +129,7 @@ class SimCell:
     true_params: PhysicalParams | None = None
     options: SimOptions = field(default_factory=SimOptions)
     backend: str = "sim"
+    faults: FaultPlan | None = None
 
     def __post_init__(self) -> None:
         cfg = self.config
@@ -139,6 +154,8 @@ class SimCell:
         self._lost: set[str] = set()
         self._held: _Held | None = None
         self._picked: list[str] = []
+        self.injector = FaultInjector(self.faults) if self.faults and self.faults.faults \
+            else None
         if self.formation is not None:
             self.place_formation(self.formation)
         self.world.settle(self.options.settle_time_s, min_time_s=self.options.settle_time_s)
@@ -168,7 +185,10 @@ class SimCell:
         return self.world.sim_time_s
 
     def capture(self) -> Frame:
-        """Render one RGB-D frame from the eye-in-hand camera at its current pose."""
+        """Render one RGB-D frame from the eye-in-hand camera at its current pose (raises
+        CellFault for an injected dropped frame)."""
+        if self.injector is not None:
+            self.injector.before_capture(self)
         frame, _ = sim_camera.render(self.world.client, self.robot.camera_pose(),
                                      self.config.camera, self.world.sim_time_s,
                                      self.options.shadow)
@@ -218,7 +238,7 @@ class SimCell:
         _, grasp = checked_pick(self.envelope, grasp_m)
         # The table is recorded the moment the fingers close (the summary's picks[i].table).
         motion = self._start(primitives.pick(self.world, self.robot, grasp, yaw_rad, opening_m,
-                                             on_grasp=lambda *_: self._log_grasp(piece)),
+                                             on_grasp=lambda *_: self._on_grasp(piece)),
                              "pick", piece)
         self._held = _Held(piece, motion)
         return motion
@@ -227,6 +247,10 @@ class SimCell:
         """Carry the held piece over the bin and release it."""
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
+        if self.robot.held_piece != self._held.piece:   # the gripper's object detection
+            letter, self._held = self._held.piece, None
+            self._mark_failed(letter, "slipped: the gripper was empty at the place")
+            raise CellFault(f"place {letter}: the gripper is empty (the grasp slipped)")
         _, target = checked_place(self.envelope, self.config)
         return self._start(primitives.place(self.world, self.robot, target), "place",
                            self._held.piece)
@@ -243,11 +267,28 @@ class SimCell:
     # --- internals --------------------------------------------------------------------------
     def _start(self, motion: primitives.SimMotion, kind: str,
                piece: str | None = None) -> SimCellMotion:
+        if self.injector is not None:
+            self.injector.on_motion(self, kind)
         return SimCellMotion(self, motion, kind, piece)
+
+    def _on_grasp(self, piece: str) -> None:
+        self._log_grasp(piece)
+        if self.injector is not None:
+            self.injector.on_grasp(self, piece)
 
     def _log_grasp(self, piece: str) -> None:
         self.picks_log.append({"piece": piece, "time_s": round(self.world.sim_time_s, 4),
                                "table": {"blocks": self.world.blocks()}})
+
+    def _mark_failed(self, piece: str, why: str) -> None:
+        if self.picks_log and self.picks_log[-1]["piece"] == piece:
+            self.picks_log[-1].setdefault("failed", why)
+
+    def _in_bin(self, letter: str) -> bool:
+        b = self.config.bin
+        com = self.world.cube_centres(letter).mean(axis=0)
+        return bool(np.all(np.abs(com[:2] - np.asarray(b.centre_m)) <= np.asarray(b.size_m) / 2)
+                    and com[2] < b.wall_height_m + self.config.task.cube_size_m)
 
     def _motion_finished(self, m: SimCellMotion) -> None:
         if m.kind == "pick":
@@ -257,14 +298,15 @@ class SimCell:
                 m.error = f"pick {m.piece}: the fingers closed on {got}"
             if m.status is not MotionStatus.SUCCEEDED:
                 self._held = None
-                if self.picks_log and self.picks_log[-1]["piece"] == m.piece:
-                    self.picks_log[-1]["failed"] = m.error or "failed"
+                self._mark_failed(m.piece, m.error or "failed")
         elif m.kind == "place" and m.status is MotionStatus.SUCCEEDED and self._held:
             letter = self._held.piece
             self._held = None
-            if letter in self.world.pieces:
+            if letter in self.world.pieces and self._in_bin(letter):
                 self.world.remove_piece(letter)
                 self._picked.append(letter)
+            elif letter in self.world.pieces:
+                self._mark_failed(letter, "not in the bin after the place")
         self._update_lost()
 
     def _update_lost(self) -> None:

@@ -1,0 +1,328 @@
+"""Faults and bad input, end to end: injected sim faults (`--inject slip@N`, `knock@N`,
+`drop-frame@N`) through `soma-bt run` and the tree's response (retry, or a clear FAILURE that
+the bench judge also sees); a slip the gripper cannot notice caught by the next look; Ctrl-C /
+SIGTERM during a `ur` run against the fake controller; bad files and out-of-envelope speeds
+refused before anything connects or moves."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import socket
+import time
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import rerun.chunk as rrc
+from test_behaviours_fakes import (  # noqa: F401 - fixture
+    THREE_CLUSTERED,
+    FakeCell,
+    clean_blackboard,
+    install_fakes,
+)
+
+from soma_bt.bench.judge import judge_picking
+from soma_bt.cli import main
+from soma_bt.run import RunOptions, run
+
+SIM = ["run", "--formation", "three-a", "--seed", "0", "--gap", "0", "--quiet",
+       "--max-ticks", "6000"]
+
+
+@pytest.fixture(autouse=True)
+def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("RERUN", raising=False)
+
+
+def log_texts(rrd: Path) -> list[str]:
+    """Every text log line of a recording."""
+    texts: list[str] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rrc.RrdReader(rrd).stream():
+            if str(chunk.entity_path) == "/log":
+                for row in chunk.to_record_batch().column("TextLog:text").to_pylist():
+                    texts.extend(row or [])
+    return texts
+
+
+def sim_run(tmp_path: Path, *argv: str, record: bool = False) -> tuple[int, dict]:
+    summary = tmp_path / "s.json"
+    out = ["--recording", str(tmp_path / "r.rrd"), "--no-images"] if record else \
+        ["--no-recording"]
+    code = main([*SIM, "--summary", str(summary), *out, *argv])
+    return code, json.loads(summary.read_text())
+
+
+# --- injected sim faults ------------------------------------------------------------------------
+
+def test_slipped_grasp_is_retried_and_never_counted_as_picked(tmp_path):
+    code, s = sim_run(tmp_path, "--tree", "hybrid", "--inject", "slip@1")
+    first = s["picks"][0]
+    assert "slipped" in first["failed"]                      # the summary marks the slip
+    done = [p["piece"] for p in s["picks"] if "failed" not in p]
+    assert sorted(done) == ["L", "T", "V"]                   # each piece picked exactly once
+    retried = [i for i, p in enumerate(s["picks"]) if p["piece"] == first["piece"]]
+    assert len(retried) == 2                                 # the slipped piece, grasped again
+    assert s["counts"]["picks"] == 3 and s["final"]["blocks"] == [] and s["lost"] == []
+    assert code == 0 and s["status"] == "SUCCESS" and s["error"] is None
+    assert judge_picking(s).success
+
+
+def test_knocked_piece_is_lost_and_the_run_fails_naming_it(tmp_path):
+    code, s = sim_run(tmp_path, "--tree", "pure_push", "--inject", "knock@1")
+    assert code == 1 and s["status"] == "FAILURE"
+    assert len(s["lost"]) == 1
+    lost = s["lost"][0]
+    assert f"{lost} lost" in s["error"] and "missing from view" in s["error"]
+    knocked = next(b for b in s["final"]["blocks"] if b["piece"] == lost)
+    assert max(c[2] for c in knocked["cubes"]) < -0.5         # physics took it to the floor
+    assert lost not in [p["piece"] for p in s["picks"]]
+    verdict = judge_picking(s)
+    assert not verdict.success and verdict.lost == [lost]
+
+
+def test_dropped_frame_is_retried_and_the_run_goes_on(tmp_path):
+    code, s = sim_run(tmp_path, "--tree", "scatter_once", "--inject", "drop-frame@2",
+                      record=True)
+    assert code == 0 and s["status"] == "SUCCESS"
+    assert s["counts"]["perceptions"] == 2 and s["counts"]["scatters"] == 1
+    texts = log_texts(tmp_path / "r.rrd")
+    assert any("capture 2 dropped" in t and "retrying" in t for t in texts)
+
+
+def test_more_dropped_frames_than_retries_fail_clearly_before_any_motion(tmp_path):
+    code, s = sim_run(tmp_path, "--tree", "hybrid", "--inject", "drop-frame@1-3",
+                      record=True)
+    assert code == 1 and s["status"] == "FAILURE"
+    assert "camera: no frame" in s["error"] and "3 attempt(s), giving up" in s["error"]
+    assert s["counts"]["perceptions"] == 0 and s["counts"]["scatters"] == 0
+    assert any("giving up" in t for t in log_texts(tmp_path / "r.rrd"))
+
+
+def test_capture_retries_is_a_tree_parameter(tmp_path):
+    tree = tmp_path / "look.xml"
+    tree.write_text('<root BTCPP_format="4" main_tree_to_execute="look">\n'
+                    '  <BehaviorTree ID="look">\n    <Sequence>\n'
+                    '      <Capture frame="{frame}" retries="3"/>\n'
+                    '      <Perceive frame="{frame}" scene="{scene}"/>\n'
+                    "    </Sequence>\n  </BehaviorTree>\n</root>\n")
+    code, s = sim_run(tmp_path, "--tree", str(tree), "--inject", "drop-frame@1-3")
+    assert code == 0 and s["counts"]["perceptions"] == 1
+
+
+@pytest.mark.parametrize("value, words", [
+    ("slip", "expected KIND@N"),
+    ("slip@0", "N counts grasps from 1"),
+    ("wobble@1", "unknown fault 'wobble'"),
+    ("knock@1:Q", "'Q' is not a piece letter"),
+    ("slip@1:V", "only knock takes a piece"),
+    ("drop-frame@3-2", "the range 3-2 is empty"),
+    ("knock@1:Z", "Z is not in formation three-a"),
+])
+def test_bad_inject_values_exit_2_with_one_line(tmp_path, capsys, value, words):
+    code = main([*SIM, "--no-recording", "--summary", str(tmp_path / "s.json"),
+                 "--inject", value])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and words in err[0] and value in err[0]
+    assert not (tmp_path / "s.json").exists()
+
+
+# --- a slip the gripper cannot notice (no object detection): the next look catches it ----------
+
+def test_piece_seen_back_on_the_table_after_its_place_is_picked_again(monkeypatch, tmp_path):
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    real_place = cell.place
+    places: list[str] = []
+
+    def place_that_drops_the_first():
+        if places:
+            return real_place()
+        places.append(cell.held)
+        cell.held = None                      # it fell back onto the table, unnoticed
+        return cell._motion("place")
+    monkeypatch.setattr(cell, "place", place_that_drops_the_first)
+    result = run(RunOptions(tree="pure_push", formation="three-a", log_dir=tmp_path,
+                            record=False, progress=False), cell_factory=lambda inputs: cell)
+    s = result.summary
+    dropped = places[0]
+    assert result.status == "SUCCESS" and sorted(cell.picked) == ["L", "T", "V"]
+    assert s["counts"]["picks"] == 3
+    assert [p["piece"] for p in s["picks"]].count(dropped) == 2
+    assert "again" in next(p for p in s["picks"] if p["piece"] == dropped)["failed"]
+
+
+def test_scatter_once_fails_when_a_piece_is_missing_after_the_strike(monkeypatch, tmp_path):
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    real_strike = cell.strike
+
+    def strike_sending_t_off(*args):
+        motion = real_strike(*args)
+        spread = motion.effect
+
+        def effect() -> None:
+            spread()
+            cell.positions.pop("T")             # it flew off the table
+        motion.effect = effect
+        return motion
+    monkeypatch.setattr(cell, "strike", strike_sending_t_off)
+    result = run(RunOptions(tree="scatter_once", formation="three-a", log_dir=tmp_path,
+                            record=False, progress=False), cell_factory=lambda inputs: cell)
+    assert result.status == "FAILURE" and result.exit_code == 1
+    assert "lost: T missing from view" in result.summary["error"]
+
+
+# --- Ctrl-C / SIGTERM during a ur run against the fake controller ------------------------------
+
+@pytest.fixture
+def fake_ur() -> Iterator[object]:
+    from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+
+    busy = busy_ports()
+    if busy:
+        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
+                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+    with FakeUr(time_scale=5.0) as fake:
+        yield fake
+
+
+def ur_cell_file(tmp_path: Path) -> Path:
+    from soma_bt.cell.cli import real_cell_config
+    from soma_bt.cell.config import config_to_toml
+
+    cfg = real_cell_config("127.0.0.1")
+    cfg.ur.command_timeout_s = 0.3
+    path = tmp_path / "cell.toml"
+    path.write_text(config_to_toml(cfg), encoding="utf-8")
+    return path
+
+
+def joints(fake) -> list[float]:
+    state = fake.dashboard("fake state")
+    return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
+
+
+@pytest.mark.parametrize("signum, code, words", [
+    (signal.SIGINT, 130, "interrupted (SIGINT)"),
+    (signal.SIGTERM, 143, "terminated (SIGTERM)"),
+])
+def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path, fake_ur,
+                                                                        signum, code, words):
+    from soma_bt.cell.ur.backend import UrCell
+    from soma_bt.cell.ur.camera import SimulatedCamera
+
+    seen: dict[str, object] = {}
+
+    class Cell(UrCell):
+        def push(self, *args, **kwargs):
+            motion = super().push(*args, **kwargs)
+            seen.setdefault("push", time.monotonic())
+            seen.setdefault("q_push", joints(fake_ur))
+            return motion
+
+        def tcp_position(self):               # called on every tick, in the main thread
+            if "push" in seen and "signal" not in seen and \
+                    time.monotonic() - seen["push"] > 0.4:
+                seen["q_signal"] = joints(fake_ur)
+                seen["signal"] = time.monotonic()
+                os.kill(os.getpid(), signum)
+            return super().tcp_position()
+
+        def stop(self) -> None:
+            seen.setdefault("stopped", time.monotonic())
+            super().stop()
+
+        def close(self) -> None:              # still connected: is the arm standing still?
+            seen["q_close"] = [joints(fake_ur)]
+            time.sleep(0.2)
+            seen["q_close"].append(joints(fake_ur))
+            super().close()
+
+    result = run(RunOptions(tree="pure_push", formation="three-a", backend="ur",
+                            cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
+                            recording=tmp_path / "r.rrd", max_ticks=6000),
+                 out=io.StringIO(), cell_factory=lambda inputs: Cell(
+                     inputs.cfg, camera=SimulatedCamera(inputs.cfg, inputs.formation)))
+    assert result.exit_code == code and "signal" in seen
+    assert seen["q_signal"] != seen["q_push"]                 # the arm was moving
+    assert seen["stopped"] - seen["signal"] < 1.0
+    assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["error"] == words and s["backend"] == "ur" and s["counts"]["pushes"] == 1
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+
+
+# --- bad input: refused before anything connects or moves --------------------------------------
+
+@pytest.fixture
+def rtde_listener() -> Iterator[socket.socket | None]:
+    """A listener where ur_rtde would connect first (None when the port is busy)."""
+    try:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", 30004))
+        listener.listen(4)
+        listener.setblocking(False)
+    except OSError:
+        yield None
+        return
+    try:
+        yield listener
+    finally:
+        listener.close()
+
+
+@pytest.mark.parametrize("what, words", [
+    ("formation", "Q: unknown letter"),
+    ("tree", "unknown node <Grab>"),
+    ("inject", "faults are injected on the sim backend only"),
+])
+def test_ur_run_with_bad_input_exits_2_without_connecting(tmp_path, capsys, rtde_listener,
+                                                           what, words):
+    formation = tmp_path / "f.toml"
+    formation.write_text('name = "f"\nlayers = ["""\nVV.\nV.Q\n"""]\n')
+    tree = tmp_path / "t.xml"
+    tree.write_text('<root BTCPP_format="4"><BehaviorTree ID="t"><Grab/></BehaviorTree></root>')
+    extra = {"formation": ["--formation", str(formation)], "tree": ["--tree", str(tree)],
+             "inject": ["--inject", "slip@1"]}[what]
+    t0 = time.monotonic()
+    code = main(["run", "--backend", "ur", "--cell", str(ur_cell_file(tmp_path)), "--quiet",
+                 "--no-recording", "--summary", str(tmp_path / "s.json"), *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and words in err[0]
+    assert time.monotonic() - t0 < 5.0 and not (tmp_path / "s.json").exists()
+    if rtde_listener is not None:
+        with pytest.raises(BlockingIOError):
+            rtde_listener.accept()                            # nobody connected
+
+
+@pytest.mark.parametrize("body, words", [
+    ("[safety]\nmax_strike_speed_mps = 9.0\n",
+     "safety.max_strike_speed_mps: must be <= 3.0, got 9.0"),
+    ("[safety]\nmax_speed_mps = 1.0\nmax_strike_speed_mps = 0.8\n",
+     "safety.max_strike_speed_mps: must be at least safety.max_speed_mps"),
+    ("[safety]\nmax_accel_mps2 = 80.0\n", "safety.max_accel_mps2: must be <= 50.0, got 80.0"),
+])
+def test_sim_run_with_out_of_envelope_speed_caps_exits_2(tmp_path, capsys, body, words):
+    cell = tmp_path / "cell.toml"
+    cell.write_text(body)
+    code = main([*SIM, "--no-recording", "--summary", str(tmp_path / "s.json"),
+                 "--cell", str(cell)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == [f"{cell}: {words}"]
+    assert not (tmp_path / "s.json").exists()
+
+
+def test_demo_strike_above_the_cap_is_refused_before_it_moves(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--formation", "three-a", "--speed", "9", "--out", str(out)]) == 2
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln for ln in lines if "exceeds" in ln] == [
+        "safety: max_strike_speed_mps: strike: speed 9.000 m/s exceeds the cap 1.500 m/s"]
+    assert not (out / "after.png").exists() and not (out / "state.json").exists()
