@@ -10,10 +10,9 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from soma_bt.cell.config import CellConfigError, load_cell_config
-from soma_bt.physics.calibration import CalibrationError, CalibrationPlan, run_calibration
 from soma_bt.physics.estimation import (
     Estimate,
     EstimationError,
@@ -28,6 +27,9 @@ from soma_bt.physics.estimation import (
 )
 from soma_bt.physics.params import PhysicalParams, nominal_params, params_to_toml
 from soma_bt.soma.pieces import LETTERS
+
+if TYPE_CHECKING:  # the calibration pulls in the simulator: loaded only when it runs
+    from soma_bt.physics.calibration import CalibrationPlan
 
 EXIT_OK = 0
 EXIT_INVALID = 2
@@ -66,6 +68,8 @@ def _fail(message: str) -> int:
 
 def _plan_for(pieces: str) -> CalibrationPlan:
     """Strikes of the given pieces (plus the reference) and pairs with the reference both ways."""
+    from soma_bt.physics.calibration import CalibrationPlan
+
     letters = tuple(k for k in LETTERS if k in set(pieces) | {REFERENCE})
     pairs = tuple((a, b) for x in letters if x != REFERENCE
                   for a, b in ((REFERENCE, x), (x, REFERENCE)))
@@ -123,6 +127,8 @@ def run_estimate(args: argparse.Namespace) -> int:
             return _fail(f"--pieces {args.pieces!r}: unknown piece letter(s) "
                          f"{', '.join(unknown) or '(none given)'}; use letters of "
                          f"{''.join(LETTERS)}")
+        from soma_bt.physics.calibration import CalibrationError, run_calibration
+
         plan = _plan_for(args.pieces)
         try:
             rec = run_calibration(cfg, args.seed, plan)
