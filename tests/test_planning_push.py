@@ -1,22 +1,35 @@
 """The push planner: from the contact nearest the gripper and its PCA arrow, a closed-gripper
 push whose path sweeps no other piece; executed in the simulated cell it separates the pair
-(judged with the true distances)."""
+(judged with the true distances). On packed formations, where no such push exists, the
+fallback's push starts clear of every perceived piece, the virtual world predicts it as the
+cell executes it, and rounds of push -> perceive -> plan singulate pieces."""
 
 import numpy as np
 import pytest
-from test_planning_helpers import CFG, S, cell_with, perceived, true_outcome
+from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived, true_outcome
 
 from soma_bt.cell.sim.cell import SimCell
-from soma_bt.planning.push import PushOptions, plan_push, push_candidates
+from soma_bt.physics.params import nominal_params
+from soma_bt.planning.push import (
+    PushDecision,
+    PushOptions,
+    PushRollouts,
+    fallback_candidates,
+    plan_push,
+    predict_sweep,
+    push_candidates,
+)
 from soma_bt.planning.virtual_world import (
+    Push,
+    VirtualWorld,
     perceived_contacts,
     perceived_pieces,
     polygons_overlap,
     rectangle_xy,
     swept_xy,
 )
-from soma_bt.soma.distance import piece_distance
-from soma_bt.soma.formation import parse_formation
+from soma_bt.soma.distance import pairwise_distances, piece_distance
+from soma_bt.soma.formation import load_formation, parse_formation
 
 PAIRS = {
     "seam": 'name = "seam"\nlayers = ["""\nVVLLL\nV...L\n"""]\n',
@@ -91,5 +104,167 @@ def test_blocked_arrow_falls_back_to_another_direction():
         assert not push_candidates(contact, pieces, CFG, PushOptions(sweep_margin_m=0.1))
         ranks = {c.rank for c in cands}
         assert len(ranks) > 1                                   # fallbacks exist
+    finally:
+        cell.close()
+
+
+# --- packed formations: the fallback -------------------------------------------------------
+
+
+def _start_is_clear(plan, scene) -> bool:
+    """The closed pads at the push start, grown by the planner's start margin, and the gripper
+    body over tall cubes overlap no perceived piece."""
+    g = CFG.gripper_geometry()
+    opts = PushOptions()
+    d = plan.end_m[:2] - plan.start_m[:2]
+    u = d / np.linalg.norm(d)
+    pads = rectangle_xy(plan.start_m[:2], u, g.pad_size_m[0] + opts.start_margin_m,
+                        g.pad_size_m[1] / 2 + opts.start_margin_m)
+    body = rectangle_xy(plan.start_m[:2], u, g.body_size_m[0] / 2, g.body_size_m[1] / 2)
+    body_bottom = opts.push_tip_height_m + g.pad_size_m[2]
+    for pc in perceived_pieces(scene):
+        for poly, top in zip(pc.cube_polygons_xy(), pc.cube_tops_m(), strict=True):
+            if polygons_overlap(pads, poly):
+                return False
+            if top > body_bottom - 0.002 and polygons_overlap(body, poly):
+                return False
+    return True
+
+
+def _true_state(cell) -> tuple[list[str], float, list[str]]:
+    """Evaluation only: truly isolated pieces, the clearance deficit (sum over pairs of how
+    much closer than the clearance they are) and lost pieces."""
+    gap, iso, lost = true_outcome(cell)
+    d = pairwise_distances(cell.world.geometries())
+    return iso, sum(max(0.0, CFG.task.clearance_m - v) for v in d.values()), lost
+
+
+def test_sweep_model_drives_the_pieces_in_front_and_slides_past_the_others():
+    cell = SimCell(CFG, parse_formation(PAIRS["seam"], "seam"), seed=0)
+    try:
+        pieces = perceived_pieces(perceived(cell))
+        by = {pc.letter: pc.centroid_m[:2] for pc in pieces}
+        along = by["L"] - by["V"]                       # V's column cube touches L's row end
+        along = np.array([np.sign(along[0]), 0.0])
+        t = predict_sweep(pieces, CFG, "V", along, 0.04)
+        assert t is not None and t["V"] == pytest.approx(0.04, abs=1e-6)
+        assert t["L"] > 0.03                            # L is in front: driven along
+        across = [predict_sweep(pieces, CFG, "V", np.array([0.0, sign]), 0.04)
+                  for sign in (1.0, -1.0)]              # along the V-L seam: L slides past
+        assert any(t is not None for t in across)
+        assert all(t["L"] == 0.0 and t["V"] == pytest.approx(0.04, abs=1e-6)
+                   for t in across if t is not None)
+        assert predict_sweep(pieces, CFG, "V", along, 0.04,
+                             options=PushOptions(start_margin_m=0.2)) is None
+    finally:
+        cell.close()
+
+
+def test_push_rollout_predicts_the_cell():
+    """A non-clean push on a packed block (it drives three pieces): the virtual world's
+    rollout with the real push primitive ends where the cell does (reality gap 0)."""
+    cfg = CFG
+    cell = SimCell(cfg, load_formation("four-a"), seed=0, true_params=nominal_params(cfg))
+    try:
+        scene = perceived(cell)
+        vw = VirtualWorld.from_pieces(perceived_pieces(scene), cfg, nominal_params(cfg),
+                                      cell.tcp_position())
+        z = next(pc for pc in vw.start_pieces if pc.letter == "Z")
+        top_row = z.cubes_m[z.cubes_m[:, 1] > z.cubes_m[:, 1].max() - 0.005]
+        tcp_z = PushOptions().push_tip_height_m + cfg.gripper_geometry().tcp_above_tip_m
+        start = np.array([top_row[:, 0].mean(), top_row[:, 1].max() + S / 2 + 0.014, tcp_z])
+        end = start + np.array([0.0, -0.066, 0.0])
+        r = vw.rollout_push(Push("Z", start, end, 0.08))
+        with PushRollouts(vw, 1) as pool:               # a worker process predicts the same
+            local, worker = pool.run([Push("Z", start, end, 0.08)] * 2)
+        vw.close()
+        assert r.ok and r.touched == ["Z"] and not r.lost
+        for a, b, c in zip(r.pieces, local.pieces, worker.pieces, strict=True):
+            assert np.allclose(a.origin_m, b.origin_m) and np.allclose(a.origin_m, c.origin_m)
+        m = cell.push(start, end, 0.08)
+        assert m.run().value == "SUCCEEDED", m.error
+        cell.world.settle(1.0)
+        truth = {g.letter: g.centres_m.mean(axis=0) for g in cell.world.geometries()}
+        moved = 0.0
+        for pc in r.pieces:                             # evaluation: the simulator's truth
+            assert np.linalg.norm(pc.centroid_m[:2] - truth[pc.letter][:2]) < 0.004, pc.letter
+            moved = max(moved, float(np.linalg.norm(pc.centroid_m[:2] - next(
+                q for q in vw.start_pieces if q.letter == pc.letter).centroid_m[:2])))
+        assert moved > 0.03
+    finally:
+        cell.close()
+
+
+@pytest.mark.parametrize("name,rounds", [("four-a", 3), ("seven-a", 3)])
+def test_rounds_of_pushes_singulate_a_packed_formation(name, rounds):
+    cell = formation_cell(name)
+    try:
+        iso0, deficit0, _ = _true_state(cell)
+        assert not iso0
+        decisions = []
+        for k in range(rounds):
+            assert cell.move_to_scan().run().value == "SUCCEEDED"
+            scene = perceived(cell)
+            if not scene.clusters:
+                break
+            decision = PushDecision()
+            plan = plan_push(scene, CFG, cell.tcp_position(), decision=decision)
+            assert plan is not None, f"round {k}: no push"
+            decisions.append(decision)
+            if k == 0:                                   # packed: no clean push exists
+                assert decision.kind == "fallback"
+                assert 1 <= decision.rollouts <= PushOptions().max_rollouts + 2
+                best = max(c.rolled.key() for c in decision.rolled if c.rolled is not None)
+                assert decision.chosen.rolled.key() == best
+            assert _start_is_clear(plan, scene), f"round {k}: the start is on a piece"
+            assert any(plan.pushed in c for c in scene.clusters)
+            tip = plan.start_m[2] - CFG.gripper_geometry().tcp_above_tip_m
+            assert abs(tip - PushOptions().push_tip_height_m) < 1e-9
+            m = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+            assert m.run().value == "SUCCEEDED", m.error
+            cell.world.settle(1.0)
+        iso, deficit, lost = _true_state(cell)           # evaluation: the simulator's truth
+        assert not lost
+        assert len(iso) >= 1 and deficit < deficit0, (iso, deficit, deficit0)
+        fallback = [d for d in decisions if d.kind == "fallback"]
+        assert all(d.total_s < 3 * PushOptions().time_budget_s for d in fallback)
+    finally:
+        cell.close()
+
+
+def test_no_free_start_means_no_push():
+    cell = formation_cell("four-a")
+    try:
+        scene = perceived(cell)
+        pieces = perceived_pieces(scene)
+        tight = PushOptions(start_margin_m=0.3)          # every start is "on a piece"
+        assert not fallback_candidates(scene, pieces, CFG, cell.tcp_position()[:2], tight)
+        assert plan_push(scene, CFG, cell.tcp_position(), options=tight) is None
+    finally:
+        cell.close()
+
+
+def test_two_tall_pieces_close_together_get_an_edge_push():
+    """A and P (one raised cube each) 6 mm apart, as a hybrid run once left them: the gripper
+    body (48 mm above the table while pushing) cannot come down over a raised cube (50 mm), so
+    only pushes at a piece's edge have a free start; the planner finds one."""
+    cell = SimCell(CFG, None, seed=0)
+    try:
+        cell.world.add_piece("A", np.array([0.090393, 0.529424, 0.012491]),
+                             np.array([0.000339, 0.000163, -0.343173, 0.939272]))
+        cell.world.add_piece("P", np.array([0.014572, 0.537383, 0.012489]),
+                             np.array([0.000242, 1.5e-05, -0.459831, 0.888006]))
+        cell.world.settle(1.0)                           # set-up only
+        scene = perceived(cell)
+        assert scene.clusters == [["A", "P"]]
+        decision = PushDecision()
+        plan = plan_push(scene, CFG, cell.tcp_position(), decision=decision)
+        assert plan is not None and decision.kind == "fallback"
+        assert _start_is_clear(plan, scene)
+        m = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+        assert m.run().value == "SUCCEEDED", m.error
+        cell.world.settle(1.0)
+        gap, _, lost = true_outcome(cell)                # evaluation: the simulator's truth
+        assert not lost and gap >= CFG.task.clearance_m, f"true gap {gap:.4f} m"
     finally:
         cell.close()

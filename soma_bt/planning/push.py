@@ -12,27 +12,68 @@ the pair in contact nearest to the end effector.
    `gap_m` from the piece), at push height (fingertips `push_tip_height_m` above the table), and
    drives it by the shortest length L (searched in 2 mm steps) after which the pair is at
    least clearance + margin apart, without the pushed piece coming closer to a third piece
-   than it was (or than the clearance) anywhere along the way.
+   than it was (or than the clearance) anywhere along the way, or driving into a piece it
+   touches (its partner included).
 4. The gripper's swept footprint (closed pads, plus the gripper body over pieces taller than
-   the pads' top, grown by `sweep_margin_m`) must not touch any piece but the pushed one, the
-   pushed piece must stay in the workspace, and the path must be inside the safety box.
+   the pads' top, grown by `sweep_margin_m`) must not touch any piece but the pushed one, its
+   footprint at the start must not touch the pushed one either (`start_clear`: the gripper
+   comes down there), the pushed piece must stay in the workspace, and the path must be
+   inside the safety box.
 Among the feasible pushes of the best direction the most central, then the shortest, is taken.
+
+Fallback (packed clusters have no clean push): pushes that are executable but not clean, ranked
+by predicted progress.
+
+5. Candidates, for every cluster: the pieces of the cluster pushed along the PCA arrows of its
+   contacts, their reverses and turns (a turn by 90 degrees splits the pair at its seam; the
+   weakest contact, the smallest overlap region, first), the cluster's face axes and diagonals,
+   and away from / tangentially to the cluster's centroid; on lines through the piece's centre
+   of mass, beside it and at its edges (the pads biting `min_bite_m` into it: these keep the
+   gripper body off tall cubes). A candidate is kept only when the closed pads' footprint at
+   the start (grown by `start_margin_m`) and the gripper body over tall cubes touch no
+   perceived piece, the pads meet the pushed piece first, and the path is inside the safety
+   envelope.
+6. A kinematic sweep model ranks them: the pads drive every piece in front of them (and those
+   in front of those) along the push, the rest stays; lengths from `fallback_lengths_m`, the
+   shortest one with the best predicted outcome. Outcome = (pieces kept inside the workspace,
+   no cluster left without a free push start, isolated pieces, groups, - clearance deficit:
+   the sum over pairs of how much closer than the clearance they are).
+7. The best candidates (at least `min_rollouts`, at most `max_rollouts`, in about
+   `time_budget_s`; pushing the same piece in nearly the same direction as a better one
+   dropped) are rolled out in the virtual world (`VirtualWorld.rollout_push`: the cell's push
+   primitive on the virtual arm, perceived pieces, estimated parameters), in waves of
+   1 + `workers` at once (`PushRollouts`); past `min_rollouts` they stop early once a rollout
+   has made progress and is as good as the next candidate's kinematic prediction. A rollout
+   leaving a cluster with no free push start (`stuck`) ranks below any that does not. The
+   best rolled-out outcome wins, lengthened by `extend_m` steps while its rollout falls short
+   of the kinematic prediction and a longer one does better. None only when no candidate is
+   executable at all (none has a free start, or every rollout refused).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import multiprocessing as mp
 import time
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from multiprocessing.connection import Connection
 
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.cell.paths import checked_push
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
+from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.plans import PushPlan
+from soma_bt.planning.scatter import formation_yaw
 from soma_bt.planning.virtual_world import (
     PerceivedContact,
     PerceivedPiece,
+    Push,
+    PushRolloutResult,
+    VirtualWorld,
     clip_to_strip,
     perceived_contacts,
     perceived_pieces,
@@ -44,6 +85,9 @@ from soma_bt.soma.distance import piece_distance
 from soma_bt.vision.scene import Scene
 
 FALLBACK_TURNS_DEG = (180.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0)
+_ACROSS_TOL_M = 0.0015    # cubes side by side closer than this across the push slide past
+_AHEAD_TOL_M = 0.004      # a cube up to this far behind another's front (overlap) is in front
+SOURCE_PRIORITY = {"arrow": 0, "split": 1, "axis": 2, "radial": 3, "tangent": 4}  # ties
 
 
 @dataclass
@@ -59,6 +103,20 @@ class PushOptions:
     step_m: float = 0.002
     workspace_margin_m: float = 0.01
     line_offsets_m: tuple[float, ...] = (0.0, 0.003, 0.006, 0.009)  # away from the partner
+    # fallback: executable pushes that are not clean, ranked by predicted progress
+    start_margin_m: float = 0.003    # the closed pads' start footprint keeps this far from pieces
+    body_margin_m: float = 0.0015    # the gripper body at the start keeps this far from tall cubes
+    min_bite_m: float = 0.006        # the pads overlap the pushed piece at least this much across
+    fallback_offsets_m: tuple[float, ...] = (0.0, -0.006, 0.006, -0.012, 0.012)
+    fallback_lengths_m: tuple[float, ...] = (0.02, 0.035, 0.05, 0.065, 0.08, 0.10)
+    extend_m: float = 0.025          # a rollout falling short of the model is tried this longer
+    max_fallback_length_m: float = 0.15
+    max_rollouts: int = 8
+    min_rollouts: int = 4            # rolled out whatever the time and the early stop say
+    time_budget_s: float = 2.0       # wall-clock budget of one fallback decision
+    workers: int = 1                 # extra rollout processes (0: all in this process)
+    robust_margin_m: float = 0.006   # a rolled-out piece counts as isolated from clearance + this
+    direction_tolerance_deg: float = 6.0  # candidate directions closer than this are merged
 
 
 @dataclass
@@ -75,6 +133,185 @@ class PushCandidate:
     offset_m: float = 0.0           # push line's shift from the COM, away from the partner
 
 
+# ----------------------------------------------------------------------------------------
+# Fast footprint geometry: the pieces as cube arrays
+
+
+class _Table:
+    """The perceived pieces as cube arrays for fast kinematic predictions."""
+
+    def __init__(self, pieces: list[PerceivedPiece], cfg: CellConfig) -> None:
+        self.pieces = pieces
+        self.letters = [pc.letter for pc in pieces]
+        self.index = {k: i for i, k in enumerate(self.letters)}
+        counts = [len(pc.cubes_m) for pc in pieces]
+        self.owner = np.repeat(np.arange(len(pieces)), counts)
+        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+        self.centres = np.vstack([pc.cubes_m for pc in pieces])
+        self.rot = np.concatenate([np.repeat(np.asarray(pc.rotation, float)[None], k, axis=0)
+                                   for pc, k in zip(pieces, counts, strict=True)])
+        self.corners = np.concatenate([pc.corners_m() for pc in pieces])     # (N, 8, 3)
+        self.tops = self.corners[..., 2].max(axis=1)
+        self.half = np.repeat([pc.cube_size_m / 2.0 for pc in pieces], counts)
+        self.coms = np.array([pc.centroid_m[:2] for pc in pieces])
+        lo = np.asarray(cfg.workspace.min_m, float)
+        hi = np.asarray(cfg.workspace.max_m, float)
+        self.ws_lo, self.ws_hi = lo, hi
+        n = len(pieces)
+        self.base = self._update(np.zeros((n, n)), np.zeros((n, 2)), np.arange(n))
+
+    def distances(self, shift: np.ndarray) -> np.ndarray:
+        """Piece distances (P, P) with piece i moved by shift[i] (2,) in the table plane (cube
+        boxes, corners to boxes: exact for pieces lying flat); inf on the diagonal."""
+        moved = np.nonzero(np.any(np.abs(shift) > 0.0, axis=1))[0]
+        if len(moved) == 0:
+            return self.base.copy()
+        return self._update(self.base.copy(), shift, moved)
+
+    def _update(self, out: np.ndarray, shift: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        """`out` with the rows and columns of the `moved` pieces recomputed."""
+        off = np.zeros((len(self.pieces), 3))
+        off[:, :2] = shift
+        corners = self.corners + off[self.owner][:, None, :]
+        centres = self.centres + off[self.owner]
+        sel = np.isin(self.owner, moved)
+        n_all, n_sel = len(self.owner), int(sel.sum())
+        # corners of the moved cubes in every box, every corner in the moved boxes
+        rel = corners[sel][None] - centres[:, None, None, :]              # (N, m, 8, 3)
+        local = (rel.reshape(n_all, -1, 3) @ self.rot).reshape(n_all, n_sel, 8, 3)
+        a = np.linalg.norm(np.maximum(np.abs(local) - self.half[:, None, None, None], 0.0),
+                           axis=-1).min(axis=-1)                          # (N, m)
+        rel = corners[None] - centres[sel][:, None, None, :]              # (m, N, 8, 3)
+        local = (rel.reshape(n_sel, -1, 3) @ self.rot[sel]).reshape(n_sel, n_all, 8, 3)
+        b = np.linalg.norm(np.maximum(np.abs(local) - self.half[sel][:, None, None, None], 0.0),
+                           axis=-1).min(axis=-1)                          # (m, N)
+        cube = np.minimum(a, b.T)
+        counts = np.bincount(self.owner[sel], minlength=len(self.pieces))[moved]
+        sel_starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+        block = np.minimum.reduceat(np.minimum.reduceat(cube, self.starts, axis=0),
+                                    sel_starts, axis=1)                   # (P, moved)
+        out[:, moved] = block
+        out[moved, :] = block.T
+        np.fill_diagonal(out, math.inf)
+        return out
+
+    def inside(self, shift: np.ndarray, margin_m: float, moved: np.ndarray) -> bool:
+        """True when the centre of mass of every moved piece (mask (P,)), shifted by shift
+        (P, 2), is inside the workspace shrunk by margin_m."""
+        com = (self.coms + shift)[moved]
+        return bool(np.all(com >= self.ws_lo + margin_m) and np.all(com <= self.ws_hi - margin_m))
+
+
+@dataclass
+class _Projection:
+    """Every cube's extent along a push direction u (c..d) and across it (a..b), and which
+    pieces each piece drives when it moves along u (hit[X, Y]: free travel before X meets Y,
+    inf when it never does)."""
+
+    u: np.ndarray
+    n: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    hit: np.ndarray
+
+
+def _project(table: _Table, u: np.ndarray) -> _Projection:
+    n = np.array([-u[1], u[0]])
+    xy = table.corners[..., :2]
+    pu, pn = xy @ u, xy @ n
+    a, b, c, d = pn.min(axis=1), pn.max(axis=1), pu.min(axis=1), pu.max(axis=1)
+    across = np.minimum(b[:, None], b[None, :]) - np.maximum(a[:, None], a[None, :])
+    ahead = c[None, :] - d[:, None]                                   # cube x meets cube y
+    valid = (across > _ACROSS_TOL_M) & (ahead >= -_AHEAD_TOL_M)
+    valid &= table.owner[:, None] != table.owner[None, :]
+    cube = np.where(valid, np.maximum(ahead, 0.0), math.inf)
+    hit = np.minimum.reduceat(np.minimum.reduceat(cube, table.starts, axis=0),
+                              table.starts, axis=1)
+    return _Projection(u, n, a, b, c, d, hit)
+
+
+def moving_distances(moving: PerceivedPiece, static: list[PerceivedPiece],
+                     shifts_m: np.ndarray) -> np.ndarray:
+    """Distances (K, S) from `moving` translated by each shift (K, 2) to each static piece:
+    cube corners to cube boxes both ways, exact for pieces lying flat (rotated about the
+    vertical only), at most slightly long for tilted ones."""
+    if not static:
+        return np.zeros((len(shifts_m), 0))
+    off = np.zeros((len(shifts_m), 3))
+    off[:, :2] = shifts_m
+    half = moving.cube_size_m / 2.0
+    m_rot = np.asarray(moving.rotation, float)
+    m_corners = moving.corners_m().reshape(-1, 3)                           # (n8, 3)
+    s_centres = np.vstack([o.cubes_m for o in static])                     # (M, 3)
+    s_corners = np.concatenate([o.corners_m() for o in static]).reshape(-1, 3)
+    s_rot = np.concatenate([np.repeat(np.asarray(o.rotation, float)[None], len(o.cubes_m), 0)
+                            for o in static])                              # (M, 3, 3)
+    s_half = np.repeat([o.cube_size_m / 2.0 for o in static], [len(o.cubes_m) for o in static])
+    # moving corners in the static boxes' frames: fixed part + the shift in each frame
+    base = np.einsum("pc,mcd->pmd", m_corners, s_rot) - np.einsum("mc,mcd->md", s_centres,
+                                                                   s_rot)[None]
+    local = base[None] + (off @ s_rot.transpose(1, 0, 2).reshape(3, -1)).reshape(
+        len(off), 1, len(s_rot), 3)                                        # (K, n8, M, 3)
+    a = np.linalg.norm(np.maximum(np.abs(local) - s_half[:, None], 0.0), axis=-1).min(axis=1)
+    # static corners in the moving boxes' frames
+    m_centres = moving.cubes_m
+    base = (s_corners[:, None, :] - m_centres[None]) @ m_rot               # (M8, n, 3)
+    local = base[None] - (off @ m_rot)[:, None, None, :]                   # (K, M8, n, 3)
+    b = np.linalg.norm(np.maximum(np.abs(local) - half, 0.0), axis=-1).min(axis=2)
+    b = b.reshape(len(off), len(s_rot), 8).min(axis=2)                     # (K, M)
+    starts = np.concatenate([[0], np.cumsum([len(o.cubes_m) for o in static])[:-1]])
+    return np.minimum.reduceat(np.minimum(a, b), starts.astype(int), axis=1)
+
+
+def _flat(piece: PerceivedPiece) -> bool:
+    """True when the piece's cube edges are vertical or horizontal (rotated about z only)."""
+    return bool(np.max(np.abs(np.asarray(piece.rotation, float)[2])) > 1.0 - 1e-6)
+
+
+def free_travel(moving: PerceivedPiece, other: PerceivedPiece, u: np.ndarray) -> float:
+    """How far `moving` can translate along u (2,) before it drives into `other` (cubes whose
+    extents across u overlap, the other's ahead; inf when it never meets it)."""
+    n = np.array([-u[1], u[0]])
+    best = math.inf
+    for pa in moving.cube_polygons_xy():
+        a_n, a_u = pa @ n, pa @ u
+        for pb in other.cube_polygons_xy():
+            b_n, b_u = pb @ n, pb @ u
+            across = min(a_n.max(), b_n.max()) - max(a_n.min(), b_n.min())
+            ahead = float(b_u.min() - a_u.max())
+            if across > _ACROSS_TOL_M and ahead >= -_AHEAD_TOL_M:
+                best = min(best, max(ahead, 0.0))
+    return best
+
+
+def start_clear(start_xy: np.ndarray, u: np.ndarray, pieces: list[PerceivedPiece],
+                cfg: CellConfig, margin_m: float, opts: PushOptions) -> bool:
+    """True when the closed pads at a push start (TCP at start_xy, pushing along u), grown by
+    margin_m, and the gripper body over cubes taller than the pads' top, grown by
+    `body_margin_m` at most, overlap no piece (the pushed one included): the gripper can come
+    down there."""
+    g = cfg.gripper_geometry()
+    pad_t, pad_w, pad_z = g.pad_size_m
+    bx, by, _ = g.body_size_m
+    grow = min(margin_m, opts.body_margin_m)
+    pads = rectangle_xy(start_xy, u, pad_t + margin_m, pad_w / 2 + margin_m)
+    body = rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow)
+    body_bottom = opts.push_tip_height_m + pad_z
+    for o in pieces:
+        for poly, top in zip(o.cube_polygons_xy(), o.cube_tops_m(), strict=True):
+            if polygons_overlap(pads, poly):
+                return False
+            if top > body_bottom - 0.002 and polygons_overlap(body, poly):
+                return False
+    return True
+
+
+# ----------------------------------------------------------------------------------------
+# Clean pushes
+
+
 def _rear_face(piece: PerceivedPiece, u: np.ndarray, n: np.ndarray, w: float,
                half_w: float) -> float:
     """Smallest coordinate along u of the piece's footprint in the strip |x.n - w| <= half_w."""
@@ -88,45 +325,64 @@ def _rear_face(piece: PerceivedPiece, u: np.ndarray, n: np.ndarray, w: float,
 
 def push_length(pushed: PerceivedPiece, partner: PerceivedPiece, others: list[PerceivedPiece],
                 u: np.ndarray, target_m: float, clearance_m: float,
-                opts: PushOptions) -> float | None:
+                opts: PushOptions, table: _Table | None = None,
+                proj: _Projection | None = None) -> float | None:
     """Shortest displacement of `pushed` along u (2,) (to `step_m`) that leaves it `target_m`
-    from the partner without approaching any other piece (below its start distance or the
-    clearance) on the way; None when no length up to `max_length_m` works. Coarse steps of
-    4 x `step_m` first, then the last coarse interval refined."""
+    from the partner without approaching any other piece on the way (below its start distance
+    or the clearance, or driving into a piece it touches) and without driving into the
+    partner; None when no length up to `max_length_m` works. Lengths are evaluated in chunks
+    (`moving_distances`), the answer is confirmed with the exact distance for tilted pieces.
+    `table` / `proj` (the pieces' start distances and free travels along u) save work."""
+    lengths = opts.step_m * np.arange(1, int(round(opts.max_length_m / opts.step_m)) + 1)
+    pieces = [partner, *others]
+    if table is not None:
+        row = table.index[pushed.letter]
+        d0 = np.array([table.base[row, table.index[o.letter]] for o in pieces])
+    else:
+        d0 = moving_distances(pushed, pieces, np.zeros((1, 2)))[0]
+    keep = [0] + [k for k in range(1, len(pieces)) if d0[k] < opts.max_length_m + 0.05]
+    pieces, d0 = [pieces[k] for k in keep], d0[keep]
+
+    def travel(o: PerceivedPiece) -> float:
+        if table is not None and proj is not None:
+            return float(proj.hit[table.index[pushed.letter], table.index[o.letter]])
+        return free_travel(pushed, o, u)
+
+    reach = min([travel(o) + 5e-4 for k, o in enumerate(pieces) if k == 0 or d0[k] < 5e-4],
+                default=math.inf)                  # touching: it must not be driven into
+    lengths = lengths[lengths <= reach]
+    floors = np.minimum(d0, clearance_m) - 5e-4
+    floors[0] = d0[0] - 5e-4
+    first = None
+    for lo in range(0, len(lengths), 12):          # in chunks: most pushes end early
+        chunk = lengths[lo:lo + 12]
+        dist = moving_distances(pushed, pieces, chunk[:, None] * np.asarray(u)[None, :])
+        blocked = np.any(dist < floors[None, :], axis=1)
+        stop = blocked | (dist[:, 0] >= target_m)
+        if np.any(stop):
+            k = int(np.argmax(stop))
+            if blocked[k]:
+                return None
+            first = lo + k
+            break
+    if first is None:
+        return None
+    if all(_flat(o) for o in [pushed, *pieces]):
+        return float(lengths[first])               # exact already
     geo0 = pushed.geometry()
-    near = [o for o in others if piece_distance(geo0, o.geometry()) < opts.max_length_m + 0.05]
-    floors = {o.letter: min(piece_distance(geo0, o.geometry()), clearance_m) - 5e-4
-              for o in near}
-    d_partner0 = piece_distance(geo0, partner.geometry())
-
-    def state(length: float) -> str:
+    exact_floor = {o.letter: min(piece_distance(geo0, o.geometry()), clearance_m) - 5e-4
+                   for o in pieces[1:]}
+    for length in lengths[first:]:                 # confirm (tilted pieces: step on exactly)
         geo = pushed.translated(u * length).geometry()
-        d_partner = piece_distance(geo, partner.geometry())
-        if d_partner < d_partner0 - 5e-4:
-            return "blocked"              # the push drives the piece into its partner
-        if any(piece_distance(geo, o.geometry()) < floors[o.letter] for o in near):
-            return "blocked"
-        return "done" if d_partner >= target_m else "short"
-
-    coarse = 4 * opts.step_m
-    prev = 0.0
-    for k in range(1, int(opts.max_length_m / coarse) + 1):
-        length = k * coarse
-        st = state(length)
-        if st == "blocked":
+        if any(piece_distance(geo, o.geometry()) < exact_floor[o.letter] for o in pieces[1:]):
             return None
-        if st == "done":
-            for j in range(1, 4):
-                fine = prev + j * opts.step_m
-                if state(fine) == "done":
-                    return fine
-            return length
-        prev = length
+        if piece_distance(geo, partner.geometry()) >= target_m:
+            return float(length)
     return None
 
 
 def _inside_workspace(piece: PerceivedPiece, cfg: CellConfig, margin_m: float) -> bool:
-    pts = np.vstack(piece.cube_polygons_xy())
+    pts = piece.corners_m()[..., :2].reshape(-1, 2)
     lo = np.asarray(cfg.workspace.min_m) + margin_m
     hi = np.asarray(cfg.workspace.max_m) - margin_m
     return bool(np.all(pts >= lo) and np.all(pts <= hi))
@@ -179,11 +435,13 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
     tcp_z = opts.push_tip_height_m + g.tcp_above_tip_m
     target = cfg.task.clearance_m + opts.margin_m
     envelope = SafetyEnvelope.from_config(cfg)
+    table = _Table(pieces, cfg)
     out = []
     for rank, u in _directions(contact):
         if first_only and out:
             break
         n = np.array([-u[1], u[0]])
+        proj = _project(table, u)
         for name in contact.pair:
             pushed = by_letter[name]
             partner = by_letter[contact.pair[1] if name == contact.pair[0] else contact.pair[0]]
@@ -200,7 +458,7 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
                 start_xy = w * n + start_s * u
                 if length is None:
                     length = push_length(pushed, partner, others, u, target,
-                                         cfg.task.clearance_m, opts)
+                                         cfg.task.clearance_m, opts, table, proj)
                     if length is None:
                         break
                 end_xy = start_xy + (opts.gap_m + length) * u
@@ -209,6 +467,8 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
                     break
                 if not _sweep_clear(start_xy, end_xy, u, pushed, pieces, cfg, opts):
                     continue
+                if not start_clear(start_xy, u, pieces, cfg, opts.sweep_margin_m, opts):
+                    continue                             # it would come down on the piece
                 start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
                 lift = np.array([0.0, 0.0, 0.08])
                 try:
@@ -221,11 +481,587 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
     return out
 
 
-def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
-              options: PushOptions | None = None) -> PushPlan | None:
-    """The push for the contact nearest the end effector (the next ones when its pushes are
-    all blocked); None when no contact has a feasible push."""
+# ----------------------------------------------------------------------------------------
+# Fallback: executable pushes that are not clean, ranked by predicted progress
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A (predicted) table after a push: every piece in the workspace, isolated pieces, groups
+    (connected pieces closer than the clearance, singletons included), the clearance deficit
+    (sum over pairs of how much closer than the clearance they are) and whether a remaining
+    cluster would have no free push start at all (`stuck`; rollouts only)."""
+
+    inside: bool
+    isolated: int
+    groups: int
+    deficit_m: float
+    stuck: bool = False
+
+    def progress(self) -> tuple[bool, bool, int, int]:
+        """The discrete part of the ranking key."""
+        return self.inside, not self.stuck, self.isolated, self.groups
+
+    def key(self) -> tuple[bool, bool, int, int, int]:
+        """Ranking key, best largest (the deficit in 0.5 mm steps)."""
+        return (*self.progress(), -int(round(self.deficit_m / 5e-4)))
+
+
+def outcome_of(dist: np.ndarray, clearance_m: float, isolated_m: float,
+               inside: bool = True) -> Outcome:
+    """The outcome of a piece distance matrix (P, P) (inf on the diagonal)."""
+    n = len(dist)
+    if n == 0:
+        return Outcome(inside, 0, 0, 0.0)
+    iso = int(np.sum(dist.min(axis=1) >= isolated_m)) if n > 1 else 1
+    groups = len(_groups(dist < clearance_m))
+    upper = dist[np.triu_indices(n, 1)]
+    deficit = float(np.sum(np.maximum(clearance_m - upper, 0.0)))
+    return Outcome(inside, iso, groups, deficit)
+
+
+@dataclass
+class FallbackCandidate:
+    """An executable push that is not clean, its kinematic prediction and its rollout."""
+
+    cluster: int                     # index of the cluster in the planner's order
+    pushed: str
+    source: str                      # which generator proposed the direction
+    direction: np.ndarray            # (2,) unit
+    offset_m: float                  # push line's shift from the pushed piece's COM
+    start_m: np.ndarray              # (3,) TCP
+    end_m: np.ndarray                # (3,) TCP
+    length_m: float                  # how far the pushed piece moves
+    predicted: Outcome               # by the kinematic sweep model
+    rollout: PushRolloutResult | None = None
+    rolled: Outcome | None = None    # by the virtual world
+
+    def rank_key(self) -> tuple:
+        """Order for rolling out: best prediction, nearest cluster, generator, centred, short."""
+        return (tuple(-v for v in self.predicted.key()), self.cluster,
+                SOURCE_PRIORITY.get(self.source, 9), abs(self.offset_m), self.length_m)
+
+    def lengthened(self, extra_m: float) -> FallbackCandidate:
+        """The same push driven `extra_m` further (not rolled out yet)."""
+        d = np.array([*self.direction, 0.0])
+        return replace(self, end_m=self.end_m + extra_m * d, length_m=self.length_m + extra_m,
+                       rollout=None, rolled=None)
+
+
+@dataclass
+class PushDecision:
+    """How `plan_push` decided (for telemetry and tests)."""
+
+    kind: str = "none"               # "clean", "fallback" or "none"
+    candidates: int = 0              # fallback candidates generated
+    rollouts: int = 0
+    chosen: FallbackCandidate | None = None
+    rolled: list[FallbackCandidate] = field(default_factory=list)
+    candidates_s: float = 0.0
+    total_s: float = 0.0
+
+
+def _unit(angle_rad: float) -> np.ndarray:
+    return np.array([math.cos(angle_rad), math.sin(angle_rad)])
+
+
+def fallback_directions(scene: Scene, cluster: list[str], pieces: list[PerceivedPiece],
+                        opts: PushOptions) -> list[tuple[str, np.ndarray]]:
+    """Push directions for one cluster (see the module doc), nearly equal ones merged."""
+    members = [pc for pc in pieces if pc.letter in cluster]
+    contacts = sorted(((sc.region.n_cells, pc) for sc, pc in
+                       zip(scene.contacts, perceived_contacts(scene), strict=True)
+                       if set(sc.pair) <= set(cluster)), key=lambda t: t[0])
+    out: list[tuple[str, np.ndarray]] = []
+    if contacts:                                  # split the weakest contact at its seam
+        arrow = _directions(contacts[0][1])[0][1]
+        out += [("split", np.array([-arrow[1], arrow[0]])),
+                ("split", np.array([arrow[1], -arrow[0]]))]
+    for _, pcontact in contacts:
+        out += [("arrow", u) for _, u in _directions(pcontact)]
+    yaw = formation_yaw(members) if members else 0.0
+    out += [("axis", _unit(yaw + k * math.pi / 4)) for k in range(8)]
+    if len(members) > 1:
+        centre = np.mean([pc.centroid_m[:2] for pc in members], axis=0)
+        for pc in members:
+            r = pc.centroid_m[:2] - centre
+            if float(np.linalg.norm(r)) > 1e-6:
+                r = r / np.linalg.norm(r)
+                out += [("radial", r), ("tangent", np.array([-r[1], r[0]])),
+                        ("tangent", np.array([r[1], -r[0]]))]
+    merged: list[tuple[str, np.ndarray]] = []
+    tol = math.cos(math.radians(opts.direction_tolerance_deg))
+    for source, u in out:
+        u = u / np.linalg.norm(u)
+        if all(float(u @ v) < tol for _, v in merged):
+            merged.append((source, u))
+    return merged
+
+
+def _line_start(table: _Table, proj: _Projection, p: int, w: float, cfg: CellConfig,
+                opts: PushOptions) -> float | None:
+    """TCP start coordinate along u of a push of piece p on the line x . n = w: the leading
+    pad face `gap_m` behind the piece; None when the pads would not meet it first, would bite
+    less than `min_bite_m` of it, or the start (pads grown by `start_margin_m`, the body over
+    tall cubes) is not free."""
+    g = cfg.gripper_geometry()
+    pad_t, pad_w, pad_z = g.pad_size_m
+    bx, by, _ = g.body_size_m
+    hw, m = pad_w / 2.0, opts.start_margin_m
+    own = table.owner == p
+    across = np.minimum(proj.b, w + hw) - np.maximum(proj.a, w - hw)
+    mine = own & (across > 5e-4)
+    if not mine.any():
+        return None
+    rear = float(proj.c[mine].min())
+    bottom = table.centres[:, 2] < table.half * 1.5
+    front = mine & bottom & (proj.c <= rear + 0.002)
+    if float(across[front].sum()) < opts.min_bite_m:
+        return None
+    s = rear - opts.gap_m - pad_t
+    if np.any((proj.b > w - hw - m) & (proj.a < w + hw + m) & (proj.d > s - pad_t - m)
+              & (proj.c < s + pad_t + m)):
+        return None                               # the pads would come down on a piece
+    if np.any(~own & (across > 5e-4) & (proj.d > s + pad_t) & (proj.c < rear - 5e-4)):
+        return None                               # another piece is met first
+    tall = table.tops > opts.push_tip_height_m + pad_z - 0.002
+    mb = opts.body_margin_m
+    if np.any(tall & (proj.b > w - by / 2 - mb) & (proj.a < w + by / 2 + mb)
+              & (proj.d > s - bx / 2 - mb) & (proj.c < s + bx / 2 + mb)):
+        return None                               # the gripper body would land on a piece
+    return s
+
+
+def _line_offsets(table: _Table, proj: _Projection, p: int, centre_w: float, cfg: CellConfig,
+                  opts: PushOptions) -> list[float]:
+    """Push lines for piece p (offsets from its centre of mass across u): `fallback_offsets_m`
+    and the two edge lines whose pads bite just `min_bite_m` (+2 mm) into the piece's sides
+    (they keep the gripper body off tall cubes)."""
+    hw = cfg.gripper_geometry().pad_size_m[1] / 2.0
+    own = table.owner == p
+    lo, hi = float(proj.a[own].min()), float(proj.b[own].max())
+    bite = opts.min_bite_m + 0.002
+    out = list(opts.fallback_offsets_m)
+    for w in (lo + bite - hw, hi - bite + hw):
+        off = w - centre_w
+        if all(abs(off - o) > 0.003 for o in out):
+            out.append(off)
+    return out
+
+
+def _travel(table: _Table, proj: _Projection, s: float, w: float, length_m: float,
+            cfg: CellConfig, opts: PushOptions) -> np.ndarray:
+    """How far (P,) the kinematic sweep model moves each piece when the TCP goes from s to
+    s + gap + length along u on the line w: the pads (and the body over tall cubes) drive the
+    pieces they meet, which drive the pieces in front of them."""
+    g = cfg.gripper_geometry()
+    pad_t, pad_w, pad_z = g.pad_size_m
+    bx, by, _ = g.body_size_m
+    tcp_travel = opts.gap_m + length_m
+
+    def source(half_across: float, front: float, mask: np.ndarray) -> np.ndarray:
+        across = np.minimum(proj.b, w + half_across) - np.maximum(proj.a, w - half_across)
+        ahead = proj.c - front
+        ok = mask & (across > _ACROSS_TOL_M) & (ahead >= -_AHEAD_TOL_M)
+        return np.where(ok, np.maximum(ahead, 0.0), math.inf)
+
+    tall = table.tops > opts.push_tip_height_m + pad_z - 0.002
+    cube = np.minimum(source(pad_w / 2.0, s + pad_t, np.ones(len(tall), bool)),
+                      source(by / 2.0, s + bx / 2.0, tall))
+    t = tcp_travel - np.minimum.reduceat(cube, table.starts)
+    t = np.maximum(t, 0.0)
+    for _ in range(len(t)):
+        new = np.maximum(t, (t[:, None] - proj.hit).max(axis=0))
+        if float(np.max(new - t)) < 1e-6:
+            break
+        t = new
+    return t
+
+
+def predict_sweep(pieces: list[PerceivedPiece], cfg: CellConfig, pushed: str,
+                  direction: np.ndarray, length_m: float, offset_m: float = 0.0,
+                  options: PushOptions | None = None) -> dict[str, float] | None:
+    """The kinematic sweep model alone: how far each piece moves when the closed pads push
+    `pushed` by `length_m` along `direction` (2,) on a line `offset_m` beside its centre of
+    mass; None when that push has no free start."""
     opts = options or PushOptions()
+    table = _Table(pieces, cfg)
+    u = np.asarray(direction, float)[:2] / np.linalg.norm(np.asarray(direction, float)[:2])
+    proj = _project(table, u)
+    p = table.index[pushed]
+    w = float(table.coms[p] @ proj.n) + offset_m
+    s = _line_start(table, proj, p, w, cfg, opts)
+    if s is None:
+        return None
+    t = _travel(table, proj, s, w, length_m, cfg, opts)
+    return {k: float(t[i]) for i, k in enumerate(table.letters)}
+
+
+def fallback_candidates(scene: Scene, pieces: list[PerceivedPiece], cfg: CellConfig,
+                        tcp_xy: np.ndarray, opts: PushOptions) -> list[FallbackCandidate]:
+    """Every executable push of a cluster piece from a free start (module doc, 5 and 6), each
+    with its best length by the kinematic model; clusters nearest the TCP first."""
+    table = _Table(pieces, cfg)
+    g = cfg.gripper_geometry()
+    tcp_z = opts.push_tip_height_m + g.tcp_above_tip_m
+    envelope = SafetyEnvelope.from_config(cfg)
+    clearance = cfg.task.clearance_m
+    iso_m = clearance + opts.margin_m
+
+    def reach(cluster: list[str]) -> float:
+        return min(float(np.linalg.norm(table.coms[table.index[k]] - tcp_xy)) for k in cluster)
+
+    clusters = sorted((c for c in scene.clusters if len([k for k in c if k in table.index]) > 1),
+                      key=reach)
+    out: list[FallbackCandidate] = []
+    memo: dict[tuple[int, bytes], Outcome] = {}    # (direction, travels) -> outcome
+    memo_dirs: list[np.ndarray] = []
+    for ci, cluster in enumerate(clusters):
+        letters = [k for k in cluster if k in table.index]
+        for source, u in fallback_directions(scene, letters, pieces, opts):
+            proj = _project(table, u)
+            memo_dirs.append(u)
+            for letter in letters:
+                p = table.index[letter]
+                centre_w = float(table.coms[p] @ proj.n)
+                seen: set[tuple] = set()
+                for off in _line_offsets(table, proj, p, centre_w, cfg, opts):
+                    w = centre_w + off
+                    s = _line_start(table, proj, p, w, cfg, opts)
+                    if s is None:
+                        continue
+                    best: tuple[Outcome, float] | None = None
+                    for length in opts.fallback_lengths_m:
+                        t = np.round(_travel(table, proj, s, w, length, cfg, opts), 4)
+                        key = (len(memo_dirs), t.tobytes())
+                        oc = memo.get(key)
+                        if oc is None:
+                            shift = t[:, None] * u[None, :]
+                            inside = table.inside(shift, opts.workspace_margin_m, t > 0)
+                            oc = memo[key] = outcome_of(table.distances(shift), clearance,
+                                                        iso_m, inside)
+                        if best is None or oc.key() > best[0].key():
+                            best = (oc, length)
+                    assert best is not None
+                    oc, length = best
+                    sig = (oc.key(), length)
+                    if sig in seen:                 # a neighbouring line predicts the same
+                        continue
+                    seen.add(sig)
+                    start = np.array([*(w * proj.n + s * u), tcp_z])
+                    end = start + np.array([*(u * (opts.gap_m + length)), 0.0])
+                    try:
+                        checked_push(envelope, start, end, opts.speed_mps)
+                    except SafetyError:
+                        continue
+                    out.append(FallbackCandidate(ci, letter, source, u, off, start, end, length,
+                                                 oc))
+    return out
+
+
+def rollout_outcome(r: PushRolloutResult, cfg: CellConfig, opts: PushOptions) -> Outcome:
+    """The outcome the virtual world predicts (isolated at clearance + `robust_margin_m`;
+    `stuck` when a cluster it leaves has no free push start)."""
+    clearance = cfg.task.clearance_m
+    if not r.pieces:
+        return Outcome(not r.lost, 0, 0, 0.0)
+    table = _Table(r.pieces, cfg)
+    lo = np.asarray(cfg.workspace.min_m) + opts.workspace_margin_m
+    hi = np.asarray(cfg.workspace.max_m) - opts.workspace_margin_m
+    inside = not r.lost and bool(np.all(table.coms >= lo) and np.all(table.coms <= hi))
+    oc = outcome_of(table.base, clearance, clearance + opts.robust_margin_m, inside)
+    return replace(oc, stuck=_stuck(table, cfg, opts))
+
+
+def _stuck(table: _Table, cfg: CellConfig, opts: PushOptions, n_directions: int = 16) -> bool:
+    """True when some cluster of the table (pieces closer than the clearance) has no free push
+    start along `n_directions` directions and the cluster's face axes (the gripper body cannot
+    come down beside two tall pieces close together, for one)."""
+    near = table.base < cfg.task.clearance_m
+    groups = _groups(near)
+    clusters = [g for g in groups if len(g) > 1]
+    for cluster in clusters:
+        yaw = formation_yaw([table.pieces[i] for i in cluster])
+        angles = [2 * math.pi * k / n_directions for k in range(n_directions)]
+        angles += [yaw + k * math.pi / 4 for k in range(8)]
+        free = False
+        for angle in angles:
+            proj = _project(table, _unit(angle))
+            for p in cluster:
+                centre_w = float(table.coms[p] @ proj.n)
+                if any(_line_start(table, proj, p, centre_w + off, cfg, opts) is not None
+                       for off in _line_offsets(table, proj, p, centre_w, cfg, opts)):
+                    free = True
+                    break
+            if free:
+                break
+        if not free:
+            return True
+    return False
+
+
+def _groups(near: np.ndarray) -> list[list[int]]:
+    """Connected groups of a symmetric adjacency matrix (P, P)."""
+    n = len(near)
+    seen: set[int] = set()
+    out = []
+    for i in range(n):
+        if i in seen:
+            continue
+        stack, group = [i], []
+        seen.add(i)
+        while stack:
+            k = stack.pop()
+            group.append(k)
+            for j in np.nonzero(near[k])[0]:
+                if int(j) not in seen:
+                    seen.add(int(j))
+                    stack.append(int(j))
+        out.append(sorted(group))
+    return out
+
+
+def _diverse(cands: list[FallbackCandidate], min_turn_deg: float = 20.0) -> list[FallbackCandidate]:
+    """The candidates in rank order, dropping those that push the same piece in nearly the
+    same direction as a better one."""
+    tol = math.cos(math.radians(min_turn_deg))
+    out: list[FallbackCandidate] = []
+    for c in sorted(cands, key=FallbackCandidate.rank_key):
+        if any(o.pushed == c.pushed and float(o.direction @ c.direction) > tol for o in out):
+            continue
+        out.append(c)
+    return out
+
+
+# ----------------------------------------------------------------------------------------
+# Rollouts in parallel
+
+_PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
+
+
+def _safe_rollout(vw: VirtualWorld, push: Push) -> PushRolloutResult:
+    try:
+        return vw.rollout_push(push)
+    except Exception as exc:  # a broken rollout must not end the decision
+        return PushRolloutResult(push, [], 0.0, [], [], error=f"rollout failed: {exc!r}")
+
+
+def _rollout_worker(conn: Connection) -> None:
+    """Worker loop: (WorldSpec, Push) jobs in, push rollouts out; stops on None."""
+    worlds: OrderedDict[str, VirtualWorld] = OrderedDict()
+    with contextlib.suppress(EOFError, KeyboardInterrupt):   # the pool went away: just stop
+        while True:
+            job = conn.recv()
+            if job is None:
+                break
+            spec, push = job
+            vw = worlds.get(spec.key)
+            if vw is None:
+                vw = worlds[spec.key] = VirtualWorld(spec)
+                while len(worlds) > 2:
+                    worlds.popitem(last=False)[1].close()
+            conn.send(_safe_rollout(vw, push))
+    for vw in worlds.values():
+        vw.close()
+    conn.close()
+
+
+class PushRollouts:
+    """The push rollouts of one decision, in a wave: one in this process's virtual world, the
+    others in `workers` extra processes (started from a fork server, like `RolloutWorkers`)
+    that build the same world from its spec (rollouts are deterministic, so it does not matter
+    which process runs which). Falls back to this process when a worker cannot run. A
+    context manager."""
+
+    def __init__(self, vw: VirtualWorld, workers: int) -> None:
+        self.vw = vw
+        self._conns: list[Connection] = []
+        self._procs: list[mp.process.BaseProcess] = []
+        if workers <= 0:
+            return
+        try:
+            ctx = mp.get_context("forkserver")
+            ctx.set_forkserver_preload(_PRELOAD)
+            for _ in range(workers):
+                ours, theirs = ctx.Pipe()
+                proc = ctx.Process(target=_rollout_worker, args=(theirs,), daemon=True)
+                proc.start()
+                theirs.close()
+                self._procs.append(proc)
+                self._conns.append(ours)
+        except (OSError, RuntimeError, ValueError):   # no worker processes here: run serially
+            self.close()
+
+    @property
+    def width(self) -> int:
+        """Rollouts one wave runs at once."""
+        return 1 + len(self._conns)
+
+    def __enter__(self) -> PushRollouts:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def run(self, pushes: list[Push]) -> list[PushRolloutResult]:
+        """Roll out the pushes (up to `width` at once); results in order."""
+        results: list[PushRolloutResult | None] = [None] * len(pushes)
+        sent: list[tuple[Connection, int]] = []
+        for conn, i in zip(self._conns, range(1, len(pushes)), strict=False):
+            try:
+                conn.send((self.vw.spec, pushes[i]))
+                sent.append((conn, i))
+            except OSError:
+                break
+        for i in range(len(pushes)):
+            if i == 0 or i > len(self._conns):
+                results[i] = _safe_rollout(self.vw, pushes[i])
+        broken = len(sent) < min(len(self._conns), len(pushes) - 1)
+        for conn, i in sent:
+            try:
+                results[i] = conn.recv()
+            except (EOFError, OSError):
+                broken = True
+        for i, r in enumerate(results):
+            if r is None:
+                results[i] = _safe_rollout(self.vw, pushes[i])
+        if broken:
+            self.close()
+        return [r for r in results if r is not None]
+
+    def close(self) -> None:
+        """Stop the workers."""
+        for conn in self._conns:
+            with contextlib.suppress(OSError):   # the worker is already gone
+                conn.send(None)
+                conn.close()
+        for proc in self._procs:
+            proc.join(timeout=2.0)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=1.0)
+        self._conns.clear()
+        self._procs.clear()
+
+
+def _push_of(cand: FallbackCandidate, opts: PushOptions) -> Push:
+    return Push(cand.pushed, cand.start_m, cand.end_m, opts.speed_mps)
+
+
+def _record(pool: PushRollouts, cands: list[FallbackCandidate], cfg: CellConfig,
+            opts: PushOptions) -> list[FallbackCandidate]:
+    """Roll the candidates out (one wave) and store their predicted outcomes."""
+    for cand, r in zip(cands, pool.run([_push_of(c, opts) for c in cands]), strict=True):
+        cand.rollout = r
+        cand.rolled = rollout_outcome(r, cfg, opts) if r.ok else None
+    return cands
+
+
+# ----------------------------------------------------------------------------------------
+# The planner
+
+
+def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
+                  params: PhysicalParams, opts: PushOptions, t0: float,
+                  decision: PushDecision) -> FallbackCandidate | None:
+    """The best executable push that is not clean (module doc, 5 to 7); None when there is
+    none."""
+    pieces = perceived_pieces(scene)
+    cands = fallback_candidates(scene, pieces, cfg, np.asarray(tcp_position_m, float)[:2], opts)
+    decision.candidates = len(cands)
+    decision.candidates_s = time.perf_counter() - t0
+    if not cands:
+        return None
+    envelope = SafetyEnvelope.from_config(cfg)
+    clearance = cfg.task.clearance_m
+    now = outcome_of(_Table(pieces, cfg).base, clearance, clearance + opts.robust_margin_m)
+    vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
+    try:
+        with PushRollouts(vw, opts.workers) as pool:
+            order = _diverse(cands)
+            rolled: list[FallbackCandidate] = []
+            wave_s = 0.5                         # how long a wave takes (the last one's time)
+
+            def in_budget() -> bool:
+                return time.perf_counter() - t0 + wave_s <= opts.time_budget_s
+
+            def best_of(cs: list[FallbackCandidate]) -> FallbackCandidate | None:
+                ok = [c for c in cs if c.rolled is not None]
+                return max(ok, key=lambda c: (c.rolled.key(), [-v for v in c.rank_key()[0]]),
+                           default=None)
+
+            i = 0
+            while i < len(order):
+                best = best_of(rolled)
+                room = opts.max_rollouts - len(rolled)
+                if best is not None and (room <= 0 or len(rolled) >= opts.min_rollouts and (
+                        not in_budget() or (best.rolled.progress() > now.progress() and
+                                            best.rolled.progress()
+                                            >= order[i].predicted.progress()))):
+                    break                        # budget spent, or nothing left looks better
+                wave = order[i:i + (min(pool.width, room) if best is not None else pool.width)]
+                i += len(wave)
+                t_wave = time.perf_counter()
+                rolled += _record(pool, wave, cfg, opts)
+                wave_s = time.perf_counter() - t_wave
+            best = best_of(rolled)
+            if best is None:
+                return None                      # no candidate could be executed
+            while best.rolled.progress() < best.predicted.progress() and in_budget():
+                longer = []                      # the rollout fell short: push further
+                for k in range(1, pool.width + 1):
+                    c = best.lengthened(k * opts.extend_m)
+                    if c.length_m > opts.max_fallback_length_m + 1e-9:
+                        break
+                    try:
+                        checked_push(envelope, c.start_m, c.end_m, opts.speed_mps)
+                    except SafetyError:
+                        break
+                    longer.append(c)
+                if not longer:
+                    break
+                t_wave = time.perf_counter()
+                rolled += _record(pool, longer, cfg, opts)
+                wave_s = time.perf_counter() - t_wave
+                better = [c for c in longer if c.rolled is not None
+                          and c.rolled.key() > best.rolled.key()]
+                if not better:
+                    break
+                best = max(better, key=lambda c: c.rolled.key())
+        decision.rolled = rolled
+        decision.rollouts = len(rolled)
+        return best
+    finally:
+        vw.close()
+
+
+def _partner(scene: Scene, cand: FallbackCandidate) -> str:
+    """The piece the push separates the pushed one from: among its perceived contacts, the
+    one the rollout leaves farthest from it."""
+    partners = [a if b == cand.pushed else b for a, b in (c.pair for c in scene.contacts)
+                if cand.pushed in (a, b)]
+    if not partners:
+        return cand.pushed
+    if cand.rollout is None or not cand.rollout.ok:
+        return partners[0]
+    after = {pc.letter: pc for pc in cand.rollout.pieces}
+    if cand.pushed not in after:
+        return partners[0]
+    moved = after[cand.pushed].geometry()
+    return max(partners, key=lambda k: piece_distance(moved, after[k].geometry())
+               if k in after else math.inf)
+
+
+def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
+              options: PushOptions | None = None, params: PhysicalParams | None = None,
+              decision: PushDecision | None = None) -> PushPlan | None:
+    """The clean push for the contact nearest the end effector (the next ones when its pushes
+    are all blocked); when no contact has one, the executable push with the best outcome the
+    virtual world predicts (module doc). None only when no push can be executed at all.
+    `params`: the virtual world's physical parameters (default: the cell file's nominal
+    values); `decision`, when given, is filled in with how the push was chosen."""
+    opts = options or PushOptions()
+    decision = decision if decision is not None else PushDecision()
     start = time.perf_counter()
     pieces = perceived_pieces(scene)
     tcp = np.asarray(tcp_position_m, float)[:2]
@@ -237,6 +1073,18 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
         if not cands:
             continue
         best = min(cands, key=lambda c: (c.rank, c.offset_m, c.length_m))
+        decision.kind, decision.total_s = "clean", time.perf_counter() - start
         return PushPlan(tuple(contact.pair), best.pushed, best.start_m, best.end_m,
-                        opts.speed_mps, time.perf_counter() - start)
-    return None
+                        opts.speed_mps, decision.total_s)
+    if not scene.clusters:
+        decision.total_s = time.perf_counter() - start
+        return None
+    chosen = plan_fallback(scene, cfg, tcp_position_m,
+                           nominal_params(cfg) if params is None else params, opts, start,
+                           decision)
+    decision.total_s = time.perf_counter() - start
+    if chosen is None:
+        return None
+    decision.kind, decision.chosen = "fallback", chosen
+    return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,
+                    chosen.end_m, opts.speed_mps, decision.total_s)

@@ -25,6 +25,11 @@ bit-identical either.) Three ways to drive the strike:
   tracking transient of the acceleration phase. `tests/test_planning_virtual_world.py`
   validates both against ``"full"``.
 
+Pushes (`VirtualWorld.rollout_push`) run the cell's own `motion.push` primitive (the same
+lowering, line at the push speed and acceleration, lift) with the arm starting at rest
+`PUSH_APPROACH_M` above the push start instead of after the transit from the scan pose; the
+start must be clear of every piece, so the skipped transit touches nothing.
+
 Every rollout ends when all pieces are at rest (checked every 4 steps after the line, twice in
 a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout of the same
 `WorldSpec` gives the same result in any process and in any order.
@@ -44,7 +49,8 @@ import numpy as np
 import pybullet as p
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.paths import PUSH_ACCEL_MPS2, PUSH_HEIGHT_M, checked_push
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.sim import motion
 from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
 from soma_bt.cell.sim.world import SimWorld
@@ -60,6 +66,7 @@ from soma_bt.vision.scene import Scene
 STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
 STRIKE_RETRACT_M = 0.06
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
+PUSH_APPROACH_M = 0.01           # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
 REST_SPIN_RAD_S = 0.2
 
@@ -366,6 +373,38 @@ class RolloutResult:
         return self.error is None
 
 
+@dataclass(frozen=True)
+class Push:
+    """A closed-gripper push: the TCP moves from `start_m` to `end_m` (3,) at push height at
+    `speed_mps`; `pushed` is the piece it should drive first."""
+
+    pushed: str
+    start_m: np.ndarray
+    end_m: np.ndarray
+    speed_mps: float
+
+
+@dataclass
+class PushRolloutResult:
+    """What the virtual world predicts for one push (pieces at rest, or at `max_time_s`)."""
+
+    push: Push
+    pieces: list[PerceivedPiece]         # every piece still on the table, at rest
+    min_gap_m: float
+    isolated: list[str]
+    lost: list[str]
+    touched: list[str] = field(default_factory=list)  # pieces the gripper touched
+    at_rest: bool = True
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    error: str | None = None             # the push was refused or failed (nothing predicted)
+
+    @property
+    def ok(self) -> bool:
+        """True when the push ran."""
+        return self.error is None
+
+
 @dataclass(frozen=True, eq=False)
 class WorldSpec:
     """Everything a virtual world is built from (plain, picklable): cell, parameters, the
@@ -529,6 +568,54 @@ class VirtualWorld:
         else:
             raise ValueError(f"unknown rollout mode {mode!r} (full, line or near)")
         return self._result(strike, contact, rest, t0, t_wall, tag)
+
+    def rollout_push(self, push: Push, max_time_s: float = 3.0) -> PushRolloutResult:
+        """Simulate one push with the cell's `motion.push` primitive (envelope-checked like
+        `SimCell.push`) from the spec's poses until the pieces rest; see the module doc."""
+        t_wall = time.perf_counter()
+        self.reset()
+        self._clean = False
+        world, robot = self.world, self.robot
+        t0 = world.sim_time_s
+
+        def refused(why: str) -> PushRolloutResult:
+            return PushRolloutResult(push, [], 0.0, [], [], error=why,
+                                     wall_s=time.perf_counter() - t_wall)
+
+        try:
+            _, start, end, _ = checked_push(SafetyEnvelope.from_config(self.cfg), push.start_m,
+                                            push.end_m, push.speed_mps)
+        except SafetyError as exc:
+            return refused(str(exc))
+        d = end[:2] - start[:2]
+        if float(np.linalg.norm(d)) < 1e-6:
+            return refused("push: start and end coincide")
+        tcp_z = PUSH_HEIGHT_M + robot.gripper.tcp_above_tip_m
+        tool = robot.fk_tcp_world(self.home_q)
+        yaw = math.atan2(d[1], d[0])
+        yaw += math.pi * round((math.atan2(tool[1, 0], tool[0, 0]) - yaw) / math.pi)
+        above = np.array([start[0], start[1], tcp_z + PUSH_APPROACH_M])
+        q = robot.ik_tcp(above, motion.down_quat(yaw), self.home_q)
+        if q is None:
+            return refused(f"push: start {np.round(above, 4).tolist()} is unreachable")
+        robot.reset_joints(q, opening_m=0.0)
+        transit = replace(motion.DEFAULT_TRANSIT, z_m=tcp_z + PUSH_APPROACH_M)
+        m = motion.push(world, robot, start, end, push.speed_mps, PUSH_ACCEL_MPS2, PUSH_HEIGHT_M,
+                        transit)
+        m.run(timeout_s=30.0)
+        if m.error:
+            return refused(m.error)
+        rest = self._until_rest(world.sim_time_s + max_time_s)
+        lost = world.lost_pieces()
+        geoms = [g for g in world.geometries() if g.letter not in lost]
+        dists = pairwise_distances(geoms)
+        clearance = self.cfg.task.clearance_m
+        return PushRolloutResult(
+            push, [pc for pc in self.current_pieces() if pc.letter not in lost],
+            min(dists.values()) if dists else math.inf,
+            isolated(geoms, clearance) if len(geoms) > 1 else [g.letter for g in geoms],
+            sorted(lost), list(m.result.get("touched", [])), rest, world.sim_time_s - t0,
+            time.perf_counter() - t_wall)
 
     def _drive_line(self, strike: Strike, plan: motion.StrikePlan, near: bool,
                     contact: dict[str, Any]) -> None:
