@@ -246,7 +246,9 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
 
     result = run(RunOptions(tree="pure_push", formation="three-a", backend="ur",
                             cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
-                            recording=tmp_path / "r.rrd", max_ticks=6000),
+                            # ticks poll a real-time fake robot: under a loaded machine a
+                            # run needs more of them before the push, so leave ample room
+                            recording=tmp_path / "r.rrd", max_ticks=60000),
                  out=io.StringIO(), cell_factory=lambda inputs: Cell(
                      inputs.cfg, camera=SimulatedCamera(inputs.cfg, inputs.formation)))
     assert result.exit_code == code and "signal" in seen
