@@ -175,8 +175,8 @@ def test_push_rollout_predicts_the_cell():
         start = np.array([top_row[:, 0].mean(), top_row[:, 1].max() + S / 2 + 0.014, tcp_z])
         end = start + np.array([0.0, -0.066, 0.0])
         r = vw.rollout_push(Push("Z", start, end, 0.08))
-        with PushRollouts(vw, 1) as pool:               # a worker process predicts the same
-            local, worker = pool.run([Push("Z", start, end, 0.08)] * 2)
+        with PushRollouts(1) as pool:                   # a worker process predicts the same
+            local, worker = pool.run(vw, [Push("Z", start, end, 0.08)] * 2)
         vw.close()
         assert r.ok and r.touched == ["Z"] and not r.lost
         for a, b, c in zip(r.pieces, local.pieces, worker.pieces, strict=True):

@@ -55,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import math
 import multiprocessing as mp
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field, replace
@@ -108,7 +109,7 @@ class PushOptions:
     body_margin_m: float = 0.0015    # the gripper body at the start keeps this far from tall cubes
     min_bite_m: float = 0.006        # the pads overlap the pushed piece at least this much across
     fallback_offsets_m: tuple[float, ...] = (0.0, -0.006, 0.006, -0.012, 0.012)
-    fallback_lengths_m: tuple[float, ...] = (0.02, 0.035, 0.05, 0.065, 0.08, 0.10)
+    fallback_lengths_m: tuple[float, ...] = (0.02, 0.04, 0.06, 0.08, 0.10)
     extend_m: float = 0.025          # a rollout falling short of the model is tried this longer
     max_fallback_length_m: float = 0.15
     max_rollouts: int = 8
@@ -138,7 +139,8 @@ class PushCandidate:
 
 
 class _Table:
-    """The perceived pieces as cube arrays for fast kinematic predictions."""
+    """The perceived pieces as cube arrays for fast kinematic predictions: their distances
+    (`base`, and with pieces moved), centres of mass and the workspace."""
 
     def __init__(self, pieces: list[PerceivedPiece], cfg: CellConfig) -> None:
         self.pieces = pieces
@@ -218,6 +220,9 @@ class _Projection:
 
 
 def _project(table: _Table, u: np.ndarray) -> _Projection:
+    """The cubes' extents along and across u and the pieces' drive matrix (footprints taken
+    as their bounding intervals in the (u, n) frame: exact for faces along u, conservative
+    for turned pieces)."""
     n = np.array([-u[1], u[0]])
     xy = table.corners[..., :2]
     pu, pn = xy @ u, xy @ n
@@ -562,6 +567,7 @@ class PushDecision:
 
 
 def _unit(angle_rad: float) -> np.ndarray:
+    """The table-plane unit vector at an angle."""
     return np.array([math.cos(angle_rad), math.sin(angle_rad)])
 
 
@@ -840,6 +846,7 @@ _PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
 
 
 def _safe_rollout(vw: VirtualWorld, push: Push) -> PushRolloutResult:
+    """A push rollout; a failure inside the simulator becomes a result with `error` set."""
     try:
         return vw.rollout_push(push)
     except Exception as exc:  # a broken rollout must not end the decision
@@ -867,14 +874,12 @@ def _rollout_worker(conn: Connection) -> None:
 
 
 class PushRollouts:
-    """The push rollouts of one decision, in a wave: one in this process's virtual world, the
-    others in `workers` extra processes (started from a fork server, like `RolloutWorkers`)
-    that build the same world from its spec (rollouts are deterministic, so it does not matter
-    which process runs which). Falls back to this process when a worker cannot run. A
-    context manager."""
+    """Push rollouts in waves: one in this process's virtual world, the others in `workers`
+    extra processes (started from a fork server, like `RolloutWorkers`) that build the same
+    world from its spec (rollouts are deterministic, so it does not matter which process runs
+    which). Falls back to this process when a worker cannot run. A context manager."""
 
-    def __init__(self, vw: VirtualWorld, workers: int) -> None:
-        self.vw = vw
+    def __init__(self, workers: int) -> None:
         self._conns: list[Connection] = []
         self._procs: list[mp.process.BaseProcess] = []
         if workers <= 0:
@@ -903,19 +908,19 @@ class PushRollouts:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def run(self, pushes: list[Push]) -> list[PushRolloutResult]:
-        """Roll out the pushes (up to `width` at once); results in order."""
+    def run(self, vw: VirtualWorld, pushes: list[Push]) -> list[PushRolloutResult]:
+        """Roll the pushes out in `vw`'s world (up to `width` at once); results in order."""
         results: list[PushRolloutResult | None] = [None] * len(pushes)
         sent: list[tuple[Connection, int]] = []
         for conn, i in zip(self._conns, range(1, len(pushes)), strict=False):
             try:
-                conn.send((self.vw.spec, pushes[i]))
+                conn.send((vw.spec, pushes[i]))
                 sent.append((conn, i))
             except OSError:
                 break
         for i in range(len(pushes)):
             if i == 0 or i > len(self._conns):
-                results[i] = _safe_rollout(self.vw, pushes[i])
+                results[i] = _safe_rollout(vw, pushes[i])
         broken = len(sent) < min(len(self._conns), len(pushes) - 1)
         for conn, i in sent:
             try:
@@ -924,7 +929,7 @@ class PushRollouts:
                 broken = True
         for i, r in enumerate(results):
             if r is None:
-                results[i] = _safe_rollout(self.vw, pushes[i])
+                results[i] = _safe_rollout(vw, pushes[i])
         if broken:
             self.close()
         return [r for r in results if r is not None]
@@ -945,13 +950,14 @@ class PushRollouts:
 
 
 def _push_of(cand: FallbackCandidate, opts: PushOptions) -> Push:
+    """The candidate as the virtual world's push."""
     return Push(cand.pushed, cand.start_m, cand.end_m, opts.speed_mps)
 
 
-def _record(pool: PushRollouts, cands: list[FallbackCandidate], cfg: CellConfig,
-            opts: PushOptions) -> list[FallbackCandidate]:
+def _record(pool: PushRollouts, vw: VirtualWorld, cands: list[FallbackCandidate],
+            cfg: CellConfig, opts: PushOptions) -> list[FallbackCandidate]:
     """Roll the candidates out (one wave) and store their predicted outcomes."""
-    for cand, r in zip(cands, pool.run([_push_of(c, opts) for c in cands]), strict=True):
+    for cand, r in zip(cands, pool.run(vw, [_push_of(c, opts) for c in cands]), strict=True):
         cand.rollout = r
         cand.rolled = rollout_outcome(r, cfg, opts) if r.ok else None
     return cands
@@ -966,18 +972,28 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                   decision: PushDecision) -> FallbackCandidate | None:
     """The best executable push that is not clean (module doc, 5 to 7); None when there is
     none."""
+    started: list[PushRollouts] = []             # the workers start while candidates are made
+    starter = threading.Thread(target=lambda: started.append(PushRollouts(opts.workers)),
+                               daemon=True)
+    starter.start()
     pieces = perceived_pieces(scene)
-    cands = fallback_candidates(scene, pieces, cfg, np.asarray(tcp_position_m, float)[:2], opts)
+    try:
+        cands = fallback_candidates(scene, pieces, cfg, np.asarray(tcp_position_m, float)[:2],
+                                    opts)
+    finally:
+        starter.join()
+    pool = started[0] if started else PushRollouts(0)
     decision.candidates = len(cands)
     decision.candidates_s = time.perf_counter() - t0
     if not cands:
+        pool.close()
         return None
     envelope = SafetyEnvelope.from_config(cfg)
     clearance = cfg.task.clearance_m
     now = outcome_of(_Table(pieces, cfg).base, clearance, clearance + opts.robust_margin_m)
     vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
     try:
-        with PushRollouts(vw, opts.workers) as pool:
+        with pool:
             order = _diverse(cands)
             rolled: list[FallbackCandidate] = []
             wave_s = 0.5                         # how long a wave takes (the last one's time)
@@ -1002,7 +1018,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                 wave = order[i:i + (min(pool.width, room) if best is not None else pool.width)]
                 i += len(wave)
                 t_wave = time.perf_counter()
-                rolled += _record(pool, wave, cfg, opts)
+                rolled += _record(pool, vw, wave, cfg, opts)
                 wave_s = time.perf_counter() - t_wave
             best = best_of(rolled)
             if best is None:
@@ -1021,7 +1037,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                 if not longer:
                     break
                 t_wave = time.perf_counter()
-                rolled += _record(pool, longer, cfg, opts)
+                rolled += _record(pool, vw, longer, cfg, opts)
                 wave_s = time.perf_counter() - t_wave
                 better = [c for c in longer if c.rolled is not None
                           and c.rolled.key() > best.rolled.key()]

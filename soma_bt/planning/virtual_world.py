@@ -26,9 +26,11 @@ bit-identical either.) Three ways to drive the strike:
   validates both against ``"full"``.
 
 Pushes (`VirtualWorld.rollout_push`) run the cell's own `motion.push` primitive (the same
-lowering, line at the push speed and acceleration, lift) with the arm starting at rest
-`PUSH_APPROACH_M` above the push start instead of after the transit from the scan pose; the
-start must be clear of every piece, so the skipped transit touches nothing.
+line at the push speed and acceleration, the same tracking and motor commands) with the arm
+starting at rest `PUSH_APPROACH_M` above the push start (default: at it) instead of after the
+transit from the scan pose and the descent; the lift after the line is as high (none by
+default: the pieces are at rest by then). The start must be clear of every piece, so the
+skipped transit and descent touch nothing.
 
 Every rollout ends when all pieces are at rest (checked every 4 steps after the line, twice in
 a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout of the same
@@ -66,7 +68,7 @@ from soma_bt.vision.scene import Scene
 STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
 STRIKE_RETRACT_M = 0.06
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
-PUSH_APPROACH_M = 0.01           # push rollouts start with the TCP this far above the start
+PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
 REST_SPIN_RAD_S = 0.2
 
