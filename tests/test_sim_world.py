@@ -100,3 +100,22 @@ def test_camera_table_depth_and_projection(world):
     # deprojection inverts projection
     back = frame.deproject(np.array([[u, v]]), np.array([0.5 - top[2]]))[0]
     assert np.linalg.norm(back - top) < 1e-9
+
+
+def test_camera_renders_on_the_pinhole_model_to_a_tenth_of_a_pixel(world):
+    # A box centred on the optical axis must render centred on (cx, cy): the projection
+    # matrix compensates TinyRenderer's half-pixel grid (without it the silhouette sits at
+    # (cx + 0.5, cy - 0.5) and every perceived position is biased by ~0.4 mm).
+    import pybullet as p
+
+    half = [0.02, 0.02, 0.0125]
+    box = p.createMultiBody(0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half,
+                                                      physicsClientId=world.client),
+                            p.createVisualShape(p.GEOM_BOX, halfExtents=half,
+                                                physicsClientId=world.client),
+                            basePosition=[0.03, 0.42, 0.0125], physicsClientId=world.client)
+    frame, seg = render(world.client, pose_matrix([0.03, 0.42, 0.45], [180, 0, 0]), CFG.camera)
+    ys, xs = np.nonzero(seg == box)
+    assert len(xs) > 1000
+    assert abs(xs.mean() - CFG.camera.cx_px) < 0.1
+    assert abs(ys.mean() - CFG.camera.cy_px) < 0.1

@@ -15,11 +15,16 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 def projection_matrix(cam: CameraConfig) -> np.ndarray:
     """OpenGL projection matrix (4x4, row-major) equivalent to the pinhole intrinsics, with
-    integer pixel coordinates at pixel centres and row 0 at the top of the image."""
+    integer pixel coordinates at pixel centres and row 0 at the top of the image.
+
+    TinyRenderer's pixel grid sits half a pixel off OpenGL's (pixel centres at integer NDC
+    steps), so the principal-point terms carry that half pixel: measured, a box centred on
+    the optical axis rendered centred at (cx + 0.5, cy - 0.5) with the textbook terms, a
+    0.4 mm bias of every perceived position at the scan height (tests/test_sim_camera.py)."""
     w, h, n, f = cam.width_px, cam.height_px, cam.near_m, cam.far_m
     return np.array([
-        [2 * cam.fx_px / w, 0.0, 1.0 - (2 * cam.cx_px + 1) / w, 0.0],
-        [0.0, 2 * cam.fy_px / h, (2 * cam.cy_px + 1) / h - 1.0, 0.0],
+        [2 * cam.fx_px / w, 0.0, 1.0 - 2 * cam.cx_px / w, 0.0],
+        [0.0, 2 * cam.fy_px / h, (2 * cam.cy_px + 2) / h - 1.0, 0.0],
         [0.0, 0.0, -(f + n) / (f - n), -2 * f * n / (f - n)],
         [0.0, 0.0, -1.0, 0.0],
     ])
