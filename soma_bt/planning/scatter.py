@@ -20,29 +20,33 @@
    x1.15..x1.8), bisect back when a piece is lost (or rests within `border_m` of the
    workspace border) or the arm refuses the speed; stop when the desired gap (clearance +
    margin) is reached.
-4. Robustness, beyond the paper. Rollouts do not run on the estimate alone: iteration k of
-   every candidate runs on uncertainty sample k (common random numbers) — parameters drawn
-   around the estimate, poses jittered by the perception noise, the cube pitch spread by
+4. The feedback search runs in the scene's own virtual world (the paper's single
+   prediction), built from lattice-refined poses (`planning.lattice`: a packed group's pieces
+   snapped onto their common cube lattice, ~0.07 mm from the truth instead of ~0.4 mm): a
+   strike on a packed formation is chaotic, and only the exact scene predicts which speed
+   separates which pieces (measured: with refined poses the prediction matches the cell's
+   outcome at reality gap 0). Robustness, beyond the paper: the best (candidate, speed) arms
+   then go through successive halving on uncertainty samples — parameters drawn around the
+   estimate, poses jittered by the perception noise, the cube pitch spread by
    `pitch_spread_m` around the modelled one (vision reports solid cubes of the nominal edge;
    the modelled piece has a `cube_joint_m` joint between its cubes, as the cell's pieces).
-   The best (candidate, speed) arms then go through successive halving on further samples.
    The winner: no piece lost in any sample (nor within 10 % of a speed that lost one), then
-   the best mean outcome — isolated pieces, a bonus for all of them, the minimum gap up to
-   the desired one.
-5. The plan reports the rollout of the chosen strike in the virtual world of the scene (the
-   estimate, no jitter) as its prediction.
+   singulating every piece in the scene's world, then the best mean outcome — isolated
+   pieces, a bonus for all of them, the minimum gap up to the desired one.
+5. The plan reports the rollout of the chosen strike in the scene's virtual world as its
+   prediction.
 
-All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the rollout
-budget (`rollout_budget`: 18 for 6-7 pieces) keeps a decision near 2 s on this machine. The outcome
-of a strike on a packed formation is chaotic (sub-millimetre differences change which pieces
-separate), so a prediction is a distribution, not a certainty: see benchmarks/planning.py.
+All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the
+rollout budget (`effective_options`: 18 for 6-7 pieces) keeps a decision near 2 s on this
+machine. The outcome of a strike on a packed formation is chaotic (sub-millimetre
+differences change which pieces separate): see benchmarks/planning.py.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -50,6 +54,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim import motion
 from soma_bt.physics.impulse import strike_speed_for_distance
 from soma_bt.physics.params import PhysicalParams
+from soma_bt.planning.lattice import LatticeOptions, formation_yaw, snap_to_lattice
 from soma_bt.planning.plans import ScatterPlan
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
@@ -80,7 +85,7 @@ class ScatterOptions:
                                        # predictable)
     offsets: tuple[float, ...] = (0.0,)  # strike lines' sideways offsets (cube sizes)
     iterations: int = 3               # feedback rounds per candidate
-    rollouts: int | None = None       # rollout budget (None: see `rollout_budget`)
+    rollouts: int | None = None       # rollout budget (None: see `effective_options`)
     search_share: float = 0.5         # share of the budget for the feedback search
     samples: int = 8                  # uncertainty samples (0: plan on the estimate alone)
     param_spread: float = 0.1         # relative half-width of the parameter samples
@@ -96,6 +101,10 @@ class ScatterOptions:
     spread_per_piece: float = 2.0     # seed: the struck piece slides this many desired gaps
                                       # per piece of the formation
     mode: str = "line"                # rollout mode (see virtual_world)
+    step_range: tuple[float, float] = (1.15, 1.8)  # feedback speed step limits (x v)
+    lattice: LatticeOptions | None = field(default_factory=LatticeOptions)
+                                      # snap packed groups onto their cube lattice before
+                                      # planning (see planning.lattice; None: off)
     seed: int = 0
 
 
@@ -188,18 +197,6 @@ def _line_candidate(pieces: list[PerceivedPiece], u: np.ndarray, w: float, cfg: 
         return None
     contact_xy = w * n + touch * u
     return hit, np.array([*contact_xy, tip + g.tcp_above_tip_m])
-
-
-def formation_yaw(pieces: list[PerceivedPiece]) -> float:
-    """Dominant yaw (rad, modulo a quarter turn) of the pieces' faces: the circular mean of
-    their most horizontal axes' directions with period pi/2."""
-    acc = 0j
-    for pc in pieces:
-        rot = np.asarray(pc.rotation, float)
-        k = int(np.argmin(np.abs(rot[2, :])))
-        acc += complex(math.cos(4 * math.atan2(rot[1, k], rot[0, k])),
-                       math.sin(4 * math.atan2(rot[1, k], rot[0, k])))
-    return math.atan2(acc.imag, acc.real) / 4.0 if abs(acc) > 1e-9 else 0.0
 
 
 def strike_candidates(pieces: list[PerceivedPiece], cfg: CellConfig, vw: VirtualWorld,
@@ -319,7 +316,8 @@ class _Search:
     done: bool = False
     history: list[tuple[float, float, int, int]] = field(default_factory=list)
 
-    def update(self, r: RolloutResult, v_min: float) -> None:
+    def update(self, r: RolloutResult, v_min: float,
+               step_range: tuple[float, float] = (1.15, 1.8)) -> None:
         """The paper's feedback step: the next speed from this rollout's outcome (raise from
         the gap error, bisect back after a loss or a refusal); sets `done` when the desired
         gap is reached or the speed stops changing."""
@@ -336,7 +334,7 @@ class _Search:
                 self.done = True
                 return
             ratio = math.sqrt(self.desired / max(r.min_gap_m, 0.002))
-            nxt = v * min(max(ratio, 1.15), 1.8)
+            nxt = v * min(max(ratio, step_range[0]), step_range[1])
             if math.isfinite(self.v_bad):
                 nxt = min(nxt, 0.5 * (v + self.v_bad))
         nxt = min(max(nxt, v_min), self.cap)
@@ -415,6 +413,8 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     start = time.perf_counter()
     pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
               for pc in perceived_pieces(scene)]
+    if opts.lattice is not None and pieces:
+        pieces, _ = snap_to_lattice(pieces, pieces[0].cube_pitch_m, opts.lattice)
     if len(pieces) < 2 or all(len(c) == 1 for c in clusters(
             [pc.geometry() for pc in pieces], cfg.task.clearance_m)):
         return None
@@ -429,13 +429,23 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
             pool.close()
 
 
-def rollout_budget(opts: ScatterOptions, n_pieces: int) -> int:
-    """Rollouts per decision: the option, else 18 for 6-7 pieces (about 2 s on this 2-core
-    machine) and 160 / pieces for fewer (their one-strike singulation is within reach, and
-    their rollouts are cheaper)."""
+SMALL_FORMATION = 4
+"""Formations of up to this many pieces get the long search of `effective_options`."""
+
+
+def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
+    """The options a decision on `n_pieces` runs with. The defaults are tuned for 6-7 pieces
+    (18 rollouts, about 2 s on this 2-core machine). Up to SMALL_FORMATION pieces, unless the
+    caller set `rollouts`: one strike can singulate them, but the speeds that do lie in narrow
+    bands (measured on four-c: 7 of 237 candidate x speed rollouts on a 0.1 m/s grid), so the
+    feedback search takes finer steps (x1.06..x1.35) over 6 rounds with 70 % of a 100-rollout
+    budget (their rollouts are cheap: ~4 s per decision). Five or six pieces: 160 / n."""
     if opts.rollouts:
-        return opts.rollouts
-    return 18 if n_pieces >= 6 else max(18, int(160 / max(n_pieces, 1)))
+        return opts
+    if n_pieces <= SMALL_FORMATION:
+        return replace(opts, rollouts=100, iterations=6, search_share=0.7,
+                       step_range=(1.06, 1.35))
+    return replace(opts, rollouts=18 if n_pieces >= 6 else int(160 / max(n_pieces, 1)))
 
 
 @dataclass(eq=False)
@@ -446,6 +456,7 @@ class _Arm:
     result: RolloutResult
     values: dict[int, float] = field(default_factory=dict)   # sample index -> value
     losses: int = 0                                           # samples that lost a piece
+    nominal_done: bool = False        # singulates every piece in the scene's virtual world
 
     @property
     def mean(self) -> float:
@@ -456,12 +467,12 @@ class _Arm:
         self.values[sample] = value
         self.losses += int(bool(r.lost) or not r.ok)
 
-    def key(self) -> tuple[bool, float, int]:
+    def key(self) -> tuple[bool, bool, float, int]:
         """Ranking: no piece lost in any sample (and not within 10 % of a speed that lost
-        one) first, then the mean value."""
+        one) first, then singulating in the scene's own virtual world, then the mean value."""
         safe = (self.losses == 0 and self.result.strike.speed_mps
                 <= LOSS_SPEED_MARGIN * self.search.v_lost_seen)
-        return (safe, self.mean, len(self.values))
+        return (safe, self.nominal_done, self.mean, len(self.values))
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
@@ -470,20 +481,23 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     pieces = list(spec.pieces)
     n = len(pieces)
     desired = cfg.task.clearance_m + opts.margin_m
-    budget = rollout_budget(opts, n)
+    opts = effective_options(opts, n)
+    budget = int(opts.rollouts or 18)
     cands = strike_candidates(pieces, cfg, vw, opts.directions, opts.tip_height_m, opts.offsets,
                               opts.direction_offset_deg)
     queue = _select(cands, len(cands))
     rng = np.random.default_rng(opts.seed)
-    n_specs = max(opts.samples, opts.iterations)
-    samples = ([perturbed_spec(spec, opts, rng) for _ in range(n_specs)] if opts.samples
-               else [spec])
+    # Sample 0 is the scene's own virtual world (the paper's single prediction); the others
+    # are uncertainty samples around it.
+    samples = [spec] + [perturbed_spec(spec, opts, rng) for _ in range(opts.samples)]
 
     def value(r: RolloutResult) -> float:
         return outcome_value(r, n, desired, cfg, opts.border_m)
 
-    # Phase 1: the paper's feedback routine, candidates side by side; iteration k of every
-    # candidate runs on uncertainty sample k (common random numbers).
+    # Phase 1: the paper's feedback routine, candidates side by side, in the scene's virtual
+    # world (sample 0): on a packed formation the outcome is chaotic, so only the exact
+    # scene predicts which speed separates which pieces (tested: with lattice-refined poses
+    # this prediction matches the cell's outcome at reality gap 0).
     searches: list[_Search] = []
     arms: list[_Arm] = []
     used = 0
@@ -499,20 +513,19 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         search = _Search(c, v0, cap, desired, n, cfg, opts.border_m)
         search.v_bad = max(1.2 * v_open, 1.15 * v0)
         searches.append(search)
-    for k in range(opts.iterations):
+    for _ in range(opts.iterations):
         active = [s for s in searches if not s.done][:max(0, phase1 - used)]
         if not active:
             break
-        sample = samples[k % len(samples)]
-        results = pool.run([RolloutJob(sample, s.cand.strike(s.speed), opts.mode,
-                                       tag=f"sample{k % len(samples)}") for s in active])
+        results = pool.run([RolloutJob(samples[0], s.cand.strike(s.speed), opts.mode,
+                                       tag="sample0") for s in active])
         used += len(results)
         for s, r in zip(active, results, strict=True):
             if r.ok:
-                arm = _Arm(s, r)
-                arm.record(k % len(samples), r, value(r))
+                arm = _Arm(s, r, nominal_done=not r.lost and len(r.isolated) == n)
+                arm.record(0, r, value(r))
                 arms.append(arm)
-            s.update(r, opts.min_speed_mps)
+            s.update(r, opts.min_speed_mps, opts.step_range)
     arms = [a for a in arms if math.isfinite(a.mean)]
     if not arms:
         return None
@@ -524,7 +537,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                                                 - b.result.strike.speed_mps) < 0.03
                    for b in pool_arms):
             pool_arms.append(a)
-    left = budget - used - 1
+    left = budget - used
     width = max(1, min(len(pool_arms), left // max(1, (len(samples) + 1) // 2)))
     pool_arms = pool_arms[:width]
     while len(samples) > 1 and left > 0 and pool_arms:
@@ -544,17 +557,15 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
             if r.lost:
                 a.search.v_lost_seen = min(a.search.v_lost_seen, r.strike.speed_mps)
         used += len(jobs)
-        left = budget - used - 1
+        left = budget - used
         if len(pool_arms) == 1:
             break
         pool_arms.sort(key=lambda a: a.key(), reverse=True)
         pool_arms = pool_arms[:max(1, len(pool_arms) // 2)]
     chosen = max(pool_arms or arms, key=lambda a: a.key())
-    # The prediction reported with the plan: the strike in the virtual world of the scene.
-    best = pool.run([RolloutJob(spec, chosen.result.strike, opts.mode, tag="nominal")])[0]
-    used += 1
-    if not best.ok:
-        best = chosen.result
+    # The prediction reported with the plan: the strike in the virtual world of the scene
+    # (every arm's first rollout ran there).
+    best = chosen.result
     described = []
     for s in searches:
         d = s.cand.describe()
