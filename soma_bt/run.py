@@ -13,6 +13,10 @@ perceived state.
 grasp slips during the lift), `knock@N[:PIECE]` (during the N-th push a piece is knocked off the
 table), `drop-frame@N` (the N-th capture delivers no frame); `@N-M` covers a range. See
 `soma_bt.cell.sim.faults`.
+
+Modules that load pybullet (the simulated cell, its fault injection, the planners) are imported
+only when a run needs them, so `soma-bt --help`, `soma-bt tree check|show` and the other
+commands that simulate nothing do not print pybullet's build banner on stderr.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import py_trees
 from py_trees.common import Status
@@ -36,7 +40,6 @@ from py_trees.common import Status
 from soma_bt.behaviours.context import Event, TaskContext
 from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
-from soma_bt.cell.sim.faults import EVENT_OF, FaultPlan, FaultSyntaxError, parse_faults
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
 from soma_bt.planning.plans import ScatterPlan
 from soma_bt.soma.formation import Formation, FormationError, load_formation
@@ -51,6 +54,9 @@ from soma_bt.trees.loader import (
     render_tree,
     tree_path,
 )
+
+if TYPE_CHECKING:   # these load pybullet: imported where a run needs them
+    from soma_bt.cell.sim.faults import FaultPlan
 
 BACKENDS = ("sim", "dry-run", "ur")
 DEFAULT_MAX_TICKS = 20000
@@ -109,7 +115,7 @@ class Inputs:
     tree_file: Path
     tree_name: str
     params: PhysicalParams
-    faults: FaultPlan = field(default_factory=FaultPlan)
+    faults: FaultPlan | None = None
 
 
 def prepare(options: RunOptions) -> Inputs:
@@ -143,15 +149,18 @@ def prepare(options: RunOptions) -> Inputs:
         problems += [str(p) for p in exc.problems]
     except ValueError as exc:
         problems.append(f"--random-pieces {options.random_pieces}: {exc}")
-    faults = FaultPlan()
-    try:
-        faults = parse_faults(options.inject)
-    except FaultSyntaxError as exc:
-        problems += str(exc).splitlines()
-    if faults.faults and options.backend != "sim":
+    faults: FaultPlan | None = None
+    if options.inject:
+        from soma_bt.cell.sim.faults import FaultSyntaxError, parse_faults
+
+        try:
+            faults = parse_faults(options.inject)
+        except FaultSyntaxError as exc:
+            problems += str(exc).splitlines()
+    if faults is not None and faults.faults and options.backend != "sim":
         problems.append(f"--inject: faults are injected on the sim backend only, not "
                         f"--backend {options.backend}")
-    if formation is not None:
+    if formation is not None and faults is not None:
         problems += [f"--inject {f}: {f.piece} is not in formation {formation.name}"
                      for f in faults.faults if f.piece and f.piece not in formation.letters]
     tree_file: Path | None = None
@@ -398,6 +407,8 @@ def run(options: RunOptions, out: TextIO | None = None,
                           recorder, status, inputs, summary_path)
     if options.progress:
         for fault in injector.unfired() if injector is not None else []:
+            from soma_bt.cell.sim.faults import EVENT_OF
+
             event = EVENT_OF[fault.kind]
             out.write(f"note: --inject {fault}: not (fully) applied, the run had "
                       f"{injector.counts[event]} {event}(s)\n")

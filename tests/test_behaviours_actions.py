@@ -165,3 +165,100 @@ def test_no_push_when_nothing_is_clustered(monkeypatch: pytest.MonkeyPatch) -> N
     plan = wired(PlanPush, ctx, scene="scene", push_plan="push")
     plan.tick_once()
     assert plan.status == Status.FAILURE and "no push" in ctx.errors[-1]
+
+
+# --- bounded pick attempts ----------------------------------------------------------------------
+
+def tick_until_done(node: py_trees.behaviour.Behaviour, max_ticks: int = 50) -> Status:
+    """Tick one leaf until it ends (SUCCESS or FAILURE)."""
+    for _ in range(max_ticks):
+        node.tick_once()
+        if node.status in (Status.SUCCESS, Status.FAILURE):
+            return node.status
+    raise AssertionError(f"{node.name} still {node.status}")
+
+
+def test_pick_gives_up_on_a_piece_after_max_attempts(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=1, fail={"pick": "the fingers closed on nothing"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    node = PickNearestIsolated(name="Pick", ctx=ctx, max_attempts="2")   # as from a tree file
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    assert tick_until_done(node) == Status.FAILURE
+    assert ctx.errors[-1] == ("Pick: pick attempt 1 of 2 at V failed: the fingers closed on "
+                              "nothing")
+    assert ctx.given_up == {}
+    assert tick_until_done(node) == Status.FAILURE
+    assert ctx.errors[-1] == ("Pick: giving up on V: 2 pick attempts failed (max_attempts 2); "
+                              "last: the fingers closed on nothing")
+    assert set(ctx.given_up) == {"V"} and ctx.pick_attempts == {"V": 2}
+    assert tick_until_done(node) == Status.FAILURE        # given up: nothing moves any more
+    assert cell.calls.count("pick") == 2 and "giving up on V" in node.feedback_message
+    assert ctx.stats.picks == 0 and get("picked") == []
+
+
+def test_pick_attempts_count_per_piece_across_other_picks(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35)}, polls=1)
+    install_fakes(monkeypatch, cell)
+    tried: list[str] = []
+    real_pick = cell.pick
+
+    def pick(piece, *args):                       # V never holds, T does
+        tried.append(piece)
+        motion = real_pick(piece, *args)
+        motion.fail = "V slips" if piece == "V" else None
+        return motion
+    monkeypatch.setattr(cell, "pick", pick)
+
+    import soma_bt.planning.pick as pick_module
+
+    def order_picks(scene, tcp):                  # V first, unless V was tried last
+        return sorted(scene.isolated, key=lambda k: (tried[-1:] == [k], k != "V"))
+    monkeypatch.setattr(pick_module, "order_picks", order_picks)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    node = wired(PickNearestIsolated, ctx, scene="scene", picked="picked")   # default: 3
+    statuses = [tick_until_done(node) for _ in range(4)]
+    # V fails, T is picked in between, then V fails twice more: T's pick renewed nothing.
+    assert tried == ["V", "T", "V", "V"]
+    assert statuses.count(Status.SUCCESS) == 1 and get("picked") == ["T"]
+    assert ctx.pick_attempts == {"V": 3, "T": 1}
+    assert "giving up on V: 3 pick attempts failed (max_attempts 3)" in ctx.errors[-1]
+    assert tick_until_done(node) == Status.FAILURE and tried.count("V") == 3
+
+
+def test_a_pick_undone_by_a_later_look_uses_an_attempt(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=1)
+    install_fakes(monkeypatch, cell)
+
+    def place_that_drops():                       # the piece falls back, unnoticed
+        cell.held = None
+        return cell._motion("place")
+    monkeypatch.setattr(cell, "place", place_that_drops)
+    ctx = TaskContext(cell)
+    put("frame", cell.capture())
+    look = wired(Perceive, ctx, frame="frame", scene="scene")
+    node = PickNearestIsolated(name="Pick", ctx=ctx, max_attempts=2)
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    for attempt in (1, 2):
+        look.tick_once()
+        assert tick_until_done(node) == Status.SUCCESS and ctx.pick_attempts == {"V": attempt}
+    look.tick_once()                              # V is seen on the table again
+    assert tick_until_done(node) == Status.FAILURE
+    assert ctx.errors[-1] == ("Pick: giving up on V: 2 pick attempts failed (max_attempts 2); "
+                              "last: V was seen on the table again after its place")
+    assert cell.calls.count("pick") == 2 and ctx.stats.picks == 0
+
+
+def test_pick_attempts_without_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=1, fail={"pick": "no grip"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    node = PickNearestIsolated(name="Pick", ctx=ctx, max_attempts=-1)
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    for _ in range(5):
+        assert tick_until_done(node) == Status.FAILURE
+    assert ctx.errors[-1] == "Pick: pick attempt 5 at V failed: no grip" and not ctx.given_up

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import py_trees
 import pytest
 from py_trees.common import Status
@@ -13,7 +14,14 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 
 from soma_bt.behaviours import control
-from soma_bt.behaviours.conditions import AllIsolated, AllPicked, AnyCluster, AnyIsolated
+from soma_bt.behaviours.conditions import (
+    AllIsolated,
+    AllPicked,
+    AnyCluster,
+    AnyIsolated,
+    NoneGivenUp,
+    TableClear,
+)
 from soma_bt.behaviours.context import TaskContext
 
 
@@ -51,6 +59,40 @@ def test_picked_pieces_are_left_out(ctx: TaskContext) -> None:
 def test_all_picked_wants_every_expected_piece(ctx: TaskContext) -> None:
     ctx.expected = ["V", "L", "T", "Z"]
     assert status_of(AllPicked, ctx, ["T", "V", "L"]) == Status.FAILURE
+
+
+def table_clear(ctx: TaskContext, positions: dict, picked: list[str],
+                report: bool = True) -> Status:
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(positions))
+    py_trees.blackboard.Blackboard.set("/picked", picked)
+    node = TableClear(name="TableClear", ctx=ctx, report="true" if report else "false")
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    node.tick_once()
+    return node.status
+
+
+def test_table_clear_only_when_the_scene_holds_no_piece(ctx: TaskContext) -> None:
+    assert table_clear(ctx, {}, ["V", "L", "T"]) == Status.SUCCESS and ctx.errors == []
+    # A piece in view that is not picked (a look un-picks what it sees): not clear.
+    t = {"T": np.array([0.2, 0.35, 0.0])}
+    assert table_clear(ctx, t, ["V", "L"]) == Status.FAILURE
+    assert ctx.errors[-1] == "TableClear: the table is not clear: the last look saw T"
+    # Every piece in view is recorded as picked: the scene is older than those picks.
+    assert table_clear(ctx, t, ["V", "L", "T"]) == Status.FAILURE
+    assert ctx.errors[-1] == ("TableClear: cannot tell whether the table is clear: no look at "
+                              "the table since the pick of T")
+    # Without `report` it records nothing.
+    assert table_clear(ctx, t, [], report=False) == Status.FAILURE and len(ctx.errors) == 2
+
+
+def test_none_given_up_reads_the_context(ctx: TaskContext) -> None:
+    node = NoneGivenUp(name="NoneGivenUp", ctx=ctx)
+    node.tick_once()
+    assert node.status == Status.SUCCESS
+    ctx.give_up("V", "giving up on V: 3 pick attempts failed")
+    node.tick_once()
+    assert node.status == Status.FAILURE and node.feedback_message == "given up: V"
+    assert ctx.errors == []                       # the picking leaf recorded the error
 
 
 class Script(py_trees.behaviour.Behaviour):

@@ -6,11 +6,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
+import subprocess
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+import rerun.chunk as rrc
 from test_behaviours_fakes import (  # noqa: F401 - fixture
     THREE_CLUSTERED,
     FakeCell,
@@ -115,6 +120,33 @@ def test_exception_in_the_cell_writes_the_summary(monkeypatch, tmp_path) -> None
     assert result.exit_code == 1 and "camera unplugged" in summary_of(result)["error"]
 
 
+def log_texts(rrd: Path) -> list[str]:
+    """Every text log line of a recording."""
+    texts: list[str] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rrc.RrdReader(rrd).stream():
+            if str(chunk.entity_path) == "/log":
+                for row in chunk.to_record_batch().column("TextLog:text").to_pylist():
+                    texts.extend(row or [])
+    return texts
+
+
+def test_a_pick_that_never_holds_fails_the_run_naming_the_piece(monkeypatch, tmp_path) -> None:
+    cell = FakeCell(THREE_CLUSTERED, fail={"pick": "the fingers closed on nothing"})
+    result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push", images=False)
+    s = summary_of(result)
+    assert result.exit_code == 1 and s["status"] == "FAILURE"
+    m = re.search(r"giving up on ([A-Z]): 3 pick attempts failed \(max_attempts 3\); last: "
+                  r"the fingers closed on nothing$", s["error"] or "")
+    assert m, s["error"]
+    attempts = result.context.pick_attempts
+    assert attempts[m[1]] == 3 and all(n < 3 for k, n in attempts.items() if k != m[1])
+    assert cell.calls.count("pick") == sum(attempts.values()) and s["counts"]["picks"] == 0
+    assert s["counts"]["ticks"] < 300                  # not the tick budget
+    assert any(m[0] in t for t in log_texts(result.recording_path))
+
+
 @pytest.mark.parametrize(("argv", "words"), [
     (["--tree", "nope"], "no shipped tree"),
     (["--formation", "seven-z"], "no shipped formation"),
@@ -153,6 +185,36 @@ def test_tree_show_and_check(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "hybrid: ok" in out and f"{bad}:3: missing subtree 'x'" in out
     assert cli(["tree", "show", str(bad)]) == 2
+
+
+BANNER = "pybullet build time"
+REPO = Path(__file__).resolve().parent.parent
+
+
+def soma_bt_command() -> list[str]:
+    """The venv's `soma-bt` console script (or the module, if it is not installed)."""
+    script = Path(sys.executable).with_name("soma-bt")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "soma_bt.cli"]
+
+
+def test_importing_pybullet_prints_its_banner_on_stderr() -> None:
+    # The control for the test below: this is the line it looks for, and where it goes.
+    r = subprocess.run([sys.executable, "-c", "import pybullet"], capture_output=True,
+                       text=True, timeout=120)
+    assert BANNER in r.stderr
+
+
+@pytest.mark.parametrize("argv", [
+    ["tree", "check", "soma_bt/trees/hybrid.xml"],
+    ["tree", "show", "hybrid"],
+    ["formation", "list"],
+    ["--help"],
+])
+def test_commands_that_simulate_nothing_print_no_pybullet_banner(argv: list[str]) -> None:
+    r = subprocess.run([*soma_bt_command(), *argv], capture_output=True, text=True,
+                       timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert BANNER not in r.stderr and BANNER not in r.stdout
 
 
 # --- dry-run backend ----------------------------------------------------------------------------
@@ -237,6 +299,23 @@ def test_sim_singulation_three_pieces(tmp_path, tree) -> None:
         pytest.importorskip("soma_bt.planning.push", reason="push planner not written yet")
     s = _sim_run(tmp_path, tree, "three-a")
     assert judge(s) == [], s["error"]
+
+
+def test_sim_grasp_that_keeps_slipping_is_given_up(tmp_path) -> None:
+    # Every grasp slips: with 3 pieces, one piece has had its 3 attempts by the 7th grasp.
+    result = run(RunOptions(tree="hybrid", formation="three-a", seed=0, gap=0.0,
+                            inject=["slip@1-9"], recording=tmp_path / "r.rrd", images=False,
+                            log_dir=tmp_path, progress=False, max_ticks=6000))
+    s = summary_of(result)
+    assert result.exit_code == 1 and s["status"] == "FAILURE"
+    m = re.search(r"giving up on ([A-Z]): 3 pick attempts failed \(max_attempts 3\); last: "
+                  r"place \1: the gripper is empty", s["error"] or "")
+    assert m, s["error"]
+    tries = [p for p in s["picks"] if p["piece"] == m[1]]
+    assert len(tries) == 3 and all("slipped" in p["failed"] for p in tries)
+    assert len(s["picks"]) <= 7 and s["counts"]["picks"] == 0
+    assert s["counts"]["ticks"] < 6000 and s["lost"] == []
+    assert any(f"giving up on {m[1]}" in t for t in log_texts(tmp_path / "r.rrd"))
 
 
 def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:

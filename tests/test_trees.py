@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import py_trees
 import pytest
 from py_trees.common import Status
@@ -18,6 +19,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 
 from soma_bt.behaviours.actions import SomaLeaf
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.cell.base import CellFault
 from soma_bt.trees import SHIPPED_DIR, TreeError, check_tree_file, load_tree, render_tree
 from soma_bt.trees.loader import shipped_tree_names
 
@@ -91,6 +93,122 @@ def test_a_lost_piece_makes_the_tree_fail(monkeypatch: pytest.MonkeyPatch) -> No
     assert sorted(cell.picked) == ["T", "V"]
 
 
+def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],
+                           then=None) -> list[str]:
+    """Make the given places (1-based) drop their piece back onto the table, unnoticed (a
+    gripper without object detection); returns the letters of every place, in order."""
+    real_place = cell.place
+    done: list[str] = []
+
+    def place():
+        done.append(cell.held)
+        if len(done) not in places:
+            motion = real_place()
+        else:
+            cell.held = None                      # it fell back where it was
+            motion = cell._motion("place")
+        if then is not None:
+            then(len(done))
+        return motion
+    monkeypatch.setattr(cell, "place", place)
+    return done
+
+
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_a_last_pick_that_slipped_unnoticed_is_seen_and_picked_again(
+        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    places = drop_silently_on_place(monkeypatch, cell, {3})
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS
+    assert len(places) == 4 and places[3] == places[2]        # the last piece, placed again
+    assert sorted(cell.picked) == ["L", "T", "V"] and cell.positions == {}
+    assert ctx.stats.picks == 3
+    assert cell.calls[-3:] == ["scan", "capture", "home"]     # a last look, then home
+
+
+def test_a_last_look_that_sees_a_stray_piece_fails_the_tree(monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+
+    def stray(n: int) -> None:                     # something lands on the table
+        if n == 3:
+            cell.positions["Z"] = np.array([0.1, 0.3, 0.0125])
+    drop_silently_on_place(monkeypatch, cell, set(), then=stray)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree("pure_push", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.FAILURE and sorted(cell.picked) == ["L", "T", "V"]
+    assert ctx.errors[-1].endswith("the table is not clear: the last look saw Z")
+    assert "home" not in cell.calls
+
+
+def test_a_failed_last_look_never_counts_as_a_clear_table(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    real_capture = cell.capture
+
+    def capture():
+        if not cell.positions:                    # the camera dies before the last look
+            raise CellFault("camera: no frame")
+        return real_capture()
+    monkeypatch.setattr(cell, "capture", capture)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree("hybrid", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.FAILURE and sorted(cell.picked) == ["L", "T", "V"]
+    assert any("camera: no frame" in e and "giving up" in e for e in ctx.errors)
+    assert "cannot tell whether the table is clear" in ctx.errors[-1]
+
+
+def test_a_pick_that_never_holds_ends_the_tree_after_max_attempts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell(THREE_CLUSTERED, fail={"pick": "the fingers closed on nothing"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree("hybrid", cell, context=ctx)
+    ticks = tick_until_done(root)
+    assert root.status == Status.FAILURE and ticks < 200
+    assert cell.calls.count("pick") == 3 and cell.picked == []
+    (piece,) = ctx.pick_attempts
+    assert ctx.errors[-1].endswith(f"giving up on {piece}: 3 pick attempts failed "
+                                   "(max_attempts 3); last: the fingers closed on nothing")
+
+
+MY_PICK = """<?xml version="1.0"?>
+<root BTCPP_format="4" main_tree_to_execute="t">
+  <Include file="perceive.xml"/>
+  <BehaviorTree ID="t">
+    <Sequence>
+      <SubTree ID="PerceiveScene" frame="{frame}" scene="{scene}"/>
+      <RetryUntilSuccessful num_attempts="5">
+        <PickNearestIsolated scene="{scene}" picked="{picked}" max_attempts="2"/>
+      </RetryUntilSuccessful>
+    </Sequence>
+  </BehaviorTree>
+</root>
+"""
+
+
+def test_max_attempts_is_a_tree_parameter(monkeypatch: pytest.MonkeyPatch,
+                                          tmp_path: Path) -> None:
+    cell = FakeCell(THREE_CLUSTERED, fail={"pick": "no grip"})
+    install_fakes(monkeypatch, cell)
+    path = write(tmp_path, MY_PICK)
+    assert check_tree_file(path)[0] == []
+    ctx = TaskContext(cell)
+    root = load_tree(path, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.FAILURE
+    assert cell.calls.count("pick") == 2            # five tries of the leaf, two picks
+    assert "giving up on T: 2 pick attempts failed (max_attempts 2)" in ctx.errors[-1]
+
+
 # --- refusals -------------------------------------------------------------------------------
 
 HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
@@ -127,6 +245,9 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
      "unknown port 'colour' of subtree 's'"),
     ('  <BehaviorTree ID="t">\n    <Inverter/>\n  </BehaviorTree>\n</root>\n', 4,
      "decorator: it takes exactly one child"),
+    ('  <BehaviorTree ID="t">\n    <PickNearestIsolated scene="{scene}" max_attempts="twice"/>'
+     '\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'max_attempts' of <PickNearestIsolated> takes int"),
 ])
 def test_bad_files_are_refused_with_file_line_reason(tmp_path: Path, body: str, line: int,
                                                      words: str) -> None:

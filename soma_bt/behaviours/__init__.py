@@ -4,7 +4,8 @@
 - `blackboard`: the keys the shipped trees use and the shared port declarations.
 - `actions`: Capture, Perceive, PlanScatter, ExecuteScatter, PickNearestIsolated, PlanPush,
   ExecutePush, MoveHome.
-- `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated.
+- `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing, NoneGivenUp,
+  TableClear.
 - `control`: the BehaviorTree.CPP control nodes py_trees' XML parser lacks.
 - `registry`: tag -> node for the parser, and node descriptions for the validator.
 """

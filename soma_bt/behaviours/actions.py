@@ -265,32 +265,58 @@ class ExecuteScatter(MotionLeaf, register=False):
 
 class PickNearestIsolated(MotionLeaf, register=False):
     """Pick the isolated piece nearest the gripper that has not been picked yet and place it
-    in the bin.
+    in the bin, with a bounded number of attempts per piece.
 
     Reads `scene` and its own `picked`; writes `picked` (the letter appended) once the piece is
     in the bin, and rewrites it without the pieces seen back on the table since their pick.
     RUNNING while picking and placing; SUCCESS once placed; FAILURE when no isolated piece can
     be grasped, or the pick or the place fails (e.g. the gripper is empty at the place: the
     grasp slipped; the piece is then not picked). Counts one pick when placed.
+
+    Attempts (parameter `max_attempts`, default 3; -1 or below: no limit, 0 counts as 1): every
+    pick this leaf starts is one attempt at that piece, counted per piece for the whole run in
+    the task context (`pick_attempts`, shared by every picking leaf of the tree). A grasp that
+    fails, a place that is refused, a motion the safety envelope refuses, and a pick that a
+    later look undoes (the piece is seen on the table again after its place) each use one.
+    Picking another piece leaves a piece's count alone, and the count is not renewed when a
+    push or a new look moves the piece: pushes are not bounded themselves, so a count they
+    reset could again let a grasp that never holds run until the tick budget.
+
+    The leaf gives up on a piece - FAILURE, with the error `giving up on V: 3 pick attempts
+    failed (max_attempts 3); last: ...`, booked in the context's `given_up` for `NoneGivenUp` -
+    when the last allowed attempt at it fails, or when it would start a pick while a piece on
+    the table, not picked, has no attempt left (its last pick was undone by a look). It then
+    moves nothing: once a piece is given up the task cannot succeed, so the tree stops.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
     OUTPUT_PORTS = {bb.PICKED: bb.picked_port()}
 
-    def __init__(self, name: str, ctx: TaskContext, **kwargs: Any) -> None:
+    def __init__(self, name: str, ctx: TaskContext, max_attempts: int = 3,
+                 **kwargs: Any) -> None:
         super().__init__(name=name, ctx=ctx, **kwargs)
+        limit = parameter(max_attempts, int)
+        self.max_attempts: int | None = None if limit < 0 else max(1, limit)
         self.plan: PickPlan | None = None
         self.stage = "pick"
+        self._attempt: str | None = None
         self._robot_t0 = 0.0
 
     def start(self) -> Motion | None:
-        """Choose and plan the pick, then start it."""
+        """Give up on a piece with no attempt left; else choose and plan the pick, start it."""
         from soma_bt.planning.pick import order_picks, plan_pick  # planners load only when run
 
         self.plan = None
         self._robot_t0 = self.ctx.cell.robot_time_s
         scene = self.get_input(bb.SCENE)
         picked = self._picked_so_far()
+        spent = [p.letter for p in scene.pieces
+                 if p.letter not in picked and not self._attempts_left(p.letter)]
+        if spent:
+            k = spent[0]
+            self.refuse(self.ctx.given_up.get(k) or self._give_up(
+                k, f"{k} was seen on the table again after its place"))
+            return None
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
             for letter in (k for k in order if k not in picked):
@@ -301,8 +327,12 @@ class PickNearestIsolated(MotionLeaf, register=False):
             self.refuse("no isolated piece left that can be grasped")
             return None
         p = self.plan
+        self._attempt = p.piece
+        n = self.ctx.pick_started(p.piece)
+        of = f" of {self.max_attempts}" if self.max_attempts is not None else ""
         self.ctx.emit("pick_plan", self.name, f"picking {p.piece}", plan=p, scene=scene)
-        self.ctx.emit("action", self.name, f"picking {p.piece}", phase="start", plan=p)
+        self.ctx.emit("action", self.name, f"picking {p.piece} (attempt {n}{of})",
+                      phase="start", plan=p)
         return self.ctx.cell.pick(p.piece, p.grasp_m, p.yaw_rad, p.opening_m)
 
     def finished(self, motion: Motion) -> Motion | Status:
@@ -312,6 +342,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
             self.stage = "place"
             self.feedback_message = f"placing {self.plan.piece}"
             return self.ctx.cell.place()
+        self._attempt = None
         picked = self._picked_so_far() + [self.plan.piece]
         self._set_output(bb.PICKED, picked)
         self.ctx.stats.picks += 1
@@ -321,10 +352,36 @@ class PickNearestIsolated(MotionLeaf, register=False):
                       picked=picked)
         return Status.SUCCESS
 
+    def fail(self, message: str) -> Status:
+        """Record an error and return FAILURE; a failed attempt says which attempt it was, and
+        the last allowed one gives the piece up."""
+        k, self._attempt = self._attempt, None
+        if k is None:
+            return super().fail(message)
+        if not self._attempts_left(k):
+            return super().fail(self._give_up(k, message))
+        n = self.ctx.pick_attempts.get(k, 0)
+        of = f" of {self.max_attempts}" if self.max_attempts is not None else ""
+        return super().fail(f"pick attempt {n}{of} at {k} failed: {message}")
+
     def initialise(self) -> None:
         """Start with the grasp."""
         self.stage = "pick"
+        self._attempt = None
         super().initialise()
+
+    def _attempts_left(self, letter: str) -> bool:
+        """Whether another pick of `letter` may start."""
+        return self.max_attempts is None or \
+            self.ctx.pick_attempts.get(letter, 0) < self.max_attempts
+
+    def _give_up(self, letter: str, last: str) -> str:
+        """Book `letter` as given up; returns the error."""
+        n = self.ctx.pick_attempts.get(letter, 0)
+        message = (f"giving up on {letter}: {n} pick attempt{'s' if n != 1 else ''} failed "
+                   f"(max_attempts {self.max_attempts}); last: {last}")
+        self.ctx.give_up(letter, message)
+        return message
 
     def _picked_so_far(self) -> list[str]:
         """`picked` as written so far, rewritten without the pieces seen back on the table."""

@@ -3,7 +3,8 @@ longer than one tick and never write to the blackboard.
 
 Pieces already picked are left out: the scene they were perceived in may be older than the
 pick, and a picked piece is no longer on the table. A piece seen on the table again after its
-pick (the grasp slipped) is not picked any more.
+pick (the grasp slipped) is not picked any more. The exception is `TableClear`, the final
+check: it counts every piece the scene holds, so a scene older than the last pick never passes.
 """
 
 from __future__ import annotations
@@ -105,6 +106,69 @@ class NoneMissing(SomaLeaf, register=False):
                          f"{self.looks} look(s) (off the table or out of the workspace)")
 
 
+class NoneGivenUp(SomaLeaf, register=False):
+    """No piece has been given up: the picking leaf gives a piece up once all its pick
+    attempts have failed (`PickNearestIsolated`'s `max_attempts`), and then the task cannot
+    succeed.
+
+    Reads the context's record of the given-up pieces (no ports). SUCCESS when none is; FAILURE
+    when one is, without a new error (the picking leaf recorded it when it gave up, naming the
+    piece and its attempts).
+    """
+
+    INPUT_PORTS: dict = {}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for given-up pieces."""
+        given_up = sorted(self.ctx.given_up)
+        self.feedback_message = (f"given up: {''.join(given_up)}" if given_up
+                                 else "none given up")
+        return Status.FAILURE if given_up else Status.SUCCESS
+
+
+class TableClear(SomaLeaf, register=False):
+    """The camera sees no piece left on the table: the scene holds no piece at all - picked or
+    not, expected or not (the final check once every piece is believed picked: a grasp that
+    slipped unnoticed leaves its piece in view).
+
+    Reads `scene` and `picked`; writes nothing. SUCCESS when the scene holds no piece, else
+    FAILURE. With `report` (parameter, default false) a FAILURE is recorded as the run's error:
+    `the table is not clear: the last look saw ...` naming the pieces seen that are not picked;
+    or, when every piece seen is one recorded as picked (so the scene was perceived before those
+    picks: no look at the table since), `cannot tell whether the table is clear: no look at the
+    table since the pick of ...`. (A look sees no picked piece: Perceive un-picks every placed
+    piece it sees.)
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port("the last look at the table"),
+                   bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS: dict = {}
+
+    def __init__(self, name: str, ctx: TaskContext, report: bool = False,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.report = parameter(report, bool)
+
+    def update(self) -> Status:
+        """Count the pieces of the scene."""
+        seen = [p.letter for p in self.get_input(bb.SCENE).pieces]
+        if not seen:
+            self.feedback_message = "table clear"
+            return Status.SUCCESS
+        picked = set(self.picked_input())
+        on_table = [k for k in seen if k not in picked]
+        if on_table:
+            message = f"the table is not clear: the last look saw {', '.join(on_table)}"
+        else:
+            message = ("cannot tell whether the table is clear: no look at the table since "
+                       f"the pick of {', '.join(seen)}")
+        if self.report:
+            return self.fail(message)
+        self.feedback_message = message
+        return Status.FAILURE
+
+
 class AnyCluster(SomaLeaf, register=False):
     """Some pieces not yet picked are closer to each other than the clearance.
 
@@ -155,5 +219,6 @@ class AnyIsolated(SomaLeaf, register=False):
 
 
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
-    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing)
+    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing,
+                                  NoneGivenUp, TableClear)
 }

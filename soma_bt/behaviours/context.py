@@ -89,6 +89,11 @@ class TaskContext:
     before, how many looks in a row have missed it; `placed`, the letters placed in the bin and
     not seen since; `back_on_table`, letters recorded as picked that a later look saw on the
     table again (the grasp slipped): they are not picked.
+
+    What the picking leaf keeps (`pick_started`, `give_up`): `pick_attempts`, per letter, how
+    many picks of it have been started in this run (each failed grasp, refused place or pick a
+    later look undid uses one); `given_up`, the letters whose attempts ran out, each with the
+    error that said so.
     """
 
     cell: Cell
@@ -102,6 +107,8 @@ class TaskContext:
     unseen_looks: dict[str, int] = field(default_factory=dict)
     placed: list[str] = field(default_factory=list)
     back_on_table: set[str] = field(default_factory=set)
+    pick_attempts: dict[str, int] = field(default_factory=dict)
+    given_up: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -151,6 +158,15 @@ class TaskContext:
         """Book a piece placed in the bin (the picking leaf has just counted the pick)."""
         self.placed.append(letter)
         self.back_on_table.discard(letter)
+
+    def pick_started(self, letter: str) -> int:
+        """Book one more pick attempt at `letter`; returns its number (1 for the first)."""
+        self.pick_attempts[letter] = self.pick_attempts.get(letter, 0) + 1
+        return self.pick_attempts[letter]
+
+    def give_up(self, letter: str, message: str) -> None:
+        """Book `letter` as given up (its pick attempts ran out) with the error saying so."""
+        self.given_up[letter] = message
 
     def confirmed(self, picked: Iterable[str]) -> list[str]:
         """The picked letters without those seen back on the table since."""

@@ -5,7 +5,7 @@
   <Include file="singulate.xml"/>
 
   <!-- The paper's hybrid flow: perceive, scatter once, then pick isolated pieces and push
-       clusters apart until every piece is picked; home. -->
+       clusters apart until every piece is picked and a last look sees the table clear; home. -->
   <BehaviorTree ID="hybrid">
     <Sequence name="hybrid">
       <SubTree ID="PerceiveScene" name="PerceiveFirst" frame="{frame}" scene="{scene}"/>

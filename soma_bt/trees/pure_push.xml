@@ -4,7 +4,7 @@
   <Include file="singulate.xml"/>
 
   <!-- Pushing only: perceive, then pick isolated pieces and push clusters apart until every
-       piece is picked; home. -->
+       piece is picked and a last look sees the table clear; home. -->
   <BehaviorTree ID="pure_push">
     <Sequence name="pure_push">
       <SubTree ID="PerceiveScene" name="PerceiveFirst" frame="{frame}" scene="{scene}"/>

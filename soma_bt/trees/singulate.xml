@@ -2,16 +2,21 @@
 <root BTCPP_format="4">
   <Include file="perceive.xml"/>
 
-  <!-- Pick every isolated piece, nearest the gripper first, from the current scene. -->
+  <!-- Pick every isolated piece, nearest the gripper first, from the current scene. A pick
+       that fails is tried again after the next look, up to max_attempts times per piece;
+       FAILURE once a piece has used them all up (it is given up: the task cannot succeed). -->
   <BehaviorTree ID="PickAllIsolated" scene="{scene}" picked="{picked}">
-    <ForceSuccess name="PickAllIsolated">
-      <KeepRunningUntilFailure name="EachIsolated">
-        <Sequence name="PickOne">
-          <AnyIsolated scene="{scene}" picked="{picked}"/>
-          <PickNearestIsolated scene="{scene}" picked="{picked}"/>
-        </Sequence>
-      </KeepRunningUntilFailure>
-    </ForceSuccess>
+    <Sequence name="PickAllIsolated">
+      <ForceSuccess name="PickWhileAnyIsolated">
+        <KeepRunningUntilFailure name="EachIsolated">
+          <Sequence name="PickOne">
+            <AnyIsolated scene="{scene}" picked="{picked}"/>
+            <PickNearestIsolated scene="{scene}" picked="{picked}" max_attempts="3"/>
+          </Sequence>
+        </KeepRunningUntilFailure>
+      </ForceSuccess>
+      <NoneGivenUp name="NoPieceGivenUp"/>
+    </Sequence>
   </BehaviorTree>
 
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
@@ -36,8 +41,12 @@
   </BehaviorTree>
 
   <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2).
-       A piece that has gone missing from view (knocked off the table) ends the rounds; the
-       final check then fails the tree, naming each piece left and where it is. -->
+       Once every piece seems picked, one last look at the table: a grasp that slipped without
+       the gripper noticing leaves its piece in view, that piece counts as not picked, and the
+       rounds go on to pick it again. Done only when every piece is picked and that last look
+       saw the table clear.
+       A piece that has gone missing from view (knocked off the table), or whose pick attempts
+       all failed, ends the rounds; the final check then fails the tree. -->
   <BehaviorTree ID="Singulate" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="Singulate">
@@ -48,11 +57,20 @@
           </Inverter>
           <NoneMissing name="NoneLost" picked="{picked}"/>
           <SubTree ID="PickAllIsolated" name="PickIsolated" scene="{scene}" picked="{picked}"/>
-          <SubTree ID="PushNearestCluster" name="PushCluster" frame="{frame}" scene="{scene}"
-                   picked="{picked}" push_plan="{push_plan}"/>
+          <Fallback name="LastLookOrPush">
+            <Sequence name="LastLook">
+              <AllPicked name="AllPickedNow" scene="{scene}" picked="{picked}"/>
+              <SubTree ID="PerceiveScene" name="PerceiveLast" frame="{frame}" scene="{scene}"/>
+            </Sequence>
+            <SubTree ID="PushNearestCluster" name="PushCluster" frame="{frame}" scene="{scene}"
+                     picked="{picked}" push_plan="{push_plan}"/>
+          </Fallback>
         </Sequence>
       </KeepRunningUntilFailure>
-      <AllPicked name="Done" scene="{scene}" picked="{picked}" report="true"/>
+      <Sequence name="Done">
+        <AllPicked name="AllPicked" scene="{scene}" picked="{picked}" report="true"/>
+        <TableClear name="TableClear" scene="{scene}" picked="{picked}" report="true"/>
+      </Sequence>
     </Fallback>
   </BehaviorTree>
 </root>
