@@ -97,10 +97,10 @@ def test_no_plan_when_nothing_is_clustered(pool):
 
 
 def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
-    """Each shipped 3- and 4-piece formation: perceive, plan, strike the real (simulated)
-    cell, judge with the true distances. No strike may lose a piece; one strike must
-    singulate at least two of the six formations (the one-strike outcome of a packed
-    formation is chaotic: benchmarks/planning.py measures the rates)."""
+    """Each shipped 3- and 4-piece formation (reality gap 0): perceive, plan, strike the real
+    (simulated) cell, judge with the true distances. One strike must singulate every one of
+    them without losing a piece (the outcome is chaotic; it transfers because the planner
+    searches the scene's own virtual world built from lattice-refined poses)."""
     singulated, report = [], []
     for name in SHIPPED:
         cell = formation_cell(name)
@@ -120,4 +120,4 @@ def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
                 singulated.append(name)
         finally:
             cell.close()
-    assert len(singulated) >= 2, "; ".join(report)
+    assert singulated == list(SHIPPED), "; ".join(report)
