@@ -13,7 +13,6 @@ from soma_bt.physics.params import nominal_params
 from soma_bt.planning.push import (
     PushDecision,
     PushOptions,
-    PushRollouts,
     fallback_candidates,
     plan_push,
     predict_sweep,
@@ -28,6 +27,7 @@ from soma_bt.planning.virtual_world import (
     rectangle_xy,
     swept_xy,
 )
+from soma_bt.planning.workers import PushJob, RolloutWorkers
 from soma_bt.soma.distance import pairwise_distances, piece_distance
 from soma_bt.soma.formation import load_formation, parse_formation
 
@@ -175,11 +175,12 @@ def test_push_rollout_predicts_the_cell():
         start = np.array([top_row[:, 0].mean(), top_row[:, 1].max() + S / 2 + 0.014, tcp_z])
         end = start + np.array([0.0, -0.066, 0.0])
         r = vw.rollout_push(Push("Z", start, end, 0.08))
-        with PushRollouts(1) as pool:                   # a worker process predicts the same
-            local, worker = pool.run(vw, [Push("Z", start, end, 0.08)] * 2)
+        with RolloutWorkers(1, inline=True) as pool:    # a worker process predicts the same
+            here, there = pool.run([PushJob(vw.spec, Push("Z", start, end, 0.08))] * 2)
+            assert pool.fallback_reason is None
         vw.close()
         assert r.ok and r.touched == ["Z"] and not r.lost
-        for a, b, c in zip(r.pieces, local.pieces, worker.pieces, strict=True):
+        for a, b, c in zip(r.pieces, here.pieces, there.pieces, strict=True):
             assert np.allclose(a.origin_m, b.origin_m) and np.allclose(a.origin_m, c.origin_m)
         m = cell.push(start, end, 0.08)
         assert m.run().value == "SUCCEEDED", m.error

@@ -7,6 +7,8 @@ import pybullet as p
 import pytest
 from test_planning_helpers import CFG, formation_cell, perceived
 
+from soma_bt.cell.paths import checked_strike
+from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.scatter import plan_scatter, strike_candidates
 from soma_bt.planning.virtual_world import (
@@ -14,8 +16,6 @@ from soma_bt.planning.virtual_world import (
     VirtualWorld,
     check_strike_envelope,
     perceived_pieces,
-    strike_profile,
-    strike_waypoints,
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
 
@@ -75,9 +75,12 @@ def test_rollouts_are_deterministic_in_workers(three_a):
 
 def test_strike_waypoints_follow_the_cell_and_the_envelope():
     s = Strike("V", np.array([0.0, 0.40, 0.02]), np.array([1.0, 0.0, 0.0]), 1.0)
-    prof = strike_profile(1.0, CFG)
-    pts = strike_waypoints(s, CFG)
-    assert np.allclose(pts[0], s.contact_point_m - prof.approach_m * s.direction)
+    path = s.path(CFG)
+    cell = checked_strike(SafetyEnvelope.from_config(CFG), s.contact_point_m, s.direction, 1.0)
+    assert (path.approach_m, path.stop_m, path.accel_mps2, path.retract_m) == (
+        cell.approach_m, cell.stop_m, cell.accel_mps2, cell.retract_m)   # as the cell strikes
+    assert np.allclose(path.waypoints, cell.waypoints)
+    assert np.allclose(path.waypoints[0], s.contact_point_m - path.approach_m * s.direction)
     assert check_strike_envelope(s, CFG) is None
     assert "max_strike_speed_mps" in check_strike_envelope(s.with_speed(2.0), CFG)
 

@@ -29,7 +29,7 @@ PLACE_HEIGHT_M = 0.06            # release height above the bin floor
 class StrikePath:
     """A strike's straight line: accelerate over `approach_m` to `speed_mps`, cross the contact
     point at full speed, keep it for STRIKE_FOLLOW_THROUGH_M, stop within `stop_m` of the
-    contact point, retract upwards."""
+    contact point, retract upwards by `retract_m`."""
 
     contact_m: np.ndarray
     direction: np.ndarray          # (3,) horizontal unit vector
@@ -39,11 +39,16 @@ class StrikePath:
     stop_m: float
 
     @property
+    def retract_m(self) -> float:
+        """How far the TCP lifts once the strike has stopped."""
+        return STRIKE_RETRACT_M
+
+    @property
     def waypoints(self) -> list[np.ndarray]:
         """[start, contact, stop, retracted] TCP positions."""
         c, d = self.contact_m, self.direction
         end = c + d * self.stop_m
-        return [c - d * self.approach_m, c, end, end + np.array([0.0, 0.0, STRIKE_RETRACT_M])]
+        return [c - d * self.approach_m, c, end, end + np.array([0.0, 0.0, self.retract_m])]
 
 
 def strike_path(contact_m: np.ndarray, direction: np.ndarray, speed_mps: float,

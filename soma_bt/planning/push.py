@@ -42,7 +42,8 @@ by predicted progress.
    `time_budget_s`; pushing the same piece in nearly the same direction as a better one
    dropped) are rolled out in the virtual world (`VirtualWorld.rollout_push`: the cell's push
    primitive on the virtual arm, perceived pieces, estimated parameters), in waves of
-   1 + `workers` at once (`PushRollouts`); past `min_rollouts` they stop early once a rollout
+   1 + `workers` at once (`RolloutWorkers` with `inline`: this process runs one of each wave,
+   `workers` worker processes the others); past `min_rollouts` they stop early once a rollout
    has made progress and is as good as the next candidate's kinematic prediction. A rollout
    leaving a cluster with no free push start (`stuck`) ranks below any that does not. The
    best rolled-out outcome wins, lengthened by `extend_m` steps while its rollout falls short
@@ -52,14 +53,10 @@ by predicted progress.
 
 from __future__ import annotations
 
-import contextlib
 import math
-import multiprocessing as mp
 import threading
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field, replace
-from multiprocessing.connection import Connection
 
 import numpy as np
 
@@ -75,6 +72,7 @@ from soma_bt.planning.virtual_world import (
     Push,
     PushRolloutResult,
     VirtualWorld,
+    WorldSpec,
     clip_to_strip,
     perceived_contacts,
     perceived_pieces,
@@ -82,6 +80,7 @@ from soma_bt.planning.virtual_world import (
     rectangle_xy,
     swept_xy,
 )
+from soma_bt.planning.workers import PushJob, RolloutWorkers
 from soma_bt.soma.distance import piece_distance
 from soma_bt.vision.scene import Scene
 
@@ -839,125 +838,16 @@ def _diverse(cands: list[FallbackCandidate], min_turn_deg: float = 20.0) -> list
     return out
 
 
-# ----------------------------------------------------------------------------------------
-# Rollouts in parallel
-
-_PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
-
-
-def _safe_rollout(vw: VirtualWorld, push: Push) -> PushRolloutResult:
-    """A push rollout; a failure inside the simulator becomes a result with `error` set."""
-    try:
-        return vw.rollout_push(push)
-    except Exception as exc:  # a broken rollout must not end the decision
-        return PushRolloutResult(push, [], 0.0, [], [], error=f"rollout failed: {exc!r}")
-
-
-def _rollout_worker(conn: Connection) -> None:
-    """Worker loop: (WorldSpec, Push) jobs in, push rollouts out; stops on None."""
-    worlds: OrderedDict[str, VirtualWorld] = OrderedDict()
-    with contextlib.suppress(EOFError, KeyboardInterrupt):   # the pool went away: just stop
-        while True:
-            job = conn.recv()
-            if job is None:
-                break
-            spec, push = job
-            vw = worlds.get(spec.key)
-            if vw is None:
-                vw = worlds[spec.key] = VirtualWorld(spec)
-                while len(worlds) > 2:
-                    worlds.popitem(last=False)[1].close()
-            conn.send(_safe_rollout(vw, push))
-    for vw in worlds.values():
-        vw.close()
-    conn.close()
-
-
-class PushRollouts:
-    """Push rollouts in waves: one in this process's virtual world, the others in `workers`
-    extra processes (started from a fork server, like `RolloutWorkers`) that build the same
-    world from its spec (rollouts are deterministic, so it does not matter which process runs
-    which). Falls back to this process when a worker cannot run. A context manager."""
-
-    def __init__(self, workers: int) -> None:
-        self._conns: list[Connection] = []
-        self._procs: list[mp.process.BaseProcess] = []
-        if workers <= 0:
-            return
-        try:
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(_PRELOAD)
-            for _ in range(workers):
-                ours, theirs = ctx.Pipe()
-                proc = ctx.Process(target=_rollout_worker, args=(theirs,), daemon=True)
-                proc.start()
-                theirs.close()
-                self._procs.append(proc)
-                self._conns.append(ours)
-        except (OSError, RuntimeError, ValueError):   # no worker processes here: run serially
-            self.close()
-
-    @property
-    def width(self) -> int:
-        """Rollouts one wave runs at once."""
-        return 1 + len(self._conns)
-
-    def __enter__(self) -> PushRollouts:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def run(self, vw: VirtualWorld, pushes: list[Push]) -> list[PushRolloutResult]:
-        """Roll the pushes out in `vw`'s world (up to `width` at once); results in order."""
-        results: list[PushRolloutResult | None] = [None] * len(pushes)
-        sent: list[tuple[Connection, int]] = []
-        for conn, i in zip(self._conns, range(1, len(pushes)), strict=False):
-            try:
-                conn.send((vw.spec, pushes[i]))
-                sent.append((conn, i))
-            except OSError:
-                break
-        for i in range(len(pushes)):
-            if i == 0 or i > len(self._conns):
-                results[i] = _safe_rollout(vw, pushes[i])
-        broken = len(sent) < min(len(self._conns), len(pushes) - 1)
-        for conn, i in sent:
-            try:
-                results[i] = conn.recv()
-            except (EOFError, OSError):
-                broken = True
-        for i, r in enumerate(results):
-            if r is None:
-                results[i] = _safe_rollout(vw, pushes[i])
-        if broken:
-            self.close()
-        return [r for r in results if r is not None]
-
-    def close(self) -> None:
-        """Stop the workers."""
-        for conn in self._conns:
-            with contextlib.suppress(OSError):   # the worker is already gone
-                conn.send(None)
-                conn.close()
-        for proc in self._procs:
-            proc.join(timeout=2.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(timeout=1.0)
-        self._conns.clear()
-        self._procs.clear()
-
-
 def _push_of(cand: FallbackCandidate, opts: PushOptions) -> Push:
     """The candidate as the virtual world's push."""
     return Push(cand.pushed, cand.start_m, cand.end_m, opts.speed_mps)
 
 
-def _record(pool: PushRollouts, vw: VirtualWorld, cands: list[FallbackCandidate],
+def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate],
             cfg: CellConfig, opts: PushOptions) -> list[FallbackCandidate]:
     """Roll the candidates out (one wave) and store their predicted outcomes."""
-    for cand, r in zip(cands, pool.run(vw, [_push_of(c, opts) for c in cands]), strict=True):
+    jobs = [PushJob(spec, _push_of(c, opts)) for c in cands]
+    for cand, r in zip(cands, pool.run(jobs), strict=True):
         cand.rollout = r
         cand.rolled = rollout_outcome(r, cfg, opts) if r.ok else None
     return cands
@@ -972,9 +862,9 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                   decision: PushDecision) -> FallbackCandidate | None:
     """The best executable push that is not clean (module doc, 5 to 7); None when there is
     none."""
-    started: list[PushRollouts] = []             # the workers start while candidates are made
-    starter = threading.Thread(target=lambda: started.append(PushRollouts(opts.workers)),
-                               daemon=True)
+    started: list[RolloutWorkers] = []           # the workers start while candidates are made
+    starter = threading.Thread(
+        target=lambda: started.append(RolloutWorkers(opts.workers, inline=True)), daemon=True)
     starter.start()
     pieces = perceived_pieces(scene)
     try:
@@ -982,7 +872,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                                     opts)
     finally:
         starter.join()
-    pool = started[0] if started else PushRollouts(0)
+    pool = started[0] if started else RolloutWorkers(0)
     decision.candidates = len(cands)
     decision.candidates_s = time.perf_counter() - t0
     if not cands:
@@ -991,64 +881,63 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
     envelope = SafetyEnvelope.from_config(cfg)
     clearance = cfg.task.clearance_m
     now = outcome_of(_Table(pieces, cfg).base, clearance, clearance + opts.robust_margin_m)
-    vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
-    try:
-        with pool:
-            order = _diverse(cands)
-            rolled: list[FallbackCandidate] = []
-            wave_s = 0.5                         # how long a wave takes (the last one's time)
+    with pool:
+        settled = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
+        spec = settled.spec                      # every rollout runs in a world built from it
+        settled.close()
+        order = _diverse(cands)
+        rolled: list[FallbackCandidate] = []
+        wave_s = 0.5                         # how long a wave takes (the last one's time)
 
-            def in_budget() -> bool:
-                return time.perf_counter() - t0 + wave_s <= opts.time_budget_s
+        def in_budget() -> bool:
+            return time.perf_counter() - t0 + wave_s <= opts.time_budget_s
 
-            def best_of(cs: list[FallbackCandidate]) -> FallbackCandidate | None:
-                ok = [c for c in cs if c.rolled is not None]
-                return max(ok, key=lambda c: (c.rolled.key(), [-v for v in c.rank_key()[0]]),
-                           default=None)
+        def best_of(cs: list[FallbackCandidate]) -> FallbackCandidate | None:
+            ok = [c for c in cs if c.rolled is not None]
+            return max(ok, key=lambda c: (c.rolled.key(), [-v for v in c.rank_key()[0]]),
+                       default=None)
 
-            i = 0
-            while i < len(order):
-                best = best_of(rolled)
-                room = opts.max_rollouts - len(rolled)
-                if best is not None and (room <= 0 or len(rolled) >= opts.min_rollouts and (
-                        not in_budget() or (best.rolled.progress() > now.progress() and
-                                            best.rolled.progress()
-                                            >= order[i].predicted.progress()))):
-                    break                        # budget spent, or nothing left looks better
-                wave = order[i:i + (min(pool.width, room) if best is not None else pool.width)]
-                i += len(wave)
-                t_wave = time.perf_counter()
-                rolled += _record(pool, vw, wave, cfg, opts)
-                wave_s = time.perf_counter() - t_wave
+        i = 0
+        while i < len(order):
             best = best_of(rolled)
-            if best is None:
-                return None                      # no candidate could be executed
-            while best.rolled.progress() < best.predicted.progress() and in_budget():
-                longer = []                      # the rollout fell short: push further
-                for k in range(1, pool.width + 1):
-                    c = best.lengthened(k * opts.extend_m)
-                    if c.length_m > opts.max_fallback_length_m + 1e-9:
-                        break
-                    try:
-                        checked_push(envelope, c.start_m, c.end_m, opts.speed_mps)
-                    except SafetyError:
-                        break
-                    longer.append(c)
-                if not longer:
+            room = opts.max_rollouts - len(rolled)
+            if best is not None and (room <= 0 or len(rolled) >= opts.min_rollouts and (
+                    not in_budget() or (best.rolled.progress() > now.progress() and
+                                        best.rolled.progress()
+                                        >= order[i].predicted.progress()))):
+                break                        # budget spent, or nothing left looks better
+            wave = order[i:i + (min(pool.width, room) if best is not None else pool.width)]
+            i += len(wave)
+            t_wave = time.perf_counter()
+            rolled += _record(pool, spec, wave, cfg, opts)
+            wave_s = time.perf_counter() - t_wave
+        best = best_of(rolled)
+        if best is None:
+            return None                      # no candidate could be executed
+        while best.rolled.progress() < best.predicted.progress() and in_budget():
+            longer = []                      # the rollout fell short: push further
+            for k in range(1, pool.width + 1):
+                c = best.lengthened(k * opts.extend_m)
+                if c.length_m > opts.max_fallback_length_m + 1e-9:
                     break
-                t_wave = time.perf_counter()
-                rolled += _record(pool, vw, longer, cfg, opts)
-                wave_s = time.perf_counter() - t_wave
-                better = [c for c in longer if c.rolled is not None
-                          and c.rolled.key() > best.rolled.key()]
-                if not better:
+                try:
+                    checked_push(envelope, c.start_m, c.end_m, opts.speed_mps)
+                except SafetyError:
                     break
-                best = max(better, key=lambda c: c.rolled.key())
-        decision.rolled = rolled
-        decision.rollouts = len(rolled)
-        return best
-    finally:
-        vw.close()
+                longer.append(c)
+            if not longer:
+                break
+            t_wave = time.perf_counter()
+            rolled += _record(pool, spec, longer, cfg, opts)
+            wave_s = time.perf_counter() - t_wave
+            better = [c for c in longer if c.rolled is not None
+                      and c.rolled.key() > best.rolled.key()]
+            if not better:
+                break
+            best = max(better, key=lambda c: c.rolled.key())
+    decision.rolled = rolled
+    decision.rollouts = len(rolled)
+    return best
 
 
 def _partner(scene: Scene, cand: FallbackCandidate) -> str:

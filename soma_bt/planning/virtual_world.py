@@ -51,7 +51,14 @@ import numpy as np
 import pybullet as p
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.paths import PUSH_ACCEL_MPS2, PUSH_HEIGHT_M, checked_push
+from soma_bt.cell.paths import (
+    PUSH_ACCEL_MPS2,
+    PUSH_HEIGHT_M,
+    StrikePath,
+    checked_push,
+    checked_strike,
+    strike_path,
+)
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.sim import motion
 from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
@@ -63,10 +70,6 @@ from soma_bt.soma.distance import PieceGeometry, isolated, pairwise_distances
 from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.scene import Scene
 
-# How the cell executes a strike (mirrors `SimCell.strike`: approach, follow-through and
-# retract distances; the strike acceleration is the envelope's strike cap).
-STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
-STRIKE_RETRACT_M = 0.06
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
 PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
@@ -310,43 +313,19 @@ class Strike:
         """The same strike at another speed."""
         return replace(self, speed_mps=float(speed_mps))
 
-
-@dataclass(frozen=True)
-class StrikeProfile:
-    """Distances and acceleration of a strike as the cell executes it."""
-
-    approach_m: float
-    follow_through_m: float
-    retract_m: float
-    accel_mps2: float
-
-
-def strike_profile(speed_mps: float, cfg: CellConfig) -> StrikeProfile:
-    """How the cell runs a strike at `speed_mps`: accelerate at the strike cap over
-    1.3 v^2/2a + 3 cm, keep the speed 2 cm past the contact, stop within v^2/2a, retract 6 cm
-    (the same figures as `SimCell.strike`)."""
-    accel = cfg.safety.max_strike_accel_mps2
-    d_acc = speed_mps**2 / (2.0 * accel)
-    return StrikeProfile(1.3 * d_acc + 0.03, STRIKE_FOLLOW_THROUGH_M + d_acc, STRIKE_RETRACT_M,
-                         accel)
-
-
-def strike_waypoints(strike: Strike, cfg: CellConfig) -> list[np.ndarray]:
-    """TCP waypoints of a strike (start, contact, stop, retracted) for the safety envelope."""
-    prof = strike_profile(strike.speed_mps, cfg)
-    c = np.asarray(strike.contact_point_m, float)
-    d = np.asarray(strike.direction, float)
-    stop = c + d * prof.follow_through_m
-    return [c - d * prof.approach_m, c, stop, stop + np.array([0.0, 0.0, prof.retract_m])]
+    def path(self, cfg: CellConfig) -> StrikePath:
+        """The line the cell drives for this strike (`soma_bt.cell.paths.strike_path` at the
+        envelope's strike acceleration cap, as `checked_strike`; not checked)."""
+        return strike_path(self.contact_point_m, self.direction, self.speed_mps,
+                           cfg.safety.max_strike_accel_mps2)
 
 
 def check_strike_envelope(strike: Strike, cfg: CellConfig) -> str | None:
     """None when the safety envelope accepts the strike, else its refusal message."""
-    envelope = SafetyEnvelope.from_config(cfg)
     try:
-        envelope.check_strike(strike_waypoints(strike, cfg), strike.speed_mps,
-                              cfg.safety.max_strike_accel_mps2)
-    except Exception as exc:  # SafetyError: the message says which limit
+        checked_strike(SafetyEnvelope.from_config(cfg), strike.contact_point_m, strike.direction,
+                       strike.speed_mps)
+    except SafetyError as exc:   # the message says which limit
         return str(exc)
     return None
 
@@ -531,10 +510,10 @@ class VirtualWorld:
     def plan(self, strike: Strike) -> motion.StrikePlan | str:
         """The primitive's own check and plan of a strike from the home pose (or the reason
         it refuses: unreachable line, joint speed limits...)."""
-        prof = strike_profile(strike.speed_mps, self.cfg)
-        return motion.plan_strike(self.robot, strike.contact_point_m, strike.direction,
-                                  strike.speed_mps, prof.accel_mps2, prof.approach_m,
-                                  prof.follow_through_m, self.world.dt_s, q_seed=self.home_q)
+        path = strike.path(self.cfg)
+        return motion.plan_strike(self.robot, path.contact_m, path.direction, path.speed_mps,
+                                  path.accel_mps2, path.approach_m, path.stop_m, self.world.dt_s,
+                                  q_seed=self.home_q)
 
     def effective_mass(self, direction: np.ndarray, q: np.ndarray) -> float:
         """The arm's apparent mass (kg) at the TCP along `direction` at joints q."""
@@ -554,10 +533,10 @@ class VirtualWorld:
             return RolloutResult(strike, [], 0.0, [], [], error=plan, tag=tag)
         contact: dict[str, Any] = {}
         if mode == "full":
-            prof = strike_profile(strike.speed_mps, self.cfg)
-            m = motion.strike(world, self.robot, strike.contact_point_m, strike.direction,
-                              strike.speed_mps, prof.accel_mps2, prof.approach_m,
-                              prof.follow_through_m, prof.retract_m)
+            path = strike.path(self.cfg)
+            m = motion.strike(world, self.robot, path.contact_m, path.direction,
+                              strike.speed_mps, path.accel_mps2, path.approach_m, path.stop_m,
+                              path.retract_m)
             m.run()
             if m.error:
                 return RolloutResult(strike, [], 0.0, [], [], error=m.error, tag=tag)
@@ -625,7 +604,7 @@ class VirtualWorld:
         before the contact point at full speed)."""
         robot, world, dt = self.robot, self.world, self.world.dt_s
         params, tool = robot.params, robot.tcp_offset
-        prof = strike_profile(strike.speed_mps, self.cfg)
+        path = strike.path(self.cfg)
         rot = plan.rotation
         goal = np.eye(4)
         goal[:3, :3] = rot
@@ -633,8 +612,8 @@ class VirtualWorld:
         k0 = 0
         q_ref = np.asarray(plan.q_start, float)
         if near:
-            d_acc = strike.speed_mps**2 / (2 * prof.accel_mps2)
-            s_start = max(prof.approach_m - NEAR_START_M, d_acc)
+            d_acc = strike.speed_mps**2 / (2 * path.accel_mps2)
+            s_start = max(path.approach_m - NEAR_START_M, d_acc)
             k0 = int(math.floor(self._time_at(plan.profile, s_start) / dt))
             s0, v0 = plan.profile.at(k0 * dt)
             goal[:3, 3] = plan.start_m + s0 * plan.direction
@@ -669,7 +648,7 @@ class VirtualWorld:
                     bodyA=robot.body_id, physicsClientId=world.client) if c[2] in pieces})
                 if hits:
                     contact.update(piece=hits[0], speed=speed_before)
-        up = motion.Trapezoid(prof.retract_m, motion.DEFAULT_TRANSIT.speed_mps,
+        up = motion.Trapezoid(path.retract_m, motion.DEFAULT_TRANSIT.speed_mps,
                               motion.DEFAULT_TRANSIT.accel_mps2)
         for k in range(1, math.ceil(up.duration / dt) + 1):
             q_ref = track(plan.end_m + np.array([0.0, 0.0, up.at(k * dt)[0]]), q_ref)

@@ -8,7 +8,10 @@ worker keeps the last few worlds it built (keyed by the spec's content hash), so
 rollouts of one decision rebuild only the pieces. pybullet DIRECT is deterministic: a job gives
 the same result in any worker and in-process.
 
-With `n_workers=0` the pool runs the jobs in the calling process (same code, no processes).
+Jobs: `RolloutJob` (a scatter strike, `VirtualWorld.rollout`) and `PushJob` (a push,
+`VirtualWorld.rollout_push`). With `n_workers=0` the pool runs the jobs in the calling process
+(same code, no processes); with `inline=True` the calling process runs jobs too while the
+workers run theirs (`width` = workers + 1 at once).
 """
 
 from __future__ import annotations
@@ -18,10 +21,18 @@ import multiprocessing as mp
 import os
 import time
 from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 
-from soma_bt.planning.virtual_world import RolloutResult, Strike, VirtualWorld, WorldSpec
+from soma_bt.planning.virtual_world import (
+    Push,
+    PushRolloutResult,
+    RolloutResult,
+    Strike,
+    VirtualWorld,
+    WorldSpec,
+)
 
 _PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
 CACHE_WORLDS = 10   # virtual worlds a worker keeps (a decision's scene and its samples)
@@ -36,6 +47,34 @@ class RolloutJob:
     mode: str = "line"
     max_time_s: float = 4.0
     tag: str = ""
+
+    def run_in(self, world: VirtualWorld) -> RolloutResult:
+        """The rollout in `world` (built from `spec`)."""
+        return world.rollout(self.strike, self.mode, self.max_time_s, self.tag)
+
+    def failed(self, error: str) -> RolloutResult:
+        """The result of a rollout that could not run."""
+        return RolloutResult(self.strike, [], 0.0, [], [], error=error, tag=self.tag)
+
+
+@dataclass(frozen=True)
+class PushJob:
+    """One push rollout to run: the world it runs in and the push."""
+
+    spec: WorldSpec
+    push: Push
+
+    def run_in(self, world: VirtualWorld) -> PushRolloutResult:
+        """The push rollout in `world` (built from `spec`)."""
+        return world.rollout_push(self.push)
+
+    def failed(self, error: str) -> PushRolloutResult:
+        """The result of a push rollout that could not run."""
+        return PushRolloutResult(self.push, [], 0.0, [], [], error=error)
+
+
+Job = RolloutJob | PushJob
+Result = RolloutResult | PushRolloutResult
 
 
 class WorldCache:
@@ -57,13 +96,16 @@ class WorldCache:
         self._worlds.move_to_end(key)
         return world
 
-    def run(self, job: RolloutJob) -> RolloutResult:
+    def holds(self, spec: WorldSpec) -> bool:
+        """True when the world of `spec` is built."""
+        return (spec.key or spec.keyed().key) in self._worlds
+
+    def run(self, job: Job) -> Result:
         """Run one job; a failure inside the simulator becomes a result with `error` set."""
         try:
-            return self.get(job.spec).rollout(job.strike, job.mode, job.max_time_s, job.tag)
+            return job.run_in(self.get(job.spec))
         except Exception as exc:  # a broken rollout must not kill the pool
-            return RolloutResult(job.strike, [], 0.0, [], [], error=f"rollout failed: {exc!r}",
-                                 tag=job.tag)
+            return job.failed(f"rollout failed: {exc!r}")
 
     def close(self) -> None:
         """Disconnect every world."""
@@ -88,26 +130,30 @@ def _worker_main(conn: Connection) -> None:
 class RolloutWorkers:
     """A process pool for rollouts (a context manager); see the module docstring."""
 
-    def __init__(self, n_workers: int | None = None) -> None:
+    def __init__(self, n_workers: int | None = None, *, inline: bool = False) -> None:
         n = (os.cpu_count() or 1) if n_workers is None else n_workers
         self.n_workers = max(0, int(n))
+        self.inline = inline
         self.rollouts = 0
         self.busy_s = 0.0
         self.fallback_reason: str | None = None
         self._held: dict[int, OrderedDict[str, None]] = {}
-        self._local = WorldCache() if self.n_workers == 0 else None
+        self._local = WorldCache() if inline or self.n_workers == 0 else None
         self._procs: list[mp.process.BaseProcess] = []
         self._conns: list[Connection] = []
         if self.n_workers:
-            ctx = mp.get_context("forkserver")
-            ctx.set_forkserver_preload(_PRELOAD)
-            for _ in range(self.n_workers):
-                ours, theirs = ctx.Pipe()
-                proc = ctx.Process(target=_worker_main, args=(theirs,), daemon=True)
-                proc.start()
-                theirs.close()
-                self._procs.append(proc)
-                self._conns.append(ours)
+            try:
+                ctx = mp.get_context("forkserver")
+                ctx.set_forkserver_preload(_PRELOAD)
+                for _ in range(self.n_workers):
+                    ours, theirs = ctx.Pipe()
+                    proc = ctx.Process(target=_worker_main, args=(theirs,), daemon=True)
+                    proc.start()
+                    theirs.close()
+                    self._procs.append(proc)
+                    self._conns.append(ours)
+            except (OSError, RuntimeError, ValueError) as exc:   # no worker processes here
+                self._serial(f"rollout workers cannot start ({exc!r}); running serially")
 
     def __enter__(self) -> RolloutWorkers:
         return self
@@ -115,37 +161,53 @@ class RolloutWorkers:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def run(self, jobs: list[RolloutJob]) -> list[RolloutResult]:
+    @property
+    def width(self) -> int:
+        """How many rollouts run at once."""
+        return max(1, len(self._conns) + int(self.inline))
+
+    def run(self, jobs: Sequence[Job]) -> list[Result]:
         """Run the jobs (in parallel when there are workers); results in job order. If a
         worker process cannot run (e.g. a main script without the `__main__` guard that
         process pools need), the pool falls back to running in this process."""
         start = time.perf_counter()
-        results: list[RolloutResult | None] = [None] * len(jobs)
-        if self._local is None:
+        results: list[Result | None] = [None] * len(jobs)
+        if self._conns:
             try:
                 self._run_parallel(jobs, results)
             except (EOFError, OSError) as exc:
-                self.fallback_reason = f"rollout workers unavailable ({exc!r}); running serially"
-                self.close()
-                self._local = WorldCache()
-        if self._local is not None:
+                self._serial(f"rollout workers unavailable ({exc!r}); running serially")
+        if any(r is None for r in results):
+            local = self._local if self._local is not None else self._serial(None)
             for i, job in enumerate(jobs):
                 if results[i] is None:
-                    results[i] = self._local.run(job)
+                    results[i] = local.run(job)
         self.rollouts += len(jobs)
         self.busy_s += time.perf_counter() - start
         return [r for r in results if r is not None]
 
-    def _run_parallel(self, jobs: list[RolloutJob], results: list[RolloutResult | None]) -> None:
-        """Keep every worker busy; a free worker takes the next job whose world it already
-        holds (so each sample world is built once), else the next job."""
+    def _serial(self, reason: str | None) -> WorldCache:
+        """Stop the workers and run in this process from now on (noting why)."""
+        if reason is not None:
+            self.fallback_reason = reason
+        self.close()
+        self._local = WorldCache()
+        return self._local
+
+    def _run_parallel(self, jobs: Sequence[Job], results: list[Result | None]) -> None:
+        """Keep every worker (and, inline, this process) busy; a free worker takes the next
+        job whose world it already holds (so each sample world is built once), else the next
+        job."""
         pending = list(enumerate(jobs))
         running: dict[Connection, int] = {}
 
+        def take(held: Callable[[WorldSpec], bool]) -> tuple[int, Job]:
+            return pending.pop(next((k for k, (_, job) in enumerate(pending)
+                                     if held(job.spec)), 0))
+
         def give(conn: Connection) -> None:
             held = self._held.setdefault(id(conn), OrderedDict())
-            pick = next((k for k, (_, job) in enumerate(pending) if job.spec.key in held), 0)
-            i, job = pending.pop(pick)
+            i, job = take(lambda spec: spec.key in held)
             held[job.spec.key] = None
             held.move_to_end(job.spec.key)
             while len(held) > CACHE_WORLDS:
@@ -156,15 +218,22 @@ class RolloutWorkers:
         for conn in self._conns:
             if pending:
                 give(conn)
-        while running:
-            for conn in wait(list(running)):
+        local = self._local if self.inline else None
+        while running or pending:
+            if pending and local is not None:    # this process's share, between the workers'
+                i, job = take(local.holds)
+                results[i] = local.run(job)
+                ready = wait(list(running), timeout=0)
+            else:
+                ready = wait(list(running))
+            for conn in ready:
                 i = running.pop(conn)
                 results[i] = conn.recv()
                 if pending:
                     give(conn)
 
     def close(self) -> None:
-        """Stop the workers (or drop the in-process worlds)."""
+        """Stop the workers (and drop the in-process worlds)."""
         if self._local is not None:
             self._local.close()
         for conn in self._conns:
