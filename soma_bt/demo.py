@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from soma_bt.cell.config import CellConfigError, load_cell_config
-from soma_bt.soma.formation import FormationError, cube_centres_world, load_formation
+from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
+from soma_bt.soma.formation import Formation, FormationError, cube_centres_world, load_formation
 
 if TYPE_CHECKING:
     from soma_bt.cell.sim.cell import SimCell
@@ -36,14 +36,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.set_defaults(func=run_demo)
 
 
-def run_demo(args: argparse.Namespace) -> int:
-    """Run the demo; 0 when the strike ran, 1 when it failed, 2 on bad input."""
+def load_inputs(cell_file: Path | None, formation: str) -> tuple[CellConfig, Formation] | None:
+    """The cell file (None: the defaults) and the formation of a simulated-cell command; None,
+    after printing why, when either is refused."""
     try:
-        cfg = load_cell_config(args.cell)
-        formation = load_formation(args.formation)
+        return load_cell_config(cell_file), load_formation(formation)
     except (CellConfigError, FormationError) as err:
         print(err)
+        return None
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Run the demo; 0 when the strike ran, 1 when it failed, 2 on bad input."""
+    inputs = load_inputs(args.cell, args.formation)
+    if inputs is None:
         return 2
+    cfg, formation = inputs
     import cv2  # the simulator and OpenCV load only when a demo actually runs
 
     from soma_bt.cell.base import MotionStatus

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soma_bt.cell.config import CellConfigError, load_cell_config
-from soma_bt.soma.formation import FormationError, load_formation
+from soma_bt.demo import load_inputs, strike_from_formation
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,17 +36,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_perceive(args: argparse.Namespace) -> int:
     """Run it; 0 on success, 2 on bad input."""
-    try:
-        cfg = load_cell_config(args.cell)
-        formation = load_formation(args.formation)
-    except (CellConfigError, FormationError) as err:
-        print(err)
+    inputs = load_inputs(args.cell, args.formation)
+    if inputs is None:
         return 2
+    cfg, formation = inputs
     import cv2
 
     from soma_bt.cell.safety import SafetyError
     from soma_bt.cell.sim.cell import SimCell
-    from soma_bt.demo import strike_from_formation
     from soma_bt.vision.scene import perceive
 
     cell = SimCell(cfg, formation, seed=args.seed)

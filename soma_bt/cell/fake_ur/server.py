@@ -246,11 +246,10 @@ class FakeController:
         zero: object = 0.0 if fmt[-1] == "d" else (False if fmt == "?" else 0)
         return [zero] * count if count > 1 else zero
 
-    async def _dashboard(self, reader: asyncio.StreamReader,
-                         writer: asyncio.StreamWriter) -> None:
-        if not self._track(writer):
-            return
-        self._send(writer, b"Connected: Universal Robots Dashboard Server\n")
+    async def _answer_lines(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                            answer: Callable[[str], str], encoding: str) -> None:
+        """Send `answer(line)` for every line the client sends (nothing while silent) until it
+        hangs up; then forget the connection."""
         try:
             with contextlib.suppress(ConnectionError):
                 while True:
@@ -259,10 +258,17 @@ class FakeController:
                         break
                     if self.silent:
                         continue
-                    answer = self._dashboard_answer(line.decode("utf-8", "replace").strip())
-                    self._send(writer, (answer + "\n").encode())
+                    self._send(writer, answer(line.decode(encoding, "replace").strip()).encode())
         finally:
             self._forget(writer)
+
+    async def _dashboard(self, reader: asyncio.StreamReader,
+                         writer: asyncio.StreamWriter) -> None:
+        if not self._track(writer):
+            return
+        self._send(writer, b"Connected: Universal Robots Dashboard Server\n")
+        await self._answer_lines(reader, writer, lambda c: self._dashboard_answer(c) + "\n",
+                                 "utf-8")
 
     def _dashboard_answer(self, command: str) -> str:
         r = self.robot
@@ -379,18 +385,7 @@ class FakeController:
                        writer: asyncio.StreamWriter) -> None:
         if not self._track(writer):
             return
-        try:
-            with contextlib.suppress(ConnectionError):
-                while True:
-                    line = await reader.readline()
-                    if not line:
-                        break
-                    if self.silent:
-                        continue
-                    answer = self._gripper_answer(line.decode("ascii", "replace").strip())
-                    self._send(writer, answer.encode())
-        finally:
-            self._forget(writer)
+        await self._answer_lines(reader, writer, self._gripper_answer, "ascii")
 
     def _gripper_answer(self, command: str) -> str:
         g = self.robot.gripper
