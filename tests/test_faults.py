@@ -248,12 +248,16 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
             seen["q_close"].append(joints(fake_ur))
             super().close()
 
+    progress = io.StringIO()
     result = run(RunOptions(tree="pure_push", formation="three-a", backend="ur",
                             cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
                             recording=tmp_path / "r.rrd", max_ticks=6000),
-                 out=io.StringIO(), cell_factory=lambda inputs: Cell(
+                 out=progress, cell_factory=lambda inputs: Cell(
                      inputs.cfg, camera=SimulatedCamera(inputs.cfg, inputs.formation)))
-    assert result.exit_code == code and "signal" in seen
+    # (the flaky SIGINT case: say whether the push and the signal happened, and how it ended)
+    assert result.exit_code == code and "signal" in seen, (
+        sorted(seen), result.summary["error"], result.summary["counts"],
+        progress.getvalue()[-3000:])
     assert seen["q_signal"] != seen["q_push"]                 # the arm was moving
     assert seen["stopped"] - seen["signal"] < 1.0
     assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting
