@@ -4,13 +4,17 @@
 #   benchmarks/campaign.sh            # resumes if interrupted: just run it again
 #   JOBS=2 OUT=/tmp/res benchmarks/campaign.sh
 #
-# The campaign, on the simulated cell, reality gaps 0 and 0.2, one reality seed per formation:
-#   hybrid and pure_push:  every shipped formation (3, 4 and 7 pieces) and 100 seeded random
-#                          7-piece formations (alternately flat and mixed rest poses)
-#   scatter_once:          every shipped formation and 20 seeded random ones per piece count
-#                          (3, 4 and 7 pieces)
-# 586 runs (420 + 24 + 142). Rows already in $OUT/results.jsonl are skipped, so a stopped
-# campaign resumes; use a fresh OUT after changing the planners, or the old rows are kept.
+# The campaign, on the simulated cell, one reality seed per formation (at reality gap 0 a
+# shipped formation's run does not depend on the seed):
+#   hybrid and pure_push, 7 pieces:  the 5 shipped and 100 seeded random formations
+#                                    (alternately flat and mixed rest poses) at gap 0, the 5
+#                                    shipped and the first 30 random ones at gap 0.2
+#   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2
+#   scatter_once:                    every shipped formation and 20 seeded random ones per
+#                                    piece count (3, 4, 7), gaps 0 and 0.2
+# 446 runs (210 + 70 + 24 + 142), about 80 min on this 2-core machine. Rows already in
+# $OUT/results.jsonl are skipped, so a stopped campaign resumes; use a fresh OUT after
+# changing the planners, or the old rows are kept.
 #
 # One run at a time by default (JOBS=1): planning and perception are wall-clock time inside
 # singulation_s, and each run's scatter planner already uses every core for its rollouts, so
@@ -20,9 +24,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-docs/results}
-common=(--seeds 1 --gap 0,0.2 --jobs "${JOBS:-1}" --out "$OUT")
+common=(--seeds 1 --jobs "${JOBS:-1}" --out "$OUT")
 
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 "${common[@]}"
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 "${common[@]}"
-"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 20 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 30 --gap 0.2 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 "${common[@]}"
+"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 20 --gap 0,0.2 "${common[@]}"
 echo "results: $OUT/table.md"
