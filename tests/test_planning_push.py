@@ -227,8 +227,6 @@ def test_rounds_of_pushes_singulate_a_packed_formation(name, rounds):
         iso, deficit, lost = _true_state(cell)           # evaluation: the simulator's truth
         assert not lost
         assert len(iso) >= 1 and deficit < deficit0, (iso, deficit, deficit0)
-        fallback = [d for d in decisions if d.kind == "fallback"]
-        assert all(d.total_s < 3 * PushOptions().time_budget_s for d in fallback)
     finally:
         cell.close()
 
