@@ -24,7 +24,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 
 from soma_bt import run as run_module
-from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.dryrun import DryRunCell, profile_time_s
 from soma_bt.cell.safety import SafetyError
@@ -234,8 +234,13 @@ def test_dry_run_cell_moves_nothing_and_estimates_durations() -> None:
         assert cell.place().poll() is MotionStatus.SUCCEEDED
         with pytest.raises(SafetyError):
             cell.strike(np.array([0.0, 0.45, 0.01]), np.array([1.0, 0.0, 0.0]), 5.0)
-        assert cell.world.blocks() == before
+        # nothing moved; the placed V left the rendered table, as if carried to the bin
+        assert cell.world.blocks() == [b for b in before if b["piece"] != "V"]
         assert any("would push" in line for line in cell.log)
+        # a push repeating the previous one (no pick in between) ends the dry run
+        cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+        with pytest.raises(CellFault, match="repeats the previous one"):
+            cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
     finally:
         cell.close()
     assert profile_time_s(1.0, 0.5, 3.0) == pytest.approx(2.0 + 0.5 / 3.0)
@@ -327,9 +332,14 @@ def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
         have_planners = False
     tree = "hybrid" if have_planners else "scatter_once"
     result = run(RunOptions(tree=tree, formation="three-a", backend="dry-run", log_dir=tmp_path,
-                            progress=False, images=False, max_ticks=150))
+                            progress=False, images=False))
     s = summary_of(result)
     assert s["backend"] == "dry-run" and s["counts"]["scatters"] == 1
+    if tree == "hybrid":
+        # It ends on its own (long before --max-ticks): once the planned push repeats itself,
+        # because nothing moved, the dry run stops and says why.
+        assert s["counts"]["ticks"] < 100 and s["counts"]["pushes"] >= 1
+        assert "repeats the previous one" in s["error"]
     assert s["counts"]["perceptions"] >= 2
     # Nothing moved: the perceived pieces are where they were at the start.
     first = {b["piece"]: np.mean(b["cubes"], axis=0) for b in s["initial"]["blocks"]}

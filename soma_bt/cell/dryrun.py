@@ -5,6 +5,11 @@ it ever moves again. Captures render that world from the camera at the (virtual)
 Every motion is checked by the safety envelope exactly as the other backends check it, then
 succeeds at its first poll with an estimated duration (trapezoidal speed profile along its
 waypoints), and is written to the log (`log`, and the `soma_bt.dryrun` logger).
+
+So that a dry run ends instead of planning the same motions until --max-ticks: a placed piece
+leaves the rendered table (as if carried to the bin), and a push that repeats the previous
+one with no pick in between — what the planner asks for when nothing moved — is refused
+with a CellFault that says so (the tree fails, the summary and recording are written).
 """
 
 from __future__ import annotations
@@ -100,6 +105,7 @@ class DryRunCell:
         self._robot_time_s = 0.0
         self._tcp = np.asarray(config.scan.tcp_position_m, float)
         self._held: str | None = None
+        self._last_push: tuple[np.ndarray, np.ndarray] | None = None
         g = config.gripper_geometry()
         flange_to_tcp = np.eye(4)
         flange_to_tcp[2, 3] = g.tcp_offset_m
@@ -159,9 +165,18 @@ class DryRunCell:
                             duration, points[-1])
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
-        """Would push along start -> end."""
+        """Would push along start -> end (a push repeating the previous one, with no pick in
+        between, raises CellFault: nothing moved, so the plan cannot progress)."""
         points = checked_push(self.envelope, start_m, end_m, speed_mps)
         start, end = points[1], points[2]
+        last = self._last_push
+        if last is not None and (np.linalg.norm(start - last[0]) < 1e-3
+                                 and np.linalg.norm(end - last[1]) < 1e-3):
+            self._note("dry run ends: the next push repeats the last one")
+            raise CellFault("dry run: the planned push repeats the previous one (nothing moves "
+                            "in a dry run, so the plan cannot progress); every distinct motion "
+                            "has been planned and logged")
+        self._last_push = (start.copy(), end.copy())
         duration = (path_time_s([self._tcp, *points[:2]], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
                     + path_time_s(points[1:3], speed_mps, PUSH_ACCEL_MPS2)
                     + path_time_s(points[2:], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2))
@@ -190,6 +205,9 @@ class DryRunCell:
         duration = path_time_s([self._tcp, above, target, above], TRANSIT_SPEED_MPS,
                                TRANSIT_ACCEL_MPS2) + GRIPPER_TIME_S
         piece, self._held = self._held, None
+        self._last_push = None
+        if piece in self.world.pieces:        # off the rendered table, as if in the bin
+            self.world.remove_piece(piece)
         return self._motion("place", f"place {piece} in the bin", duration, above, piece)
 
     def stop(self) -> None:
