@@ -12,18 +12,17 @@ import os
 import signal
 import socket
 import time
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import rerun.chunk as rrc
 from test_behaviours_fakes import (  # noqa: F401 - fixture
     THREE_CLUSTERED,
     FakeCell,
     clean_blackboard,
     install_fakes,
 )
+from test_recording_helpers import log_texts
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -36,18 +35,6 @@ SIM = ["run", "--formation", "three-a", "--seed", "0", "--gap", "0", "--quiet",
 @pytest.fixture(autouse=True)
 def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("RERUN", raising=False)
-
-
-def log_texts(rrd: Path) -> list[str]:
-    """Every text log line of a recording."""
-    texts: list[str] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in rrc.RrdReader(rrd).stream():
-            if str(chunk.entity_path) == "/log":
-                for row in chunk.to_record_batch().column("TextLog:text").to_pylist():
-                    texts.extend(row or [])
-    return texts
 
 
 def sim_run(tmp_path: Path, *argv: str, record: bool = False) -> tuple[int, dict]:

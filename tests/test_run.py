@@ -10,18 +10,17 @@ import re
 import signal
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-import rerun.chunk as rrc
 from test_behaviours_fakes import (  # noqa: F401 - fixture
     THREE_CLUSTERED,
     FakeCell,
     clean_blackboard,
     install_fakes,
 )
+from test_recording_helpers import log_texts
 
 from soma_bt import run as run_module
 from soma_bt.cell.base import CellFault, MotionStatus
@@ -118,18 +117,6 @@ def test_exception_in_the_cell_writes_the_summary(monkeypatch, tmp_path) -> None
     monkeypatch.setattr(cell, "capture", broken)
     result = fake_run(monkeypatch, tmp_path, cell)
     assert result.exit_code == 1 and "camera unplugged" in summary_of(result)["error"]
-
-
-def log_texts(rrd: Path) -> list[str]:
-    """Every text log line of a recording."""
-    texts: list[str] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in rrc.RrdReader(rrd).stream():
-            if str(chunk.entity_path) == "/log":
-                for row in chunk.to_record_batch().column("TextLog:text").to_pylist():
-                    texts.extend(row or [])
-    return texts
 
 
 def test_a_pick_that_never_holds_fails_the_run_naming_the_piece(monkeypatch, tmp_path) -> None:

@@ -3,7 +3,6 @@ summary has the contract's fields."""
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -15,22 +14,13 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     clean_blackboard,
     install_fakes,
 )
+from test_recording_helpers import rows_per_entity
 
 from soma_bt.behaviours.context import RunStats
 from soma_bt.cell.config import CellConfig
 from soma_bt.run import RunOptions, run
 from soma_bt.telemetry.recording import Recorder
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
-
-
-def rows_per_entity(path: Path) -> dict[str, int]:
-    """Rows logged per entity path in a recording (static rows included)."""
-    out: dict[str, int] = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in rrc.RrdReader(path).stream():
-            out[str(chunk.entity_path)] = out.get(str(chunk.entity_path), 0) + chunk.num_rows
-    return out
 
 
 @pytest.fixture(autouse=True)

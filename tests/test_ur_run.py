@@ -8,11 +8,10 @@ from __future__ import annotations
 import io
 import threading
 import time
-import warnings
 from pathlib import Path
 
 import pytest
-import rerun.chunk as rrc
+from test_recording_helpers import log_texts
 
 from soma_bt.cell.config import config_to_toml
 from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
@@ -39,18 +38,6 @@ def cell_file(tmp_path: Path) -> Path:
     path = tmp_path / "cell.toml"
     path.write_text(config_to_toml(cfg), encoding="utf-8")
     return path
-
-
-def log_texts(rrd: Path) -> list[str]:
-    texts: list[str] = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in rrc.RrdReader(rrd).stream():
-            if str(chunk.entity_path) == "/log":
-                batch = chunk.to_record_batch()
-                for row in batch.column("TextLog:text").to_pylist():
-                    texts.extend(row or [])
-    return texts
 
 
 def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
