@@ -109,6 +109,20 @@ def test_pick_touching_a_neighbour_fails_and_does_not_drag_it(cell):
     assert robot.tcp_pose()[0][2] > 0.08  # lifted away
 
 
+def test_pick_centred_over_a_joint_between_cubes_grasps_the_piece(cell):
+    # A Z's centre of mass lies on the joint between its middle cubes (the cells' pitch is
+    # edge + joint, as in a formation; 2 mm here, 0.5 mm by default): nothing is straight
+    # below the TCP, yet the piece is between the fingers and must be grasped.
+    world, robot = cell
+    pitch = S + 0.002
+    world.add_piece("Z", np.array([0.0, 0.45, S / 2]), IDENTITY, pitch_m=pitch)
+    world.settle(0.3)
+    com = world.cube_centres("Z").mean(axis=0)
+    m = mo.pick(world, robot, np.array([com[0], com[1], 0.02]), 0.0, 0.07)
+    assert m.run() is mo.MotionStatus.SUCCEEDED, m.error
+    assert m.result["piece"] == "Z" and robot.held_piece == "Z"
+
+
 def test_pick_with_nothing_under_the_gripper_fails(cell):
     world, robot = cell
     _add(world, "L", 0.1, 0.40)

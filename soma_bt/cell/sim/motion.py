@@ -682,12 +682,31 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
     return SimMotion(world, robot, "push", body, accel_mps2)
 
 
-def _target_under(world: World, tcp_world: np.ndarray) -> int | None:
-    """Body id of the first thing straight below the TCP (ray to just under the table)."""
+def _target_under(world: World, tcp_world: np.ndarray, radius_m: float = 0.012) -> int | None:
+    """Body id of the piece between the fingers: the first piece hit by vertical rays from
+    the TCP down to just under the table, the ray through the TCP first, then rings of rays
+    out to `radius_m` (nearest ring first, most hits within it). A grasp centred on a piece's
+    centre of mass may sit over a joint between its cubes or a concave corner (a T's, an
+    L's): the piece is still between the fingers."""
     origin = tcp_world[:3, 3]
-    hit = p.rayTest(origin.tolist(), [origin[0], origin[1], -0.005],
-                    physicsClientId=world.client)[0]
-    return None if hit[0] < 0 else int(hit[0])
+    rings = [[(0.0, 0.0)]] + [
+        [(r * math.cos(a), r * math.sin(a)) for a in np.linspace(0, 2 * math.pi, 12,
+                                                                   endpoint=False)]
+        for r in np.linspace(radius_m / 3, radius_m, 3)]
+    starts, ends = [], []
+    for ring in rings:
+        for dx, dy in ring:
+            starts.append([origin[0] + dx, origin[1] + dy, origin[2]])
+            ends.append([origin[0] + dx, origin[1] + dy, -0.005])
+    hits = p.rayTestBatch(starts, ends, physicsClientId=world.client)
+    k = 0
+    for ring in rings:
+        bodies = [int(h[0]) for h in hits[k:k + len(ring)]
+                  if h[0] >= 0 and world.piece_at_body(int(h[0])) is not None]
+        k += len(ring)
+        if bodies:
+            return max(set(bodies), key=bodies.count)
+    return None
 
 
 def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: float,
@@ -698,7 +717,8 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
     """Pick the piece under `grasp_pos` (TCP position at the grasp, world): approach above,
     open to `opening_m`, descend, close with `force_n`, lift.
 
-    The target is the piece straight below the TCP at the start of the descent. If a finger
+    The target is the piece between the fingers at the start of the descent (`_target_under`:
+    the piece below the TCP or within 12 mm of it). If a finger
     or the gripper touches any other piece during the descent, the arm stops, lifts and the
     motion FAILS naming that neighbour. After closing, the grasp holds only if both finger
     pads touch the target (and no finger touches another piece): then a fixed constraint
