@@ -32,7 +32,11 @@ from soma_bt.vision.evaluate import (
     scene_specs,
     summarise,
 )
-from soma_bt.vision.scene import perceive
+from soma_bt.vision.scene import VisionParams, perceive
+
+# Agreement is measured against the true distances at the clearance itself: no isolation
+# margin (the executive's default margin makes 20-21.5 mm pairs count as touching on purpose).
+RAW = VisionParams(isolation_margin_m=0.0)
 
 
 def _row(label: str, results: list[SceneResult], clearance_m: float) -> dict:
@@ -84,11 +88,11 @@ def main() -> None:
     t0 = time.perf_counter()
     for i, (kind, kwargs) in enumerate(scene_specs(args.scenes, args.seed)):
         es = build_scene(cfg, kind, kwargs)
-        clean.append(compare(es, perceive(es.frame, cfg), cfg))
+        clean.append(compare(es, perceive(es.frame, cfg, params=RAW), cfg))
         if not args.no_noise:
             rng = np.random.default_rng([args.seed, i, 99])
             frame = add_noise(es.frame, rng, brightness=0.7 if i % 2 == 0 else 1.3)
-            noisy.append(compare(es, perceive(frame, cfg), cfg))
+            noisy.append(compare(es, perceive(frame, cfg, params=RAW), cfg))
     wall = time.perf_counter() - t0
     rows = []
     for label, results in (("clean", clean), ("noisy", noisy)):

@@ -19,7 +19,7 @@ from soma_bt.vision.contacts import (
 )
 from soma_bt.vision.evaluate import resting_origin, scan_camera
 from soma_bt.vision.raster import Footprint, TableGrid
-from soma_bt.vision.scene import perceive
+from soma_bt.vision.scene import VisionParams, perceive
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -84,11 +84,26 @@ def test_rendered_pairs_are_judged_against_the_true_distance(gap_mm, yaw_deg):
         frame, _ = render(world.client, scan_camera(), CFG.camera)
     finally:
         world.close()
-    scene = perceive(frame, CFG)
+    scene = perceive(frame, CFG, params=VisionParams(isolation_margin_m=0.0))  # raw judgement
     assert sorted(p.letter for p in scene.pieces) == ["L", "T"]
     assert bool(scene.contacts) == true_close
     assert scene.clusters == ([["L", "T"]] if true_close else [])
     assert scene.isolated == ([] if true_close else ["L", "T"])
+
+
+@pytest.mark.parametrize("gap_mm,clustered", [(20.6, True), (21.0, True), (23.0, False)])
+def test_the_isolation_margin_keeps_picks_off_the_threshold(gap_mm, clustered):
+    # By default pieces closer than clearance + 1.5 mm count as touching: a piece judged
+    # isolated is safe to pick although perception errs by a fraction of a millimetre.
+    world = _pair_world(gap_mm / 1000, math.radians(33.0), shift=-S)
+    try:
+        frame, _ = render(world.client, scan_camera(), CFG.camera)
+    finally:
+        world.close()
+    scene = perceive(frame, CFG)
+    assert scene.clearance_m == pytest.approx(C + VisionParams().isolation_margin_m)
+    assert scene.clusters == ([["L", "T"]] if clustered else [])
+    assert scene.isolated == ([] if clustered else ["L", "T"])
 
 
 def test_push_arrow_runs_along_the_seam_and_separates_the_pair():

@@ -56,7 +56,11 @@ class VisionParams:
     `completion_min_confidence`: a pose at least this confident fills in the parts of its
     footprint the camera cannot see (its cube squares shrunk by `completion_shrink_m` per side),
     so occluded pieces still touch their neighbours; the squares of equally plausible
-    alternative poses are added too (conservative: a hidden part that may be there counts).
+    alternative poses are added too (conservative: a hidden part that may be there counts);
+    `isolation_margin_m`: pieces closer than clearance + this count as touching (the Scene's
+    `clearance_m`), so a piece judged isolated is safe to pick despite the perception error
+    at the threshold (a campaign without it picked pieces 19.7-19.9 mm from a neighbour; set
+    0 to measure the raw agreement with the true distances).
     """
 
     raster_pitch_m: float = 0.0005
@@ -64,6 +68,7 @@ class VisionParams:
     min_overlap_area_m2: float = 20e-6
     completion_min_confidence: float = 0.3
     completion_shrink_m: float = 0.001
+    isolation_margin_m: float = 0.0015
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     poses: PoseParams = field(default_factory=PoseParams)
 
@@ -243,7 +248,7 @@ def perceive(frame: Frame, cfg: CellConfig,
     _check_frame(frame)
     params = VisionParams() if params is None else params
     ranges = _resolve_hsv(hsv)
-    clearance = cfg.task.clearance_m
+    clearance = cfg.task.clearance_m + params.isolation_margin_m
     cube = cfg.task.cube_size_m
     table_z = 0.0
     t0 = time.perf_counter()
