@@ -267,3 +267,17 @@ def test_two_tall_pieces_close_together_get_an_edge_push():
         assert not lost and gap >= CFG.task.clearance_m, f"true gap {gap:.4f} m"
     finally:
         cell.close()
+
+
+def test_a_tall_cube_at_the_rear_gets_a_run_up_instead_of_no_push():
+    # B's raised cube sits over its rear cell: at the usual start the gripper body would come
+    # down on it; the push starts far enough back for the body to clear the piece instead
+    # (pieces leaning on each other and the assembled cube had no push at all before).
+    from soma_bt.planning.virtual_world import PerceivedPiece
+
+    b = PerceivedPiece("B", np.array([0.0, 0.45, S / 2]), np.eye(3), S, pitch_m=S + 0.0005)
+    t = predict_sweep([b], CFG, "B", np.array([1.0, 0.0]), 0.03)
+    assert t is not None
+    # the body, lower than the tall cube's top, meets it first and drives the piece: at least
+    # the push length, plus the run-up less the body's clearance
+    assert 0.03 <= t["B"] < 0.03 + CFG.gripper_geometry().body_size_m[0]

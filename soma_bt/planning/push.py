@@ -32,7 +32,10 @@ by predicted progress.
    gripper body off tall cubes). A candidate is kept only when the closed pads' footprint at
    the start (grown by `start_margin_m`) and the gripper body over tall cubes touch no
    perceived piece, the pads meet the pushed piece first, and the path is inside the safety
-   envelope.
+   envelope. When the body would come down on a tall cube at the usual start (`gap_m` behind
+   the piece), the push gets a run-up far enough back for the body to clear the piece; it
+   then meets the tall cubes while pushing (pieces leaning on each other, the assembled
+   cube's upper layers: before, such clusters had no push at all).
 6. A kinematic sweep model ranks them: the pads drive every piece in front of them (and those
    in front of those) along the push, the rest stays; lengths from `fallback_lengths_m`, the
    shortest one with the best predicted outcome. Outcome = (pieces kept inside the workspace,
@@ -604,11 +607,14 @@ def fallback_directions(scene: Scene, cluster: list[str], pieces: list[Perceived
 
 
 def _line_start(table: _Table, proj: _Projection, p: int, w: float, cfg: CellConfig,
-                opts: PushOptions) -> float | None:
-    """TCP start coordinate along u of a push of piece p on the line x . n = w: the leading
-    pad face `gap_m` behind the piece; None when the pads would not meet it first, would bite
-    less than `min_bite_m` of it, or the start (pads grown by `start_margin_m`, the body over
-    tall cubes) is not free."""
+                opts: PushOptions) -> tuple[float, float] | None:
+    """TCP start coordinate along u of a push of piece p on the line x . n = w, and the gap
+    from the leading pad face to the piece there: `gap_m`, or — when the gripper body would
+    come down on a tall cube (the piece's own or a neighbour's, e.g. pieces leaning on each
+    other) — a run-up far enough back for the body to clear the piece (it then meets the tall
+    cubes while pushing, as the pads do). None when the pads would not meet the piece first,
+    would bite less than `min_bite_m` of it, or no start (pads grown by `start_margin_m`, the
+    body over tall cubes) is free."""
     g = cfg.gripper_geometry()
     pad_t, pad_w, pad_z = g.pad_size_m
     bx, by, _ = g.body_size_m
@@ -623,18 +629,21 @@ def _line_start(table: _Table, proj: _Projection, p: int, w: float, cfg: CellCon
     front = mine & bottom & (proj.c <= rear + 0.002)
     if float(across[front].sum()) < opts.min_bite_m:
         return None
-    s = rear - opts.gap_m - pad_t
-    if np.any((proj.b > w - hw - m) & (proj.a < w + hw + m) & (proj.d > s - pad_t - m)
-              & (proj.c < s + pad_t + m)):
-        return None                               # the pads would come down on a piece
-    if np.any(~own & (across > 5e-4) & (proj.d > s + pad_t) & (proj.c < rear - 5e-4)):
-        return None                               # another piece is met first
     tall = table.tops > opts.push_tip_height_m + pad_z - 0.002
     mb = opts.body_margin_m
-    if np.any(tall & (proj.b > w - by / 2 - mb) & (proj.a < w + by / 2 + mb)
-              & (proj.d > s - bx / 2 - mb) & (proj.c < s + bx / 2 + mb)):
-        return None                               # the gripper body would land on a piece
-    return s
+    run_up = max(opts.gap_m, bx / 2 + mb + 0.002 - pad_t)
+    for gap in (opts.gap_m, run_up) if run_up > opts.gap_m else (opts.gap_m,):
+        s = rear - gap - pad_t
+        if np.any((proj.b > w - hw - m) & (proj.a < w + hw + m) & (proj.d > s - pad_t - m)
+                  & (proj.c < s + pad_t + m)):
+            continue                              # the pads would come down on a piece
+        if np.any(~own & (across > 5e-4) & (proj.d > s + pad_t) & (proj.c < rear - 5e-4)):
+            continue                              # another piece is met first
+        if np.any(tall & (proj.b > w - by / 2 - mb) & (proj.a < w + by / 2 + mb)
+                  & (proj.d > s - bx / 2 - mb) & (proj.c < s + bx / 2 + mb)):
+            continue                              # the gripper body would land on a piece
+        return s, gap
+    return None
 
 
 def _line_offsets(table: _Table, proj: _Projection, p: int, centre_w: float, cfg: CellConfig,
@@ -655,14 +664,14 @@ def _line_offsets(table: _Table, proj: _Projection, p: int, centre_w: float, cfg
 
 
 def _travel(table: _Table, proj: _Projection, s: float, w: float, length_m: float,
-            cfg: CellConfig, opts: PushOptions) -> np.ndarray:
+            cfg: CellConfig, opts: PushOptions, gap_m: float | None = None) -> np.ndarray:
     """How far (P,) the kinematic sweep model moves each piece when the TCP goes from s to
     s + gap + length along u on the line w: the pads (and the body over tall cubes) drive the
     pieces they meet, which drive the pieces in front of them."""
     g = cfg.gripper_geometry()
     pad_t, pad_w, pad_z = g.pad_size_m
     bx, by, _ = g.body_size_m
-    tcp_travel = opts.gap_m + length_m
+    tcp_travel = (opts.gap_m if gap_m is None else gap_m) + length_m
 
     def source(half_across: float, front: float, mask: np.ndarray) -> np.ndarray:
         across = np.minimum(proj.b, w + half_across) - np.maximum(proj.a, w - half_across)
@@ -695,10 +704,11 @@ def predict_sweep(pieces: list[PerceivedPiece], cfg: CellConfig, pushed: str,
     proj = _project(table, u)
     p = table.index[pushed]
     w = float(table.coms[p] @ proj.n) + offset_m
-    s = _line_start(table, proj, p, w, cfg, opts)
-    if s is None:
+    start = _line_start(table, proj, p, w, cfg, opts)
+    if start is None:
         return None
-    t = _travel(table, proj, s, w, length_m, cfg, opts)
+    s, gap = start
+    t = _travel(table, proj, s, w, length_m, cfg, opts, gap)
     return {k: float(t[i]) for i, k in enumerate(table.letters)}
 
 
@@ -732,12 +742,13 @@ def fallback_candidates(scene: Scene, pieces: list[PerceivedPiece], cfg: CellCon
                 seen: set[tuple] = set()
                 for off in _line_offsets(table, proj, p, centre_w, cfg, opts):
                     w = centre_w + off
-                    s = _line_start(table, proj, p, w, cfg, opts)
-                    if s is None:
+                    line = _line_start(table, proj, p, w, cfg, opts)
+                    if line is None:
                         continue
+                    s, gap = line
                     best: tuple[Outcome, float] | None = None
                     for length in opts.fallback_lengths_m:
-                        t = np.round(_travel(table, proj, s, w, length, cfg, opts), 4)
+                        t = np.round(_travel(table, proj, s, w, length, cfg, opts, gap), 4)
                         key = (len(memo_dirs), t.tobytes())
                         oc = memo.get(key)
                         if oc is None:
@@ -754,7 +765,7 @@ def fallback_candidates(scene: Scene, pieces: list[PerceivedPiece], cfg: CellCon
                         continue
                     seen.add(sig)
                     start = np.array([*(w * proj.n + s * u), tcp_z])
-                    end = start + np.array([*(u * (opts.gap_m + length)), 0.0])
+                    end = start + np.array([*(u * (gap + length)), 0.0])
                     try:
                         checked_push(envelope, start, end, opts.speed_mps)
                     except SafetyError:
