@@ -222,7 +222,7 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
         by = {p.letter: p.position_m for p in scene.pieces}
         return sorted(scene.isolated, key=lambda k: np.linalg.norm(by[k] - tcp_position_m))
 
-    def plan_pick(scene, letter, cfg):
+    def plan_pick(scene, letter, cfg, rank=0):
         p = next(p for p in scene.pieces if p.letter == letter)
         return PickPlan(piece=letter, grasp_m=p.position_m, yaw_rad=0.0, opening_m=0.06,
                         place_m=np.array([0.38, 0.3, 0.1]))

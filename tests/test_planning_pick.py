@@ -42,6 +42,22 @@ def test_grasp_is_across_one_cube_and_near_the_centre_of_mass():
         cell.close()
 
 
+def test_a_retry_takes_the_next_best_grasp():
+    cell = cell_with(CFG, [("L", -0.05, 0.45, 0.3)])
+    try:
+        scene = perceived(cell)
+        plans = [plan_pick(scene, "L", CFG, rank=k) for k in range(12)]
+        assert all(p is not None for p in plans)
+        key = [(tuple(np.round(p.grasp_m, 4)), round(p.yaw_rad, 4)) for p in plans]
+        assert key[0] == (tuple(np.round(plan_pick(scene, "L", CFG).grasp_m, 4)),
+                          round(plan_pick(scene, "L", CFG).yaw_rad, 4))
+        assert key[1] != key[0]                      # the retry differs from the first try
+        n = len(set(key))
+        assert n >= 2 and key[n] == key[0]           # and the ranks cycle
+    finally:
+        cell.close()
+
+
 def test_pick_refuses_a_grasp_whose_finger_would_touch_a_neighbour():
     cell = formation_cell("seven-a")       # T is boxed in by A, Z, V and L
     try:

@@ -280,7 +280,9 @@ class PickNearestIsolated(MotionLeaf, register=False):
     later look undoes (the piece is seen on the table again after its place) each use one.
     Picking another piece leaves a piece's count alone, and the count is not renewed when a
     push or a new look moves the piece: pushes are not bounded themselves, so a count they
-    reset could again let a grasp that never holds run until the tick budget.
+    reset could again let a grasp that never holds run until the tick budget. Attempt k at a
+    piece uses its k-th best grasp (`plan_pick(rank=...)`, cycling): a retry does not repeat
+    the grasp that just failed.
 
     The leaf gives up on a piece - FAILURE, with the error `giving up on V: 3 pick attempts
     failed (max_attempts 3); last: ...`, booked in the context's `given_up` for `NoneGivenUp` -
@@ -320,7 +322,9 @@ class PickNearestIsolated(MotionLeaf, register=False):
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
             for letter in (k for k in order if k not in picked):
-                self.plan = plan_pick(scene, letter, self.ctx.cfg)
+                # a retry takes the next-best grasp, not the one that just failed
+                self.plan = plan_pick(scene, letter, self.ctx.cfg,
+                                      rank=self.ctx.pick_attempts.get(letter, 0))
                 if self.plan is not None:
                     break
         if self.plan is None:

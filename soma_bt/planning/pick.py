@@ -188,9 +188,11 @@ def place_position(cfg: CellConfig, letter: str) -> np.ndarray:
 
 
 def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
-              margin_m: float = 0.003) -> PickPlan | None:
+              margin_m: float = 0.003, rank: int = 0) -> PickPlan | None:
     """Grasp and place for one perceived piece; None when the piece is not in the scene or no
-    grasp keeps both open fingers at least `margin_m` from every neighbour."""
+    grasp keeps both open fingers at least `margin_m` from every neighbour. `rank` picks the
+    rank-th best grasp (cycling through the valid ones): a retry after a failed grasp tries
+    the next one instead of repeating what just failed."""
     start = time.perf_counter()
     pieces = perceived_pieces(scene)
     piece = next((pc for pc in pieces if pc.letter == letter), None)
@@ -198,8 +200,8 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
         return None
     others = [pc for pc in pieces if pc.letter != letter]
     tcp_above_tip = cfg.gripper_geometry().tcp_above_tip_m
-    best: tuple[float, GraspCandidate, float] | None = None
-    for c in grasp_candidates(piece, cfg):
+    valid: list[tuple[float, int, GraspCandidate, float]] = []
+    for i, c in enumerate(grasp_candidates(piece, cfg)):
         for slack in SLACKS_M:
             opening = c.width_m + 2 * slack
             if opening > cfg.gripper.stroke_m:
@@ -213,12 +215,12 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
             # Narrow, centred grasps first; then more slack and more clearance.
             score = (c.offset_m + 0.5 * (c.width_m - piece.cube_size_m)
                      - 0.2 * slack - 0.05 * min(clear, 0.02))
-            if best is None or score < best[0]:
-                best = (score, c, opening)
+            valid.append((score, i, c, opening))
             break
-    if best is None:
+    if not valid:
         return None
-    _, c, opening = best
+    valid.sort(key=lambda v: (v[0], v[1]))
+    _, _, c, opening = valid[rank % len(valid)]
     grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
     return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
                     time.perf_counter() - start)
