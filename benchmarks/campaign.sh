@@ -8,11 +8,11 @@
 # shipped formation's run does not depend on the seed):
 #   hybrid and pure_push, 7 pieces:  the 5 shipped and 100 seeded random formations
 #                                    (alternately flat and mixed rest poses) at gap 0, the 5
-#                                    shipped and the first 15 random ones at gap 0.2
+#                                    shipped and the first 10 random ones at gap 0.2
 #   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2
 #   scatter_once:                    every shipped formation and 10 seeded random ones per
 #                                    piece count (3, 4, 7), gaps 0 and 0.2
-# 356 runs (210 + 40 + 24 + 82), about 90 min on this 2-core machine. Rows already in
+# 346 runs (210 + 30 + 24 + 82), about 90 min on this 2-core machine. Rows already in
 # $OUT/results.jsonl are skipped, so a stopped campaign resumes; use a fresh OUT after
 # changing the planners, or the old rows are kept.
 #
@@ -27,7 +27,7 @@ OUT=${OUT:-docs/results}
 common=(--seeds 1 --jobs "${JOBS:-1}" --out "$OUT")
 
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 "${common[@]}"
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 15 --gap 0.2 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 10 --gap 0.2 "${common[@]}"
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 "${common[@]}"
 "$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 10 --gap 0,0.2 "${common[@]}"
 echo "results: $OUT/table.md"
