@@ -293,6 +293,21 @@ def test_sim_singulation_three_pieces(tmp_path, tree) -> None:
     assert judge(s) == [], s["error"]
 
 
+@pytest.mark.parametrize(("tree", "formation"), [("hybrid", "seven-a"), ("pure_push", "seven-a"),
+                                                 ("scatter_once", "four-a")])
+def test_sim_acceptance_on_packed_shipped_formations(tmp_path, tree, formation) -> None:
+    # A sample of issue 5's acceptance (seed 0, gap 0, judged from the true state); the whole
+    # of it - every shipped formation and tree - is benchmarks/acceptance.sh.
+    s = _sim_run(tmp_path, tree, formation)
+    if tree == "scatter_once":
+        size, clearance = s["cube_size"], s["clearance"]
+        blocks = s["after_scatter"]["blocks"]
+        assert sorted(_isolated_in(blocks, size, clearance)) == sorted(b["piece"] for b in blocks)
+        assert _inside(blocks, s["workspace"]) and s["lost"] == []
+    else:
+        assert judge(s) == [], s["error"]
+
+
 def test_sim_grasp_that_keeps_slipping_is_given_up(tmp_path) -> None:
     # Every grasp slips: with 3 pieces, one piece has had its 3 attempts by the 7th grasp.
     result = run(RunOptions(tree="hybrid", formation="three-a", seed=0, gap=0.0,
