@@ -20,6 +20,7 @@ from soma_bt.behaviours.conditions import (
     AnyCluster,
     AnyIsolated,
     NoneGivenUp,
+    NoneMissing,
     TableClear,
 )
 from soma_bt.behaviours.context import TaskContext
@@ -29,7 +30,9 @@ def status_of(cls: type, ctx: TaskContext, picked: list[str] | None = None) -> S
     if picked is not None:
         py_trees.blackboard.Blackboard.set("/picked", picked)
     node = cls(name=cls.__name__, ctx=ctx)
-    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    ports = {"scene": "/scene", "picked": "/picked"}
+    node.setup_ports({k: v for k, v in ports.items()
+                      if k in {**cls.INPUT_PORTS, **cls.OUTPUT_PORTS}})
     node.tick_once()
     return node.status
 
@@ -150,3 +153,22 @@ def test_reactive_sequence_reticks_from_the_first_child() -> None:
     with_memory = control.SequenceWithMemory("sm", children=[memory_first, Script(R, R, S)])
     assert run(with_memory, 3) == [R, R, S]
     assert memory_first.ticks == 1
+
+
+def test_none_missing_fails_for_a_vanished_piece_but_not_for_a_covered_one(ctx):
+    s = ctx.cfg.task.cube_size_m
+    v = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2], [0.0, 0.45 + s, s / 2]])
+    t = np.array([[0.1, 0.45, s / 2]])
+    ctx.expected = ["V", "T"]
+    ctx.looked(["V", "T"], {"V": v, "T": t})
+    for _ in range(2):                                    # V vanished, nothing where it was
+        ctx.looked(["T"], {"T": t})
+    assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+    assert "V" in ctx.errors[-1] and "missing from view" in ctx.errors[-1]
+    # T now stands on V's last spot, a cube higher: V may lie under it, it is not lost
+    on_top = np.array([[s, 0.45, 1.5 * s]])
+    ctx.looked(["T"], {"T": on_top})
+    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+    # at the same height it cannot be under T: lost again
+    ctx.looked(["T"], {"T": np.array([[s, 0.45, s / 2]])})
+    assert status_of(NoneMissing, ctx, []) is Status.FAILURE

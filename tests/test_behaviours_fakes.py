@@ -14,6 +14,7 @@ import sys
 import types
 from dataclasses import dataclass, field
 from itertools import combinations
+from types import SimpleNamespace
 
 import numpy as np
 import py_trees
@@ -37,6 +38,11 @@ class FakePiece:
     position_m: np.ndarray
     mask: np.ndarray = field(default_factory=lambda: np.zeros((8, 8), bool))
     contours: list = field(default_factory=list)
+
+    @property
+    def pose(self) -> SimpleNamespace:
+        """The toy piece's pose: one cube at its position."""
+        return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3))
 
     def block(self) -> dict:
         """The piece as one cube (BLOCK form)."""

@@ -83,7 +83,8 @@ class AllPicked(SomaLeaf, register=False):
 class NoneMissing(SomaLeaf, register=False):
     """No piece the task still needs has gone missing from view. A piece seen before, not
     picked, and missed by the last `looks` looks in a row (parameter, default 2) is lost: off
-    the table or out of the camera's view.
+    the table or out of the camera's view — unless a piece seen now stands above where it was
+    last seen (it may lie under that piece: `TaskContext.covered`).
 
     Reads `picked` (and the context's record of the looks). SUCCESS when none is missing;
     FAILURE, recorded as the run's error naming the pieces, when one is.

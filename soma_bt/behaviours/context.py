@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
+
+import numpy as np
 
 from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
@@ -86,9 +88,10 @@ class TaskContext:
 
     What the looks so far say (kept by Perceive and the picking leaf through `looked` and
     `placed_piece`): `seen`, every letter ever perceived; `unseen_looks`, per letter seen
-    before, how many looks in a row have missed it; `placed`, the letters placed in the bin and
-    not seen since; `back_on_table`, letters recorded as picked that a later look saw on the
-    table again (the grasp slipped): they are not picked.
+    before, how many looks in a row have missed it; `last_cubes` and `now_cubes`, the cubes
+    last seen of each piece and those of the last look (see `covered`); `placed`, the letters
+    placed in the bin and not seen since; `back_on_table`, letters recorded as picked that a
+    later look saw on the table again (the grasp slipped): they are not picked.
 
     What the picking leaf keeps (`pick_started`, `give_up`): `pick_attempts`, per letter, how
     many picks of it have been started in this run (each failed grasp, refused place or pick a
@@ -109,6 +112,8 @@ class TaskContext:
     back_on_table: set[str] = field(default_factory=set)
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
+    last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
+    now_cubes: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -138,10 +143,20 @@ class TaskContext:
         """The pieces the task must pick: `expected`, else every piece perceived so far."""
         return set(self.expected) if self.expected is not None else set(self.seen)
 
-    def looked(self, letters: Iterable[str]) -> list[str]:
-        """Book one look that saw `letters`. Returns the placed letters it saw on the table
-        again: from now on they are not picked (`confirmed` leaves them out)."""
+    def looked(self, letters: Iterable[str],
+               cubes_m: Mapping[str, np.ndarray] | None = None) -> list[str]:
+        """Book one look that saw `letters` (with their perceived cube centres (N, 3), when
+        given: `last_cubes` keeps each piece's last seen cubes, `now_cubes` this look's).
+        Returns the placed letters it saw on the table again: from now on they are not picked
+        (`confirmed` leaves them out)."""
         now = set(letters)
+        if cubes_m is not None:
+            for k in now:
+                if k in cubes_m:
+                    self.last_cubes[k] = np.asarray(cubes_m[k], float).reshape(-1, 3)
+            seen_cubes = [np.asarray(cubes_m[k], float).reshape(-1, 3) for k in now
+                          if k in cubes_m]
+            self.now_cubes = np.vstack(seen_cubes) if seen_cubes else np.zeros((0, 3))
         for k in self.seen - now:
             self.unseen_looks[k] = self.unseen_looks.get(k, 0) + 1
         for k in now:
@@ -172,11 +187,25 @@ class TaskContext:
         """The picked letters without those seen back on the table since."""
         return [k for k in picked if k not in self.back_on_table]
 
+    def covered(self, letter: str) -> bool:
+        """Whether a piece the last look missed may lie under a piece it saw: a cube seen now
+        stands above the spot of one of its last seen cubes (within 0.6 cube across, at least
+        half a cube higher), as when a push tips a piece onto another."""
+        last = self.last_cubes.get(letter)
+        if last is None or not len(self.now_cubes):
+            return False
+        size = self.cfg.task.cube_size_m
+        d_xy = np.linalg.norm(self.now_cubes[None, :, :2] - last[:, None, :2], axis=2)
+        above = self.now_cubes[None, :, 2] > last[:, None, 2] + 0.5 * size
+        return bool(np.any((d_xy < 0.6 * size) & above))
+
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:
         """Pieces the task needs, not picked, seen before and missed by the last `looks` looks
-        in a row (a piece hidden from the first look on is not missing: it was never seen)."""
+        in a row (a piece hidden from the first look on is not missing: it was never seen;
+        nor is one another piece may cover now: `covered`)."""
         left = self.required_letters() - set(self.confirmed(picked))
-        return sorted(k for k in left if self.unseen_looks.get(k, 0) >= max(1, looks))
+        return sorted(k for k in left if self.unseen_looks.get(k, 0) >= max(1, looks)
+                      and not self.covered(k))
 
     @contextmanager
     def timed(self, what: str) -> Iterator[None]:
