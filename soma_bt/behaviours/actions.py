@@ -334,9 +334,8 @@ class PickNearestIsolated(MotionLeaf, register=False):
         p = self.plan
         self._attempt = p.piece
         n = self.ctx.pick_started(p.piece)
-        of = f" of {self.max_attempts}" if self.max_attempts is not None else ""
         self.ctx.emit("pick_plan", self.name, f"picking {p.piece}", plan=p, scene=scene)
-        self.ctx.emit("action", self.name, f"picking {p.piece} (attempt {n}{of})",
+        self.ctx.emit("action", self.name, f"picking {p.piece} (attempt {self._nth(n)})",
                       phase="start", plan=p)
         return self.ctx.cell.pick(p.piece, p.grasp_m, p.yaw_rad, p.opening_m)
 
@@ -365,15 +364,18 @@ class PickNearestIsolated(MotionLeaf, register=False):
             return super().fail(message)
         if not self._attempts_left(k):
             return super().fail(self._give_up(k, message))
-        n = self.ctx.pick_attempts.get(k, 0)
-        of = f" of {self.max_attempts}" if self.max_attempts is not None else ""
-        return super().fail(f"pick attempt {n}{of} at {k} failed: {message}")
+        return super().fail(f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} "
+                            f"failed: {message}")
 
     def initialise(self) -> None:
         """Start with the grasp."""
         self.stage = "pick"
         self._attempt = None
         super().initialise()
+
+    def _nth(self, n: int) -> str:
+        """'n of max_attempts' (just 'n' without a limit)."""
+        return f"{n} of {self.max_attempts}" if self.max_attempts is not None else str(n)
 
     def _attempts_left(self, letter: str) -> bool:
         """Whether another pick of `letter` may start."""

@@ -88,8 +88,8 @@ class TaskContext:
 
     What the looks so far say (kept by Perceive and the picking leaf through `looked` and
     `placed_piece`): `seen`, every letter ever perceived; `unseen_looks`, per letter seen
-    before, how many looks in a row have missed it; `last_cubes` and `now_cubes`, the cubes
-    last seen of each piece and those of the last look (see `covered`); `placed`, the letters
+    before, how many looks in a row have missed it; `last_cubes`, the cubes last seen of each
+    piece (those missed by no look since are the last look's: see `covered`); `placed`, the letters
     placed in the bin and not seen since; `back_on_table`, letters recorded as picked that a
     later look saw on the table again (the grasp slipped): they are not picked.
 
@@ -113,7 +113,6 @@ class TaskContext:
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
     last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
-    now_cubes: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -146,17 +145,11 @@ class TaskContext:
     def looked(self, letters: Iterable[str],
                cubes_m: Mapping[str, np.ndarray] | None = None) -> list[str]:
         """Book one look that saw `letters` (with their perceived cube centres (N, 3), when
-        given: `last_cubes` keeps each piece's last seen cubes, `now_cubes` this look's).
-        Returns the placed letters it saw on the table again: from now on they are not picked
-        (`confirmed` leaves them out)."""
+        given: `last_cubes` keeps each piece's last seen cubes). Returns the placed letters it
+        saw on the table again: from now on they are not picked (`confirmed` leaves them out)."""
         now = set(letters)
-        if cubes_m is not None:
-            for k in now:
-                if k in cubes_m:
-                    self.last_cubes[k] = np.asarray(cubes_m[k], float).reshape(-1, 3)
-            seen_cubes = [np.asarray(cubes_m[k], float).reshape(-1, 3) for k in now
-                          if k in cubes_m]
-            self.now_cubes = np.vstack(seen_cubes) if seen_cubes else np.zeros((0, 3))
+        for k in now & set(cubes_m or {}):
+            self.last_cubes[k] = np.asarray(cubes_m[k], float).reshape(-1, 3)
         for k in self.seen - now:
             self.unseen_looks[k] = self.unseen_looks.get(k, 0) + 1
         for k in now:
@@ -192,11 +185,13 @@ class TaskContext:
         stands above the spot of one of its last seen cubes (within 0.6 cube across, at least
         half a cube higher), as when a push tips a piece onto another."""
         last = self.last_cubes.get(letter)
-        if last is None or not len(self.now_cubes):
+        seen_now = [c for k, c in self.last_cubes.items() if self.unseen_looks.get(k) == 0]
+        if last is None or not seen_now:
             return False
+        now = np.vstack(seen_now)
         size = self.cfg.task.cube_size_m
-        d_xy = np.linalg.norm(self.now_cubes[None, :, :2] - last[:, None, :2], axis=2)
-        above = self.now_cubes[None, :, 2] > last[:, None, 2] + 0.5 * size
+        d_xy = np.linalg.norm(now[None, :, :2] - last[:, None, :2], axis=2)
+        above = now[None, :, 2] > last[:, None, 2] + 0.5 * size
         return bool(np.any((d_xy < 0.6 * size) & above))
 
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:

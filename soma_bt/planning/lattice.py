@@ -115,10 +115,8 @@ def snap_to_lattice(pieces: list[PerceivedPiece], pitch_m: float,
             snapped = _snap_rotation(rz_inv @ np.asarray(pc.rotation, float))
             if snapped is None:
                 break
-            com = pc.centroid_m
-            turned.append(replace(pc, rotation=rz @ snapped).with_pitch(pitch_m)
-                          .translated(com - replace(pc, rotation=rz @ snapped)
-                                      .with_pitch(pitch_m).centroid_m))
+            new = replace(pc, rotation=rz @ snapped)
+            turned.append(new.translated(pc.centroid_m - new.centroid_m))
         if len(turned) != len(members):
             report.skipped.append((letters, "a piece is not near a cube rotation of the lattice"))
             continue

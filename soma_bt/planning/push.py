@@ -67,8 +67,8 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import checked_push
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.physics.params import PhysicalParams, nominal_params
+from soma_bt.planning.lattice import formation_yaw
 from soma_bt.planning.plans import PushPlan
-from soma_bt.planning.scatter import formation_yaw
 from soma_bt.planning.virtual_world import (
     PerceivedContact,
     PerceivedPiece,
@@ -305,14 +305,20 @@ def start_clear(start_xy: np.ndarray, u: np.ndarray, pieces: list[PerceivedPiece
     grow = min(margin_m, opts.body_margin_m)
     pads = rectangle_xy(start_xy, u, pad_t + margin_m, pad_w / 2 + margin_m)
     body = rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow)
-    body_bottom = opts.push_tip_height_m + pad_z
+    return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, pieces)
+
+
+def _gripper_meets(pads: np.ndarray, body: np.ndarray, body_bottom_m: float,
+                   pieces: list[PerceivedPiece]) -> bool:
+    """Whether the pads' footprint overlaps any cube of `pieces`, or the gripper body's
+    footprint a cube taller than the body's bottom (2 mm tolerance)."""
     for o in pieces:
         for poly, top in zip(o.cube_polygons_xy(), o.cube_tops_m(), strict=True):
             if polygons_overlap(pads, poly):
-                return False
-            if top > body_bottom - 0.002 and polygons_overlap(body, poly):
-                return False
-    return True
+                return True
+            if top > body_bottom_m - 0.002 and polygons_overlap(body, poly):
+                return True
+    return False
 
 
 # ----------------------------------------------------------------------------------------
@@ -406,16 +412,8 @@ def _sweep_clear(start_xy: np.ndarray, end_xy: np.ndarray, u: np.ndarray,
     grow = opts.sweep_margin_m
     pads = swept_xy(rectangle_xy(start_xy, u, pad_t + grow, pad_w / 2 + grow), end_xy - start_xy)
     body = swept_xy(rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow), end_xy - start_xy)
-    body_bottom = opts.push_tip_height_m + pad_z
-    for o in pieces:
-        if o.letter == pushed.letter:
-            continue
-        for poly, top in zip(o.cube_polygons_xy(), o.cube_tops_m(), strict=True):
-            if polygons_overlap(pads, poly):
-                return False
-            if top > body_bottom - 0.002 and polygons_overlap(body, poly):
-                return False
-    return True
+    others = [o for o in pieces if o.letter != pushed.letter]
+    return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, others)
 
 
 def _directions(contact: PerceivedContact) -> list[tuple[int, np.ndarray]]:

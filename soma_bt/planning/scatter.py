@@ -482,7 +482,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     n = len(pieces)
     desired = cfg.task.clearance_m + opts.margin_m
     opts = effective_options(opts, n)
-    budget = int(opts.rollouts or 18)
+    budget = int(opts.rollouts)          # effective_options always sets it
     cands = strike_candidates(pieces, cfg, vw, opts.directions, opts.tip_height_m, opts.offsets,
                               opts.direction_offset_deg)
     queue = _select(cands, len(cands))
