@@ -23,6 +23,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     install_fakes,
 )
 from test_recording_helpers import log_texts
+from test_ur_helpers import ur_cell_file
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -177,17 +178,6 @@ def fake_ur() -> Iterator[object]:
                     "ur_rtde clients only talk to 30004 / 29999 / 30003")
     with FakeUr(time_scale=5.0) as fake:
         yield fake
-
-
-def ur_cell_file(tmp_path: Path) -> Path:
-    from soma_bt.cell.cli import real_cell_config
-    from soma_bt.cell.config import config_to_toml
-
-    cfg = real_cell_config("127.0.0.1")
-    cfg.ur.command_timeout_s = 0.3
-    path = tmp_path / "cell.toml"
-    path.write_text(config_to_toml(cfg), encoding="utf-8")
-    return path
 
 
 def joints(fake) -> list[float]:

@@ -8,12 +8,11 @@ from __future__ import annotations
 import io
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from test_recording_helpers import log_texts
+from test_ur_helpers import ur_cell_file
 
-from soma_bt.cell.config import config_to_toml
 from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
@@ -30,16 +29,6 @@ def standard_ports(monkeypatch):
                     "ur_rtde clients only talk to 30004 / 29999 / 30003")
 
 
-def cell_file(tmp_path: Path) -> Path:
-    from soma_bt.cell.cli import real_cell_config
-
-    cfg = real_cell_config("127.0.0.1")
-    cfg.ur.command_timeout_s = 0.3
-    path = tmp_path / "cell.toml"
-    path.write_text(config_to_toml(cfg), encoding="utf-8")
-    return path
-
-
 def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
     twins: list[DigitalTwin] = []
 
@@ -51,7 +40,7 @@ def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
 
     with FakeUr(time_scale=5.0):
         result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
-                                cell=cell_file(tmp_path), summary=tmp_path / "s.json",
+                                cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
                                 recording=tmp_path / "r.rrd", max_ticks=6000),
                      out=io.StringIO(), cell_factory=factory)
     s = result.summary
@@ -87,7 +76,7 @@ def test_fault_mid_push_fails_the_tree_within_a_second(tmp_path, fault, words):
 
     with fake:
         result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
-                                cell=cell_file(tmp_path), summary=tmp_path / "s.json",
+                                cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
                                 recording=tmp_path / "r.rrd", max_ticks=6000),
                      out=io.StringIO(),
                      cell_factory=lambda inputs: Cell(inputs.cfg, camera=SimulatedCamera(
