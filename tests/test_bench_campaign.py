@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from soma_bt.bench import campaign
 from soma_bt.bench import cli as bench_cli
 from soma_bt.bench.campaign import (
     FormationSpec,
@@ -223,3 +224,45 @@ def test_interrupted_campaign_resumes_where_it_stopped(tmp_path: Path) -> None:
     rows = load_rows(tmp_path / "results.jsonl")
     assert sorted(rows) == sorted(j.key for j in jobs)
     assert all(r["success"] for r in rows.values())
+
+
+def params_run(options: object) -> object:
+    """quick_run, reporting in its summary's error field which parameter file it planned with."""
+    result = quick_run(options)
+    result.summary["error"] = f"params={options.params}"
+    return result
+
+
+def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
+        tmp_path: Path, monkeypatch) -> None:
+    calibrated: list[tuple[int, float]] = []
+
+    def fake_calibrate(out_dir: Path, seed: int, gap: float) -> Path:
+        calibrated.append((seed, gap))
+        path = campaign.params_path(out_dir, seed, gap)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("# test\n")
+        return path
+
+    monkeypatch.setattr(campaign, "calibrate", fake_calibrate)
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(2)]
+    jobs = plan_jobs(["scatter_once"], forms, 2, [0.0, 0.2])
+    settings = Settings(tmp_path, runner="test_bench_campaign:params_run", calibrate=True)
+    run_campaign(jobs, settings, 2)
+    assert sorted(calibrated) == [(0, 0.2), (1, 0.2)]  # once per reality, none at gap 0
+    rows = load_rows(tmp_path / "results.jsonl")
+    assert len(rows) == 8
+    for r in rows.values():
+        expected = (str(campaign.params_path(tmp_path, r["seed"], 0.2)) if r["gap"] > 0
+                    else None)
+        assert r["error"] == f"params={expected}"
+        assert r["params"] == (expected or "nominal")
+    # A resumed campaign plans with the same estimates: nothing is calibrated again.
+    calibrated.clear()
+    jobs_more = plan_jobs(["scatter_once"], [*forms, FormationSpec("f2", "three-a", 3,
+                                                                   "shipped")], 2, [0.2])
+    run_campaign(jobs_more, settings, 1)
+    assert calibrated == []
+    # Without calibration every run plans with the nominal parameters.
+    row = execute_job(jobs[1], Settings(tmp_path / "nominal"), runner=params_run)
+    assert jobs[1].gap == 0.2 and row["params"] == "nominal" and row["error"] == "params=None"

@@ -121,3 +121,26 @@ def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
         finally:
             cell.close()
     assert singulated == list(SHIPPED), "; ".join(report)
+
+
+def test_a_wider_second_search_singulates_where_the_central_lines_do_not(pool):
+    """random-3-s1 (a seeded mixed formation; reality gap 0): no strike on the 16 central
+    lines singulates it without risking a piece, so the planner widens its search (more
+    directions, strike lines off the centres of mass) and that strike singulates the cell."""
+    from soma_bt.cell.sim.cell import SimCell
+    from soma_bt.soma.generate import random_formation
+
+    cell = SimCell(CFG, random_formation(3, 1, flat=False), seed=0)
+    try:
+        plan = plan_scatter(perceived(cell), CFG, nominal_params(CFG), cell.tcp_position(),
+                            options=ScatterOptions(), workers=pool)
+        assert plan is not None
+        assert plan.rollouts > 100                 # the first search's budget was spent
+        assert any(abs(c["offset_m"]) > 1e-3 for c in plan.candidates)  # off-centre lines
+        assert sorted(plan.predicted_isolated) == sorted(cell.world.pieces)
+        cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
+        cell.world.settle(3.0)
+        _, iso, lost = true_outcome(cell)
+        assert not lost and sorted(iso) == sorted(cell.world.pieces)
+    finally:
+        cell.close()

@@ -98,6 +98,8 @@ class Settings:
     runner: str = "soma_bt.run:run"  # module:function taking RunOptions (a seam for tests)
     concurrency: int = 1  # runs in flight at once (recorded: compute_s is wall time)
     kill_grace_s: float = KILL_GRACE_S  # past timeout_s + this, the parent kills the worker
+    calibrate: bool = False  # at reality gap > 0, plan with parameters estimated in that
+                             # reality (see `calibrate`) instead of the nominal ones
 
 
 @dataclass
@@ -226,7 +228,7 @@ def append_row(path: Path, row: dict) -> None:
 def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | None = None,
              summary_path: Path | None = None, planning_s: float | None = None,
              perception_s: float | None = None, status: str | None = None,
-             error: str | None = None) -> dict:
+             error: str | None = None, params: Path | None = None) -> dict:
     """The row of one run: key figures, the judged success and the summary path.
 
     `status` overrides the tree status (ERROR, TIMEOUT); such a row never succeeds.
@@ -259,6 +261,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "counts": counts, "times": times,
         "decisions": decisions, "planning_per_decision_s": _r(per_decision),
         "concurrency": concurrency,
+        "params": str(params) if params is not None else "nominal",
         "picked": verdict.picked if verdict else [],
         "unsafe_picks": verdict.unsafe_picks if verdict else [],
         "failed_grasps": verdict.failed_grasps if verdict else 0,
@@ -273,6 +276,46 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
 
 def _r(x: float | None) -> float | None:
     return None if x is None else round(float(x), 4)
+
+
+# --------------------------------------------------------------------------------------------
+# Calibration
+
+
+def params_path(out_dir: Path, seed: int, gap: float) -> Path:
+    """Where a campaign keeps the parameters estimated in the reality of (seed, gap)."""
+    return out_dir / "params" / f"seed{int(seed)}-gap{float(gap):g}.toml"
+
+
+def calibrate(out_dir: Path, seed: int, gap: float) -> Path:
+    """What a user of the cell does before running at an unknown reality: the paper's §4
+    calibration (`soma-bt estimate`: strike and pair experiments filmed and tracked in the
+    simulated cell of this seed and reality gap, then estimated). Writes and returns
+    `params_path`; an existing file is kept (a resumed campaign plans with the same values)."""
+    from soma_bt.cell.config import CellConfig
+    from soma_bt.physics.calibration import run_calibration
+    from soma_bt.physics.estimation import estimate
+    from soma_bt.physics.params import nominal_params, params_to_toml
+
+    path = params_path(out_dir, seed, gap)
+    if path.is_file():
+        return path
+    cfg = CellConfig()
+    cfg.reality.gap = float(gap)
+    rec = run_calibration(cfg, seed)
+    est = estimate(rec.tracks, rec.events, nominal_params(cfg))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(params_to_toml(est.params, comment=f"soma-bt bench calibration: simulated "
+                                  f"cell, reality seed {seed}, gap {gap:g}"), encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+def job_params(job: Job, settings: Settings) -> Path | None:
+    """The parameter file a job plans with (None: the nominal values)."""
+    return (params_path(settings.out_dir, job.seed, job.gap)
+            if settings.calibrate and job.gap > 0 else None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -317,11 +360,13 @@ def execute_job(job: Job, settings: Settings,
     recording = (settings.out_dir / "recordings" / job.tree / f"{job.slug}.rrd"
                  if settings.recordings else None)
     options = RunOptions(tree=job.tree_source, formation=job.formation.source, seed=job.seed,
-                         gap=job.gap, backend="sim", summary=summary_path, recording=recording,
+                         gap=job.gap, backend="sim", params=job_params(job, settings),
+                         summary=summary_path, recording=recording,
                          record=settings.recordings, max_ticks=settings.max_ticks,
                          log_dir=settings.out_dir / "logs", progress=False)
     summary_path.unlink(missing_ok=True)
-    base = {"concurrency": settings.concurrency, "summary_path": summary_path}
+    base = {"concurrency": settings.concurrency, "summary_path": summary_path,
+            "params": options.params}
     try:
         run = runner or resolve_runner(settings.runner)
         with _deadline(settings.timeout_s):
@@ -515,6 +560,12 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
     outcome = CampaignOutcome(planned=len(jobs), skipped=len(jobs) - len(todo))
     if not todo:
         return outcome
+    for seed, gap in sorted({(j.seed, j.gap) for j in todo if job_params(j, settings)}):
+        if not params_path(settings.out_dir, seed, gap).is_file():
+            stream.write(f"bench: calibrating the reality of seed {seed}, gap {gap:g} "
+                         "(soma-bt estimate in the simulated cell, about 45 s)\n")
+            stream.flush()
+            calibrate(settings.out_dir, seed, gap)
     n_workers = max(1, min(n_workers or default_jobs(), len(todo)))
     settings = replace(settings, concurrency=n_workers)
     mp = multiprocessing.get_context("spawn")

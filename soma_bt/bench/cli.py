@@ -76,6 +76,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                    help=f"wall-clock seconds per run before it is stopped as TIMEOUT "
                         f"(default {DEFAULT_TIMEOUT_S:g})")
+    p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                   help="at reality gap > 0, plan with the nominal parameters (default: first "
+                        "estimate them in that reality, as `soma-bt estimate` does, once per "
+                        "seed and gap, kept in DIR/params/)")
     p.add_argument("--retry-errors", action="store_true",
                    help="also rerun rows that crashed (ERROR) or timed out (TIMEOUT)")
     p.add_argument("--report-only", action="store_true",
@@ -127,7 +131,7 @@ def bench_command(args: argparse.Namespace) -> int:
               "--formations)", file=sys.stderr)
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
-                        recordings=args.recordings)
+                        recordings=args.recordings, calibrate=args.calibrate)
     print(f"bench: {len(jobs)} runs ({len(args.trees)} trees x {len(formations)} formations x "
           f"{args.seeds} seeds x {len(args.gap)} gaps) in {out_dir}", file=sys.stderr)
     outcome = run_campaign(jobs, settings, args.jobs, retry_errors=args.retry_errors)

@@ -330,7 +330,7 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
              "planning s/decision = planning wall time / (scatters + pushes + picks); "
              "errors = runs that crashed or timed out. "
              f"Runs in flight at once: {_concurrency(rows)} (compute time is wall time, so "
-             "concurrent runs sharing the cores inflate it).", "",
+             "concurrent runs sharing the cores inflate it). " + _params_note(rows), "",
              "## Results", "", *main_table(groups), "",
              "## Beside the paper", "",
              "Khan et al. 2020, Table 1 and section 6 (real UR5 cell, 2-D formations, 5 "
@@ -345,6 +345,17 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
         parts += ["## Failures", "", *failures, ""]
     parts += ["## Plots", "", *(f"![{p[:-4]}]({p})" for p in PLOTS), ""]
     return "\n".join(parts)
+
+
+def _params_note(rows: Sequence[dict]) -> str:
+    """Which physical parameters the runs planned with."""
+    shifted = [r for r in rows if float(r["gap"]) > 0]
+    estimated = sum(r.get("params", "nominal") != "nominal" for r in shifted)
+    if not shifted:
+        return "Every run plans with the cell's nominal parameters (= the reality at gap 0)."
+    return (f"At reality gap > 0, {estimated} of {len(shifted)} runs plan with parameters "
+            "estimated in their reality first (`soma-bt estimate`, once per seed and gap), "
+            "the others with the nominal ones; at gap 0 the nominal values are the reality.")
 
 
 def _concurrency(rows: Sequence[dict]) -> str:

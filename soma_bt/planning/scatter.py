@@ -422,7 +422,15 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     pool = RolloutWorkers() if own_pool else workers
     vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
     try:
-        return _plan(vw, cfg, params, opts, pool, start)
+        found = _plan(vw, cfg, params, effective_options(opts, len(pieces)), pool, start)
+        if len(pieces) <= SMALL_FORMATION and not opts.rollouts and (
+                found is None or not found[1]):
+            # No safe singulating strike on the central lines: widen the search.
+            wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
+            if wide is not None and (found is None or wide[2] > found[2]):
+                used = found[0].rollouts if found is not None else 0
+                found = (replace(wide[0], rollouts=wide[0].rollouts + used),) + wide[1:]
+        return None if found is None else found[0]
     finally:
         vw.close()
         if own_pool:
@@ -446,6 +454,20 @@ def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
         return replace(opts, rollouts=100, iterations=6, search_share=0.7,
                        step_range=(1.06, 1.35))
     return replace(opts, rollouts=18 if n_pieces >= 6 else int(160 / max(n_pieces, 1)))
+
+
+def widened_options(opts: ScatterOptions) -> ScatterOptions:
+    """The second search of a small formation, run only when the first found no strike that
+    singulates without risking a piece: 24 directions and strike lines also half a cube to
+    either side of each centre of mass, the same fine feedback steps, 200 more rollouts.
+    Measured on 26 shipped and seeded random 3-4-piece formations (one scatter_once run
+    each at reality gaps 0 and 0.2): 30 of 52 singulated with the first search alone;
+    replacing it by this wider one gave 37 but lost two shipped formations at gap 0 (the
+    outcome is chaotic; more candidates is more chances of a strike that singulates only
+    in the virtual world), hence a second stage that leaves a found strike alone."""
+    return replace(effective_options(opts, SMALL_FORMATION), rollouts=200,
+                   directions=max(opts.directions, 24),
+                   offsets=tuple(dict.fromkeys((*opts.offsets, 0.0, -0.5, 0.5))))
 
 
 @dataclass(eq=False)
@@ -476,12 +498,13 @@ class _Arm:
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
-          pool: RolloutWorkers, start: float) -> ScatterPlan | None:
+          pool: RolloutWorkers, start: float) -> tuple[ScatterPlan, bool, tuple] | None:
+    """One search with `opts` as given: the plan, whether its strike is safe and singulates
+    in the scene's world, and its ranking key; None when no strike is possible."""
     spec: WorldSpec = vw.spec
     pieces = list(spec.pieces)
     n = len(pieces)
     desired = cfg.task.clearance_m + opts.margin_m
-    opts = effective_options(opts, n)
     budget = int(opts.rollouts)          # effective_options always sets it
     cands = strike_candidates(pieces, cfg, vw, opts.directions, opts.tip_height_m, opts.offsets,
                               opts.direction_offset_deg)
@@ -576,7 +599,9 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        for a in mine],
                  chosen=s is chosen.search)
         described.append(d)
-    return ScatterPlan(best.strike.piece, np.asarray(best.strike.contact_point_m, float),
+    plan = ScatterPlan(best.strike.piece, np.asarray(best.strike.contact_point_m, float),
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
                        float(best.min_gap_m), list(best.isolated), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described)
+    key = chosen.key()
+    return plan, bool(key[0] and key[1]), key
