@@ -14,8 +14,13 @@ import numpy as np
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.safety import SafetyEnvelope
 
-TRANSIT_SPEED_MPS = 0.5          # envelope-check speed of transits, pick and place moves
-TRANSIT_ACCEL_MPS2 = 3.0
+# Transits (and the lifts of pushes, picks and places) on every backend run at, and are
+# envelope-checked at, these; the real cell's moveL / moveJ and the simulated arm alike.
+TRANSIT_SPEED_MPS = 0.5
+TRANSIT_ACCEL_MPS2 = 2.0
+TRANSIT_Z_M = 0.15               # TCP height above the table the gripper travels at
+JOINT_SPEED_RAD_S = 1.5          # joint-space moves (home, scan pose)
+JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
 PUSH_LIFT_M = 0.08               # the TCP comes down to a push start and leaves from its end

@@ -213,7 +213,7 @@ class SimCell:
 
     def _joint_move(self, q: np.ndarray, kind: str) -> SimCellMotion:
         self.envelope.check_points([self.config.scan_tcp_pose()[:3, 3]], kind)
-        return self._start(primitives.move_joints(self.world, self.robot, q, math.pi / 2), kind)
+        return self._start(primitives.move_joints(self.world, self.robot, q), kind)
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> SimCellMotion:

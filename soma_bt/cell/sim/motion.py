@@ -32,6 +32,13 @@ import numpy as np
 import pybullet as p
 
 from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.paths import (
+    JOINT_ACCEL_RAD_S2,
+    JOINT_SPEED_RAD_S,
+    TRANSIT_ACCEL_MPS2,
+    TRANSIT_SPEED_MPS,
+    TRANSIT_Z_M,
+)
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
 from soma_bt.robot import ur5
 
@@ -63,9 +70,9 @@ class Transit:
     """How the gripper travels between places: up to `z_m` (TCP height above the table) if
     lower, straight across (never below `z_m`), then straight down."""
 
-    speed_mps: float = 0.25
-    accel_mps2: float = 1.0
-    z_m: float = 0.15
+    speed_mps: float = TRANSIT_SPEED_MPS
+    accel_mps2: float = TRANSIT_ACCEL_MPS2
+    z_m: float = TRANSIT_Z_M
     angular_speed_rad_s: float = 1.5
     angular_accel_rad_s2: float = 4.0
 
@@ -491,8 +498,9 @@ def move_linear(world: World, robot: SimRobot, pos: np.ndarray, quat: np.ndarray
     return SimMotion(world, robot, "move_linear", body, accel_mps2, angular_accel_rad_s2)
 
 
-def move_joints(world: World, robot: SimRobot, q: np.ndarray, speed_rad_s: float = 1.0,
-                accel_rad_s2: float = 2.0) -> SimMotion:
+def move_joints(world: World, robot: SimRobot, q: np.ndarray,
+                speed_rad_s: float = JOINT_SPEED_RAD_S,
+                accel_rad_s2: float = JOINT_ACCEL_RAD_S2) -> SimMotion:
     """Synchronised joint-space move (home / scan poses)."""
     q_goal = np.asarray(q, float)
 

@@ -47,8 +47,13 @@ from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
+    JOINT_ACCEL_RAD_S2,
+    JOINT_SPEED_RAD_S,
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
+    TRANSIT_ACCEL_MPS2,
+    TRANSIT_SPEED_MPS,
+    TRANSIT_Z_M,
     checked_pick,
     checked_place,
     checked_push,
@@ -67,14 +72,9 @@ from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
-TRAVEL_SPEED_MPS = 0.25          # the speed transits actually run at (sim: DEFAULT_TRANSIT)
-TRAVEL_ACCEL_MPS2 = 1.0
-TRAVEL_Z_M = 0.15                # transit height of the TCP above the table
 PICK_APPROACH_M = 0.08
 DESCENT_SPEED_MPS = 0.05
 DESCENT_ACCEL_MPS2 = 0.5
-JOINT_SPEED_RAD_S = 1.0
-JOINT_ACCEL_RAD_S2 = 1.4
 STOP_ACCEL_MPS2 = 3.0            # stopL deceleration of cancel() / stop()
 POSITION_TOL_M = 1e-3
 ANGLE_TOL_RAD = 5e-3
@@ -536,18 +536,18 @@ class UrCell:
     def _transit(self, target_world: np.ndarray, label: str) -> list[_Move | _Grip]:
         """Up to the transit height if lower, across above the target, down to it."""
         here = self._world_tcp()
-        z_t = max(TRAVEL_Z_M, float(target_world[2, 3]))
+        z_t = max(TRANSIT_Z_M, float(target_world[2, 3]))
         steps: list[_Move | _Grip] = []
         if here[2, 3] < z_t - 1e-4:
             up = here.copy()
             up[2, 3] = z_t
-            steps.append(self._linear(up, TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2,
+            steps.append(self._linear(up, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
                                       f"{label}: up to the transit height"))
         above = target_world.copy()
         above[2, 3] = max(z_t, float(here[2, 3]))
-        steps.append(self._linear(above, TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2,
+        steps.append(self._linear(above, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
                                   f"{label}: across"))
-        steps.append(self._linear(target_world, TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2,
+        steps.append(self._linear(target_world, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
                                   f"{label}: down"))
         return steps
 
@@ -640,8 +640,8 @@ class UrCell:
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
         steps += self._transit(start, "strike")
         steps.append(self._linear(end, speed_mps, accel, "strike line"))
-        steps.append(self._linear(pose_of(waypoints[3], rot), TRAVEL_SPEED_MPS,
-                                  TRAVEL_ACCEL_MPS2, "strike: retract"))
+        steps.append(self._linear(pose_of(waypoints[3], rot), TRANSIT_SPEED_MPS,
+                                  TRANSIT_ACCEL_MPS2, "strike: retract"))
         return self._motion("strike", steps, result={
             "commanded_speed_mps": speed_mps, "contact_point_m": contact.tolist()})
 
@@ -658,8 +658,8 @@ class UrCell:
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
         steps += self._transit(pose_of(a, rot), "push")
         steps.append(self._linear(pose_of(b, rot), speed_mps, PUSH_ACCEL_MPS2, "push line"))
-        steps.append(self._linear(pose_of(b + [0.0, 0.0, max(0.0, TRAVEL_Z_M - tcp_z)], rot),
-                                  TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2, "push: lift"))
+        steps.append(self._linear(pose_of(b + [0.0, 0.0, max(0.0, TRANSIT_Z_M - tcp_z)], rot),
+                                  TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "push: lift"))
         return self._motion("push", steps)
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
@@ -685,13 +685,13 @@ class UrCell:
         rot = down_rotation(self._nearest_yaw(yaw_rad))
         above = pose_of(grasp + np.array([0.0, 0.0, PICK_APPROACH_M]), rot)
         lift = pose_of(grasp + np.array([0.0, 0.0, max(PICK_APPROACH_M,
-                                                       TRAVEL_Z_M - grasp[2])]), rot)
+                                                       TRANSIT_Z_M - grasp[2])]), rot)
         steps: list[_Move | _Grip] = [_Grip(opening_m, "open the fingers")]
         steps += self._transit(above, f"pick {piece}")
         steps.append(self._linear(pose_of(grasp, rot), DESCENT_SPEED_MPS, DESCENT_ACCEL_MPS2,
                                   f"pick {piece}: descend"))
         steps.append(_Grip(0.0, f"close on {piece}", expect_object=True))
-        steps.append(self._linear(lift, TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2,
+        steps.append(self._linear(lift, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
                                   f"pick {piece}: lift"))
         return self._motion("pick", steps, piece)
 
@@ -704,8 +704,8 @@ class UrCell:
         rot = self._world_tcp()[:3, :3]
         steps = self._transit(pose_of(target, rot), f"place {self._held}")
         steps.append(_Grip(self.geometry.stroke_m, f"release {self._held}"))
-        steps.append(self._linear(pose_of(target + [0.0, 0.0, TRAVEL_Z_M - target[2]], rot),
-                                  TRAVEL_SPEED_MPS, TRAVEL_ACCEL_MPS2, "place: lift"))
+        steps.append(self._linear(pose_of(target + [0.0, 0.0, TRANSIT_Z_M - target[2]], rot),
+                                  TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "place: lift"))
         return self._motion("place", steps, self._held)
 
     def stop(self) -> None:
