@@ -262,3 +262,29 @@ def test_pick_attempts_without_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     for _ in range(5):
         assert tick_until_done(node) == Status.FAILURE
     assert ctx.errors[-1] == "Pick: pick attempt 5 at V failed: no grip" and not ctx.given_up
+
+
+def test_push_plan_rolls_out_with_the_tasks_estimated_parameters(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fallback's virtual world runs on the parameters the task was given (--params),
+    not on the cell file's nominal ones."""
+    import soma_bt.planning.push as push_module
+    from soma_bt.physics.params import nominal_params
+
+    cell = FakeCell(THREE_CLUSTERED, polls=1)
+    install_fakes(monkeypatch, cell)
+    estimate = nominal_params(cell.config)
+    estimate.restitution_piece_piece = 0.123
+    ctx = TaskContext(cell, params=estimate)
+    seen: list[object] = []
+    real = push_module.plan_push
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("params"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(push_module, "plan_push", spy)
+    put("scene", scene_of(cell))
+    plan = wired(PlanPush, ctx, scene="scene", push_plan="push")
+    plan.tick_once()
+    assert plan.status == Status.SUCCESS and seen == [estimate]

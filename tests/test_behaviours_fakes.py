@@ -213,7 +213,7 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
                            predicted_min_gap_m=0.03, rollouts=4,
                            predicted_blocks=[p.block() for p in scene.pieces])
 
-    def plan_push(scene, cfg, tcp_position_m):
+    def plan_push(scene, cfg, tcp_position_m, params=None):
         for cluster in scene.clusters:
             if len(cluster) >= 2:
                 a, b = cluster[0], cluster[1]

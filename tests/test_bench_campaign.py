@@ -266,3 +266,26 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
     # Without calibration every run plans with the nominal parameters.
     row = execute_job(jobs[1], Settings(tmp_path / "nominal"), runner=params_run)
     assert jobs[1].gap == 0.2 and row["params"] == "nominal" and row["error"] == "params=None"
+
+
+def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) -> None:
+    """The bench's calibration runs the simulated §4 experiments of that reality: its file
+    reads back, is closer to the reality's true values than the nominal ones are, and a
+    second call keeps it."""
+    from soma_bt.cell.config import CellConfig
+    from soma_bt.physics.params import draw_true_params, load_params, nominal_params
+
+    path = campaign.calibrate(tmp_path, 0, 0.2)
+    assert path == campaign.params_path(tmp_path, 0, 0.2) and path.is_file()
+    cfg = CellConfig()
+    nominal = nominal_params(cfg)
+    cfg.reality.gap = 0.2
+    true = draw_true_params(cfg, 0)
+    est = load_params(path, nominal)
+    for name in ("restitution_piece_gripper", "restitution_piece_piece"):
+        e, t, n = getattr(est, name), getattr(true, name), getattr(nominal, name)
+        assert abs(e - t) / t < 0.1 and abs(e - t) < abs(n - t), (name, e, t, n)
+    for k, t in true.friction_piece_table.items():
+        assert abs(est.friction_piece_table[k] - t) / t < 0.1, k
+    stamp = path.stat().st_mtime_ns
+    assert campaign.calibrate(tmp_path, 0, 0.2) == path and path.stat().st_mtime_ns == stamp

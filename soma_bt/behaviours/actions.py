@@ -423,7 +423,8 @@ class PlanPush(SomaLeaf, register=False):
 
         scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
         with self.ctx.timed("planning"):
-            plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position())
+            plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
+                             params=self.ctx.params)
         if plan is None:
             return self.fail("no push found for the remaining clusters")
         self._set_output(bb.PUSH_PLAN, plan)
