@@ -38,7 +38,8 @@
 
 All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the
 rollout budget (`effective_options`: 18 for 6-7 pieces) keeps a decision near 2 s on this
-machine. The outcome of a strike on a packed formation is chaotic (sub-millimetre
+machine. Up to four pieces the search is longer, and a second, wider one follows when the
+first finds no safe singulating strike (`widened_options`). The outcome of a strike on a packed formation is chaotic (sub-millimetre
 differences change which pieces separate): see benchmarks/planning.py.
 """
 
@@ -461,8 +462,9 @@ def widened_options(opts: ScatterOptions) -> ScatterOptions:
     singulates without risking a piece: 24 directions and strike lines also half a cube to
     either side of each centre of mass, the same fine feedback steps, 200 more rollouts.
     Measured on 26 shipped and seeded random 3-4-piece formations (one scatter_once run
-    each at reality gaps 0 and 0.2): 30 of 52 singulated with the first search alone;
-    replacing it by this wider one gave 37 but lost two shipped formations at gap 0 (the
+    each at reality gaps 0 and 0.2, planning on nominal parameters): 30 of 52 singulated
+    with the first search alone, 40 with this second stage (22 / 26 at gap 0). Replacing
+    the first search by the wider one gave 37 but lost two shipped formations at gap 0 (the
     outcome is chaotic; more candidates is more chances of a strike that singulates only
     in the virtual world), hence a second stage that leaves a found strike alone."""
     return replace(effective_options(opts, SMALL_FORMATION), rollouts=200,
