@@ -155,34 +155,6 @@ def test_push_plan_leaves_picked_pieces_out_and_executes(monkeypatch: pytest.Mon
     push = wired(ExecutePush, ctx, push_plan="push")
     push.tick_once()
     assert push.status == Status.SUCCESS and ctx.stats.pushes == 1
-    assert ctx.last_push is push_plan
-
-
-def test_a_push_that_changed_nothing_is_avoided_until_the_next_pick(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    cell = FakeCell(THREE_CLUSTERED, polls=1)
-    install_fakes(monkeypatch, cell)
-    ctx = TaskContext(cell)
-    put("scene", scene_of(cell))                 # the scene never changes: no push works
-    plan = wired(PlanPush, ctx, scene="scene", push_plan="push")
-    plan.tick_once()
-    first = get("push")
-    ctx.last_push = first                        # executed (as ExecutePush books it)
-    plan.tick_once()
-    second = get("push")
-    assert plan.status == Status.SUCCESS and not second.repeats(first)
-    assert ctx.futile_pushes == [first]
-    ctx.last_push = second
-    plan.tick_once()                             # every push tried: any one is planned
-    assert get("push").repeats(first) and ctx.futile_pushes == [first, second]
-    ctx.last_push = first
-    plan.tick_once()                             # at most MAX_FUTILE_PUSHES are avoided
-    assert plan.status == Status.SUCCESS and get("push").repeats(first)
-    assert ctx.futile_pushes == [first, second]
-    ctx.placed_piece("T")                        # a pick changes the table
-    assert ctx.futile_pushes == [] and ctx.last_push is None
-    plan.tick_once()
-    assert get("push").repeats(first)
 
 
 def test_no_push_when_nothing_is_clustered(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -213,17 +213,15 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
                            predicted_min_gap_m=0.03, rollouts=4,
                            predicted_blocks=[p.block() for p in scene.pieces])
 
-    def plan_push(scene, cfg, tcp_position_m, params=None, avoid=()):
+    def plan_push(scene, cfg, tcp_position_m, params=None):
         for cluster in scene.clusters:
             if len(cluster) >= 2:
-                for a, b in ((cluster[0], cluster[1]), (cluster[1], cluster[0])):
-                    pa = next(p.position_m for p in scene.pieces if p.letter == a)
-                    pb = next(p.position_m for p in scene.pieces if p.letter == b)
-                    d = (pb - pa) / max(np.linalg.norm(pb - pa), 1e-9)
-                    plan = PushPlan(pair=(a, b), pushed=b, start_m=pb, end_m=pb + d * 0.08,
-                                    speed_mps=0.1)
-                    if not any(x.repeats(plan) for x in avoid):
-                        return plan
+                a, b = cluster[0], cluster[1]
+                pa = next(p.position_m for p in scene.pieces if p.letter == a)
+                pb = next(p.position_m for p in scene.pieces if p.letter == b)
+                d = (pb - pa) / max(np.linalg.norm(pb - pa), 1e-9)
+                return PushPlan(pair=(a, b), pushed=b, start_m=pb, end_m=pb + d * 0.08,
+                                speed_mps=0.1)
         return None
 
     def order_picks(scene, tcp_position_m):

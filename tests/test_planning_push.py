@@ -281,20 +281,3 @@ def test_a_tall_cube_at_the_rear_gets_a_run_up_instead_of_no_push():
     # the body, lower than the tall cube's top, meets it first and drives the piece: at least
     # the push length, plus the run-up less the body's clearance
     assert 0.03 <= t["B"] < 0.03 + CFG.gripper_geometry().body_size_m[0]
-
-
-def test_avoided_pushes_are_not_planned_again():
-    """A clean push and a packed formation's fallback push: with `avoid`, the planner picks a
-    push that none of the avoided ones repeats."""
-    for cell in (SimCell(CFG, parse_formation(PAIRS["seam"], "seam"), seed=0),
-                 formation_cell("four-a")):
-        try:
-            scene = perceived(cell)
-            first = plan_push(scene, CFG, cell.tcp_position())
-            assert first is not None
-            second = plan_push(scene, CFG, cell.tcp_position(), avoid=[first])
-            assert second is not None and not first.repeats(second)
-            third = plan_push(scene, CFG, cell.tcp_position(), avoid=[first, second])
-            assert third is None or not (first.repeats(third) or second.repeats(third))
-        finally:
-            cell.close()

@@ -30,9 +30,6 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.safety import SafetyError
 from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
 
-MAX_FUTILE_PUSHES = 2
-"""How many pushes that changed nothing PlanPush avoids between two picks."""
-
 
 def parameter(value: Any, tp: type) -> Any:
     """A constructor parameter as `tp`: from a tree file it arrives as a string (converted the
@@ -414,10 +411,7 @@ class PlanPush(SomaLeaf, register=False):
     """Plan a push along the PCA axis of the contact region nearest the gripper.
 
     Reads `scene` and `picked` (pieces already picked are left out of the scene); writes
-    `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found. When the plan
-    repeats the push just executed (it changed nothing), that push is avoided until the next
-    pick and another one is planned, up to MAX_FUTILE_PUSHES times between picks (then the
-    repeat is allowed: a dry run ends on it).
+    `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
@@ -428,28 +422,9 @@ class PlanPush(SomaLeaf, register=False):
         from soma_bt.planning.push import plan_push  # planners load only when run
 
         scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
-        ctx = self.ctx
-
-        def plan_avoiding() -> PushPlan | None:
-            """A push none of the futile ones repeats; any push when that leaves none."""
-            with ctx.timed("planning"):
-                for avoid in ((ctx.futile_pushes, ()) if ctx.futile_pushes else ((),)):
-                    found = plan_push(scene, ctx.cfg, ctx.cell.tcp_position(),
-                                      params=ctx.params, avoid=avoid)
-                    if found is not None:
-                        return found
-            return None
-
-        plan = plan_avoiding()
-        last = ctx.last_push
-        if (plan is not None and last is not None and plan.repeats(last)
-                and len(ctx.futile_pushes) < MAX_FUTILE_PUSHES):
-            # The same push again: the last one left the scene as it was (the virtual world
-            # keeps predicting a separation the cell does not show). Try another.
-            ctx.futile_pushes.append(last)
-            ctx.emit("action", self.name, f"the push of {last.pushed} changed nothing: "
-                     "planning another one", phase="retry")
-            plan = plan_avoiding()
+        with self.ctx.timed("planning"):
+            plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
+                             params=self.ctx.params)
         if plan is None:
             return self.fail("no push found for the remaining clusters")
         self._set_output(bb.PUSH_PLAN, plan)
@@ -473,7 +448,6 @@ class ExecutePush(MotionLeaf, register=False):
         plan: PushPlan = self.get_input(bb.PUSH_PLAN)
         motion = self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps)
         self.ctx.stats.pushes += 1
-        self.ctx.last_push = plan
         self.ctx.emit("action", self.name, f"pushing {plan.pushed}", phase="start", plan=plan)
         return motion
 

@@ -20,7 +20,6 @@ import numpy as np
 from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
 from soma_bt.physics.params import PhysicalParams, nominal_params
-from soma_bt.planning.plans import PushPlan
 
 LOGGER = logging.getLogger("soma_bt.behaviours")
 
@@ -94,10 +93,6 @@ class TaskContext:
     placed in the bin and not seen since; `back_on_table`, letters recorded as picked that a
     later look saw on the table again (the grasp slipped): they are not picked.
 
-    What the pushing leaves keep: `last_push`, the push executed last; `futile_pushes`, pushes
-    since the last pick that were planned again right after they ran (they left the scene as
-    it was), which the push planner then avoids (see PlanPush).
-
     What the picking leaf keeps (`pick_started`, `give_up`): `pick_attempts`, per letter, how
     many picks of it have been started in this run (each failed grasp, refused place or pick a
     later look undid uses one); `given_up`, the letters whose attempts ran out, each with the
@@ -118,8 +113,6 @@ class TaskContext:
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
     last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
-    last_push: PushPlan | None = None
-    futile_pushes: list[PushPlan] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -173,8 +166,6 @@ class TaskContext:
         """Book a piece placed in the bin (the picking leaf has just counted the pick)."""
         self.placed.append(letter)
         self.back_on_table.discard(letter)
-        self.last_push = None            # the table changed: every push may work again
-        self.futile_pushes.clear()
 
     def pick_started(self, letter: str) -> int:
         """Book one more pick attempt at `letter`; returns its number (1 for the first)."""

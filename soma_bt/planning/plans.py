@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -36,29 +34,6 @@ class PushPlan:
     end_m: np.ndarray               # (3,) TCP end
     speed_mps: float
     planning_time_s: float = 0.0
-
-    def repeats(self, other: PushLike, tol_m: float = 0.01, tol_deg: float = 15.0) -> bool:
-        """Whether `other` (a plan or a planner's candidate) is this push again: the same
-        piece, a start within `tol_m` and a direction within `tol_deg`."""
-        if other.pushed != self.pushed:
-            return False
-        a0, b0 = np.asarray(self.start_m, float)[:2], np.asarray(other.start_m, float)[:2]
-        if float(np.linalg.norm(a0 - b0)) > tol_m:
-            return False
-        u = np.asarray(self.end_m, float)[:2] - a0
-        v = np.asarray(other.end_m, float)[:2] - b0
-        nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
-        if nu < 1e-9 or nv < 1e-9:
-            return nu < 1e-9 and nv < 1e-9
-        return float(u @ v) / (nu * nv) >= math.cos(math.radians(tol_deg))
-
-
-class PushLike(Protocol):
-    """What `PushPlan.repeats` compares: a pushed piece and a TCP start and end."""
-
-    pushed: str
-    start_m: np.ndarray
-    end_m: np.ndarray
 
 
 @dataclass

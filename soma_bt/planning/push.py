@@ -59,7 +59,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -869,19 +868,17 @@ def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate
 
 def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                   params: PhysicalParams, opts: PushOptions, t0: float,
-                  decision: PushDecision,
-                  avoid: Sequence[PushPlan] = ()) -> FallbackCandidate | None:
-    """The best executable push that is not clean (module doc, 5 to 7), none that one of
-    `avoid` repeats; None when there is none."""
+                  decision: PushDecision) -> FallbackCandidate | None:
+    """The best executable push that is not clean (module doc, 5 to 7); None when there is
+    none."""
     started: list[RolloutWorkers] = []           # the workers start while candidates are made
     starter = threading.Thread(
         target=lambda: started.append(RolloutWorkers(opts.workers, inline=True)), daemon=True)
     starter.start()
     pieces = perceived_pieces(scene)
     try:
-        cands = [c for c in fallback_candidates(scene, pieces, cfg,
-                                                np.asarray(tcp_position_m, float)[:2], opts)
-                 if not any(a.repeats(c) for a in avoid)]
+        cands = fallback_candidates(scene, pieces, cfg, np.asarray(tcp_position_m, float)[:2],
+                                    opts)
     finally:
         starter.join()
     pool = started[0] if started else RolloutWorkers(0)
@@ -971,14 +968,12 @@ def _partner(scene: Scene, cand: FallbackCandidate) -> str:
 
 def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
               options: PushOptions | None = None, params: PhysicalParams | None = None,
-              decision: PushDecision | None = None,
-              avoid: Sequence[PushPlan] = ()) -> PushPlan | None:
+              decision: PushDecision | None = None) -> PushPlan | None:
     """The clean push for the contact nearest the end effector (the next ones when its pushes
     are all blocked); when no contact has one, the executable push with the best outcome the
     virtual world predicts (module doc). None only when no push can be executed at all.
     `params`: the virtual world's physical parameters (default: the cell file's nominal
-    values); `decision`, when given, is filled in with how the push was chosen; `avoid`:
-    pushes not to plan again (any candidate one of them `repeats` is left out)."""
+    values); `decision`, when given, is filled in with how the push was chosen."""
     opts = options or PushOptions()
     decision = decision if decision is not None else PushDecision()
     start = time.perf_counter()
@@ -988,8 +983,7 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
                       key=lambda c: float(np.linalg.norm(np.asarray(c.region_centre_m)[:2]
                                                          - tcp)))
     for contact in contacts:
-        cands = [c for c in push_candidates(contact, pieces, cfg, opts, first_only=not avoid)
-                 if not any(a.repeats(c) for a in avoid)]
+        cands = push_candidates(contact, pieces, cfg, opts, first_only=True)
         if not cands:
             continue
         best = min(cands, key=lambda c: (c.rank, c.offset_m, c.length_m))
@@ -1001,7 +995,7 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
         return None
     chosen = plan_fallback(scene, cfg, tcp_position_m,
                            nominal_params(cfg) if params is None else params, opts, start,
-                           decision, avoid)
+                           decision)
     decision.total_s = time.perf_counter() - start
     if chosen is None:
         return None
