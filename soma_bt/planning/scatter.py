@@ -425,13 +425,13 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
     try:
         found = _plan(vw, cfg, params, effective_options(opts, len(pieces)), pool, start)
-        if len(pieces) <= SMALL_FORMATION and not opts.rollouts and (
-                found is None or not found[1]):
+        safe_and_singulating = found is not None and found[1][0] and found[1][1]
+        if len(pieces) <= SMALL_FORMATION and not opts.rollouts and not safe_and_singulating:
             # No safe singulating strike on the central lines: widen the search.
             wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
-            if wide is not None and (found is None or wide[2] > found[2]):
+            if wide is not None and (found is None or wide[1] > found[1]):
                 used = found[0].rollouts if found is not None else 0
-                found = (replace(wide[0], rollouts=wide[0].rollouts + used),) + wide[1:]
+                found = (replace(wide[0], rollouts=wide[0].rollouts + used), wide[1])
         return None if found is None else found[0]
     finally:
         vw.close()
@@ -501,9 +501,9 @@ class _Arm:
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
-          pool: RolloutWorkers, start: float) -> tuple[ScatterPlan, bool, tuple] | None:
-    """One search with `opts` as given: the plan, whether its strike is safe and singulates
-    in the scene's world, and its ranking key; None when no strike is possible."""
+          pool: RolloutWorkers, start: float) -> tuple[ScatterPlan, tuple] | None:
+    """One search with `opts` as given: the plan and its strike's ranking key (`_Arm.key`:
+    safe, singulates in the scene's world, ...); None when no strike is possible."""
     spec: WorldSpec = vw.spec
     pieces = list(spec.pieces)
     n = len(pieces)
@@ -606,5 +606,4 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
                        float(best.min_gap_m), list(best.isolated), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described)
-    key = chosen.key()
-    return plan, bool(key[0] and key[1]), key
+    return plan, chosen.key()
