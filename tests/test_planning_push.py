@@ -281,3 +281,32 @@ def test_a_tall_cube_at_the_rear_gets_a_run_up_instead_of_no_push():
     # the body, lower than the tall cube's top, meets it first and drives the piece: at least
     # the push length, plus the run-up less the body's clearance
     assert 0.03 <= t["B"] < 0.03 + CFG.gripper_geometry().body_size_m[0]
+
+
+def test_the_fallback_chooses_the_same_push_however_slow_the_machine(monkeypatch):
+    """Rollout counts, not wall time, bound a fallback decision: on a machine where every
+    clock reading is 10 s later the planner rolls out the same candidates and picks the same
+    push (with a time budget a loaded machine made other choices, and runs did not replay)."""
+    import types
+
+    from soma_bt.planning import push as push_module
+
+    cell = formation_cell("seven-e")
+    try:
+        scene = perceived(cell)
+        plans, counts = [], []
+        for slow in (False, True):
+            if slow:
+                clock = iter(range(0, 10**6, 10))
+                monkeypatch.setattr(push_module, "time",
+                                    types.SimpleNamespace(perf_counter=lambda: next(clock)))
+            decision = PushDecision()
+            plans.append(plan_push(scene, CFG, cell.tcp_position(), decision=decision))
+            counts.append(decision.rollouts)
+            assert decision.kind == "fallback"
+        assert counts[0] == counts[1] > PushOptions().min_rollouts
+        assert plans[0].pushed == plans[1].pushed
+        assert np.allclose(plans[0].start_m, plans[1].start_m)
+        assert np.allclose(plans[0].end_m, plans[1].end_m)
+    finally:
+        cell.close()

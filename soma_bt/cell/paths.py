@@ -23,6 +23,7 @@ JOINT_SPEED_RAD_S = 1.5          # joint-space moves (home, scan pose)
 JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
+MAX_PUSH_LENGTH_M = 0.15         # the farthest a push drives a piece
 PUSH_LIFT_M = 0.08               # the TCP comes down to a push start and leaves from its end
 APPROACH_M = 0.10                # height above a grasp / release point the TCP comes from
 STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point

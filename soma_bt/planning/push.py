@@ -41,17 +41,18 @@ by predicted progress.
    shortest one with the best predicted outcome. Outcome = (pieces kept inside the workspace,
    no cluster left without a free push start, isolated pieces, groups, - clearance deficit:
    the sum over pairs of how much closer than the clearance they are).
-7. The best candidates (at least `min_rollouts`, at most `max_rollouts`, in about
-   `time_budget_s`; pushing the same piece in nearly the same direction as a better one
-   dropped) are rolled out in the virtual world (`VirtualWorld.rollout_push`: the cell's push
-   primitive on the virtual arm, perceived pieces, estimated parameters), in waves of
+7. The best candidates (at least `min_rollouts`, at most `max_rollouts`; pushing the same
+   piece in nearly the same direction as a better one dropped) are rolled out in the virtual
+   world (`VirtualWorld.rollout_push`: the cell's push primitive on the virtual arm,
+   perceived pieces, estimated parameters), in waves of
    1 + `workers` at once (`RolloutWorkers` with `inline`: this process runs one of each wave,
    `workers` worker processes the others); past `min_rollouts` they stop early once a rollout
    has made progress and is as good as the next candidate's kinematic prediction. A rollout
    leaving a cluster with no free push start (`stuck`) ranks below any that does not. The
-   best rolled-out outcome wins, lengthened by `extend_m` steps while its rollout falls short
-   of the kinematic prediction and a longer one does better. None only when no candidate is
-   executable at all (none has a free start, or every rollout refused).
+   best rolled-out outcome wins, lengthened by `extend_m` steps (at most `max_extensions`
+   waves) while its rollout falls short of the kinematic prediction and a longer one does
+   better. None only when no candidate is executable at all (none has a free start, or every
+   rollout refused). Counts, not wall time, bound the search: a run replays push for push.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.paths import checked_push
+from soma_bt.cell.paths import MAX_PUSH_LENGTH_M, checked_push
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
@@ -102,7 +103,7 @@ class PushOptions:
     push_tip_height_m: float = 0.003  # fingertips above the table while pushing
     gap_m: float = 0.006             # leading pad face to the pushed piece at the start
     sweep_margin_m: float = 0.003    # the swept gripper keeps this far from other pieces
-    max_length_m: float = 0.15
+    max_length_m: float = MAX_PUSH_LENGTH_M
     step_m: float = 0.002
     workspace_margin_m: float = 0.01
     line_offsets_m: tuple[float, ...] = (0.0, 0.003, 0.006, 0.009)  # away from the partner
@@ -113,10 +114,13 @@ class PushOptions:
     fallback_offsets_m: tuple[float, ...] = (0.0, -0.006, 0.006, -0.012, 0.012)
     fallback_lengths_m: tuple[float, ...] = (0.02, 0.04, 0.06, 0.08, 0.10)
     extend_m: float = 0.025          # a rollout falling short of the model is tried this longer
-    max_fallback_length_m: float = 0.15
+    max_fallback_length_m: float = MAX_PUSH_LENGTH_M
     max_rollouts: int = 8
     min_rollouts: int = 4            # rolled out whatever the time and the early stop say
-    time_budget_s: float = 2.0       # wall-clock budget of one fallback decision
+    max_extensions: int = 2          # waves of lengthened pushes after the best rollout
+    # No wall-clock budget: the rollout counts bound a decision (about 2 s here), and a run
+    # replays push for push (with a time budget, how many rollouts fit depended on the
+    # machine's load, and so did the chosen push: seven-e took 12 to 63 pushes).
     workers: int = 1                 # extra rollout processes (0: all in this process)
     robust_margin_m: float = 0.006   # a rolled-out piece counts as isolated from clearance + this
     direction_tolerance_deg: float = 6.0  # candidate directions closer than this are merged
@@ -896,10 +900,6 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
         settled.close()
         order = _diverse(cands)
         rolled: list[FallbackCandidate] = []
-        wave_s = 0.5                         # how long a wave takes (the last one's time)
-
-        def in_budget() -> bool:
-            return time.perf_counter() - t0 + wave_s <= opts.time_budget_s
 
         def best_of(cs: list[FallbackCandidate]) -> FallbackCandidate | None:
             ok = [c for c in cs if c.rolled is not None]
@@ -911,19 +911,18 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
             best = best_of(rolled)
             room = opts.max_rollouts - len(rolled)
             if best is not None and (room <= 0 or len(rolled) >= opts.min_rollouts and (
-                    not in_budget() or (best.rolled.progress() > now.progress() and
-                                        best.rolled.progress()
-                                        >= order[i].predicted.progress()))):
+                    best.rolled.progress() > now.progress() and
+                    best.rolled.progress() >= order[i].predicted.progress())):
                 break                        # budget spent, or nothing left looks better
             wave = order[i:i + (min(pool.width, room) if best is not None else pool.width)]
             i += len(wave)
-            t_wave = time.perf_counter()
             rolled += _record(pool, spec, wave, cfg, opts)
-            wave_s = time.perf_counter() - t_wave
         best = best_of(rolled)
         if best is None:
             return None                      # no candidate could be executed
-        while best.rolled.progress() < best.predicted.progress() and in_budget():
+        for _ in range(opts.max_extensions):
+            if best.rolled.progress() >= best.predicted.progress():
+                break
             longer = []                      # the rollout fell short: push further
             for k in range(1, pool.width + 1):
                 c = best.lengthened(k * opts.extend_m)
@@ -936,9 +935,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                 longer.append(c)
             if not longer:
                 break
-            t_wave = time.perf_counter()
             rolled += _record(pool, spec, longer, cfg, opts)
-            wave_s = time.perf_counter() - t_wave
             better = [c for c in longer if c.rolled is not None
                       and c.rolled.key() > best.rolled.key()]
             if not better:
