@@ -172,3 +172,23 @@ def test_none_missing_fails_for_a_vanished_piece_but_not_for_a_covered_one(ctx):
     # at the same height it cannot be under T: lost again
     ctx.looked(["T"], {"T": np.array([[s, 0.45, s / 2]])})
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+
+
+def test_none_missing_waits_while_a_seen_cube_rests_on_nothing_seen_nearby(ctx):
+    s = ctx.cfg.task.cube_size_m
+    a = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2]])
+    ctx.expected = ["A", "P"]
+    # P stands on its own cubes: a cube over a cube, nothing hidden
+    propped = np.array([[0.06, 0.45, s / 2], [0.06, 0.45, 1.5 * s]])
+    ctx.looked(["A", "P"], {"A": a, "P": np.array([[0.06, 0.50, s / 2]])})
+    for _ in range(2):
+        ctx.looked(["P"], {"P": propped})
+    assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+    # P's upper cube rests on nothing seen, 6 cm from where A was: A may have been pushed
+    # under it (pure_push seven-e)
+    ctx.looked(["P"], {"P": np.array([[0.06, 0.45, s / 2], [0.06 + s, 0.45, 1.5 * s]])})
+    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+    # the same overhang farther than a push reaches: A cannot be under it
+    far = np.array([[0.25, 0.45, s / 2], [0.25 + s, 0.45, 1.5 * s]])
+    ctx.looked(["P"], {"P": far})
+    assert status_of(NoneMissing, ctx, []) is Status.FAILURE
