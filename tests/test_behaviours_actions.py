@@ -108,6 +108,21 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
     assert "scatter_plan" in events and "scatter_done" in events
 
 
+def test_no_strike_planned_over_hidden_pieces_says_why() -> None:
+    from test_planning_helpers import formation_cell, perceived
+
+    cell = formation_cell("seven-e")
+    try:
+        ctx = TaskContext(cell)
+        put("scene", perceived(cell))
+        plan = wired(PlanScatter, ctx, scene="scene", scatter_plan="plan")
+        plan.tick_once()
+        assert plan.status == Status.FAILURE
+        assert "P, T rest on pieces the camera cannot see" in ctx.errors[-1]
+    finally:
+        cell.close()
+
+
 def test_strike_refused_by_the_envelope_moves_nothing() -> None:
     cell = FakeCell(THREE_CLUSTERED)
     ctx = TaskContext(cell)

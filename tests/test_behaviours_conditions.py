@@ -184,11 +184,11 @@ def test_none_missing_waits_while_a_seen_cube_rests_on_nothing_seen_nearby(ctx):
     for _ in range(2):
         ctx.looked(["P"], {"P": propped})
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE
-    # P's upper cube rests on nothing seen, 6 cm from where A was: A may have been pushed
-    # under it (pure_push seven-e)
-    ctx.looked(["P"], {"P": np.array([[0.06, 0.45, s / 2], [0.06 + s, 0.45, 1.5 * s]])})
+    # P lies a cube up on nothing seen, 6 cm from where A was: A may have been pushed under
+    # it (pure_push seven-e)
+    ctx.looked(["P"], {"P": np.array([[0.06, 0.45, 1.5 * s], [0.06 + s, 0.45, 1.5 * s]])})
     assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
     # the same overhang farther than a push reaches: A cannot be under it
-    far = np.array([[0.25, 0.45, s / 2], [0.25 + s, 0.45, 1.5 * s]])
+    far = np.array([[0.25, 0.45, 1.5 * s], [0.25 + s, 0.45, 1.5 * s]])
     ctx.looked(["P"], {"P": far})
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE

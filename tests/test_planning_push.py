@@ -299,7 +299,7 @@ def test_the_fallback_chooses_the_same_push_however_slow_the_machine(monkeypatch
             if slow:
                 clock = iter(range(0, 10**6, 10))
                 monkeypatch.setattr(push_module, "time",
-                                    types.SimpleNamespace(perf_counter=lambda: next(clock)))
+                                    types.SimpleNamespace(perf_counter=lambda c=clock: next(c)))
             decision = PushDecision()
             plans.append(plan_push(scene, CFG, cell.tcp_position(), decision=decision))
             counts.append(decision.rollouts)

@@ -96,6 +96,20 @@ def test_no_plan_when_nothing_is_clustered(pool):
         cell.close()
 
 
+def test_no_plan_when_pieces_rest_on_hidden_ones(pool):
+    # seven-e, the assembled cube: the camera sees 4 of 7 pieces, two of them on hidden ones.
+    # A virtual world of those 4 would drop them; the strike once planned so threw T and Z
+    # off the table.
+    cell = formation_cell("seven-e")
+    try:
+        scene = perceived(cell)
+        assert scene.clusters and scene.resting_on_unseen()
+        assert plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
+                            workers=pool) is None
+    finally:
+        cell.close()
+
+
 def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
     """Each shipped 3- and 4-piece formation (reality gap 0): perceive, plan, strike the real
     (simulated) cell, judge with the true distances. One strike must singulate every one of

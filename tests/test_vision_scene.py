@@ -12,7 +12,7 @@ from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
 from soma_bt.vision import evaluate as ev
-from soma_bt.vision.scene import SCENE_SCHEMA, perceive
+from soma_bt.vision.scene import SCENE_SCHEMA, perceive, resting_on_unseen
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -161,3 +161,20 @@ def test_bad_frames_are_refused():
                    scene_frame.camera_to_world)
     with pytest.raises(ValueError, match="depth"):
         perceive(bad, CFG)
+
+
+def test_pieces_resting_on_hidden_ones_are_named(results):
+    # seven-e, the assembled cube: the top view shows L, T, Z and P; T and P lie on the
+    # hidden pieces, Z lies on P, L stands on the table
+    scene = perceive(ev.formation_scene(CFG, "seven-e", seed=0).frame, CFG)
+    assert scene.resting_on_unseen() == ["P", "T"]
+    # one-layer formations and loose scenes have nothing hidden
+    assert all(not sc.resting_on_unseen() for sc, _ in results)
+    # a T on its stem holds its bar up by itself; raised a cube, it lies on something unseen
+    on_stem = np.array([[0.0, 0.4, S / 2], [0.0, 0.4, 1.5 * S], [-S, 0.4, 1.5 * S],
+                        [S, 0.4, 1.5 * S]])
+    assert resting_on_unseen({"T": on_stem}, S) == []
+    lifted = on_stem + np.array([0.0, 0.0, S])
+    assert resting_on_unseen({"T": lifted}, S) == ["T"]
+    # ... unless the cube under its stem is seen
+    assert resting_on_unseen({"T": lifted, "V": np.array([[0.0, 0.4, S / 2]])}, S) == []

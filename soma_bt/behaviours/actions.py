@@ -216,7 +216,8 @@ class PlanScatter(SomaLeaf, register=False):
     """Plan one scatter strike in the virtual world built from the scene.
 
     Reads `scene`; writes `scatter_plan` (ScatterPlan). SUCCESS with a plan; FAILURE when no
-    strike is found. Its wall time counts as planning.
+    strike is found, or when perceived pieces rest on pieces the camera cannot see (the
+    virtual world cannot be built: the tree pushes instead). Its wall time counts as planning.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
@@ -231,6 +232,10 @@ class PlanScatter(SomaLeaf, register=False):
         with self.ctx.timed("planning"):
             plan = plan_scatter(scene, self.ctx.cfg, self.ctx.params, tcp)
         if plan is None:
+            hidden = scene.resting_on_unseen()
+            if hidden:
+                return self.fail(f"no scatter strike: {', '.join(hidden)} rest on pieces the "
+                                 "camera cannot see, so the virtual world cannot predict a strike")
             return self.fail("no scatter strike found for this scene")
         self._set_output(bb.SCATTER_PLAN, plan)
         self.feedback_message = (f"strike {plan.piece} at {plan.speed_mps:.2f} m/s, "

@@ -21,6 +21,7 @@ from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import MAX_PUSH_LENGTH_M
 from soma_bt.physics.params import PhysicalParams, nominal_params
+from soma_bt.vision.scene import resting_on_unseen
 
 LOGGER = logging.getLogger("soma_bt.behaviours")
 HIDING_REACH_M = MAX_PUSH_LENGTH_M  # how far from its last seen spot a pushed piece may hide
@@ -185,25 +186,24 @@ class TaskContext:
     def covered(self, letter: str) -> bool:
         """Whether a piece the last look missed may lie hidden under the pieces it saw:
         a cube seen now stands above the spot of one of its last seen cubes (within 0.6 cube
-        across, at least half a cube higher), as when a push tips a piece onto another; or,
-        within HIDING_REACH_M of its last seen cubes (a push moves a piece at most that far),
-        a cube seen now rests on nothing seen: its bottom is half a cube or more above the
-        table (z = 0) and no cube seen now lies under it. A push can drive a piece under an
-        overhang: in pure_push seven-e, A slid under P, T and B."""
+        across, at least half a cube higher), as when a push tips a piece onto another; or a
+        piece seen now rests on something unseen (`vision.scene.resting_on_unseen`) within
+        HIDING_REACH_M of its last seen cubes (a push moves a piece at most that far): a push
+        can drive a piece under others, as A under P, T and B in pure_push seven-e."""
         last = self.last_cubes.get(letter)
-        seen_now = [c for k, c in self.last_cubes.items() if self.unseen_looks.get(k) == 0]
+        seen_now = {k: c for k, c in self.last_cubes.items() if self.unseen_looks.get(k) == 0}
         if last is None or not seen_now:
             return False
-        now = np.vstack(seen_now)
         size = self.cfg.task.cube_size_m
-        d_xy = np.linalg.norm(now[None, :, :2] - last[:, None, :2], axis=2)
-        above = now[None, :, 2] > last[:, None, 2] + 0.5 * size
-        if np.any((d_xy < 0.6 * size) & above):
-            return True
-        under = np.linalg.norm(now[None, :, :2] - now[:, None, :2], axis=2) < 0.6 * size
-        lower = now[None, :, 2] < now[:, None, 2] - 0.5 * size      # [i, j]: j below i
-        floating = (now[:, 2] >= size) & ~np.any(under & lower, axis=1)
-        return bool(np.any(floating & np.any(d_xy < HIDING_REACH_M, axis=0)))
+        for k in [None, *resting_on_unseen(seen_now, size)]:
+            now = np.vstack(list(seen_now.values())) if k is None else seen_now[k]
+            d_xy = np.linalg.norm(now[None, :, :2] - last[:, None, :2], axis=2)
+            if k is None and np.any((d_xy < 0.6 * size)
+                                    & (now[None, :, 2] > last[:, None, 2] + 0.5 * size)):
+                return True
+            if k is not None and np.any(d_xy < HIDING_REACH_M):
+                return True
+        return False
 
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:
         """Pieces the task needs, not picked, seen before and missed by the last `looks` looks

@@ -409,10 +409,16 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                  tcp_position_m: np.ndarray, *, options: ScatterOptions | None = None,
                  workers: RolloutWorkers | None = None) -> ScatterPlan | None:
     """Plan one scatter strike for a perceived scene with estimated parameters (never the
-    truth); returns the plan with its predicted outcome, or None when no piece is clustered
-    or no strike is possible. `workers`: a pool to reuse (default: one for this call)."""
+    truth); returns the plan with its predicted outcome, or None when no piece is clustered,
+    when pieces rest on something the camera does not see (`Scene.resting_on_unseen`: the
+    virtual world, built from what it saw, would drop them and predict nothing of the cell;
+    measured on seven-e, the assembled cube, whose top view shows 4 of its 7 pieces: the
+    strike planned for those 4 threw T and Z off the table), or when no strike is possible.
+    `workers`: a pool to reuse (default: one for this call)."""
     opts = options or ScatterOptions()
     start = time.perf_counter()
+    if scene.resting_on_unseen():
+        return None
     pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
               for pc in perceived_pieces(scene)]
     if opts.lattice is not None and pieces:

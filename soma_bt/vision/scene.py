@@ -152,6 +152,12 @@ class Scene:
                        isolated=sorted(g[0] for g in groups if len(g) == 1),
                        missing=[k for k in self.missing if k not in gone])
 
+    def resting_on_unseen(self) -> list[str]:
+        """The perceived pieces that rest on something the camera does not see (see the
+        module function `resting_on_unseen`): pieces are hidden beneath them."""
+        size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
+        return resting_on_unseen({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
+
     def to_json(self) -> dict:
         """JSON-ready summary: pieces with their pose, clusters, isolated, contacts with the
         3-D (and pixel) push arrows, missing letters."""
@@ -185,6 +191,42 @@ class Scene:
         camera image, and `topdown`, the metric raster with footprints, thick contours,
         overlaps and arrows."""
         return draw_overlays(self)
+
+
+def resting_on_unseen(cubes_m: Mapping[str, np.ndarray], size_m: float) -> list[str]:
+    """Letters of the pieces (world cube centres (N, 3), table top z = 0) that rest on
+    something not among these cubes: a piece with a cube whose bottom is half a cube or more
+    above the table with none of these cubes right under it, unless the piece holds that cube
+    up by itself (its centre of mass is over one of its feet: the cubes on the table or right
+    on another piece's cube; a T on its stem holds its bar up). In a top view, pieces hidden
+    under others (the upper layers of the assembled 3x3x3 cube) show up so."""
+    letters = sorted(cubes_m)
+    if not letters or size_m <= 0.0:
+        return []
+    arrays = {k: np.asarray(cubes_m[k], float).reshape(-1, 3) for k in letters}
+
+    def right_under(c: np.ndarray, others: np.ndarray) -> np.ndarray:
+        d_xy = np.linalg.norm(c[:, None, :2] - others[None, :, :2], axis=2)
+        drop = c[:, None, 2] - others[None, :, 2]
+        return np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m),
+                      axis=1)
+
+    held: list[str] = []
+    for k in letters:
+        c = arrays[k]
+        others = [arrays[j] for j in letters if j != k]
+        on_other = (right_under(c, np.vstack(others)) if others
+                    else np.zeros(len(c), bool))
+        raised = c[:, 2] >= size_m
+        if not np.any(raised & ~on_other & ~right_under(c, c)):
+            continue
+        feet = c[~raised | on_other]
+        com = c[:, :2].mean(axis=0)
+        if len(feet) and np.any(np.all(np.abs(feet[:, :2] - com) <= 0.5 * size_m + 1e-4,
+                                       axis=1)):
+            continue                                     # holds itself up
+        held.append(k)
+    return held
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
