@@ -4,6 +4,8 @@ push whose path sweeps no other piece; executed in the simulated cell it separat
 fallback's push starts clear of every perceived piece, the virtual world predicts it as the
 cell executes it, and rounds of push -> perceive -> plan singulate pieces."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived, true_outcome
@@ -310,3 +312,31 @@ def test_the_fallback_chooses_the_same_push_however_slow_the_machine(monkeypatch
         assert np.allclose(plans[0].end_m, plans[1].end_m)
     finally:
         cell.close()
+
+
+def test_a_clean_push_is_rolled_out_and_lengthened_until_it_separates_the_pair():
+    """The kinematic model of clean pushes assumes the piece slides with the pads; the plan is
+    rolled out first and driven further while the rollout leaves the pair too close. Here the
+    model is told to stop 5 mm short of the clearance: unchecked, the push leaves the pair in
+    contact; checked, it is lengthened and separates it in the cell."""
+    short = PushOptions(margin_m=-0.005)
+    lengths, gaps = {}, {}
+    for check in (False, True):
+        cell = SimCell(CFG, parse_formation(PAIRS["seam"], "seam"), seed=0)
+        try:
+            scene = perceived(cell)
+            decision = PushDecision()
+            plan = plan_push(scene, CFG, cell.tcp_position(), decision=decision,
+                             options=replace(short, check_clean=check))
+            assert plan is not None and decision.kind == "clean"
+            assert (decision.rollouts >= 1) is check
+            lengths[check] = float(np.linalg.norm(plan.end_m - plan.start_m))
+            m = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+            assert m.run().value == "SUCCEEDED", m.error
+            cell.world.settle(1.0)
+            gaps[check], _, lost = true_outcome(cell)     # evaluation: the simulator's truth
+            assert not lost
+        finally:
+            cell.close()
+    assert lengths[True] > lengths[False]
+    assert gaps[False] < CFG.task.clearance_m <= gaps[True], gaps
