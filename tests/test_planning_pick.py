@@ -9,13 +9,11 @@ import pytest
 from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived
 
 from soma_bt.planning.pick import (
-    LOW_CONFIDENCE,
     finger_clearance,
     grasp_candidates,
     order_picks,
     place_position,
     plan_pick,
-    surface_candidates,
 )
 from soma_bt.planning.virtual_world import perceived_pieces
 
@@ -121,42 +119,3 @@ def test_planned_grasps_of_scattered_pieces_hold(letter):
         assert m.run().value == "SUCCEEDED", m.error
     finally:
         cell.close()
-
-
-def test_a_piece_tipped_onto_an_edge_is_grasped_by_its_surface():
-    # P tipped 45 degrees onto its edges, as a hybrid run left it (random-7-s65): vision fits
-    # a rest pose up to 30 mm off and row grasps closed beside the piece three times
-    from soma_bt.cell.sim.cell import SimCell
-
-    cell = SimCell(CFG, None, seed=0)
-    try:
-        cell.world.add_piece("P", np.array([0.013303, 0.294179, 0.017568]),
-                             np.array([-0.014182, 0.707445, -0.509632, -0.489485]),
-                             pitch_m=S + 0.0005)
-        cell.world.settle(1.0)                           # set-up only
-        assert cell.move_to_scan().run().value == "SUCCEEDED"
-        scene = perceived(cell)
-        piece = perceived_pieces(scene)[0]
-        assert piece.confidence < LOW_CONFIDENCE
-        plan = plan_pick(scene, "P", CFG)
-        seen = scene.piece("P").footprint.points_m[:, :2]
-        # the first grasp is centred on the measured surface, not on the fitted cubes
-        assert np.linalg.norm(plan.grasp_m[:2] - seen.mean(axis=0)) < 0.01
-        m = cell.pick("P", plan.grasp_m, plan.yaw_rad, plan.opening_m)
-        assert m.run().value == "SUCCEEDED", m.error
-        assert cell.robot.held_piece == "P"
-        assert cell.place().run().value == "SUCCEEDED"
-    finally:
-        cell.close()
-
-
-def test_surface_grasps_close_across_the_narrow_side_first():
-    rng = np.random.default_rng(0)
-    u = np.array([math.cos(0.4), math.sin(0.4)])
-    v = np.array([-u[1], u[0]])
-    pts2 = rng.uniform([-0.03, -0.01], [0.03, 0.01], (500, 2))     # 60 x 20 mm
-    pts = np.c_[0.1 + pts2[:, :1] * u + pts2[:, 1:] * v, rng.uniform(0, 0.025, 500)]
-    narrow, wide = surface_candidates(pts, CFG)
-    assert abs(abs(narrow.axis_xy @ v) - 1.0) < 1e-3 and 0.018 < narrow.width_m < 0.023
-    assert abs(abs(wide.axis_xy @ u) - 1.0) < 1e-3 and 0.058 < wide.width_m < 0.063
-    assert surface_candidates(pts[:10], CFG) == []

@@ -13,14 +13,6 @@ length. Rows whose cubes are not contiguous are skipped. A candidate is kept whe
 
 The best candidate is the narrowest grasp nearest the piece's centre of mass (across one cube
 where possible), with the widest finger slack that stays clear of the neighbours.
-
-Surface grasps, for poses vision got wrong. Vision fits rest poses (a face on the table); a
-piece tipped onto an edge (hybrid random-7-s65: P at 45 degrees, its cubes' centres 18 and
-36 mm up) gets a pose up to 30 mm off, and row grasps close beside it. So two more candidates
-come from the piece's measured surface points alone: closing along each principal axis of
-their top-down spread, centred on the spread, as wide as it (`surface_candidates`). They are
-tried first when the pose's confidence is below LOW_CONFIDENCE, else third (a first retry
-still takes the next row grasp, which fixed random-7-s6-flat).
 """
 
 from __future__ import annotations
@@ -46,9 +38,6 @@ from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
 SLACKS_M = (0.010, 0.008, 0.006, 0.004)   # finger clearance to the piece per side, tried in turn
-LOW_CONFIDENCE = 0.75            # below it a pose is not trusted for grasping (isolated pieces
-                                 # in rest poses read 0.97-1.0; the tipped P 0.61)
-SURFACE_RANK = 2                 # where surface grasps go among the row grasps otherwise
 _HOME_SEED = np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
 
 
@@ -118,29 +107,6 @@ def grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandid
     return out
 
 
-def surface_candidates(points_m: np.ndarray, cfg: CellConfig) -> list[GraspCandidate]:
-    """Grasps from a piece's measured surface points (N, 3) alone, narrow side first: for
-    each principal axis of their spread in the table plane, the fingers close along it,
-    centred on the spread and as wide as it, the pads reaching down from just above the top
-    (the 99th height percentile, against stray points). Empty for fewer than 20 points."""
-    pts = np.asarray(points_m, float).reshape(-1, 3)
-    if len(pts) < 20:
-        return []
-    xy = pts[:, :2]
-    mean = xy.mean(axis=0)
-    _, vecs = np.linalg.eigh(np.cov((xy - mean).T))
-    top = float(np.percentile(pts[:, 2], 99))
-    tip = max(0.004, top + 0.002 - cfg.gripper_geometry().pad_size_m[2])
-    out = []
-    for k in (0, 1):                                     # eigh: smallest spread first
-        a = vecs[:, k] / np.linalg.norm(vecs[:, k])
-        proj = (xy - mean) @ a
-        lo, hi = float(proj.min()), float(proj.max())
-        centre = mean + 0.5 * (lo + hi) * a
-        out.append(GraspCandidate(a, centre, hi - lo, 0.0, tip))
-    return out
-
-
 def _pad_rects(c: GraspCandidate, opening_m: float, cfg: CellConfig,
                grow_m: float = 0.0) -> list[np.ndarray]:
     """Footprints of the two open finger pads (grown by `grow_m`)."""
@@ -157,16 +123,16 @@ def _body_rect(c: GraspCandidate, cfg: CellConfig, grow_m: float = 0.0) -> np.nd
     return rectangle_xy(c.centre_xy, c.axis_xy, bx / 2 + grow_m, by / 2 + grow_m)
 
 
-def finger_clearance(c: GraspCandidate, opening_m: float, piece: PerceivedPiece | None,
+def finger_clearance(c: GraspCandidate, opening_m: float, piece: PerceivedPiece,
                      others: list[PerceivedPiece], cfg: CellConfig) -> float:
     """Smallest distance from the open pads (or the gripper body, over neighbours taller than
     the pads' top) to a neighbour's footprint; negative when the pads would hit the piece's
-    own cubes outside the grasped row (not checked when `piece` is None: surface grasps)."""
+    own cubes outside the grasped row."""
     pad_z = cfg.gripper_geometry().pad_size_m[2]
     pads = _pad_rects(c, opening_m, cfg)
     # Own cubes: the pads sweep from the open position to the row's end faces.
     pad_t = cfg.gripper_geometry().pad_size_m[0]
-    for sign in ((1.0, -1.0) if piece is not None else ()):
+    for sign in (1.0, -1.0):
         inner = c.width_m / 2
         outer = opening_m / 2 + pad_t
         centre = c.centre_xy + sign * 0.5 * (inner + outer) * c.axis_xy
@@ -225,39 +191,17 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
               margin_m: float = 0.003, rank: int = 0) -> PickPlan | None:
     """Grasp and place for one perceived piece; None when the piece is not in the scene or no
     grasp keeps both open fingers at least `margin_m` from every neighbour. `rank` picks the
-    rank-th grasp (cycling through the valid ones, row and surface grasps in the order the
-    module doc gives): a retry after a failed grasp tries the next one instead of repeating
-    what just failed."""
+    rank-th best grasp (cycling through the valid ones): a retry after a failed grasp tries
+    the next one instead of repeating what just failed."""
     start = time.perf_counter()
     pieces = perceived_pieces(scene)
     piece = next((pc for pc in pieces if pc.letter == letter), None)
     if piece is None:
         return None
     others = [pc for pc in pieces if pc.letter != letter]
-    rows = _valid(grasp_candidates(piece, cfg), piece, others, cfg, margin_m)
-    seen = scene.piece(letter)
-    surface = (_valid(surface_candidates(seen.footprint.points_m, cfg), None, others, cfg,
-                      margin_m) if seen is not None else [])
-    at = 0 if piece.confidence < LOW_CONFIDENCE else min(SURFACE_RANK, len(rows))
-    order = rows[:at] + surface + rows[at:]
-    if not order:
-        return None
-    c, opening = order[rank % len(order)]
-    grasp = np.array([*c.centre_xy, c.fingertip_z_m + cfg.gripper_geometry().tcp_above_tip_m])
-    return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
-                    time.perf_counter() - start)
-
-
-def _valid(cands: list[GraspCandidate], piece: PerceivedPiece | None,
-           others: list[PerceivedPiece], cfg: CellConfig,
-           margin_m: float) -> list[tuple[GraspCandidate, float]]:
-    """The candidates (with their opening) whose open fingers keep `margin_m` from every
-    neighbour at the widest slack that does, and that the arm reaches; best first: narrow,
-    centred grasps, then more slack and more clearance."""
     tcp_above_tip = cfg.gripper_geometry().tcp_above_tip_m
-    size = cfg.task.cube_size_m
     valid: list[tuple[float, int, GraspCandidate, float]] = []
-    for i, c in enumerate(cands):
+    for i, c in enumerate(grasp_candidates(piece, cfg)):
         for slack in SLACKS_M:
             opening = c.width_m + 2 * slack
             if opening > cfg.gripper.stroke_m:
@@ -268,12 +212,18 @@ def _valid(cands: list[GraspCandidate], piece: PerceivedPiece | None,
             grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
             if not reachable(cfg, grasp, c.yaw_rad):
                 break
-            score = (c.offset_m + 0.5 * (c.width_m - size)
+            # Narrow, centred grasps first; then more slack and more clearance.
+            score = (c.offset_m + 0.5 * (c.width_m - piece.cube_size_m)
                      - 0.2 * slack - 0.05 * min(clear, 0.02))
             valid.append((score, i, c, opening))
             break
+    if not valid:
+        return None
     valid.sort(key=lambda v: (v[0], v[1]))
-    return [(c, opening) for _, _, c, opening in valid]
+    _, _, c, opening = valid[rank % len(valid)]
+    grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
+    return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
+                    time.perf_counter() - start)
 
 
 def order_picks(scene: Scene, tcp_position_m: np.ndarray) -> list[str]:
