@@ -340,3 +340,24 @@ def test_a_clean_push_is_rolled_out_and_lengthened_until_it_separates_the_pair()
             cell.close()
     assert lengths[True] > lengths[False]
     assert gaps[False] < CFG.task.clearance_m <= gaps[True], gaps
+
+
+def test_a_clean_push_drives_its_piece_at_least_the_minimum_travel():
+    # Two flat pieces whose fitted poses are already 30 mm apart while vision's footprints
+    # still touch (a tall or tipped piece's footprint reaches past its pose: hybrid seven-e at
+    # gap 0.2 pushed T 2 mm, 77 times): the push still drives the piece min_travel_m.
+    from soma_bt.planning.push import push_length
+    from soma_bt.planning.virtual_world import PerceivedPiece
+
+    pitch = S + 0.0005
+    v = PerceivedPiece("V", np.array([0.0, 0.45, S / 2]), np.eye(3), S, pitch_m=pitch)
+    t = PerceivedPiece("T", np.array([pitch + S + 0.030, 0.45, S / 2]), np.eye(3), S,
+                       pitch_m=pitch)
+    assert piece_distance(v.geometry(), t.geometry()) == pytest.approx(0.030, abs=1e-6)
+    u = np.array([1.0, 0.0])
+    target = CFG.task.clearance_m + PushOptions().margin_m            # 32 mm
+    opts = PushOptions()
+    short = push_length(t, v, [], u, target, CFG.task.clearance_m, replace(opts, min_travel_m=0))
+    assert short is not None and short < 0.006
+    assert push_length(t, v, [], u, target, CFG.task.clearance_m, opts) == pytest.approx(
+        opts.min_travel_m, abs=opts.step_m)

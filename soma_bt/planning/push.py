@@ -111,6 +111,11 @@ class PushOptions:
     gap_m: float = 0.006             # leading pad face to the pushed piece at the start
     sweep_margin_m: float = 0.003    # the swept gripper keeps this far from other pieces
     max_length_m: float = MAX_PUSH_LENGTH_M
+    min_travel_m: float = 0.015      # the least a clean push drives its piece: vision judges
+                                     # contact by footprints, the length comes from the fitted
+                                     # poses, and where they disagree (hybrid seven-e at gap
+                                     # 0.2: T 31-38 mm from B by pose, touching by footprint)
+                                     # 2 mm pushes changed nothing, 77 times
     step_m: float = 0.002
     workspace_margin_m: float = 0.01
     line_offsets_m: tuple[float, ...] = (0.0, 0.003, 0.006, 0.009)  # away from the partner
@@ -352,12 +357,13 @@ def push_length(pushed: PerceivedPiece, partner: PerceivedPiece, others: list[Pe
                 u: np.ndarray, target_m: float, clearance_m: float,
                 opts: PushOptions, table: _Table | None = None,
                 proj: _Projection | None = None) -> float | None:
-    """Shortest displacement of `pushed` along u (2,) (to `step_m`) that leaves it `target_m`
-    from the partner without approaching any other piece on the way (below its start distance
-    or the clearance, or driving into a piece it touches) and without driving into the
-    partner; None when no length up to `max_length_m` works. Lengths are evaluated in chunks
-    (`moving_distances`), the answer is confirmed with the exact distance for tilted pieces.
-    `table` / `proj` (the pieces' start distances and free travels along u) save work."""
+    """Shortest displacement of `pushed` along u (2,) (to `step_m`), at least `min_travel_m`,
+    that leaves it `target_m` from the partner without approaching any other piece on the way
+    (below its start distance or the clearance, or driving into a piece it touches) and
+    without driving into the partner; None when no length up to `max_length_m` works.
+    Lengths are evaluated in chunks (`moving_distances`), the answer is confirmed with the
+    exact distance for tilted pieces. `table` / `proj` (the pieces' start distances and free
+    travels along u) save work."""
     lengths = opts.step_m * np.arange(1, int(round(opts.max_length_m / opts.step_m)) + 1)
     pieces = [partner, *others]
     if table is not None:
@@ -383,7 +389,7 @@ def push_length(pushed: PerceivedPiece, partner: PerceivedPiece, others: list[Pe
         chunk = lengths[lo:lo + 12]
         dist = moving_distances(pushed, pieces, chunk[:, None] * np.asarray(u)[None, :])
         blocked = np.any(dist < floors[None, :], axis=1)
-        stop = blocked | (dist[:, 0] >= target_m)
+        stop = blocked | ((dist[:, 0] >= target_m) & (chunk >= opts.min_travel_m - 1e-9))
         if np.any(stop):
             k = int(np.argmax(stop))
             if blocked[k]:
@@ -401,7 +407,8 @@ def push_length(pushed: PerceivedPiece, partner: PerceivedPiece, others: list[Pe
         geo = pushed.translated(u * length).geometry()
         if any(piece_distance(geo, o.geometry()) < exact_floor[o.letter] for o in pieces[1:]):
             return None
-        if piece_distance(geo, partner.geometry()) >= target_m:
+        if piece_distance(geo, partner.geometry()) >= target_m and (
+                length >= opts.min_travel_m - 1e-9):
             return float(length)
     return None
 
