@@ -195,15 +195,15 @@ class TaskContext:
         if last is None or not seen_now:
             return False
         size = self.cfg.task.cube_size_m
-        for k in [None, *resting_on_unseen(seen_now, size)]:
-            now = np.vstack(list(seen_now.values())) if k is None else seen_now[k]
-            d_xy = np.linalg.norm(now[None, :, :2] - last[:, None, :2], axis=2)
-            if k is None and np.any((d_xy < 0.6 * size)
-                                    & (now[None, :, 2] > last[:, None, 2] + 0.5 * size)):
-                return True
-            if k is not None and np.any(d_xy < HIDING_REACH_M):
-                return True
-        return False
+
+        def across(now: np.ndarray) -> np.ndarray:       # [last cube, cube seen now]
+            return np.linalg.norm(now[None, :, :2] - last[:, None, :2], axis=2)
+
+        now = np.vstack(list(seen_now.values()))
+        if np.any((across(now) < 0.6 * size) & (now[None, :, 2] > last[:, None, 2] + 0.5 * size)):
+            return True
+        return any(np.any(across(seen_now[k]) < HIDING_REACH_M)
+                   for k in resting_on_unseen(seen_now, size))
 
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:
         """Pieces the task needs, not picked, seen before and missed by the last `looks` looks

@@ -887,9 +887,11 @@ def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate
 
 def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
                   params: PhysicalParams, opts: PushOptions, t0: float,
-                  decision: PushDecision) -> FallbackCandidate | None:
+                  decision: PushDecision, spec: WorldSpec | None = None
+                  ) -> FallbackCandidate | None:
     """The best executable push that is not clean (module doc, 5 to 7); None when there is
-    none."""
+    none. `spec`: the settled virtual world of these pieces, when the caller built it
+    already (`VirtualWorld.from_pieces(...).spec`)."""
     started: list[RolloutWorkers] = []           # the workers start while candidates are made
     starter = threading.Thread(
         target=lambda: started.append(RolloutWorkers(opts.workers, inline=True)), daemon=True)
@@ -910,9 +912,10 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
     clearance = cfg.task.clearance_m
     now = outcome_of(_Table(pieces, cfg).base, clearance, clearance + opts.robust_margin_m)
     with pool:
-        settled = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
-        spec = settled.spec                      # every rollout runs in a world built from it
-        settled.close()
+        if spec is None:                         # every rollout runs in a world built from it
+            settled = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
+            spec = settled.spec
+            settled.close()
         order = _diverse(cands)
         rolled: list[FallbackCandidate] = []
 
@@ -1013,8 +1016,7 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
             continue
         table = _Table([after[pc.letter] for pc in pieces if pc.letter in after], cfg).base
         if table.shape == before.shape and np.any((table < cfg.task.clearance_m)
-                                                  & (table < before - 1e-3)
-                                                  & ~np.isinf(before)):
+                                                  & (table < before - 1e-3)):
             continue                                     # drove two pieces together
         return replace(plan, end_m=end)
     return None
@@ -1065,7 +1067,8 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
     if not scene.clusters:
         decision.total_s = time.perf_counter() - start
         return None
-    chosen = plan_fallback(scene, cfg, tcp_position_m, params, opts, start, decision)
+    chosen = plan_fallback(scene, cfg, tcp_position_m, params, opts, start, decision,
+                           spec=vw.spec if vw is not None else None)
     decision.total_s = time.perf_counter() - start
     if chosen is None:
         if unchecked is not None:                # better than nothing: the paper's push
