@@ -390,7 +390,7 @@ def perturbed_spec(spec: WorldSpec, opts: ScatterOptions, rng: np.random.Generat
     return WorldSpec(spec.cfg, params, pieces, spec.home_q, settle_s=0.5).keyed()
 
 
-def _max_safe_speed(cand: StrikeCandidate, cfg: CellConfig, vw: VirtualWorld) -> float:
+def max_safe_speed(cand: StrikeCandidate, cfg: CellConfig, vw: VirtualWorld) -> float:
     """Highest speed (<= the strike cap) the envelope and the arm accept for a candidate."""
     cap = cfg.safety.max_strike_speed_mps
     for _ in range(8):
@@ -537,7 +537,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     n_cands = max(1, phase1 // opts.iterations)
     while len(searches) < n_cands and queue:
         c = queue.pop(0)
-        cap = _max_safe_speed(c, cfg, vw)
+        cap = max_safe_speed(c, cfg, vw)
         if cap < opts.min_speed_mps:
             continue
         v_seed, v_open = seed_speed(c, pieces, params, desired, opts.spread_per_piece)

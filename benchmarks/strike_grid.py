@@ -1,0 +1,133 @@
+"""How good can one strike be? Every strike line and speed, rolled out in the virtual world.
+
+For each formation the simulated cell is built, one frame is rendered and perceived, and the
+virtual world is built from that scene as the scatter planner builds it (nominal parameters,
+lattice-refined poses). Then every strike the fingers can deliver (`strike_candidates` along
+`--directions` directions and the sideways `--offsets` of each piece's line) is rolled out at
+every speed of `--speeds` the arm and the envelope accept. Prints per formation the number of
+pieces the strikes isolate (a histogram, and "lost" for strikes that lose a piece), the best
+one, the share that singulate every piece, and what the planner itself chose with its budget.
+
+This is the measurement behind the README's "why" of the missed one-strike targets: on seven
+packed pieces the best of ~6,000 strikes isolates 5 of 7 (0.03-0.2 % of them), and a typical
+best of ~200 isolates 3; on 3-4 pieces 1-8 % singulate, in bands a few 0.04 m/s wide.
+
+    .venv/bin/python benchmarks/strike_grid.py [--formations seven-a,random-7-s1,...]
+        [--directions 16] [--offsets=-0.5,0,0.5] [--speeds 0.3:1.5:0.15] [--no-plan]
+
+A formation is a shipped name, a file, or `random-N-sK` (the bench's seeded random
+formation: flat for even K).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import re
+import time
+
+import numpy as np
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.sim.cell import SimCell
+from soma_bt.physics.params import nominal_params
+from soma_bt.planning.lattice import snap_to_lattice
+from soma_bt.planning.scatter import (
+    ScatterOptions,
+    max_safe_speed,
+    plan_scatter,
+    strike_candidates,
+)
+from soma_bt.planning.virtual_world import VirtualWorld, perceived_pieces
+from soma_bt.planning.workers import RolloutJob, RolloutWorkers
+from soma_bt.soma.formation import Formation, load_formation
+from soma_bt.soma.generate import random_formation
+from soma_bt.vision.scene import perceive
+
+RANDOM = re.compile(r"random-(\d+)-s(\d+)(-flat)?$")
+
+
+def formation_of(name: str) -> Formation:
+    """A shipped formation or file, or the bench's seeded random one (`random-N-sK`)."""
+    m = RANDOM.match(name)
+    if m:
+        seed = int(m.group(2))
+        return random_formation(int(m.group(1)), seed, flat=seed % 2 == 0)
+    return load_formation(name)
+
+
+def speeds_of(text: str) -> list[float]:
+    """'lo:hi:step' (inclusive) or a comma list, in m/s."""
+    if ":" in text:
+        lo, hi, step = (float(x) for x in text.split(":"))
+        return [round(v, 4) for v in np.arange(lo, hi + step / 2, step)]
+    return [float(x) for x in text.split(",")]
+
+
+def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namespace) -> str:
+    """One formation's line of the report."""
+    cell = SimCell(cfg, formation_of(name), seed=0)
+    try:
+        scene = perceive(cell.capture(), cfg)
+        tcp = cell.tcp_position()
+    finally:
+        cell.close()
+    params = nominal_params(cfg)
+    planned = ""
+    if not args.no_plan:
+        t0 = time.perf_counter()
+        plan = plan_scatter(scene, cfg, params, tcp, workers=pool)
+        planned = ("planner: no strike" if plan is None else
+                   f"planner: {len(plan.predicted_isolated)} isolated in {plan.rollouts} "
+                   f"rollouts, {time.perf_counter() - t0:.1f} s")
+    opts = ScatterOptions()
+    pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
+              for pc in perceived_pieces(scene)]
+    pieces, _ = snap_to_lattice(pieces, pieces[0].cube_pitch_m, opts.lattice)
+    vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp)
+    try:
+        cands = strike_candidates(list(vw.spec.pieces), cfg, vw, args.directions,
+                                  opts.tip_height_m, args.offsets)
+        jobs = [RolloutJob(vw.spec, c.strike(v)) for c in cands
+                for cap in (max_safe_speed(c, cfg, vw),) for v in args.speeds if v <= cap]
+    finally:
+        vw.close()
+    t0 = time.perf_counter()
+    results = [r for r in pool.run(jobs) if r.ok]
+    wall = time.perf_counter() - t0
+    hist: collections.Counter = collections.Counter()
+    for r in results:
+        hist["lost" if r.lost else len(r.isolated)] += 1
+    kept = [r for r in results if not r.lost]
+    best = max(kept, key=lambda r: len(r.isolated), default=None)
+    n = len(pieces)
+    done = sum(1 for r in kept if len(r.isolated) == n)
+    shown = ", ".join(f"{k}: {v}" for k, v in sorted(hist.items(), key=lambda kv: str(kv[0])))
+    best_text = ("none" if best is None else
+                 f"{len(best.isolated)} ({best.strike.piece} at {best.strike.speed_mps:.2f} m/s)")
+    return (f"{name} ({n} pieces): {len(cands)} strike lines, {len(results)} rollouts in "
+            f"{wall:.0f} s; isolated {{{shown}}}; best {best_text}; singulating "
+            f"{done} ({100.0 * done / max(len(results), 1):.2f} %); {planned}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--formations", default="seven-a,seven-b,random-7-s1,random-7-s3,"
+                                            "random-4-s9,random-4-s0-flat,random-3-s3")
+    ap.add_argument("--directions", type=int, default=16)
+    ap.add_argument("--offsets", type=lambda s: tuple(float(x) for x in s.split(",")),
+                    default=(0.0,), help="sideways offsets of the strike lines (cube sizes); "
+                    "write --offsets=-0.5,0,0.5 when the first is negative")
+    ap.add_argument("--speeds", type=speeds_of, default=speeds_of("0.3:1.5:0.15"),
+                    help="strike speeds, m/s: lo:hi:step or a comma list")
+    ap.add_argument("--no-plan", action="store_true", help="skip the planner's own decision")
+    ap.add_argument("--workers", type=int, default=None, help="rollout workers (default: cores)")
+    args = ap.parse_args()
+    cfg = CellConfig()
+    with RolloutWorkers(args.workers) as pool:
+        for name in args.formations.split(","):
+            print(grid(name, cfg, pool, args), flush=True)
+
+
+if __name__ == "__main__":
+    main()
