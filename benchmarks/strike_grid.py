@@ -31,14 +31,14 @@ import numpy as np
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
-from soma_bt.planning.lattice import snap_to_lattice
 from soma_bt.planning.scatter import (
     ScatterOptions,
     max_safe_speed,
     plan_scatter,
+    planning_pieces,
     strike_candidates,
 )
-from soma_bt.planning.virtual_world import VirtualWorld, perceived_pieces
+from soma_bt.planning.virtual_world import VirtualWorld
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
 from soma_bt.soma.formation import Formation, load_formation
 from soma_bt.soma.generate import random_formation
@@ -81,15 +81,15 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
                    f"planner: {len(plan.predicted_isolated)} isolated in {plan.rollouts} "
                    f"rollouts, {time.perf_counter() - t0:.1f} s")
     opts = ScatterOptions()
-    pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
-              for pc in perceived_pieces(scene)]
-    pieces, _ = snap_to_lattice(pieces, pieces[0].cube_pitch_m, opts.lattice)
+    pieces = planning_pieces(scene, opts)
     vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp)
     try:
         cands = strike_candidates(list(vw.spec.pieces), cfg, vw, args.directions,
                                   opts.tip_height_m, args.offsets)
-        jobs = [RolloutJob(vw.spec, c.strike(v)) for c in cands
-                for cap in (max_safe_speed(c, cfg, vw),) for v in args.speeds if v <= cap]
+        jobs = []
+        for c in cands:
+            cap = max_safe_speed(c, cfg, vw)
+            jobs += [RolloutJob(vw.spec, c.strike(v)) for v in args.speeds if v <= cap]
     finally:
         vw.close()
     t0 = time.perf_counter()

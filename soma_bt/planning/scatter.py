@@ -405,6 +405,17 @@ def max_safe_speed(cand: StrikeCandidate, cfg: CellConfig, vw: VirtualWorld) -> 
 # The planner
 
 
+def planning_pieces(scene: Scene, opts: ScatterOptions) -> list[PerceivedPiece]:
+    """The pieces the scatter planner's virtual world is built from: the scene's, with the
+    modelled cube joint (`cube_joint_m`) where vision gave no pitch, a packed group snapped
+    onto its cube lattice (`opts.lattice`; see planning.lattice)."""
+    pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
+              for pc in perceived_pieces(scene)]
+    if opts.lattice is not None and pieces:
+        pieces, _ = snap_to_lattice(pieces, pieces[0].cube_pitch_m, opts.lattice)
+    return pieces
+
+
 def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                  tcp_position_m: np.ndarray, *, options: ScatterOptions | None = None,
                  workers: RolloutWorkers | None = None) -> ScatterPlan | None:
@@ -419,10 +430,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     start = time.perf_counter()
     if scene.resting_on_unseen():
         return None
-    pieces = [pc if pc.pitch_m is not None else pc.with_pitch(pc.cube_size_m + opts.cube_joint_m)
-              for pc in perceived_pieces(scene)]
-    if opts.lattice is not None and pieces:
-        pieces, _ = snap_to_lattice(pieces, pieces[0].cube_pitch_m, opts.lattice)
+    pieces = planning_pieces(scene, opts)
     if len(pieces) < 2 or all(len(c) == 1 for c in clusters(
             [pc.geometry() for pc in pieces], cfg.task.clearance_m)):
         return None
