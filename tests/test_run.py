@@ -23,12 +23,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 from test_recording_helpers import log_texts
 
 from soma_bt import run as run_module
-from soma_bt.cell.base import CellFault, MotionStatus
-from soma_bt.cell.config import CellConfig
-from soma_bt.cell.dryrun import DryRunCell, profile_time_s
-from soma_bt.cell.safety import SafetyError
 from soma_bt.run import InputError, RunOptions, run
-from soma_bt.soma.formation import load_formation
 
 
 @pytest.fixture(autouse=True)
@@ -202,35 +197,6 @@ def test_commands_that_simulate_nothing_print_no_pybullet_banner(argv: list[str]
                        timeout=120, cwd=REPO)
     assert r.returncode == 0, r.stderr
     assert BANNER not in r.stderr and BANNER not in r.stdout
-
-
-# --- dry-run backend ----------------------------------------------------------------------------
-
-def test_dry_run_cell_moves_nothing_and_estimates_durations() -> None:
-    cfg = CellConfig()
-    cell = DryRunCell(cfg, load_formation("three-a"))
-    try:
-        before = cell.world.blocks()
-        frame = cell.capture()
-        assert frame.rgb.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
-        assert (frame.depth_m > 0).mean() > 0.5
-        m = cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
-        assert m.poll() is MotionStatus.SUCCEEDED and cell.robot_time_s > 0.5
-        pick = cell.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
-        assert pick.poll() is MotionStatus.SUCCEEDED
-        assert cell.place().poll() is MotionStatus.SUCCEEDED
-        with pytest.raises(SafetyError):
-            cell.strike(np.array([0.0, 0.45, 0.01]), np.array([1.0, 0.0, 0.0]), 5.0)
-        # nothing moved; the placed V left the rendered table, as if carried to the bin
-        assert cell.world.blocks() == [b for b in before if b["piece"] != "V"]
-        assert any("would push" in line for line in cell.log)
-        # a push repeating the previous one (no pick in between) ends the dry run
-        cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
-        with pytest.raises(CellFault, match="repeats the previous one"):
-            cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
-    finally:
-        cell.close()
-    assert profile_time_s(1.0, 0.5, 3.0) == pytest.approx(2.0 + 0.5 / 3.0)
 
 
 # --- end to end on the simulated cell (judged from the true state in the summary) -------------

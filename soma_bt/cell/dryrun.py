@@ -3,8 +3,11 @@
 The formation is built once in a `SimWorld` (nominal parameters) and left to settle; nothing in
 it ever moves again. Captures render that world from the camera at the (virtual) TCP pose.
 Every motion is checked by the safety envelope exactly as the other backends check it, then
-succeeds at its first poll with an estimated duration (trapezoidal speed profile along its
-waypoints), and is written to the log (`log`, and the `soma_bt.dryrun` logger).
+succeeds at its first poll with an estimated duration, and is written to the log (`log`, and
+the `soma_bt.dryrun` logger). The estimate follows the moves the simulated and the real cell
+make: the same transit route (`paths.transit_route`), a trapezoidal profile per leg in which
+the tool's rotation can set the pace (`paths.linear_profile`), joint moves to the scan pose
+timed on the UR5's joints, and GRIPPER_TIME_S per opening or closing of the fingers.
 
 So that a dry run ends instead of planning the same motions until --max-ticks: a placed piece
 leaves the rendered table (as if carried to the bin), and a push that repeats the previous
@@ -24,38 +27,65 @@ from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
+    DESCENT_ACCEL_MPS2,
+    DESCENT_SPEED_MPS,
+    JOINT_ACCEL_RAD_S2,
+    JOINT_SPEED_RAD_S,
+    PICK_APPROACH_M,
     PUSH_ACCEL_MPS2,
+    PUSH_HEIGHT_M,
     TRANSIT_ACCEL_MPS2,
     TRANSIT_SPEED_MPS,
+    TRANSIT_Z_M,
+    Trapezoid,
     checked_pick,
     checked_place,
     checked_push,
     checked_strike,
+    down_rotation,
+    linear_profile,
+    nearest_symmetric_yaw,
+    pose_of,
+    transit_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, nominal_params
+from soma_bt.robot import ur5
 from soma_bt.soma.formation import Formation, piece_poses_world
 
 LOGGER = logging.getLogger("soma_bt.dryrun")
 
-GRIPPER_TIME_S = 0.4      # closing or opening the fingers
+GRIPPER_TIME_S = 0.4      # opening or closing the fingers (a real 2F-85 takes about this)
 
 
-def profile_time_s(distance_m: float, speed_mps: float, accel_mps2: float) -> float:
-    """Duration of a rest-to-rest trapezoidal (or triangular) move."""
-    if distance_m <= 0.0:
-        return 0.0
-    if distance_m >= speed_mps**2 / accel_mps2:
-        return distance_m / speed_mps + speed_mps / accel_mps2
-    return 2.0 * math.sqrt(distance_m / accel_mps2)
+@dataclass
+class MoveTime:
+    """A motion's estimated duration, built leg by leg from the TCP pose (4x4, world) where it
+    starts; `pose` is where the legs so far end."""
 
+    pose: np.ndarray
+    duration_s: float = 0.0
 
-def path_time_s(points: list[np.ndarray], speed_mps: float, accel_mps2: float) -> float:
-    """Duration of a move through the points, stopping at each."""
-    return sum(profile_time_s(float(np.linalg.norm(b - a)), speed_mps, accel_mps2)
-               for a, b in zip(points[:-1], points[1:], strict=True))
+    def linear(self, target_world: np.ndarray, speed_mps: float = TRANSIT_SPEED_MPS,
+               accel_mps2: float = TRANSIT_ACCEL_MPS2) -> MoveTime:
+        """A straight rest-to-rest move to a pose."""
+        profile = linear_profile(self.pose, target_world, speed_mps, accel_mps2)
+        self.duration_s += 0.0 if profile is None else profile.duration
+        self.pose = np.array(target_world, float)
+        return self
+
+    def transit(self, target_world: np.ndarray) -> MoveTime:
+        """Up to the transit height if lower, across, down (`paths.transit_route`)."""
+        for pose in transit_route(self.pose, target_world):
+            self.linear(pose)
+        return self
+
+    def wait(self, time_s: float) -> MoveTime:
+        """The arm holds still (the fingers move)."""
+        self.duration_s += time_s
+        return self
 
 
 @dataclass
@@ -66,8 +96,9 @@ class DryRunMotion:
     kind: str
     description: str
     duration_s: float
-    end_tcp_m: np.ndarray
+    end_pose: np.ndarray               # 4x4 world TCP pose the motion ends at
     piece: str | None = None
+    end_q: np.ndarray | None = None    # joints it ends at, when it is a joint move
     error: str | None = None
     result: dict = field(default_factory=dict)
     status: MotionStatus = MotionStatus.RUNNING
@@ -103,13 +134,21 @@ class DryRunCell:
         self.world.settle(settle_time_s)
         self.log: list[str] = []
         self._robot_time_s = 0.0
-        self._tcp = np.asarray(config.scan.tcp_position_m, float)
+        self._base_inv = np.linalg.inv(pose_matrix(config.robot.base_position_m,
+                                                   [0.0, 0.0, config.robot.base_yaw_deg]))
+        self._tcp_offset = config.gripper_geometry().tcp_transform()
+        scan = config.scan_tcp_pose()
+        seed = ur5.elbow_up(self._base_inv @ scan, tool_offset=self._tcp_offset)
+        q_scan = None if seed is None else ur5.ik(self._base_inv @ scan, seed,
+                                                  tool_offset=self._tcp_offset)
+        if q_scan is None:
+            raise CellFault(f"{config.source}: scan pose {config.scan.tcp_position_m} is out "
+                            "of reach")
+        self._scan_q = self._q = q_scan
+        self._pose = scan
         self._held: str | None = None
         self._last_push: tuple[np.ndarray, np.ndarray] | None = None
-        g = config.gripper_geometry()
-        flange_to_tcp = np.eye(4)
-        flange_to_tcp[2, 3] = g.tcp_offset_m
-        self._tcp_to_camera = np.linalg.inv(flange_to_tcp) @ config.camera_in_flange()
+        self._tcp_to_camera = np.linalg.inv(self._tcp_offset) @ config.camera_in_flange()
 
     def _place(self, f: Formation) -> None:
         cfg = self.config
@@ -132,7 +171,7 @@ class DryRunCell:
 
     def capture(self) -> Frame:
         """Render the (never moving) world from the camera at the current virtual TCP pose."""
-        tcp = pose_matrix(self._tcp, self.config.scan.tcp_rpy_deg)
+        tcp = pose_matrix(self._pose[:3, 3], self.config.scan.tcp_rpy_deg)
         frame, _ = sim_camera.render(self.world.client, tcp @ self._tcp_to_camera,
                                      self.config.camera, self._robot_time_s)
         self._note("capture")
@@ -140,29 +179,27 @@ class DryRunCell:
 
     def tcp_position(self) -> np.ndarray:
         """Where the TCP would be."""
-        return self._tcp.copy()
+        return self._pose[:3, 3].copy()
 
     def move_to_scan(self) -> DryRunMotion:
-        """Would move to the scan pose."""
-        return self._transit(np.asarray(self.config.scan.tcp_position_m, float), "scan",
-                             "move to the scan pose")
+        """Would move to the scan pose (a joint move)."""
+        return self._joint_move_to_scan("scan", "move to the scan pose")
 
     def move_home(self) -> DryRunMotion:
-        """Would move home (the scan pose)."""
-        return self._transit(np.asarray(self.config.scan.tcp_position_m, float), "home",
-                             "move home")
+        """Would move home (the scan pose, a joint move)."""
+        return self._joint_move_to_scan("home", "move home")
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> DryRunMotion:
         """Would strike through the contact point (checked against the strike caps)."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
         contact, d, points = path.contact_m, path.direction, path.waypoints
-        duration = (path_time_s([self._tcp, points[0]], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
-                    + path_time_s(points[:3], speed_mps, path.accel_mps2)
-                    + path_time_s(points[2:], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2))
+        rot = self._down(math.atan2(d[1], d[0]))
+        t = MoveTime(self._pose).transit(pose_of(points[0], rot))
+        t.linear(pose_of(points[2], rot), speed_mps, path.accel_mps2)
+        t.linear(pose_of(points[3], rot))
         return self._motion("strike", f"strike {np.round(contact, 3).tolist()} towards "
-                                      f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s",
-                            duration, points[-1])
+                                      f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t)
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
         """Would push along start -> end (a push repeating the previous one, with no pick in
@@ -177,38 +214,44 @@ class DryRunCell:
                             "in a dry run, so the plan cannot progress); every distinct motion "
                             "has been planned and logged")
         self._last_push = (start.copy(), end.copy())
-        duration = (path_time_s([self._tcp, *points[:2]], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
-                    + path_time_s(points[1:3], speed_mps, PUSH_ACCEL_MPS2)
-                    + path_time_s(points[2:], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2))
+        tcp_z = PUSH_HEIGHT_M + self.config.gripper_geometry().tcp_above_tip_m
+        a, b = np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z])
+        rot = self._down(math.atan2(b[1] - a[1], b[0] - a[0]))
+        t = MoveTime(self._pose).transit(pose_of(a, rot))
+        t.linear(pose_of(b, rot), speed_mps, PUSH_ACCEL_MPS2)
+        t.linear(pose_of(b + [0.0, 0.0, max(0.0, TRANSIT_Z_M - tcp_z)], rot))
         return self._motion("push", f"push {np.round(start, 3).tolist()} -> "
-                                    f"{np.round(end, 3).tolist()} at {speed_mps:.2f} m/s",
-                            duration, points[-1])
+                                    f"{np.round(end, 3).tolist()} at {speed_mps:.2f} m/s", t)
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> DryRunMotion:
         """Would grasp the piece (it stays where it is: nothing moves)."""
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
-        above, grasp = checked_pick(self.envelope, grasp_m)
-        duration = path_time_s([self._tcp, above, grasp, above], TRANSIT_SPEED_MPS,
-                               TRANSIT_ACCEL_MPS2) + GRIPPER_TIME_S
+        _, grasp = checked_pick(self.envelope, grasp_m)
+        rot = self._down(yaw_rad)
+        t = MoveTime(self._pose).transit(pose_of(grasp + [0.0, 0.0, PICK_APPROACH_M], rot))
+        t.wait(GRIPPER_TIME_S).linear(pose_of(grasp, rot), DESCENT_SPEED_MPS, DESCENT_ACCEL_MPS2)
+        t.wait(GRIPPER_TIME_S).linear(pose_of(
+            grasp + [0.0, 0.0, max(PICK_APPROACH_M, TRANSIT_Z_M - grasp[2])], rot))
         self._held = piece
         return self._motion("pick", f"pick {piece} at {np.round(grasp, 3).tolist()}, yaw "
                                     f"{math.degrees(yaw_rad):.0f} deg, opening "
-                                    f"{opening_m * 1000:.0f} mm", duration, above, piece)
+                                    f"{opening_m * 1000:.0f} mm", t, piece)
 
     def place(self) -> DryRunMotion:
         """Would carry the held piece to the bin and release it."""
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        above, target = checked_place(self.envelope, self.config)
-        duration = path_time_s([self._tcp, above, target, above], TRANSIT_SPEED_MPS,
-                               TRANSIT_ACCEL_MPS2) + GRIPPER_TIME_S
+        _, target = checked_place(self.envelope, self.config)
+        rot = self._pose[:3, :3]
+        t = MoveTime(self._pose).transit(pose_of(target, rot)).wait(GRIPPER_TIME_S)
+        t.linear(pose_of(target + [0.0, 0.0, max(0.0, TRANSIT_Z_M - target[2])], rot))
         piece, self._held = self._held, None
         self._last_push = None
         if piece in self.world.pieces:        # off the rendered table, as if in the bin
             self.world.remove_piece(piece)
-        return self._motion("place", f"place {piece} in the bin", duration, above, piece)
+        return self._motion("place", f"place {piece} in the bin", t, piece)
 
     def stop(self) -> None:
         """Nothing moves; noted in the log."""
@@ -219,19 +262,29 @@ class DryRunCell:
         self.world.close()
 
     # --- internals --------------------------------------------------------------------------
-    def _transit(self, target: np.ndarray, kind: str, what: str) -> DryRunMotion:
-        self.envelope.check_points([target], kind)
-        duration = path_time_s([self._tcp, target], TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2)
-        return self._motion(kind, what, duration, target)
+    def _down(self, yaw_rad: float) -> np.ndarray:
+        """The tool-down rotation at yaw or yaw + pi, whichever is nearer the tool's yaw."""
+        return down_rotation(nearest_symmetric_yaw(yaw_rad, self._pose))
 
-    def _motion(self, kind: str, description: str, duration_s: float, end_tcp: np.ndarray,
-                piece: str | None = None) -> DryRunMotion:
-        return DryRunMotion(self, kind, description, float(duration_s),
-                            np.asarray(end_tcp, float), piece)
+    def _joint_move_to_scan(self, kind: str, what: str) -> DryRunMotion:
+        scan = self.config.scan_tcp_pose()
+        self.envelope.check_points([scan[:3, 3]], kind)
+        span = float(np.max(np.abs(self._scan_q - self._q)))
+        t = MoveTime(scan).wait(Trapezoid(span, JOINT_SPEED_RAD_S, JOINT_ACCEL_RAD_S2).duration)
+        return self._motion(kind, what, t, end_q=self._scan_q)
+
+    def _motion(self, kind: str, description: str, t: MoveTime, piece: str | None = None,
+                end_q: np.ndarray | None = None) -> DryRunMotion:
+        return DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece, end_q)
 
     def _finished(self, motion: DryRunMotion) -> None:
         self._robot_time_s += motion.duration_s
-        self._tcp = motion.end_tcp_m.copy()
+        self._pose = motion.end_pose.copy()
+        if motion.end_q is not None:
+            self._q = motion.end_q.copy()
+        else:                  # the joints a Cartesian motion ends at: the IK nearest the last
+            q = ur5.ik(self._base_inv @ self._pose, self._q, tool_offset=self._tcp_offset)
+            self._q = self._q if q is None else q
         self._note(f"would {motion.description} ({motion.duration_s:.2f} s)")
 
     def _note(self, text: str) -> None:

@@ -7,28 +7,130 @@ virtual world moving the TCP along the same lines.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.robot import ur5
 
 # Transits (and the lifts of pushes, picks and places) on every backend run at, and are
 # envelope-checked at, these; the real cell's moveL / moveJ and the simulated arm alike.
 TRANSIT_SPEED_MPS = 0.5
 TRANSIT_ACCEL_MPS2 = 2.0
 TRANSIT_Z_M = 0.15               # TCP height above the table the gripper travels at
+ANGULAR_SPEED_RAD_S = 1.5        # tool rotation during a linear move
+ANGULAR_ACCEL_RAD_S2 = 4.0
 JOINT_SPEED_RAD_S = 1.5          # joint-space moves (home, scan pose)
 JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
 MAX_PUSH_LENGTH_M = 0.15         # the farthest a push drives a piece
 PUSH_LIFT_M = 0.08               # the TCP comes down to a push start and leaves from its end
-APPROACH_M = 0.10                # height above a grasp / release point the TCP comes from
+PICK_APPROACH_M = 0.08           # a pick comes down to this height above its grasp point...
+DESCENT_SPEED_MPS = 0.05         # ...and descends from there to it at this speed
+DESCENT_ACCEL_MPS2 = 0.5
 STRIKE_FOLLOW_THROUGH_M = 0.02   # full speed kept this far past the contact point
 STRIKE_RETRACT_M = 0.06          # lift after a strike has stopped
 PLACE_HEIGHT_M = 0.06            # release height above the bin floor
+
+
+@dataclass(frozen=True)
+class Trapezoid:
+    """Trapezoidal (or triangular) speed profile over a distance from rest to rest."""
+
+    length: float
+    v_max: float
+    a_max: float
+
+    @property
+    def v_peak(self) -> float:
+        """Highest speed reached."""
+        return min(self.v_max, math.sqrt(max(self.length, 0.0) * self.a_max))
+
+    @property
+    def t_accel(self) -> float:
+        """Duration of the acceleration (and of the deceleration) phase."""
+        return self.v_peak / self.a_max
+
+    @property
+    def duration(self) -> float:
+        """Total time, s."""
+        if self.length <= 0.0:
+            return 0.0
+        vp = self.v_peak
+        return 2.0 * self.t_accel + (self.length - vp * self.t_accel) / vp
+
+    def at(self, t: float) -> tuple[float, float]:
+        """Distance travelled and speed at time t."""
+        if self.length <= 0.0:
+            return 0.0, 0.0
+        ta, vp, total = self.t_accel, self.v_peak, self.duration
+        t = min(max(t, 0.0), total)
+        if t < ta:
+            return 0.5 * self.a_max * t * t, self.a_max * t
+        if t <= total - ta:
+            return 0.5 * vp * ta + vp * (t - ta), vp
+        rest = total - t
+        return self.length - 0.5 * self.a_max * rest * rest, self.a_max * rest
+
+
+def linear_profile(here_world: np.ndarray, target_world: np.ndarray, speed_mps: float,
+                   accel_mps2: float, angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S,
+                   angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2) -> Trapezoid | None:
+    """The profile of a straight TCP move between two 4x4 poses, over the unit path parameter:
+    position and rotation share it, so the slower of the two sets its pace. None when the
+    poses coincide."""
+    length = float(np.linalg.norm(target_world[:3, 3] - here_world[:3, 3]))
+    angle = float(np.linalg.norm(ur5.rotation_error(target_world[:3, :3], here_world[:3, :3])))
+    v_u, a_u = math.inf, math.inf
+    if length > 1e-9:
+        v_u, a_u = speed_mps / length, accel_mps2 / length
+    if angle > 1e-9:
+        v_u = min(v_u, angular_speed_rad_s / angle)
+        a_u = min(a_u, angular_accel_rad_s2 / angle)
+    return Trapezoid(1.0, v_u, a_u) if math.isfinite(v_u) else None
+
+
+def down_rotation(yaw_rad: float) -> np.ndarray:
+    """World rotation of the TCP pointing down (tool z = -world z), finger axis (tool x) at
+    `yaw_rad` in the table plane."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def nearest_symmetric_yaw(yaw_rad: float, tcp_world: np.ndarray) -> float:
+    """The parallel gripper is symmetric under a half turn: yaw or yaw + pi, whichever is
+    nearer the yaw of the tool pose `tcp_world` (4x4)."""
+    current = math.atan2(tcp_world[1, 0], tcp_world[0, 0])
+    return yaw_rad + math.pi * round((current - yaw_rad) / math.pi)
+
+
+def pose_of(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """4x4 transform of a position (3,) and a rotation (3, 3)."""
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = position
+    return t
+
+
+def transit_route(here_world: np.ndarray, target_world: np.ndarray,
+                  z_m: float = TRANSIT_Z_M) -> list[np.ndarray]:
+    """The 4x4 poses a transit stops at, every backend alike: up to the transit height `z_m`
+    if lower, straight across above the target (never below `z_m`), then straight down to
+    it. Each leg is a rest-to-rest linear move."""
+    z_t = max(z_m, float(target_world[2, 3]))
+    route = []
+    z_here = float(here_world[2, 3])
+    if z_here < z_t - 1e-4:
+        up = here_world.copy()
+        up[2, 3] = z_here = z_t
+        route.append(up)
+    above = target_world.copy()
+    above[2, 3] = max(z_t, z_here)
+    return [*route, above, target_world.copy()]
 
 
 @dataclass(frozen=True)
@@ -89,7 +191,7 @@ def checked_push(envelope: SafetyEnvelope, start_m: np.ndarray, end_m: np.ndarra
 def checked_pick(envelope: SafetyEnvelope, grasp_m: np.ndarray) -> list[np.ndarray]:
     """[above, grasp] of a pick; raises SafetyError when refused."""
     grasp = np.asarray(grasp_m, float)
-    points = [grasp + np.array([0.0, 0.0, APPROACH_M]), grasp]
+    points = [grasp + np.array([0.0, 0.0, PICK_APPROACH_M]), grasp]
     envelope.check_move(points, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "pick")
     return points
 
@@ -101,8 +203,9 @@ def place_target(cfg: CellConfig) -> np.ndarray:
 
 
 def checked_place(envelope: SafetyEnvelope, cfg: CellConfig) -> list[np.ndarray]:
-    """[above, release point] of a place; raises SafetyError when refused."""
+    """[above, release point] of a place (above: at the transit height, where the place comes
+    down from and lifts back to); raises SafetyError when refused."""
     target = place_target(cfg)
-    points = [target + np.array([0.0, 0.0, APPROACH_M]), target]
+    points = [np.array([target[0], target[1], max(TRANSIT_Z_M, target[2])]), target]
     envelope.check_move(points, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "place")
     return points

@@ -223,6 +223,16 @@ def ik_all(t_target: np.ndarray, params: UR5Params = UR5,
     return sols
 
 
+def elbow_up(t_target: np.ndarray, params: UR5Params = UR5,
+             tool_offset: np.ndarray | None = None) -> np.ndarray | None:
+    """The elbow-up, wrist-below solution for a flange (or TCP) pose nearest all-zero joints,
+    the arm's working configuration over the table; any solution when none is elbow-up, None
+    when the pose is unreachable."""
+    sols = ik_all(t_target, params, tool_offset)
+    pool = [q for q in sols if -math.pi < q[1] < 0.0 < q[2] and q[4] < 0.0] or sols
+    return min(pool, key=lambda q: float(np.sum(q**2))) if pool else None
+
+
 def refine(q: np.ndarray, t_target: np.ndarray, params: UR5Params = UR5,
            tool_offset: np.ndarray | None = None, iterations: int = 8,
            damping: float = 1e-6) -> np.ndarray:

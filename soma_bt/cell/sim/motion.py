@@ -33,11 +33,22 @@ import pybullet as p
 
 from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.paths import (
+    ANGULAR_ACCEL_RAD_S2,
+    ANGULAR_SPEED_RAD_S,
+    DESCENT_ACCEL_MPS2,
+    DESCENT_SPEED_MPS,
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
+    PICK_APPROACH_M,
     TRANSIT_ACCEL_MPS2,
     TRANSIT_SPEED_MPS,
     TRANSIT_Z_M,
+    Trapezoid,
+    down_rotation,
+    linear_profile,
+    nearest_symmetric_yaw,
+    pose_of,
+    transit_route,
 )
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
 from soma_bt.robot import ur5
@@ -73,59 +84,17 @@ class Transit:
     speed_mps: float = TRANSIT_SPEED_MPS
     accel_mps2: float = TRANSIT_ACCEL_MPS2
     z_m: float = TRANSIT_Z_M
-    angular_speed_rad_s: float = 1.5
-    angular_accel_rad_s2: float = 4.0
+    angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S
+    angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
 
 
 DEFAULT_TRANSIT = Transit()
 
 
-@dataclass(frozen=True)
-class Trapezoid:
-    """Trapezoidal (or triangular) speed profile over a distance from rest to rest."""
-
-    length: float
-    v_max: float
-    a_max: float
-
-    @property
-    def v_peak(self) -> float:
-        """Highest speed reached."""
-        return min(self.v_max, math.sqrt(max(self.length, 0.0) * self.a_max))
-
-    @property
-    def t_accel(self) -> float:
-        """Duration of the acceleration (and of the deceleration) phase."""
-        return self.v_peak / self.a_max
-
-    @property
-    def duration(self) -> float:
-        """Total time, s."""
-        if self.length <= 0.0:
-            return 0.0
-        vp = self.v_peak
-        return 2.0 * self.t_accel + (self.length - vp * self.t_accel) / vp
-
-    def at(self, t: float) -> tuple[float, float]:
-        """Distance travelled and speed at time t."""
-        if self.length <= 0.0:
-            return 0.0, 0.0
-        ta, vp, total = self.t_accel, self.v_peak, self.duration
-        t = min(max(t, 0.0), total)
-        if t < ta:
-            return 0.5 * self.a_max * t * t, self.a_max * t
-        if t <= total - ta:
-            return 0.5 * vp * ta + vp * (t - ta), vp
-        rest = total - t
-        return self.length - 0.5 * self.a_max * rest * rest, self.a_max * rest
-
-
 def down_quat(yaw_rad: float) -> np.ndarray:
     """World quaternion [x, y, z, w] of the TCP pointing down (tool z = -world z) with the
     finger axis (tool x) at `yaw_rad` in the table plane."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    rot = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-    return quat_from_matrix(rot)
+    return quat_from_matrix(down_rotation(yaw_rad))
 
 
 def _dls(jac: np.ndarray, vec: np.ndarray, damping: float = 1e-6) -> np.ndarray:
@@ -337,7 +306,8 @@ def hold(m: SimMotion, time_s: float) -> Body:
 
 
 def linear(m: SimMotion, target_world: np.ndarray, speed_mps: float, accel_mps2: float,
-           angular_speed_rad_s: float = 1.5, angular_accel_rad_s2: float = 4.0,
+           angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S,
+           angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2,
            stop_when: Callable[[], bool] | None = None) -> Generator[None, None, bool]:
     """Straight TCP line from the reference pose to a world pose, trapezoidal profile,
     orientation slerped. Returns True if `stop_when` ended it early (the arm still moves)."""
@@ -346,16 +316,10 @@ def linear(m: SimMotion, target_world: np.ndarray, speed_mps: float, accel_mps2:
     p0, r0 = start[:3, 3], start[:3, :3]
     dp = target_world[:3, 3] - p0
     phi = ur5.rotation_error(target_world[:3, :3], r0)
-    length, angle = float(np.linalg.norm(dp)), float(np.linalg.norm(phi))
-    v_u, a_u = math.inf, math.inf
-    if length > 1e-9:
-        v_u, a_u = speed_mps / length, accel_mps2 / length
-    if angle > 1e-9:
-        v_u = min(v_u, angular_speed_rad_s / angle)
-        a_u = min(a_u, angular_accel_rad_s2 / angle)
-    if not math.isfinite(v_u):
+    profile = linear_profile(start, target_world, speed_mps, accel_mps2, angular_speed_rad_s,
+                             angular_accel_rad_s2)
+    if profile is None:
         return False
-    profile = Trapezoid(1.0, v_u, a_u)
     n = max(1, math.ceil(profile.duration / ref.dt))
     goal = np.eye(4)
     for k in range(1, n + 1):
@@ -390,19 +354,11 @@ def joint_move(m: SimMotion, q_goal: np.ndarray, speed_rad_s: float,
 
 
 def transit_path(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
-    """Go up to the transit height if lower, across above the target, then down to it."""
-    ref = m.ref
-    here = ref.tcp_world()
-    z_t = max(tr.z_m, float(target_world[2, 3]))
+    """Go up to the transit height if lower, across above the target, then down to it
+    (`paths.transit_route`)."""
     args = (tr.speed_mps, tr.accel_mps2, tr.angular_speed_rad_s, tr.angular_accel_rad_s2)
-    if here[2, 3] < z_t - 1e-4:
-        up = here.copy()
-        up[2, 3] = z_t
-        yield from linear(m, up, *args)
-    above = target_world.copy()
-    above[2, 3] = max(z_t, float(ref.tcp_world()[2, 3]))
-    yield from linear(m, above, *args)
-    yield from linear(m, target_world, *args)
+    for pose in transit_route(m.ref.tcp_world(), target_world, tr.z_m):
+        yield from linear(m, pose, *args)
 
 
 def wait_gripper(m: SimMotion, max_time_s: float = 1.0, min_time_s: float = 0.05) -> Body:
@@ -438,26 +394,6 @@ def close_on(m: SimMotion, target: str, force_n: float | None, max_time_s: float
         still = still + 1 if np.max(np.abs(robot.finger_velocities())) < 2e-3 else 0
         if still >= 6:
             return
-
-
-def _pose(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = rot
-    t[:3, 3] = pos
-    return t
-
-
-def _down(yaw_rad: float) -> np.ndarray:
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-
-
-def _nearest_symmetric_yaw(yaw_rad: float, tcp_world: np.ndarray) -> float:
-    """The parallel gripper is symmetric under a half turn: yaw or yaw + pi, whichever is
-    nearer the current tool yaw."""
-    current = math.atan2(tcp_world[1, 0], tcp_world[0, 0])
-    best = yaw_rad + math.pi * round((current - yaw_rad) / math.pi)
-    return best
 
 
 def _xyz(point: np.ndarray | tuple, z: float | None = None) -> np.ndarray:
@@ -567,8 +503,8 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
                 f"{d_acc:.3f} m, more than the follow-through {follow_through_m:.3f} m")
     seed = robot.commanded_q if q_seed is None else np.asarray(q_seed, float)
     current = robot.fk_tcp_world(seed)
-    yaw = _nearest_symmetric_yaw(math.atan2(u[1], u[0]), current)
-    rot = _down(yaw)
+    yaw = nearest_symmetric_yaw(math.atan2(u[1], u[0]), current)
+    rot = down_rotation(yaw)
     start, end = c - approach_m * u, c + follow_through_m * u
     quat = quat_from_matrix(rot)
     q_start = robot.ik_tcp(start, quat, seed)
@@ -578,7 +514,7 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
     # Kinematic roll-out of the line: joint speeds and limits.
     ref = _Reference(robot, dt_s)
     ref.q, ref.qd = q_start.copy(), np.zeros(6)
-    goal = _pose(start, rot)
+    goal = pose_of(start, rot)
     n = math.ceil(profile.duration / dt_s)
     try:
         for k in range(1, n + 1):
@@ -614,12 +550,12 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
                         commanded_speed_mps=speed_mps,
                         peak_joint_speed_ratio=plan.peak_joint_speed_ratio)
         robot.command_gripper(0.0)
-        yield from _transit_to(m, _pose(plan.start_m, plan.rotation), transit)
+        yield from _transit_to(m, pose_of(plan.start_m, plan.rotation), transit)
         if robot.gripper_opening() > 1e-3:
             yield from wait_gripper(m)
         yield from settle_arm(m, 0.3, 0.005)
         ref = m.ref
-        goal = _pose(plan.start_m, plan.rotation)
+        goal = pose_of(plan.start_m, plan.rotation)
         n = math.ceil(plan.profile.duration / ref.dt)
         speed_before = float(np.linalg.norm(m.tcp_vel))
         for k in range(1, n + 1):
@@ -636,7 +572,7 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
                                     contact_time_s=world.sim_time_s,
                                     contact_tcp_m=m.tcp_pos.copy())
         ref.hold()
-        up = _pose(plan.end_m + np.array([0.0, 0.0, retract_m]), plan.rotation)
+        up = pose_of(plan.end_m + np.array([0.0, 0.0, retract_m]), plan.rotation)
         yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
         yield from settle_arm(m, 0.2)
 
@@ -667,13 +603,13 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
         d = b - a
         if np.linalg.norm(d) < 1e-6:
             raise MotionFailed("push: start and end coincide")
-        yaw = _nearest_symmetric_yaw(math.atan2(d[1], d[0]), m.ref.tcp_world())
-        rot = _down(yaw)
+        yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), m.ref.tcp_world())
+        rot = down_rotation(yaw)
         if robot.ik_tcp(b, quat_from_matrix(rot), m.ref.q) is None:
             raise MotionFailed(f"push: end {np.round(b, 4).tolist()} is unreachable")
         touched: set[str] = set()
         robot.command_gripper(0.0)
-        yield from _transit_to(m, _pose(a, rot), transit)
+        yield from _transit_to(m, pose_of(a, rot), transit)
         if robot.gripper_opening() > 1e-3:
             yield from wait_gripper(m)
 
@@ -681,9 +617,9 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
             touched.update(m.piece_contacts())
             return False
 
-        yield from linear(m, _pose(b, rot), speed_mps, accel_mps2, stop_when=record)
+        yield from linear(m, pose_of(b, rot), speed_mps, accel_mps2, stop_when=record)
         m.result["touched"] = sorted(touched)
-        yield from linear(m, _pose(b + np.array([0.0, 0.0, max(0.0, transit.z_m - b[2])]),
+        yield from linear(m, pose_of(b + np.array([0.0, 0.0, max(0.0, transit.z_m - b[2])]),
                                    rot), transit.speed_mps, transit.accel_mps2)
         yield from settle_arm(m, 0.2)
 
@@ -718,8 +654,9 @@ def _target_under(world: World, tcp_world: np.ndarray, radius_m: float = 0.012) 
 
 
 def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: float,
-         opening_m: float, force_n: float | None = None, approach_m: float = 0.08,
-         descent_speed_mps: float = 0.05, descent_accel_mps2: float = 0.5,
+         opening_m: float, force_n: float | None = None, approach_m: float = PICK_APPROACH_M,
+         descent_speed_mps: float = DESCENT_SPEED_MPS,
+         descent_accel_mps2: float = DESCENT_ACCEL_MPS2,
          transit: Transit = DEFAULT_TRANSIT,
          on_grasp: Callable[[SimMotion], None] | None = None) -> SimMotion:
     """Pick the piece under `grasp_pos` (TCP position at the grasp, world): approach above,
@@ -748,10 +685,10 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
         if not 0.0 < opening_m <= robot.gripper.stroke_m:
             raise MotionFailed(f"pick: opening {opening_m:.4f} m outside (0, "
                                f"{robot.gripper.stroke_m:.3f}] m")
-        yaw = _nearest_symmetric_yaw(grasp_yaw_rad, m.ref.tcp_world())
-        rot = _down(yaw)
+        yaw = nearest_symmetric_yaw(grasp_yaw_rad, m.ref.tcp_world())
+        rot = down_rotation(yaw)
         quat = quat_from_matrix(rot)
-        above = _pose(g + np.array([0.0, 0.0, approach_m]), rot)
+        above = pose_of(g + np.array([0.0, 0.0, approach_m]), rot)
         if robot.ik_tcp(g, quat, m.ref.q) is None:
             raise MotionFailed(f"pick: grasp {np.round(g, 4).tolist()} is unreachable")
         robot.command_gripper(opening_m)
@@ -763,7 +700,7 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
             raise MotionFailed(f"pick: no piece under the grasp point "
                                f"{np.round(g[:2], 4).tolist()}")
         m.result["target"] = target
-        lift = _pose(g + np.array([0.0, 0.0, max(approach_m, transit.z_m - g[2])]), rot)
+        lift = pose_of(g + np.array([0.0, 0.0, max(approach_m, transit.z_m - g[2])]), rot)
         neighbour: list[str] = []
 
         def touches_neighbour() -> bool:
@@ -771,7 +708,7 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
             neighbour.extend(others)
             return bool(others)
 
-        stopped = yield from linear(m, _pose(g, rot), descent_speed_mps, descent_accel_mps2,
+        stopped = yield from linear(m, pose_of(g, rot), descent_speed_mps, descent_accel_mps2,
                                     stop_when=touches_neighbour)
         if stopped:
             yield from decelerate(m, 2.0, 8.0)
@@ -821,7 +758,7 @@ def place(world: World, robot: SimRobot, place_pos: np.ndarray,
         if letter is None:
             raise MotionFailed("place: nothing is held")
         rot = m.ref.tcp_world()[:3, :3]
-        yield from _transit_to(m, _pose(target_pos, rot), transit)
+        yield from _transit_to(m, pose_of(target_pos, rot), transit)
         yield from settle_arm(m, 0.2, 0.01)
         robot.release()
         opening = robot.gripper_opening() + 0.02 if release_opening_m is None \
@@ -829,7 +766,7 @@ def place(world: World, robot: SimRobot, place_pos: np.ndarray,
         robot.command_gripper(min(opening, robot.gripper.stroke_m))
         yield from wait_gripper(m, 0.5)
         m.result["piece"] = letter
-        up = _pose(target_pos + np.array([0.0, 0.0, max(0.0, transit.z_m - target_pos[2])]),
+        up = pose_of(target_pos + np.array([0.0, 0.0, max(0.0, transit.z_m - target_pos[2])]),
                    rot)
         yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
         yield from settle_arm(m, 0.2)

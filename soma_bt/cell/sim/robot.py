@@ -137,12 +137,10 @@ class SimRobot:
         target = np.eye(4)
         target[:3, :3] = np.diag([1.0, -1.0, -1.0])
         target[:3, 3] = self.base_pose[:3, 3] + (0.0, 0.40, 0.30)
-        sols = ur5.ik_all(self._base_inv @ target, self.params, self.tcp_offset)
-        elbow_up = [q for q in sols if -math.pi < q[1] < 0.0 < q[2] and q[4] < 0.0]
-        pool = elbow_up or sols
-        if not pool:
+        q = ur5.elbow_up(self._base_inv @ target, self.params, self.tcp_offset)
+        if q is None:
             return np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
-        return min(pool, key=lambda q: float(np.sum(q**2)))
+        return q
 
     def reset_joints(self, q: np.ndarray, opening_m: float | None = None) -> None:
         """Set-up only: put the arm (and the fingers) at rest at q and hold it there."""

@@ -47,8 +47,11 @@ from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
+    DESCENT_ACCEL_MPS2,
+    DESCENT_SPEED_MPS,
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
+    PICK_APPROACH_M,
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
     TRANSIT_ACCEL_MPS2,
@@ -58,6 +61,10 @@ from soma_bt.cell.paths import (
     checked_place,
     checked_push,
     checked_strike,
+    down_rotation,
+    nearest_symmetric_yaw,
+    pose_of,
+    transit_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
@@ -72,9 +79,6 @@ from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
-PICK_APPROACH_M = 0.08
-DESCENT_SPEED_MPS = 0.05
-DESCENT_ACCEL_MPS2 = 0.5
 STOP_ACCEL_MPS2 = 3.0            # stopL deceleration of cancel() / stop()
 POSITION_TOL_M = 1e-3
 ANGLE_TOL_RAD = 5e-3
@@ -131,20 +135,6 @@ def dashboard_stop(host: str, port: int = 29999, timeout_s: float = 0.5) -> str 
             return s.recv(256).decode("utf-8", "replace").strip()
     except OSError:
         return None
-
-
-def down_rotation(yaw_rad: float) -> np.ndarray:
-    """World rotation of the TCP pointing down (tool z = -world z), finger axis at yaw."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-
-
-def pose_of(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """4x4 transform of a position and a rotation."""
-    t = np.eye(4)
-    t[:3, :3] = rotation
-    t[:3, 3] = position
-    return t
 
 
 def ur_pose(t: np.ndarray) -> list[float]:
@@ -522,34 +512,20 @@ class UrCell:
         snap = self._snap or self._checked_state()
         return self.base_pose @ matrix_of(snap.tcp_pose)
 
-    def _nearest_yaw(self, yaw_rad: float) -> float:
-        """yaw or yaw + pi (the gripper is symmetric), whichever is nearer the tool's yaw."""
-        current = self._world_tcp()
-        now = math.atan2(current[1, 0], current[0, 0])
-        return yaw_rad + math.pi * round((now - yaw_rad) / math.pi)
-
     def _linear(self, target_world: np.ndarray, speed: float, accel: float,
                 label: str) -> _Move:
         return _Move("linear", target_world, speed, accel, label,
                      base_target=self._base_inv @ target_world)
 
+    def _symmetric_yaw(self, yaw_rad: float) -> float:
+        return nearest_symmetric_yaw(yaw_rad, self._world_tcp())
+
     def _transit(self, target_world: np.ndarray, label: str) -> list[_Move | _Grip]:
         """Up to the transit height if lower, across above the target, down to it."""
-        here = self._world_tcp()
-        z_t = max(TRANSIT_Z_M, float(target_world[2, 3]))
-        steps: list[_Move | _Grip] = []
-        if here[2, 3] < z_t - 1e-4:
-            up = here.copy()
-            up[2, 3] = z_t
-            steps.append(self._linear(up, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
-                                      f"{label}: up to the transit height"))
-        above = target_world.copy()
-        above[2, 3] = max(z_t, float(here[2, 3]))
-        steps.append(self._linear(above, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
-                                  f"{label}: across"))
-        steps.append(self._linear(target_world, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
-                                  f"{label}: down"))
-        return steps
+        route = transit_route(self._world_tcp(), target_world)
+        names = ["down", "across", "up to the transit height"][:len(route)][::-1]
+        return [self._linear(pose, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, f"{label}: {name}")
+                for pose, name in zip(route, names, strict=True)]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:
         """Refusal reason when a linear target is outside the envelope box or unreachable."""
@@ -635,7 +611,7 @@ class UrCell:
         if contact[2] < self._min_tcp_z():
             return self._refused("strike", f"strike: TCP height {contact[2]:.4f} m puts the "
                                  f"fingertips into the table (minimum {self._min_tcp_z():.4f} m)")
-        rot = down_rotation(self._nearest_yaw(math.atan2(d[1], d[0])))
+        rot = down_rotation(self._symmetric_yaw(math.atan2(d[1], d[0])))
         start, end = pose_of(waypoints[0], rot), pose_of(waypoints[2], rot)
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
         steps += self._transit(start, "strike")
@@ -654,7 +630,7 @@ class UrCell:
         b = np.array([end[0], end[1], tcp_z])
         if np.linalg.norm(b - a) < 1e-6:
             return self._refused("push", "push: start and end coincide")
-        rot = down_rotation(self._nearest_yaw(math.atan2(b[1] - a[1], b[0] - a[0])))
+        rot = down_rotation(self._symmetric_yaw(math.atan2(b[1] - a[1], b[0] - a[0])))
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
         steps += self._transit(pose_of(a, rot), "push")
         steps.append(self._linear(pose_of(b, rot), speed_mps, PUSH_ACCEL_MPS2, "push line"))
@@ -682,7 +658,7 @@ class UrCell:
         if not 0.0 < opening_m <= self.geometry.stroke_m:
             return self._refused("pick", f"pick: opening {opening_m:.4f} m outside (0, "
                                  f"{self.geometry.stroke_m:.3f}] m", piece)
-        rot = down_rotation(self._nearest_yaw(yaw_rad))
+        rot = down_rotation(self._symmetric_yaw(yaw_rad))
         above = pose_of(grasp + np.array([0.0, 0.0, PICK_APPROACH_M]), rot)
         lift = pose_of(grasp + np.array([0.0, 0.0, max(PICK_APPROACH_M,
                                                        TRANSIT_Z_M - grasp[2])]), rot)

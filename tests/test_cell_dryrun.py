@@ -1,0 +1,77 @@
+"""The dry-run cell: it moves nothing, refuses what the envelope refuses, ends when the plan
+cannot progress, and estimates each motion's duration as the simulated cell takes it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.dryrun import DryRunCell
+from soma_bt.cell.safety import SafetyError
+from soma_bt.cell.sim.cell import SimCell
+from soma_bt.soma.formation import load_formation
+
+
+def test_dry_run_cell_moves_nothing_and_estimates_durations() -> None:
+    cfg = CellConfig()
+    cell = DryRunCell(cfg, load_formation("three-a"))
+    try:
+        before = cell.world.blocks()
+        frame = cell.capture()
+        assert frame.rgb.shape == (cfg.camera.height_px, cfg.camera.width_px, 3)
+        assert (frame.depth_m > 0).mean() > 0.5
+        m = cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+        assert m.poll() is MotionStatus.SUCCEEDED and cell.robot_time_s > 0.5
+        assert np.allclose(cell.tcp_position()[:2], [0.05, 0.4])
+        pick = cell.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
+        assert pick.poll() is MotionStatus.SUCCEEDED
+        assert cell.place().poll() is MotionStatus.SUCCEEDED
+        with pytest.raises(SafetyError):
+            cell.strike(np.array([0.0, 0.45, 0.01]), np.array([1.0, 0.0, 0.0]), 5.0)
+        # nothing moved; the placed V left the rendered table, as if carried to the bin
+        assert cell.world.blocks() == [b for b in before if b["piece"] != "V"]
+        assert any("would push" in line for line in cell.log)
+        # a cancelled motion takes no time and leaves the TCP where it was
+        t, tcp = cell.robot_time_s, cell.tcp_position()
+        cell.move_to_scan().cancel()
+        assert cell.robot_time_s == t and np.allclose(cell.tcp_position(), tcp)
+        # a push repeating the previous one (no pick in between) ends the dry run
+        cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+        with pytest.raises(CellFault, match="repeats the previous one"):
+            cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+    finally:
+        cell.close()
+
+
+def test_dry_run_durations_match_the_simulated_arm() -> None:
+    """The same commands on the simulated cell and in a dry run: every arm motion's estimate is
+    within 3 % of the simulated arm's time (the routes, the rotation-limited legs and the
+    joint moves to the scan pose as the sim moves; before, scan moves were timed as straight
+    lines and came out 30 % short). The pieces sit far from these motions."""
+    cfg = CellConfig()
+    far_away = load_formation("three-a")
+    sim, dry = SimCell(cfg, far_away, seed=0), DryRunCell(cfg, far_away)
+    commands = [
+        ("push", lambda c: c.push(np.array([-0.18, 0.31, 0.01]), np.array([-0.18, 0.40, 0.01]),
+                                  0.08)),
+        ("scan", lambda c: c.move_to_scan()),
+        ("push", lambda c: c.push(np.array([0.17, 0.58, 0.01]), np.array([0.10, 0.58, 0.01]),
+                                  0.08)),
+        ("strike", lambda c: c.strike(np.array([-0.15, 0.33, 0.03]), np.array([0.3, 1.0, 0.0]),
+                                      0.6)),
+        ("scan", lambda c: c.move_to_scan()),
+    ]
+    try:
+        for kind, command in commands:
+            t0 = sim.robot_time_s
+            assert command(sim).run() is MotionStatus.SUCCEEDED
+            sim_s = sim.robot_time_s - t0
+            motion = command(dry)
+            assert motion.poll() is MotionStatus.SUCCEEDED
+            assert motion.duration_s == pytest.approx(sim_s, rel=0.03), kind
+            assert np.linalg.norm(dry.tcp_position() - sim.tcp_position()) < 0.005, kind
+    finally:
+        sim.close()
+        dry.close()
