@@ -296,10 +296,11 @@ class Progress:
 
 
 @contextmanager
-def _sigterm_raises() -> Iterator[None]:
-    """While inside, SIGTERM raises Terminated (so the summary still gets written)."""
+def sigterm_raises(exception: type[BaseException] = Terminated) -> Iterator[None]:
+    """While inside (main thread only), SIGTERM raises `exception` (so whatever the code
+    inside writes on the way out still gets written)."""
     def handler(signum: int, frame: Any) -> None:
-        raise Terminated()
+        raise exception()
 
     try:
         previous = signal.signal(signal.SIGTERM, handler)
@@ -374,7 +375,7 @@ def run(options: RunOptions, out: TextIO | None = None,
         if recorder is not None:
             tree_logger = TreeLogger(recorder, root)
             tree.visitors.append(tree_logger.visitor)
-        with _sigterm_raises():
+        with sigterm_raises():
             for _ in range(options.max_ticks):
                 tree.tick()
                 ctx.stats.ticks += 1

@@ -7,6 +7,7 @@ import argparse
 import csv
 import json
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -224,6 +225,21 @@ def test_interrupted_campaign_resumes_where_it_stopped(tmp_path: Path) -> None:
     rows = load_rows(tmp_path / "results.jsonl")
     assert sorted(rows) == sorted(j.key for j in jobs)
     assert all(r["success"] for r in rows.values())
+
+
+def test_sigterm_stops_a_campaign_like_ctrl_c(tmp_path: Path) -> None:
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(3)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    settings = Settings(tmp_path, runner="test_bench_campaign:quick_run")
+    before = signal.getsignal(signal.SIGTERM)
+
+    def terminate(row: dict) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)  # `kill` right after the first row was written
+
+    first = run_campaign(jobs, settings, 1, on_row=terminate)
+    assert first.interrupted and len(first.new_rows) == 1
+    assert len(load_rows(tmp_path / "results.jsonl")) == 1
+    assert signal.getsignal(signal.SIGTERM) == before      # the handler is put back
 
 
 def params_run(options: object) -> object:

@@ -6,6 +6,7 @@ from soma_bt.soma.distance import (
     PieceGeometry,
     clusters,
     cube_distance,
+    group,
     isolated,
     piece_distance,
     quaternion_matrix,
@@ -64,3 +65,9 @@ def test_clusters_and_isolated():
 def test_quaternion_matrix():
     q = [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)]
     assert np.allclose(quaternion_matrix(q), rz(45))
+
+
+def test_grouping_of_a_pair_graph():
+    assert group(list("ABCDE"), [("A", "B"), ("B", "C"), ("D", "E")]) == \
+        [["A", "B", "C"], ["D", "E"]]
+    assert group(list("ABC"), []) == [["A"], ["B"], ["C"]]

@@ -13,7 +13,6 @@ from soma_bt.physics.params import nominal_params
 from soma_bt.soma.distance import piece_distance
 from soma_bt.vision.contacts import (
     find_contacts,
-    group,
     raster_pitch_for,
     thick_radius_cells,
 )
@@ -55,12 +54,6 @@ def test_grown_footprints_overlap_exactly_below_the_clearance(axis):
         result = find_contacts(grid, {"L": a, "T": b}, C)
         assert bool(result.overlaps) == (d * pitch <= C + 1e-12), d
         assert result.isolated == ([] if d * pitch <= C + 1e-12 else ["L", "T"])
-
-
-def test_grouping_of_the_overlap_graph():
-    assert group(list("ABCDE"), [("A", "B"), ("B", "C"), ("D", "E")]) == \
-        [["A", "B", "C"], ["D", "E"]]
-    assert group(list("ABC"), []) == [["A"], ["B"], ["C"]]
 
 
 def _pair_world(gap_m: float, yaw: float, shift: float = 0.0) -> SimWorld:

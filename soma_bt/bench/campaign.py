@@ -526,23 +526,6 @@ def _child_env(concurrency: int) -> Iterator[None]:
                 os.environ[k] = v
 
 
-@contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    """While inside (main thread only), SIGTERM acts like Ctrl-C."""
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt()
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None = None,
                  stream: TextIO | None = None, retry_errors: bool = False,
                  on_row: Callable[[dict], None] | None = None,
@@ -605,8 +588,10 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
         w.process.join(5)
         w.conn.close()
 
+    from soma_bt.run import sigterm_raises
+
     try:
-        with _sigterm_interrupts():
+        with sigterm_raises(KeyboardInterrupt):
             for _ in range(n_workers):
                 spawn()
             while pending or any(w.job is not None for w in workers.values()):

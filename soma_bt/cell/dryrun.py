@@ -53,7 +53,7 @@ from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.robot import ur5
-from soma_bt.soma.formation import Formation, piece_poses_world
+from soma_bt.soma.formation import Formation
 
 LOGGER = logging.getLogger("soma_bt.dryrun")
 
@@ -130,7 +130,7 @@ class DryRunCell:
         self.envelope = SafetyEnvelope.from_config(config)
         self.world = SimWorld(config, params or nominal_params(config))
         if formation is not None:
-            self._place(formation)
+            self.world.place_formation(formation)
         self.world.settle(settle_time_s)
         self.log: list[str] = []
         self._robot_time_s = 0.0
@@ -149,14 +149,6 @@ class DryRunCell:
         self._held: str | None = None
         self._last_push: tuple[np.ndarray, np.ndarray] | None = None
         self._tcp_to_camera = np.linalg.inv(self._tcp_offset) @ config.camera_in_flange()
-
-    def _place(self, f: Formation) -> None:
-        cfg = self.config
-        size = f.cube_size_m or cfg.task.cube_size_m
-        centre = f.centre_xy_m or tuple(cfg.workspace_centre_m())
-        for letter, (pos, quat) in piece_poses_world(f, size, centre,
-                                                     math.radians(f.yaw_deg)).items():
-            self.world.add_piece(letter, pos, quat, pitch_m=size + f.gap_m)
 
     # --- Cell interface ---------------------------------------------------------------------
     @property

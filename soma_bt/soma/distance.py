@@ -133,9 +133,8 @@ def pairwise_distances(pieces: list[PieceGeometry]) -> dict[tuple[str, str], flo
             for a, b in combinations(pieces, 2)}
 
 
-def clusters(pieces: list[PieceGeometry], clearance_m: float) -> list[list[str]]:
-    """Connected groups of pieces closer than the clearance; singletons are isolated pieces."""
-    letters = [p.letter for p in pieces]
+def group(letters: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
+    """Connected groups of `letters` under the edges `pairs`, largest first, each sorted."""
     parent = {k: k for k in letters}
 
     def root(k: str) -> str:
@@ -144,13 +143,18 @@ def clusters(pieces: list[PieceGeometry], clearance_m: float) -> list[list[str]]
             k = parent[k]
         return k
 
-    for (a, b), d in pairwise_distances(pieces).items():
-        if d < clearance_m:
-            parent[root(a)] = root(b)
+    for a, b in pairs:
+        parent[root(a)] = root(b)
     groups: dict[str, list[str]] = {}
     for k in letters:
         groups.setdefault(root(k), []).append(k)
     return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
+
+
+def clusters(pieces: list[PieceGeometry], clearance_m: float) -> list[list[str]]:
+    """Connected groups of pieces closer than the clearance; singletons are isolated pieces."""
+    return group([p.letter for p in pieces],
+                 [pair for pair, d in pairwise_distances(pieces).items() if d < clearance_m])
 
 
 def isolated(pieces: list[PieceGeometry], clearance_m: float) -> list[str]:

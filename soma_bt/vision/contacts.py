@@ -29,6 +29,7 @@ from itertools import combinations
 import cv2
 import numpy as np
 
+from soma_bt.soma.distance import group
 from soma_bt.vision.raster import Footprint, TableGrid
 
 
@@ -136,24 +137,6 @@ def _overlap(a: _Grown, b: _Grown) -> tuple[int, int, np.ndarray] | None:
     if not both.any():
         return None
     return r0, c0, both
-
-
-def group(letters: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
-    """Connected groups of `letters` under the edges `pairs`, largest first, each sorted."""
-    parent = {k: k for k in letters}
-
-    def root(k: str) -> str:
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
-
-    for a, b in pairs:
-        parent[root(a)] = root(b)
-    groups: dict[str, list[str]] = {}
-    for k in letters:
-        groups.setdefault(root(k), []).append(k)
-    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
 
 
 def find_contacts(grid: TableGrid, footprints: dict[str, Footprint],

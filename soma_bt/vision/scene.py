@@ -22,13 +22,13 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
+from soma_bt.soma.distance import group
 from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.arrows import PushArrow, push_arrow
 from soma_bt.vision.contacts import (
     ContactResult,
     Overlap,
     find_contacts,
-    group,
     raster_pitch_for,
 )
 from soma_bt.vision.overlay import draw_overlays

@@ -43,7 +43,7 @@ from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, draw_true_params
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.formation import Formation, piece_poses_world
+from soma_bt.soma.formation import Formation
 
 
 @dataclass
@@ -163,15 +163,7 @@ class SimCell:
     # --- set-up ---------------------------------------------------------------------------
     def place_formation(self, f: Formation) -> None:
         """Create the formation's pieces on the table (set-up only, before any motion)."""
-        cfg = self.config
-        size = f.cube_size_m or cfg.task.cube_size_m
-        if abs(size - cfg.task.cube_size_m) > 1e-9:
-            raise ValueError(f"{f.source}: cube_size {size} differs from the cell's "
-                             f"{cfg.task.cube_size_m}")
-        centre = f.centre_xy_m or tuple(cfg.workspace_centre_m())
-        poses = piece_poses_world(f, size, centre, math.radians(f.yaw_deg))
-        for letter, (pos, quat) in poses.items():
-            self.world.add_piece(letter, pos, quat, pitch_m=size + f.gap_m)
+        self.world.place_formation(f)
 
     # --- Cell interface ---------------------------------------------------------------------
     @property

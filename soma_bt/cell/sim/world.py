@@ -14,6 +14,7 @@ e_pg / sqrt(e_pp); table restitution 0 (pieces do not bounce on the cloth).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +23,7 @@ import pybullet as p
 from soma_bt.cell.config import CellConfig
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.distance import PieceGeometry, quaternion_matrix
+from soma_bt.soma.formation import Formation, piece_poses_world
 from soma_bt.soma.pieces import PIECES
 
 TABLE_THICKNESS_M = 0.04
@@ -145,6 +147,19 @@ class SimWorld:
         p.changeDynamics(body, -1, lateralFriction=0.8, restitution=0.0,
                          physicsClientId=self.client)
         return body
+
+    def place_formation(self, f: Formation) -> None:
+        """Create the formation's pieces on the table where its file puts them (at its centre,
+        default the workspace centre, and yaw); set-up only. Refuses a formation whose cube
+        size is not the cell's."""
+        size = f.cube_size_m or self.cfg.task.cube_size_m
+        if abs(size - self.cfg.task.cube_size_m) > 1e-9:
+            raise ValueError(f"{f.source}: cube_size {size} differs from the cell's "
+                             f"{self.cfg.task.cube_size_m}")
+        centre = f.centre_xy_m or tuple(self.cfg.workspace_centre_m())
+        for letter, (pos, quat) in piece_poses_world(f, size, centre,
+                                                     math.radians(f.yaw_deg)).items():
+            self.add_piece(letter, pos, quat, pitch_m=size + f.gap_m)
 
     def add_piece(self, letter: str, position_m: np.ndarray, quaternion_xyzw: np.ndarray,
                   pitch_m: float | None = None) -> int:

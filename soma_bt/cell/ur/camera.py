@@ -142,20 +142,13 @@ class SimulatedCamera:
     """Renders a settled pybullet world of a formation (tests of the `ur` backend)."""
 
     def __init__(self, config: CellConfig, formation: Any | None = None) -> None:
-        import math
-
         from soma_bt.cell.sim.world import SimWorld
         from soma_bt.physics.params import nominal_params
-        from soma_bt.soma.formation import piece_poses_world
 
         self.config = config
         self.world = SimWorld(config, nominal_params(config))
         if formation is not None:
-            size = formation.cube_size_m or config.task.cube_size_m
-            centre = formation.centre_xy_m or tuple(config.workspace_centre_m())
-            for letter, (pos, quat) in piece_poses_world(
-                    formation, size, centre, math.radians(formation.yaw_deg)).items():
-                self.world.add_piece(letter, pos, quat, pitch_m=size + formation.gap_m)
+            self.world.place_formation(formation)
         self.world.settle(1.0)
         self.captures = 0
 

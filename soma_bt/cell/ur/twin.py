@@ -25,7 +25,7 @@ from soma_bt.cell.ur.connection import RobotSnapshot
 from soma_bt.cell.ur.gripper import GripperReading
 from soma_bt.physics.params import nominal_params
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.formation import Formation, piece_poses_world
+from soma_bt.soma.formation import Formation
 
 MAX_CATCH_UP_S = 0.5       # physics run per observation at most (the arm is still otherwise)
 MIN_GRIP_TIME_S = 0.1      # a gripper move lasts at least this long
@@ -101,11 +101,7 @@ class DigitalTwin:
                               config.gripper_geometry(), config.camera_in_flange())
         self.world.apply_gripper_contact(self.robot.body_id, self.robot.link_ids)
         if formation is not None:
-            size = formation.cube_size_m or config.task.cube_size_m
-            centre = formation.centre_xy_m or tuple(config.workspace_centre_m())
-            for letter, (pos, quat) in piece_poses_world(
-                    formation, size, centre, math.radians(formation.yaw_deg)).items():
-                self.world.add_piece(letter, pos, quat, pitch_m=size + formation.gap_m)
+            self.world.place_formation(formation)
         self.world.settle(1.0)
         self.gripper = TwinGripper(self)
         self.placed: list[str] = []
