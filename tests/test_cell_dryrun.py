@@ -75,3 +75,34 @@ def test_dry_run_durations_match_the_simulated_arm() -> None:
     finally:
         sim.close()
         dry.close()
+
+
+def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
+    """A pose inside the envelope box but beyond the UR5's reach, and a pick or a strike that
+    would put the fingertips into the table: both the simulated cell and the dry run refuse
+    them (FAILED at the first poll, the same reason), and in the dry run nothing happens."""
+    cfg = CellConfig()
+    sim, dry = SimCell(cfg, load_formation("three-a"), seed=0), DryRunCell(cfg)
+    far = (np.array([0.45, 0.72, 0.01]), np.array([0.52, 0.72, 0.01]))   # in the box
+    try:
+        assert sim.push(*far, 0.08).run() is MotionStatus.FAILED
+        t0, tcp0 = dry.robot_time_s, dry.tcp_position()
+        motion = dry.push(*far, 0.08)
+        assert motion.poll() is MotionStatus.FAILED and "is unreachable" in motion.error
+        assert dry.robot_time_s == t0 and np.allclose(dry.tcp_position(), tcp0)
+        assert any(line.endswith("is unreachable") and "refused: push" in line
+                   for line in dry.log)
+        low = np.array([0.0, 0.45, 0.005])                 # fingertips 5 mm under the table
+        for cell in (sim, dry):
+            pick = cell.pick("V", low, 0.0, 0.05)
+            status = pick.run() if cell is sim else pick.poll()
+            assert status is MotionStatus.FAILED and "into the table" in pick.error
+            strike = cell.strike(low, np.array([1.0, 0.0, 0.0]), 0.5)
+            status = strike.run() if cell is sim else strike.poll()
+            assert status is MotionStatus.FAILED and "into the table" in strike.error
+        # the refused pick holds nothing: the next pick is planned, not refused as "holding"
+        ok = dry.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
+        assert ok.poll() is MotionStatus.SUCCEEDED
+    finally:
+        sim.close()
+        dry.close()

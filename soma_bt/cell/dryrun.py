@@ -43,6 +43,7 @@ from soma_bt.cell.paths import (
     checked_push,
     checked_strike,
     down_rotation,
+    into_the_table,
     linear_profile,
     nearest_symmetric_yaw,
     pose_of,
@@ -67,6 +68,7 @@ class MoveTime:
 
     pose: np.ndarray
     duration_s: float = 0.0
+    legs: list[np.ndarray] = field(default_factory=list)   # where each linear leg ends
 
     def linear(self, target_world: np.ndarray, speed_mps: float = TRANSIT_SPEED_MPS,
                accel_mps2: float = TRANSIT_ACCEL_MPS2) -> MoveTime:
@@ -74,6 +76,7 @@ class MoveTime:
         profile = linear_profile(self.pose, target_world, speed_mps, accel_mps2)
         self.duration_s += 0.0 if profile is None else profile.duration
         self.pose = np.array(target_world, float)
+        self.legs.append(self.pose)
         return self
 
     def transit(self, target_world: np.ndarray) -> MoveTime:
@@ -98,13 +101,17 @@ class DryRunMotion:
     duration_s: float
     end_pose: np.ndarray               # 4x4 world TCP pose the motion ends at
     piece: str | None = None
-    end_q: np.ndarray | None = None    # joints it ends at, when it is a joint move
+    end_q: np.ndarray | None = None    # the arm's joints where it ends
     error: str | None = None
     result: dict = field(default_factory=dict)
     status: MotionStatus = MotionStatus.RUNNING
 
     def poll(self) -> MotionStatus:
-        """Finish: the robot time advances by the estimated duration."""
+        """Finish: the robot time advances by the estimated duration; a refused motion (its
+        `error` set: the arm could not make it) FAILS and nothing happens."""
+        if self.status is MotionStatus.RUNNING and self.error is not None:
+            self.status = MotionStatus.FAILED
+            self.cell._not_done(self, f"refused: {self.error}")
         if self.status is MotionStatus.RUNNING:
             self.status = MotionStatus.SUCCEEDED
             self.result = {"duration_s": self.duration_s}
@@ -116,7 +123,7 @@ class DryRunMotion:
         if self.status is MotionStatus.RUNNING:
             self.status = MotionStatus.FAILED
             self.error = "cancelled"
-            self.cell._note(f"cancelled: {self.description}")
+            self.cell._not_done(self, f"cancelled: {self.description}")
 
 
 class DryRunCell:
@@ -136,7 +143,8 @@ class DryRunCell:
         self._robot_time_s = 0.0
         self._base_inv = np.linalg.inv(pose_matrix(config.robot.base_position_m,
                                                    [0.0, 0.0, config.robot.base_yaw_deg]))
-        self._tcp_offset = config.gripper_geometry().tcp_transform()
+        self._geometry = config.gripper_geometry()
+        self._tcp_offset = self._geometry.tcp_transform()
         scan = config.scan_tcp_pose()
         seed = ur5.elbow_up(self._base_inv @ scan, tool_offset=self._tcp_offset)
         q_scan = None if seed is None else ur5.ik(self._base_inv @ scan, seed,
@@ -186,12 +194,14 @@ class DryRunCell:
         """Would strike through the contact point (checked against the strike caps)."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
         contact, d, points = path.contact_m, path.direction, path.waypoints
+        low = into_the_table("strike", float(contact[2]), self._geometry)
         rot = self._down(math.atan2(d[1], d[0]))
         t = MoveTime(self._pose).transit(pose_of(points[0], rot))
         t.linear(pose_of(points[2], rot), speed_mps, path.accel_mps2)
         t.linear(pose_of(points[3], rot))
         return self._motion("strike", f"strike {np.round(contact, 3).tolist()} towards "
-                                      f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t)
+                                      f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t,
+                            refused=low)
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
         """Would push along start -> end (a push repeating the previous one, with no pick in
@@ -206,7 +216,7 @@ class DryRunCell:
                             "in a dry run, so the plan cannot progress); every distinct motion "
                             "has been planned and logged")
         self._last_push = (start.copy(), end.copy())
-        tcp_z = PUSH_HEIGHT_M + self.config.gripper_geometry().tcp_above_tip_m
+        tcp_z = PUSH_HEIGHT_M + self._geometry.tcp_above_tip_m
         a, b = np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z])
         rot = self._down(math.atan2(b[1] - a[1], b[0] - a[0]))
         t = MoveTime(self._pose).transit(pose_of(a, rot))
@@ -221,6 +231,7 @@ class DryRunCell:
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
         _, grasp = checked_pick(self.envelope, grasp_m)
+        low = into_the_table("pick", float(grasp[2]), self._geometry)
         rot = self._down(yaw_rad)
         t = MoveTime(self._pose).transit(pose_of(grasp + [0.0, 0.0, PICK_APPROACH_M], rot))
         t.wait(GRIPPER_TIME_S).linear(pose_of(grasp, rot), DESCENT_SPEED_MPS, DESCENT_ACCEL_MPS2)
@@ -229,7 +240,7 @@ class DryRunCell:
         self._held = piece
         return self._motion("pick", f"pick {piece} at {np.round(grasp, 3).tolist()}, yaw "
                                     f"{math.degrees(yaw_rad):.0f} deg, opening "
-                                    f"{opening_m * 1000:.0f} mm", t, piece)
+                                    f"{opening_m * 1000:.0f} mm", t, piece, refused=low)
 
     def place(self) -> DryRunMotion:
         """Would carry the held piece to the bin and release it."""
@@ -266,18 +277,35 @@ class DryRunCell:
         return self._motion(kind, what, t, end_q=self._scan_q)
 
     def _motion(self, kind: str, description: str, t: MoveTime, piece: str | None = None,
-                end_q: np.ndarray | None = None) -> DryRunMotion:
-        return DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece, end_q)
+                end_q: np.ndarray | None = None, refused: str | None = None) -> DryRunMotion:
+        """The motion of these legs; refused (FAILED at its first poll, as the simulated and
+        the real cell refuse it) when `refused` says why or a leg ends where the arm cannot
+        reach, following the joints leg by leg from where they are."""
+        q = self._q
+        for pose in t.legs:
+            if refused is not None:
+                break
+            q = ur5.ik(self._base_inv @ pose, q, tool_offset=self._tcp_offset)
+            if q is None:
+                refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
+        motion = DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
+                              end_q if end_q is not None else q)
+        motion.error = refused
+        return motion
 
     def _finished(self, motion: DryRunMotion) -> None:
         self._robot_time_s += motion.duration_s
         self._pose = motion.end_pose.copy()
         if motion.end_q is not None:
             self._q = motion.end_q.copy()
-        else:                  # the joints a Cartesian motion ends at: the IK nearest the last
-            q = ur5.ik(self._base_inv @ self._pose, self._q, tool_offset=self._tcp_offset)
-            self._q = self._q if q is None else q
         self._note(f"would {motion.description} ({motion.duration_s:.2f} s)")
+
+    def _not_done(self, motion: DryRunMotion, text: str) -> None:
+        """A motion refused or cancelled before it ran: nothing happened (a pick holds
+        nothing)."""
+        if motion.kind == "pick" and self._held == motion.piece:
+            self._held = None
+        self._note(text)
 
     def _note(self, text: str) -> None:
         line = f"[{self._robot_time_s:8.2f} s] {text}"

@@ -15,6 +15,7 @@ import numpy as np
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.robot import ur5
+from soma_bt.robot.gripper import GripperGeometry
 
 # Transits (and the lifts of pushes, picks and places) on every backend run at, and are
 # envelope-checked at, these; the real cell's moveL / moveJ and the simulated arm alike.
@@ -27,6 +28,7 @@ JOINT_SPEED_RAD_S = 1.5          # joint-space moves (home, scan pose)
 JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
+MIN_TIP_HEIGHT_M = 0.002         # no motion brings the fingertips closer to the table
 MAX_PUSH_LENGTH_M = 0.15         # the farthest a push drives a piece
 PUSH_LIFT_M = 0.08               # the TCP comes down to a push start and leaves from its end
 PICK_APPROACH_M = 0.08           # a pick comes down to this height above its grasp point...
@@ -92,6 +94,21 @@ def linear_profile(here_world: np.ndarray, target_world: np.ndarray, speed_mps: 
         v_u = min(v_u, angular_speed_rad_s / angle)
         a_u = min(a_u, angular_accel_rad_s2 / angle)
     return Trapezoid(1.0, v_u, a_u) if math.isfinite(v_u) else None
+
+
+def min_tcp_z_m(geometry: GripperGeometry) -> float:
+    """The lowest TCP height any motion may go to: fingertips MIN_TIP_HEIGHT_M above the table."""
+    return geometry.tcp_above_tip_m + MIN_TIP_HEIGHT_M
+
+
+def into_the_table(kind: str, tcp_z_m: float, geometry: GripperGeometry) -> str | None:
+    """Why a strike or pick at TCP height `tcp_z_m` is refused (its fingertips would go into
+    the table), or None."""
+    lowest = min_tcp_z_m(geometry)
+    if tcp_z_m >= lowest:
+        return None
+    return (f"{kind}: TCP height {tcp_z_m:.4f} m puts the fingertips into the table "
+            f"(minimum {lowest:.4f} m)")
 
 
 def down_rotation(yaw_rad: float) -> np.ndarray:

@@ -45,6 +45,7 @@ from soma_bt.cell.paths import (
     TRANSIT_Z_M,
     Trapezoid,
     down_rotation,
+    into_the_table,
     linear_profile,
     nearest_symmetric_yaw,
     pose_of,
@@ -406,11 +407,6 @@ def _xyz(point: np.ndarray | tuple, z: float | None = None) -> np.ndarray:
     return out
 
 
-def _min_tcp_z(robot: SimRobot) -> float:
-    """Lowest TCP height keeping the fingertips 2 mm above the table."""
-    return robot.gripper.tcp_above_tip_m + 0.002
-
-
 # ----------------------------------------------------------------------------------------
 # Primitives
 
@@ -490,9 +486,9 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
     u = u / np.linalg.norm(u)
     if speed_mps <= 0 or accel_mps2 <= 0:
         return "strike: speed and acceleration must be positive"
-    if c[2] < _min_tcp_z(robot):
-        return (f"strike: TCP height {c[2]:.4f} m puts the fingertips into the table "
-                f"(minimum {_min_tcp_z(robot):.4f} m)")
+    low = into_the_table("strike", float(c[2]), robot.gripper)
+    if low is not None:
+        return low
     d_acc = speed_mps**2 / (2 * accel_mps2)
     if d_acc > approach_m - STRIKE_MARGIN_M:
         return (f"strike: reaching {speed_mps:.3f} m/s at {accel_mps2:.2f} m/s^2 takes "
@@ -677,9 +673,9 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
     g = _xyz(grasp_pos)
 
     def body(m: SimMotion) -> Body:
-        if g[2] < _min_tcp_z(robot):
-            raise MotionFailed(f"pick: TCP height {g[2]:.4f} m puts the fingertips into the "
-                               f"table (minimum {_min_tcp_z(robot):.4f} m)")
+        low = into_the_table("pick", float(g[2]), robot.gripper)
+        if low is not None:
+            raise MotionFailed(low)
         if robot.held_piece is not None:
             raise MotionFailed(f"pick: already holding {robot.held_piece}")
         if not 0.0 < opening_m <= robot.gripper.stroke_m:

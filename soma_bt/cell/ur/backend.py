@@ -62,6 +62,7 @@ from soma_bt.cell.paths import (
     checked_push,
     checked_strike,
     down_rotation,
+    into_the_table,
     nearest_symmetric_yaw,
     pose_of,
     transit_route,
@@ -543,9 +544,6 @@ class UrCell:
                 seed = q
         return None
 
-    def _min_tcp_z(self) -> float:
-        return self.geometry.tcp_above_tip_m + 0.002
-
     def _motion(self, kind: str, steps: list[_Move | _Grip], piece: str | None = None,
                 result: dict | None = None) -> UrMotion:
         refused = self._reachable(steps, kind)
@@ -608,9 +606,9 @@ class UrCell:
         contact, d, waypoints, accel = (path.contact_m, path.direction, path.waypoints,
                                         path.accel_mps2)
         self._checked_state()
-        if contact[2] < self._min_tcp_z():
-            return self._refused("strike", f"strike: TCP height {contact[2]:.4f} m puts the "
-                                 f"fingertips into the table (minimum {self._min_tcp_z():.4f} m)")
+        low = into_the_table("strike", float(contact[2]), self.geometry)
+        if low is not None:
+            return self._refused("strike", low)
         rot = down_rotation(self._symmetric_yaw(math.atan2(d[1], d[0])))
         start, end = pose_of(waypoints[0], rot), pose_of(waypoints[2], rot)
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
@@ -651,10 +649,9 @@ class UrCell:
 
     def _pick_motion(self, piece: str, grasp: np.ndarray, yaw_rad: float,
                      opening_m: float) -> UrMotion:
-        if grasp[2] < self._min_tcp_z():
-            return self._refused("pick", f"pick: TCP height {grasp[2]:.4f} m puts the "
-                                 f"fingertips into the table (minimum {self._min_tcp_z():.4f} m)",
-                                 piece)
+        low = into_the_table("pick", float(grasp[2]), self.geometry)
+        if low is not None:
+            return self._refused("pick", low, piece)
         if not 0.0 < opening_m <= self.geometry.stroke_m:
             return self._refused("pick", f"pick: opening {opening_m:.4f} m outside (0, "
                                  f"{self.geometry.stroke_m:.3f}] m", piece)
