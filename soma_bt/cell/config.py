@@ -245,6 +245,10 @@ class CellConfig:
         """4x4 world pose of the TCP at the scan pose."""
         return pose_matrix(self.scan.tcp_position_m, self.scan.tcp_rpy_deg)
 
+    def robot_base_pose(self) -> np.ndarray:
+        """4x4 world pose of the robot base."""
+        return pose_matrix(self.robot.base_position_m, [0.0, 0.0, self.robot.base_yaw_deg])
+
 
 def rpy_matrix(rpy_deg: list[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of roll, pitch, yaw (degrees; fixed axes x, y, z: R = Rz Ry Rx)."""

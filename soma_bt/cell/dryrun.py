@@ -141,8 +141,7 @@ class DryRunCell:
         self.world.settle(settle_time_s)
         self.log: list[str] = []
         self._robot_time_s = 0.0
-        self._base_inv = np.linalg.inv(pose_matrix(config.robot.base_position_m,
-                                                   [0.0, 0.0, config.robot.base_yaw_deg]))
+        self._base_inv = np.linalg.inv(config.robot_base_pose())
         self._geometry = config.gripper_geometry()
         self._tcp_offset = self._geometry.tcp_transform()
         scan = config.scan_tcp_pose()

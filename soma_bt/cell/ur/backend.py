@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from soma_bt.cell.base import CellFault, MotionStatus
-from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem, pose_matrix
+from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     DESCENT_ACCEL_MPS2,
@@ -355,8 +355,7 @@ class UrCell:
         u = config.ur
         self.geometry = config.gripper_geometry()
         self.tcp_offset = self.geometry.tcp_transform()
-        self.base_pose = pose_matrix(config.robot.base_position_m,
-                                     [0.0, 0.0, config.robot.base_yaw_deg])
+        self.base_pose = config.robot_base_pose()
         self._base_inv = np.linalg.inv(self.base_pose)
         self._tcp_to_camera = np.linalg.inv(self.tcp_offset) @ config.camera_in_flange()
         self.fault: str | None = None
