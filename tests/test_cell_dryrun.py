@@ -78,9 +78,10 @@ def test_dry_run_durations_match_the_simulated_arm() -> None:
 
 
 def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
-    """A pose inside the envelope box but beyond the UR5's reach, and a pick or a strike that
-    would put the fingertips into the table: both the simulated cell and the dry run refuse
-    them (FAILED at the first poll, the same reason), and in the dry run nothing happens."""
+    """A pose inside the envelope box but beyond the UR5's reach, a pick or a strike that
+    would put the fingertips into the table, a strike too fast for a joint: both the
+    simulated cell and the dry run refuse them (FAILED at the first poll, the same reason),
+    and in the dry run nothing happens."""
     cfg = CellConfig()
     sim, dry = SimCell(cfg, load_formation("three-a"), seed=0), DryRunCell(cfg)
     far = (np.array([0.45, 0.72, 0.01]), np.array([0.52, 0.72, 0.01]))   # in the box
@@ -100,6 +101,10 @@ def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
             strike = cell.strike(low, np.array([1.0, 0.0, 0.0]), 0.5)
             status = strike.run() if cell is sim else strike.poll()
             assert status is MotionStatus.FAILED and "into the table" in strike.error
+            # across the front of the base at 1.4 m/s: the base joint would be too fast
+            fast = cell.strike(np.array([0.0, 0.30, 0.03]), np.array([1.0, 0.0, 0.0]), 1.4)
+            status = fast.run() if cell is sim else fast.poll()
+            assert status is MotionStatus.FAILED and "of its speed limit" in fast.error
         # the refused pick holds nothing: the next pick is planned, not refused as "holding"
         ok = dry.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
         assert ok.poll() is MotionStatus.SUCCEEDED

@@ -8,15 +8,21 @@ import math
 import numpy as np
 import pytest
 
+from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import (
     TRANSIT_Z_M,
     Trapezoid,
+    checked_strike,
     down_rotation,
     linear_profile,
     nearest_symmetric_yaw,
     pose_of,
+    strike_joint_speed_ratio,
+    strike_kinematics_problem,
     transit_route,
 )
+from soma_bt.cell.sim.cell import SimCell
 
 
 def _at(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
@@ -66,3 +72,32 @@ def test_trapezoid_durations_and_positions() -> None:
     short = Trapezoid(0.01, 0.5, 1.0)      # never reaches 0.5 m/s: triangular
     assert short.duration == pytest.approx(2 * math.sqrt(0.01 / 1.0))
     assert short.at(short.duration / 2)[0] == pytest.approx(0.005)
+
+
+def test_the_strike_joint_speed_check_agrees_with_the_simulated_arm() -> None:
+    """The kinematic check the real cell and dry-run use, against the simulated arm's own
+    roll-out of the same strike lines (its `peak_joint_speed_ratio`, or its refusal)."""
+    cfg = CellConfig()
+    sim = SimCell(cfg, None, seed=0)
+    base_inv = np.linalg.inv(cfg.robot_base_pose())
+    tool = cfg.gripper_geometry().tcp_transform()
+    strikes = [((-0.15, 0.33, 0.03), (0.3, 1.0, 0.0), 0.6),
+               ((0.15, 0.50, 0.03), (-1.0, 0.2, 0.0), 1.4),
+               ((0.0, 0.30, 0.03), (1.0, 0.0, 0.0), 1.4)]       # too fast for the base joint
+    try:
+        for contact, direction, speed in strikes:
+            path = checked_strike(sim.envelope, np.array(contact), np.array(direction), speed)
+            q = sim.robot.joint_positions()
+            rot = down_rotation(nearest_symmetric_yaw(
+                math.atan2(path.direction[1], path.direction[0]), sim.robot.fk_tcp_world(q)))
+            ratio = strike_joint_speed_ratio(path, rot, base_inv, tool, q)
+            problem = strike_kinematics_problem(path, rot, base_inv, tool, q)
+            motion = sim.strike(np.array(contact), np.array(direction), speed)
+            if motion.run() is MotionStatus.SUCCEEDED:
+                assert ratio == pytest.approx(motion.result["peak_joint_speed_ratio"], rel=0.01)
+                assert problem is None
+            else:
+                assert ratio > 0.98 and problem == motion.error
+            assert sim.move_to_scan().run() is MotionStatus.SUCCEEDED
+    finally:
+        sim.close()

@@ -155,6 +155,11 @@ def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
         cell.pick("V", np.array([0.0, 2.0, 0.02]), 0.0, 0.05)
     unreachable = cell.strike(np.array([0.0, 0.42, 0.01]), np.array([1.0, 0.0, 0.0]), 0.5)
     assert unreachable.poll() is MotionStatus.FAILED and "into the table" in unreachable.error
+    # across the front of the base at 1.4 m/s (inside the strike cap) the base joint would
+    # need about 150 % of its speed: refused, as the simulated arm refuses it
+    too_fast = cell.strike(np.array([0.0, 0.30, 0.03]), np.array([1.0, 0.0, 0.0]), 1.4)
+    assert too_fast.poll() is MotionStatus.FAILED
+    assert "of its speed limit (max 98%)" in too_fast.error
     assert fake_state(fake)["commands"] == sent
 
 

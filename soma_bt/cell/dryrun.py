@@ -47,6 +47,7 @@ from soma_bt.cell.paths import (
     linear_profile,
     nearest_symmetric_yaw,
     pose_of,
+    strike_kinematics_problem,
     transit_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
@@ -193,8 +194,9 @@ class DryRunCell:
         """Would strike through the contact point (checked against the strike caps)."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
         contact, d, points = path.contact_m, path.direction, path.waypoints
-        low = into_the_table("strike", float(contact[2]), self._geometry)
         rot = self._down(math.atan2(d[1], d[0]))
+        low = into_the_table("strike", float(contact[2]), self._geometry) or \
+            strike_kinematics_problem(path, rot, self._base_inv, self._tcp_offset, self._q)
         t = MoveTime(self._pose).transit(pose_of(points[0], rot))
         t.linear(pose_of(points[2], rot), speed_mps, path.accel_mps2)
         t.linear(pose_of(points[3], rot))

@@ -29,6 +29,7 @@ JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
 MIN_TIP_HEIGHT_M = 0.002         # no motion brings the fingertips closer to the table
+MAX_JOINT_SPEED_RATIO = 0.98     # no strike needs more of any joint's speed limit
 MAX_PUSH_LENGTH_M = 0.15         # the farthest a push drives a piece
 PUSH_LIFT_M = 0.08               # the TCP comes down to a push start and leaves from its end
 PICK_APPROACH_M = 0.08           # a pick comes down to this height above its grasp point...
@@ -184,6 +185,53 @@ def strike_path(contact_m: np.ndarray, direction: np.ndarray, speed_mps: float,
     d_acc = speed_mps**2 / (2.0 * accel_mps2)
     return StrikePath(np.asarray(contact_m, float), d, float(speed_mps), float(accel_mps2),
                       approach_m=1.3 * d_acc + 0.03, stop_m=STRIKE_FOLLOW_THROUGH_M + d_acc)
+
+
+def strike_joint_speed_ratio(path: StrikePath, rotation: np.ndarray, base_inv: np.ndarray,
+                             tool_offset: np.ndarray, q_seed: np.ndarray, dt_s: float = 0.004,
+                             params: ur5.UR5Params = ur5.UR5) -> float | None:
+    """The most any UR5 joint needs of its speed limit along the strike line (the TCP at
+    `rotation`, following the strike's profile), the joints followed by IK from the start
+    pose nearest `q_seed`; None when a point of the line is out of the arm's reach. Pure
+    kinematics: the backends that cannot roll the line out on a model arm check with this."""
+    d = path.direction
+    start = path.contact_m - d * path.approach_m
+    profile = Trapezoid(path.approach_m + path.stop_m, path.speed_mps, path.accel_mps2)
+    q = ur5.ik(base_inv @ pose_of(start, rotation), q_seed, params, tool_offset)
+    if q is None:
+        return None
+    qd_max = np.asarray(params.qd_max_rad_s)
+    peak = 0.0
+    for k in range(1, math.ceil(profile.duration / dt_s) + 1):
+        t = min(k * dt_s, profile.duration)
+        q_next = ur5.ik(base_inv @ pose_of(start + profile.at(t)[0] * d, rotation), q, params,
+                        tool_offset)
+        if q_next is None:
+            return None
+        peak = max(peak, float(np.max(np.abs(q_next - q) / dt_s / qd_max)))
+        q = q_next
+    return peak
+
+
+def too_fast_for_the_joints(speed_mps: float, direction: np.ndarray,
+                            ratio: float) -> str | None:
+    """Why a strike is refused when a joint would need more than MAX_JOINT_SPEED_RATIO of its
+    speed limit, or None."""
+    if ratio <= MAX_JOINT_SPEED_RATIO:
+        return None
+    return (f"strike: at {speed_mps:.3f} m/s in direction "
+            f"{np.round(np.asarray(direction)[:2], 3).tolist()} a joint would need "
+            f"{ratio * 100:.0f}% of its speed limit (max {MAX_JOINT_SPEED_RATIO * 100:.0f}%)")
+
+
+def strike_kinematics_problem(path: StrikePath, rotation: np.ndarray, base_inv: np.ndarray,
+                              tool_offset: np.ndarray, q_seed: np.ndarray) -> str | None:
+    """Why the UR5 cannot make this strike line (a point out of its reach, or a joint too
+    fast: `strike_joint_speed_ratio`), or None."""
+    ratio = strike_joint_speed_ratio(path, rotation, base_inv, tool_offset, q_seed)
+    if ratio is None:
+        return "strike: the strike line leaves the arm's reach"
+    return too_fast_for_the_joints(path.speed_mps, path.direction, ratio)
 
 
 def checked_strike(envelope: SafetyEnvelope, contact_m: np.ndarray, direction: np.ndarray,

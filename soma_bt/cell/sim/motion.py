@@ -49,6 +49,7 @@ from soma_bt.cell.paths import (
     linear_profile,
     nearest_symmetric_yaw,
     pose_of,
+    too_fast_for_the_joints,
     transit_route,
 )
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
@@ -518,10 +519,9 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
             ref.track_world(goal, command=False)
     except MotionFailed as exc:
         return f"strike: {exc}"
-    if ref.peak_qd_ratio > 0.98:
-        return (f"strike: at {speed_mps:.3f} m/s in direction "
-                f"{np.round(u[:2], 3).tolist()} a joint would need "
-                f"{ref.peak_qd_ratio * 100:.0f}% of its speed limit (max 98%)")
+    too_fast = too_fast_for_the_joints(speed_mps, u, ref.peak_qd_ratio)
+    if too_fast is not None:
+        return too_fast
     return StrikePlan(start, c, end, u, rot, profile, q_start, ref.peak_qd_ratio)
 
 

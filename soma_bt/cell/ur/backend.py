@@ -65,6 +65,7 @@ from soma_bt.cell.paths import (
     into_the_table,
     nearest_symmetric_yaw,
     pose_of,
+    strike_kinematics_problem,
     transit_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
@@ -604,11 +605,17 @@ class UrCell:
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
         contact, d, waypoints, accel = (path.contact_m, path.direction, path.waypoints,
                                         path.accel_mps2)
-        self._checked_state()
+        snap = self._checked_state()
         low = into_the_table("strike", float(contact[2]), self.geometry)
         if low is not None:
             return self._refused("strike", low)
         rot = down_rotation(self._symmetric_yaw(math.atan2(d[1], d[0])))
+        # The controller would stop a strike its joints cannot follow (or slow it down, and
+        # the strike would not be the planned one): refuse it before anything is sent.
+        problem = strike_kinematics_problem(path, rot, self._base_inv, self.tcp_offset,
+                                            np.asarray(snap.q, float))
+        if problem is not None:
+            return self._refused("strike", problem)
         start, end = pose_of(waypoints[0], rot), pose_of(waypoints[2], rot)
         steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
         steps += self._transit(start, "strike")
