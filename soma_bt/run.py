@@ -285,7 +285,7 @@ class Progress:
         if event.kind not in self.KINDS:
             return
         if event.kind == "action" and event.data.get("phase") not in ("start", "retry",
-                                                                      "fault"):
+                                                                      "fault", "note"):
             return
         source = clean_name(event.source).split(".")[-1]
         tag = "ERROR " if event.kind == "error" else ""
@@ -353,6 +353,11 @@ def run(options: RunOptions, out: TextIO | None = None,
     injector = getattr(cell, "injector", None)
     if injector is not None:     # injected faults show in the progress lines and the recording
         injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
+    if cell.backend == "dry-run":  # and so do a dry run's motions, with their routes
+        def dry_run_note(message: str, route_m: list[Any]) -> None:
+            ctx.emit("action", "dry-run", message, phase="note", route_m=route_m)
+
+        cell.notify = dry_run_note  # type: ignore[attr-defined]
     recorder: Recorder | None = None
     tree_logger: TreeLogger | None = None
     exit_code = EXIT_FAILURE

@@ -3,6 +3,7 @@
 import warnings
 from pathlib import Path
 
+import numpy as np
 import rerun.chunk as rrc
 
 
@@ -26,3 +27,16 @@ def log_texts(rrd: Path) -> list[str]:
                 for row in chunk.to_record_batch().column("TextLog:text").to_pylist():
                     texts.extend(row or [])
     return texts
+
+
+def tcp_path(rrd: Path) -> np.ndarray:
+    """The last logged TCP path of a recording, (n, 3)."""
+    last: list = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rrc.RrdReader(rrd).stream():
+            if str(chunk.entity_path) == "/world/tcp/path":
+                rows = [r for r in chunk.to_record_batch().column("LineStrips3D:strips")
+                        .to_pylist() if r]
+                last = rows[-1] if rows else last
+    return np.asarray(last[0] if last else np.zeros((0, 3)), float)

@@ -4,6 +4,7 @@ before anything moves, `tree show|check`, the dry-run backend."""
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import re
@@ -20,7 +21,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     clean_blackboard,
     install_fakes,
 )
-from test_recording_helpers import log_texts
+from test_recording_helpers import log_texts, tcp_path
 
 from soma_bt import run as run_module
 from soma_bt.run import InputError, RunOptions, run
@@ -299,9 +300,17 @@ def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
     except ImportError:
         have_planners = False
     tree = "hybrid" if have_planners else "scatter_once"
+    out = io.StringIO()
     result = run(RunOptions(tree=tree, formation="three-a", backend="dry-run", log_dir=tmp_path,
-                            progress=False, images=False))
+                            images=False), out=out)
     s = summary_of(result)
+    # Every motion it would make is in the progress lines and the recording, with its time,
+    # and the recorded TCP path runs through its route (down to the strike, up again).
+    strike_line = re.search(r"dry-run: would strike .* \(([0-9.]+) s\)", out.getvalue())
+    assert strike_line and float(strike_line.group(1)) > 1.0
+    assert any(t.startswith("dry-run: would strike") for t in log_texts(result.recording_path))
+    path = tcp_path(result.recording_path)
+    assert path[:, 2].min() < 0.03 and path[:, 2].max() > 0.3
     assert s["backend"] == "dry-run" and s["counts"]["scatters"] == 1
     if tree == "hybrid":
         # It ends on its own (long before --max-ticks): once the planned push repeats itself,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -103,6 +104,7 @@ class DryRunMotion:
     end_pose: np.ndarray               # 4x4 world TCP pose the motion ends at
     piece: str | None = None
     end_q: np.ndarray | None = None    # the arm's joints where it ends
+    legs: list[np.ndarray] = field(default_factory=list)  # 4x4 poses its linear legs end at
     error: str | None = None
     result: dict = field(default_factory=dict)
     status: MotionStatus = MotionStatus.RUNNING
@@ -141,6 +143,8 @@ class DryRunCell:
             self.world.place_formation(formation)
         self.world.settle(settle_time_s)
         self.log: list[str] = []
+        # Hears every logged motion, refusal and stop: (text, TCP positions passed).
+        self.notify: Callable[[str, list[np.ndarray]], None] | None = None
         self._robot_time_s = 0.0
         self._base_inv = np.linalg.inv(config.robot_base_pose())
         self._geometry = config.gripper_geometry()
@@ -174,7 +178,7 @@ class DryRunCell:
         tcp = pose_matrix(self._pose[:3, 3], self.config.scan.tcp_rpy_deg)
         frame, _ = sim_camera.render(self.world.client, tcp @ self._tcp_to_camera,
                                      self.config.camera, self._robot_time_s)
-        self._note("capture")
+        self._note("capture", tell=False)
         return frame
 
     def tcp_position(self) -> np.ndarray:
@@ -212,7 +216,7 @@ class DryRunCell:
         last = self._last_push
         if last is not None and (np.linalg.norm(start - last[0]) < 1e-3
                                  and np.linalg.norm(end - last[1]) < 1e-3):
-            self._note("dry run ends: the next push repeats the last one")
+            self._note("dry run ends: the next push repeats the last one", tell=False)
             raise CellFault("dry run: the planned push repeats the previous one (nothing moves "
                             "in a dry run, so the plan cannot progress); every distinct motion "
                             "has been planned and logged")
@@ -290,7 +294,7 @@ class DryRunCell:
             if q is None:
                 refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
         motion = DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
-                              end_q if end_q is not None else q)
+                              end_q if end_q is not None else q, t.legs)
         motion.error = refused
         return motion
 
@@ -299,7 +303,8 @@ class DryRunCell:
         self._pose = motion.end_pose.copy()
         if motion.end_q is not None:
             self._q = motion.end_q.copy()
-        self._note(f"would {motion.description} ({motion.duration_s:.2f} s)")
+        self._note(f"would {motion.description} ({motion.duration_s:.2f} s)",
+                   [leg[:3, 3] for leg in motion.legs] or [self._pose[:3, 3]])
 
     def _not_done(self, motion: DryRunMotion, text: str) -> None:
         """A motion refused or cancelled before it ran: nothing happened (a pick holds
@@ -308,7 +313,12 @@ class DryRunCell:
             self._held = None
         self._note(text)
 
-    def _note(self, text: str) -> None:
+    def _note(self, text: str, route_m: list[np.ndarray] | None = None,
+              tell: bool = True) -> None:
+        """Log a line (with the robot time so far); `notify` hears it too unless `tell` is
+        False, with the TCP positions the motion went through when it is a motion."""
         line = f"[{self._robot_time_s:8.2f} s] {text}"
         self.log.append(line)
         LOGGER.info(line)
+        if tell and self.notify is not None:
+            self.notify(text, [np.asarray(p, float) for p in route_m or []])

@@ -186,6 +186,10 @@ class Recorder:
             self.text(f"{source}: {event.message}")
             if kind == "action" and data.get("phase") == "start":
                 self.log_tcp_path()
+            if kind == "action" and data.get("route_m"):   # a dry run's motion, leg by leg
+                for point in data["route_m"]:
+                    self.log_tcp(point)
+                self.log_tcp_path()
 
     def log_frame(self, frame: Frame) -> None:
         """Camera pose and pinhole in 3-D; RGB and depth images (unless images are off)."""
