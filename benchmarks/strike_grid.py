@@ -12,8 +12,13 @@ This is the measurement behind the README's "why" of the missed one-strike targe
 packed pieces the best of ~6,000 strikes isolates 5 of 7 (0.03-0.2 % of them), and a typical
 best of ~200 isolates 3; on 3-4 pieces 1-8 % singulate, in bands a few 0.04 m/s wide.
 
+`--band` then takes, of every strike line, the longest run of consecutive grid speeds that
+singulate in the virtual world, and strikes the centre of the longest run of all in the
+simulated cell itself (at reality gap 0, nominal parameters): does a strike with margin in
+speed on both sides singulate the cell?
+
     .venv/bin/python benchmarks/strike_grid.py [--formations seven-a,random-7-s1,...]
-        [--directions 16] [--offsets=-0.5,0,0.5] [--speeds 0.3:1.5:0.15] [--no-plan]
+        [--directions 16] [--offsets=-0.5,0,0.5] [--speeds 0.3:1.5:0.15] [--no-plan] [--band]
 
 A formation is a shipped name, a file, or `random-N-sK` (the bench's seeded random
 formation: flat for even K).
@@ -28,6 +33,7 @@ import time
 
 import numpy as np
 
+from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
@@ -40,6 +46,7 @@ from soma_bt.planning.scatter import (
 )
 from soma_bt.planning.virtual_world import VirtualWorld
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
+from soma_bt.soma.distance import isolated
 from soma_bt.soma.formation import Formation, load_formation
 from soma_bt.soma.generate import random_formation
 from soma_bt.vision.scene import perceive
@@ -86,14 +93,18 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
     try:
         cands = strike_candidates(list(vw.spec.pieces), cfg, vw, args.directions,
                                   opts.tip_height_m, args.offsets)
-        jobs = []
-        for c in cands:
+        jobs, lines = [], []
+        for i, c in enumerate(cands):
             cap = max_safe_speed(c, cfg, vw)
-            jobs += [RolloutJob(vw.spec, c.strike(v)) for v in args.speeds if v <= cap]
+            for v in args.speeds:
+                if v <= cap:
+                    jobs.append(RolloutJob(vw.spec, c.strike(v)))
+                    lines.append(i)
     finally:
         vw.close()
     t0 = time.perf_counter()
-    results = [r for r in pool.run(jobs) if r.ok]
+    every = pool.run(jobs)
+    results = [r for r in every if r.ok]
     wall = time.perf_counter() - t0
     hist: collections.Counter = collections.Counter()
     for r in results:
@@ -105,9 +116,43 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
     shown = ", ".join(f"{k}: {v}" for k, v in sorted(hist.items(), key=lambda kv: str(kv[0])))
     best_text = ("none" if best is None else
                  f"{len(best.isolated)} ({best.strike.piece} at {best.strike.speed_mps:.2f} m/s)")
-    return (f"{name} ({n} pieces): {len(cands)} strike lines, {len(results)} rollouts in "
-            f"{wall:.0f} s; isolated {{{shown}}}; best {best_text}; singulating "
-            f"{done} ({100.0 * done / max(len(results), 1):.2f} %); {planned}")
+    parts = [f"{name} ({n} pieces): {len(cands)} strike lines, {len(results)} rollouts in "
+             f"{wall:.0f} s", f"isolated {{{shown}}}", f"best {best_text}",
+             f"singulating {done} ({100.0 * done / max(len(results), 1):.2f} %)"]
+    parts += [planned] if planned else []
+    parts += [band(name, cfg, cands, lines, every, n)] if args.band else []
+    return "; ".join(parts)
+
+
+def band(name: str, cfg: CellConfig, cands: list, lines: list[int], results: list,
+         n: int) -> str:
+    """Strike the centre of the longest run of consecutive grid speeds (on one line) that
+    singulate in the virtual world, in the simulated cell, and say whether it singulated."""
+    runs: dict[int, list[list]] = collections.defaultdict(lambda: [[]])
+    for i, r in zip(lines, results, strict=True):     # each line's speeds come in order
+        if r.ok and not r.lost and len(r.isolated) == n:
+            runs[i][-1].append(r.strike)
+        elif runs[i][-1]:
+            runs[i].append([])
+    longest = max((run for line_runs in runs.values() for run in line_runs), key=len,
+                  default=[])
+    if not longest:
+        return "band: no strike singulates in the virtual world"
+    strike = longest[len(longest) // 2]
+    cell = SimCell(cfg, formation_of(name), seed=0)
+    try:
+        status = cell.strike(np.asarray(strike.contact_point_m), np.asarray(strike.direction),
+                             strike.speed_mps).run()
+        cell.world.settle(3.0)
+        apart = isolated(cell.world.geometries(), cfg.task.clearance_m)
+        lost = cell.lost()
+    finally:
+        cell.close()
+    ok = status is MotionStatus.SUCCEEDED and len(apart) == n and not lost
+    return (f"band: {len(longest)} speeds {longest[0].speed_mps:.2f}-"
+            f"{longest[-1].speed_mps:.2f} m/s on {strike.piece}, centre "
+            f"{strike.speed_mps:.2f} m/s in the cell: "
+            + ("singulated" if ok else f"{len(apart)} isolated, lost {lost or 'none'}"))
 
 
 def main() -> None:
@@ -121,6 +166,8 @@ def main() -> None:
     ap.add_argument("--speeds", type=speeds_of, default=speeds_of("0.3:1.5:0.15"),
                     help="strike speeds, m/s: lo:hi:step or a comma list")
     ap.add_argument("--no-plan", action="store_true", help="skip the planner's own decision")
+    ap.add_argument("--band", action="store_true", help="strike the centre of the widest "
+                    "singulating speed band in the simulated cell")
     ap.add_argument("--workers", type=int, default=None, help="rollout workers (default: cores)")
     args = ap.parse_args()
     cfg = CellConfig()
