@@ -160,6 +160,10 @@ def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
     too_fast = cell.strike(np.array([0.0, 0.30, 0.03]), np.array([1.0, 0.0, 0.0]), 1.4)
     assert too_fast.poll() is MotionStatus.FAILED
     assert "of its speed limit (max 98%)" in too_fast.error
+    # inside the envelope box but beyond the arm's reach: refused naming the leg
+    far = cell.push(np.array([0.45, 0.72, 0.018]), np.array([0.52, 0.72, 0.018]), 0.05)
+    assert far.poll() is MotionStatus.FAILED
+    assert re.search(r"push: pose .* \(push: .*\) is unreachable", far.error), far.error
     assert fake_state(fake)["commands"] == sent
 
 

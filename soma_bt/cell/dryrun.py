@@ -44,6 +44,7 @@ from soma_bt.cell.paths import (
     checked_push,
     checked_strike,
     down_rotation,
+    follow_ik,
     into_the_table,
     linear_profile,
     nearest_symmetric_yaw,
@@ -286,17 +287,13 @@ class DryRunCell:
         """The motion of these legs; refused (FAILED at its first poll, as the simulated and
         the real cell refuse it) when `refused` says why or a leg ends where the arm cannot
         reach, following the joints leg by leg from where they are."""
-        q = self._q
-        for pose in t.legs:
-            if refused is not None:
-                break
-            q = ur5.ik(self._base_inv @ pose, q, tool_offset=self._tcp_offset)
-            if q is None:
-                refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
-        motion = DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
-                              end_q if end_q is not None else q, t.legs)
-        motion.error = refused
-        return motion
+        q, out_of_reach = (self._q, None) if refused is not None else follow_ik(
+            t.legs, self._base_inv, self._tcp_offset, self._q)
+        if out_of_reach is not None:
+            pose = t.legs[out_of_reach]
+            refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
+        return DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
+                            end_q if end_q is not None else q, t.legs, error=refused)
 
     def _finished(self, motion: DryRunMotion) -> None:
         self._robot_time_s += motion.duration_s
@@ -321,4 +318,4 @@ class DryRunCell:
         self.log.append(line)
         LOGGER.info(line)
         if tell and self.notify is not None:
-            self.notify(text, [np.asarray(p, float) for p in route_m or []])
+            self.notify(text, list(route_m or []))

@@ -134,6 +134,20 @@ def pose_of(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return t
 
 
+def follow_ik(poses_world: list[np.ndarray], base_inv: np.ndarray, tool_offset: np.ndarray,
+              q_seed: np.ndarray) -> tuple[np.ndarray, int | None]:
+    """The UR5's joints through TCP poses (4x4, world) in turn, each by IK nearest the joints
+    before it, from `q_seed`: the last joints reached, and the index of the first pose out of
+    reach (None when the arm reaches every one)."""
+    q = np.asarray(q_seed, float)
+    for i, pose in enumerate(poses_world):
+        reached = ur5.ik(base_inv @ pose, q, tool_offset=tool_offset)
+        if reached is None:
+            return q, i
+        q = reached
+    return q, None
+
+
 def transit_route(here_world: np.ndarray, target_world: np.ndarray,
                   z_m: float = TRANSIT_Z_M) -> list[np.ndarray]:
     """The 4x4 poses a transit stops at, every backend alike: up to the transit height `z_m`

@@ -62,6 +62,7 @@ from soma_bt.cell.paths import (
     checked_push,
     checked_strike,
     down_rotation,
+    follow_ik,
     into_the_table,
     nearest_symmetric_yaw,
     pose_of,
@@ -524,25 +525,21 @@ class UrCell:
     def _transit(self, target_world: np.ndarray, label: str) -> list[_Move | _Grip]:
         """Up to the transit height if lower, across above the target, down to it."""
         route = transit_route(self._world_tcp(), target_world)
-        names = ["down", "across", "up to the transit height"][:len(route)][::-1]
+        names = ["up to the transit height"] * (len(route) - 2) + ["across", "down"]
         return [self._linear(pose, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, f"{label}: {name}")
                 for pose, name in zip(route, names, strict=True)]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:
         """Refusal reason when a linear target is outside the envelope box or unreachable."""
         snap = self._snap or self._checked_state()
-        seed = np.asarray(snap.q, float)
-        points = [s.target[:3, 3] for s in steps if isinstance(s, _Move) and s.kind == "linear"]
-        self.envelope.check_points(points, kind)
-        for s in steps:
-            if isinstance(s, _Move) and s.kind == "linear":
-                assert s.base_target is not None
-                q = ur5.ik(s.base_target, seed, tool_offset=self.tcp_offset)
-                if q is None:
-                    return (f"{kind}: pose {np.round(s.target[:3, 3], 4).tolist()} "
-                            f"({s.label}) is unreachable")
-                seed = q
-        return None
+        moves = [s for s in steps if isinstance(s, _Move) and s.kind == "linear"]
+        self.envelope.check_points([s.target[:3, 3] for s in moves], kind)
+        _, out_of_reach = follow_ik([s.target for s in moves], self._base_inv, self.tcp_offset,
+                                    np.asarray(snap.q, float))
+        if out_of_reach is None:
+            return None
+        s = moves[out_of_reach]
+        return f"{kind}: pose {np.round(s.target[:3, 3], 4).tolist()} ({s.label}) is unreachable"
 
     def _motion(self, kind: str, steps: list[_Move | _Grip], piece: str | None = None,
                 result: dict | None = None) -> UrMotion:
