@@ -1,5 +1,6 @@
-"""The motion geometry every backend shares: transit routes, tool-down rotations, the
-symmetric gripper's yaw, and the speed profiles of linear moves."""
+"""The motion geometry every backend shares: transit routes, the legs of strikes, pushes,
+picks and places, tool-down rotations, the symmetric gripper's yaw, and the speed profiles
+of linear moves."""
 
 from __future__ import annotations
 
@@ -11,17 +12,28 @@ import pytest
 from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import (
+    DESCENT_SPEED_MPS,
+    PICK_APPROACH_M,
+    PUSH_ACCEL_MPS2,
+    PUSH_HEIGHT_M,
+    TRANSIT_SPEED_MPS,
     TRANSIT_Z_M,
     Trapezoid,
     checked_strike,
     down_rotation,
     linear_profile,
     nearest_symmetric_yaw,
+    pick_legs,
+    place_legs,
     pose_of,
+    push_legs,
     strike_joint_speed_ratio,
     strike_kinematics_problem,
+    strike_legs,
+    strike_rotation,
     transit_route,
 )
+from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim.cell import SimCell
 
 
@@ -45,6 +57,85 @@ def test_a_transit_from_high_stays_high_until_above_the_target() -> None:
     # a target above the transit height is reached straight across, then (no) down
     up = transit_route(_at(0.0, 0.5, 0.02), _at(0.1, 0.4, 0.3))
     assert [round(float(p[2, 3]), 3) for p in up] == [0.3, 0.3, 0.3]
+
+
+def _labels(legs: list) -> list[str]:
+    return [leg.label for leg in legs]
+
+
+def test_a_push_closes_the_fingers_comes_down_pushes_and_lifts() -> None:
+    here = _at(0.0, 0.45, 0.41, 3.0)           # the scan pose is above the transit height
+    a, b = np.array([0.0, 0.40, 0.05]), np.array([0.06, 0.40, 0.05])     # along +x
+    legs = push_legs(here, a, b, 0.08)
+    assert _labels(legs) == ["close the fingers", "push: across", "push: down", "push line",
+                             "push: lift"]
+    assert legs[0].fingers and legs[0].opening_m == 0.0 and not legs[0].grasp
+    line = legs[3]
+    assert np.allclose(legs[2].pose[:3, 3], a) and np.allclose(line.pose[:3, 3], b)
+    assert (line.speed_mps, line.accel_mps2) == (0.08, PUSH_ACCEL_MPS2)
+    # the fingers point along the push: yaw pi, the half turn nearer the tool's yaw of 3 rad
+    assert np.allclose(line.pose[:3, :3], down_rotation(math.pi))
+    assert legs[4].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+    assert legs[4].speed_mps == TRANSIT_SPEED_MPS
+
+
+def test_a_pick_opens_descends_closes_on_the_piece_and_lifts() -> None:
+    here = _at(0.1, 0.5, TRANSIT_Z_M)
+    grasp = np.array([0.0, 0.45, 0.03])
+    legs = pick_legs(here, "T", grasp, 0.3, 0.04)
+    assert _labels(legs) == ["open the fingers", "pick T: across", "pick T: down",
+                             "pick T: descend", "close on T", "pick T: lift"]
+    assert legs[0].opening_m == 0.04 and not legs[0].grasp
+    assert legs[2].pose[2, 3] == pytest.approx(0.03 + PICK_APPROACH_M)
+    assert np.allclose(legs[3].pose[:3, 3], grasp) and legs[3].speed_mps == DESCENT_SPEED_MPS
+    assert legs[4].grasp and legs[4].opening_m == 0.0
+    assert legs[5].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+    assert all(np.allclose(leg.pose[:3, :3], down_rotation(0.3)) for leg in legs[2:4])
+
+
+def test_a_place_keeps_the_tool_rotation_releases_and_lifts() -> None:
+    here = _at(0.0, 0.45, TRANSIT_Z_M, 1.0)
+    target = np.array([0.3, 0.2, 0.06])
+    legs = place_legs(here, "L", target, 0.085)
+    assert _labels(legs) == ["place L: across", "place L: down", "release L", "place: lift"]
+    assert np.allclose(legs[1].pose[:3, 3], target)
+    assert all(np.allclose(leg.pose[:3, :3], down_rotation(1.0)) for leg in legs if leg.pose
+               is not None)
+    assert legs[2].opening_m == 0.085 and legs[3].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+
+
+def test_a_strike_line_crosses_the_contact_at_the_strike_speed_and_retracts() -> None:
+    envelope = SafetyEnvelope.from_config(CellConfig())
+    path = checked_strike(envelope, np.array([0.0, 0.40, 0.03]), np.array([0.0, 1.0, 0.0]),
+                          0.9)
+    here = _at(0.0, 0.45, 0.41)
+    legs = strike_legs(here, path, strike_rotation(path.direction, here))
+    assert _labels(legs) == ["close the fingers", "strike: across", "strike: down",
+                             "strike line", "strike: retract"]
+    w = path.waypoints
+    assert np.allclose(legs[2].pose[:3, 3], w[0]) and np.allclose(legs[3].pose[:3, 3], w[2])
+    assert (legs[3].speed_mps, legs[3].accel_mps2) == (0.9, path.accel_mps2)
+    assert np.allclose(legs[4].pose[:3, 3], w[3])
+
+
+def test_the_simulated_arm_follows_the_shared_push_route() -> None:
+    """The simulated cell's TCP passes through every pose of `push_legs` (the real cell sends
+    them as moveL targets, the dry run times them): one route on every backend."""
+    cfg = CellConfig()
+    cell = SimCell(cfg, seed=0)
+    try:
+        here = cell.robot.fk_tcp_world(cell.robot.commanded_q)
+        start, end = np.array([-0.18, 0.31, 0.01]), np.array([-0.18, 0.40, 0.01])
+        tcp_z = PUSH_HEIGHT_M + cfg.gripper_geometry().tcp_above_tip_m
+        legs = push_legs(here, np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z]), 0.08)
+        assert cell.push(start, end, 0.08).run() is MotionStatus.SUCCEEDED
+        path = np.array(cell.tcp_path)
+        for leg in legs:
+            if leg.pose is not None:
+                gap_m = float(np.min(np.linalg.norm(path - leg.pose[:3, 3], axis=1)))
+                assert gap_m < 0.002, leg.label
+    finally:
+        cell.close()
 
 
 def test_the_symmetric_gripper_turns_at_most_a_quarter_turn() -> None:

@@ -7,7 +7,11 @@ succeeds at its first poll with an estimated duration, and is written to the log
 the `soma_bt.dryrun` logger). The estimate follows the moves the simulated and the real cell
 make: the same transit route (`paths.transit_route`), a trapezoidal profile per leg in which
 the tool's rotation can set the pace (`paths.linear_profile`), joint moves to the scan pose
-timed on the UR5's joints, and GRIPPER_TIME_S per opening or closing of the fingers.
+timed on the UR5's joints. Strikes, pushes, picks and places follow the legs the real cell
+sends (`paths.strike_legs`, `push_legs`, `pick_legs`, `place_legs`), and as the real cell it
+waits for the fingers at each finger step: GRIPPER_TIME_S when the step changes the opening
+(the simulated arm closes its fingers during the transit instead, so a push after a place
+takes up to GRIPPER_TIME_S less there).
 
 So that a dry run ends instead of planning the same motions until --max-ticks: a placed piece
 leaves the rendered table (as if carried to the bin), and a push that repeats the previous
@@ -28,29 +32,24 @@ from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
-    DESCENT_ACCEL_MPS2,
-    DESCENT_SPEED_MPS,
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
-    PICK_APPROACH_M,
-    PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
-    TRANSIT_ACCEL_MPS2,
-    TRANSIT_SPEED_MPS,
-    TRANSIT_Z_M,
+    Leg,
     Trapezoid,
     checked_pick,
     checked_place,
     checked_push,
     checked_strike,
-    down_rotation,
     follow_ik,
     into_the_table,
     linear_profile,
-    nearest_symmetric_yaw,
-    pose_of,
+    pick_legs,
+    place_legs,
+    push_legs,
     strike_kinematics_problem,
-    transit_route,
+    strike_legs,
+    strike_rotation,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
@@ -66,30 +65,32 @@ GRIPPER_TIME_S = 0.4      # opening or closing the fingers (a real 2F-85 takes a
 
 @dataclass
 class MoveTime:
-    """A motion's estimated duration, built leg by leg from the TCP pose (4x4, world) where it
-    starts; `pose` is where the legs so far end."""
+    """A motion's estimated duration, built leg by leg from the TCP pose (4x4, world) and the
+    finger opening (m) where it starts; `pose` and `opening_m` are where the legs so far end."""
 
     pose: np.ndarray
+    opening_m: float = 0.0
     duration_s: float = 0.0
     legs: list[np.ndarray] = field(default_factory=list)   # where each linear leg ends
 
-    def linear(self, target_world: np.ndarray, speed_mps: float = TRANSIT_SPEED_MPS,
-               accel_mps2: float = TRANSIT_ACCEL_MPS2) -> MoveTime:
-        """A straight rest-to-rest move to a pose."""
-        profile = linear_profile(self.pose, target_world, speed_mps, accel_mps2)
-        self.duration_s += 0.0 if profile is None else profile.duration
-        self.pose = np.array(target_world, float)
-        self.legs.append(self.pose)
-        return self
-
-    def transit(self, target_world: np.ndarray) -> MoveTime:
-        """Up to the transit height if lower, across, down (`paths.transit_route`)."""
-        for pose in transit_route(self.pose, target_world):
-            self.linear(pose)
+    def follow(self, legs: list[Leg]) -> MoveTime:
+        """A shared route (`paths.Leg`): each arm leg a straight rest-to-rest move, each
+        finger step GRIPPER_TIME_S when it changes the opening."""
+        for leg in legs:
+            if leg.fingers:
+                if leg.opening_m != self.opening_m:
+                    self.wait(GRIPPER_TIME_S)
+                    self.opening_m = float(leg.opening_m)
+                continue
+            profile = linear_profile(self.pose, leg.pose, leg.speed_mps, leg.accel_mps2,
+                                     leg.angular_speed_rad_s, leg.angular_accel_rad_s2)
+            self.duration_s += 0.0 if profile is None else profile.duration
+            self.pose = np.array(leg.pose, float)
+            self.legs.append(self.pose)
         return self
 
     def wait(self, time_s: float) -> MoveTime:
-        """The arm holds still (the fingers move)."""
+        """The arm holds still."""
         self.duration_s += time_s
         return self
 
@@ -105,6 +106,7 @@ class DryRunMotion:
     end_pose: np.ndarray               # 4x4 world TCP pose the motion ends at
     piece: str | None = None
     end_q: np.ndarray | None = None    # the arm's joints where it ends
+    end_opening_m: float | None = None  # the fingers' opening where it ends
     legs: list[np.ndarray] = field(default_factory=list)  # 4x4 poses its linear legs end at
     error: str | None = None
     result: dict = field(default_factory=dict)
@@ -160,6 +162,7 @@ class DryRunCell:
         self._scan_q = self._q = q_scan
         self._pose = scan
         self._held: str | None = None
+        self._opening_m = 0.0          # the fingers start closed, as the simulated arm's
         self._last_push: tuple[np.ndarray, np.ndarray] | None = None
         self._tcp_to_camera = np.linalg.inv(self._tcp_offset) @ config.camera_in_flange()
 
@@ -198,13 +201,11 @@ class DryRunCell:
                speed_mps: float) -> DryRunMotion:
         """Would strike through the contact point (checked against the strike caps)."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
-        contact, d, points = path.contact_m, path.direction, path.waypoints
-        rot = self._down(math.atan2(d[1], d[0]))
+        contact, d = path.contact_m, path.direction
+        rot = strike_rotation(d, self._pose)
         low = into_the_table("strike", float(contact[2]), self._geometry) or \
             strike_kinematics_problem(path, rot, self._base_inv, self._tcp_offset, self._q)
-        t = MoveTime(self._pose).transit(pose_of(points[0], rot))
-        t.linear(pose_of(points[2], rot), speed_mps, path.accel_mps2)
-        t.linear(pose_of(points[3], rot))
+        t = self._moves().follow(strike_legs(self._pose, path, rot))
         return self._motion("strike", f"strike {np.round(contact, 3).tolist()} towards "
                                       f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t,
                             refused=low)
@@ -224,10 +225,7 @@ class DryRunCell:
         self._last_push = (start.copy(), end.copy())
         tcp_z = PUSH_HEIGHT_M + self._geometry.tcp_above_tip_m
         a, b = np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z])
-        rot = self._down(math.atan2(b[1] - a[1], b[0] - a[0]))
-        t = MoveTime(self._pose).transit(pose_of(a, rot))
-        t.linear(pose_of(b, rot), speed_mps, PUSH_ACCEL_MPS2)
-        t.linear(pose_of(b + [0.0, 0.0, max(0.0, TRANSIT_Z_M - tcp_z)], rot))
+        t = self._moves().follow(push_legs(self._pose, a, b, speed_mps))
         return self._motion("push", f"push {np.round(start, 3).tolist()} -> "
                                     f"{np.round(end, 3).tolist()} at {speed_mps:.2f} m/s", t)
 
@@ -238,11 +236,7 @@ class DryRunCell:
             raise CellFault(f"pick {piece}: already holding {self._held}")
         _, grasp = checked_pick(self.envelope, grasp_m)
         low = into_the_table("pick", float(grasp[2]), self._geometry)
-        rot = self._down(yaw_rad)
-        t = MoveTime(self._pose).transit(pose_of(grasp + [0.0, 0.0, PICK_APPROACH_M], rot))
-        t.wait(GRIPPER_TIME_S).linear(pose_of(grasp, rot), DESCENT_SPEED_MPS, DESCENT_ACCEL_MPS2)
-        t.wait(GRIPPER_TIME_S).linear(pose_of(
-            grasp + [0.0, 0.0, max(PICK_APPROACH_M, TRANSIT_Z_M - grasp[2])], rot))
+        t = self._moves().follow(pick_legs(self._pose, piece, grasp, yaw_rad, opening_m))
         self._held = piece
         return self._motion("pick", f"pick {piece} at {np.round(grasp, 3).tolist()}, yaw "
                                     f"{math.degrees(yaw_rad):.0f} deg, opening "
@@ -253,9 +247,8 @@ class DryRunCell:
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
         _, target = checked_place(self.envelope, self.config)
-        rot = self._pose[:3, :3]
-        t = MoveTime(self._pose).transit(pose_of(target, rot)).wait(GRIPPER_TIME_S)
-        t.linear(pose_of(target + [0.0, 0.0, max(0.0, TRANSIT_Z_M - target[2])], rot))
+        t = self._moves().follow(place_legs(self._pose, self._held, target,
+                                            self._geometry.stroke_m))
         piece, self._held = self._held, None
         self._last_push = None
         if piece in self.world.pieces:        # off the rendered table, as if in the bin
@@ -271,15 +264,16 @@ class DryRunCell:
         self.world.close()
 
     # --- internals --------------------------------------------------------------------------
-    def _down(self, yaw_rad: float) -> np.ndarray:
-        """The tool-down rotation at yaw or yaw + pi, whichever is nearer the tool's yaw."""
-        return down_rotation(nearest_symmetric_yaw(yaw_rad, self._pose))
+    def _moves(self) -> MoveTime:
+        """A motion's legs, from where the arm and the fingers are."""
+        return MoveTime(self._pose, self._opening_m)
 
     def _joint_move_to_scan(self, kind: str, what: str) -> DryRunMotion:
         scan = self.config.scan_tcp_pose()
         self.envelope.check_points([scan[:3, 3]], kind)
         span = float(np.max(np.abs(self._scan_q - self._q)))
-        t = MoveTime(scan).wait(Trapezoid(span, JOINT_SPEED_RAD_S, JOINT_ACCEL_RAD_S2).duration)
+        t = MoveTime(scan, self._opening_m)
+        t.wait(Trapezoid(span, JOINT_SPEED_RAD_S, JOINT_ACCEL_RAD_S2).duration)
         return self._motion(kind, what, t, end_q=self._scan_q)
 
     def _motion(self, kind: str, description: str, t: MoveTime, piece: str | None = None,
@@ -293,13 +287,16 @@ class DryRunCell:
             pose = t.legs[out_of_reach]
             refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
         return DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
-                            end_q if end_q is not None else q, t.legs, error=refused)
+                            end_q if end_q is not None else q, t.opening_m, t.legs,
+                            error=refused)
 
     def _finished(self, motion: DryRunMotion) -> None:
         self._robot_time_s += motion.duration_s
         self._pose = motion.end_pose.copy()
         if motion.end_q is not None:
             self._q = motion.end_q.copy()
+        if motion.end_opening_m is not None:
+            self._opening_m = motion.end_opening_m
         self._note(f"would {motion.description} ({motion.duration_s:.2f} s)",
                    [leg[:3, 3] for leg in motion.legs] or [self._pose[:3, 3]])
 

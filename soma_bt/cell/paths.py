@@ -1,8 +1,12 @@
 """Motion geometry every backend shares: the waypoints of a strike, a push, a pick and a place,
-each checked against the safety envelope before a backend executes it.
+each checked against the safety envelope before a backend executes it, and their routes as
+legs (`Leg`: a straight TCP move or a finger step, in order): `strike_legs`, `push_legs`,
+`pick_legs`, `place_legs`, each transit by `transit_route`.
 
-One place for these numbers keeps the simulated cell, the real cell, dry-run and the planners'
-virtual world moving the TCP along the same lines.
+One place for these keeps the simulated cell, the real cell, dry-run and the planners' virtual
+world moving the TCP along the same lines: the real cell sends the legs as moveL and gripper
+steps, the simulated arm moves through them (checking contacts as it goes), the dry run times
+them.
 """
 
 from __future__ import annotations
@@ -163,6 +167,129 @@ def transit_route(here_world: np.ndarray, target_world: np.ndarray,
     above = target_world.copy()
     above[2, 3] = max(z_t, z_here)
     return [*route, above, target_world.copy()]
+
+
+@dataclass(frozen=True)
+class Transit:
+    """How the gripper travels between places: up to `z_m` (TCP height above the table) if
+    lower, straight across (never below `z_m`), then straight down, at these rates."""
+
+    speed_mps: float = TRANSIT_SPEED_MPS
+    accel_mps2: float = TRANSIT_ACCEL_MPS2
+    z_m: float = TRANSIT_Z_M
+    angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S
+    angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
+
+
+DEFAULT_TRANSIT = Transit()
+
+
+@dataclass(frozen=True)
+class Leg:
+    """One step of a motion's route, in the order every backend makes them: a straight,
+    rest-to-rest TCP move to `pose` (4x4, world) at these rates, or, when `opening_m` is set,
+    the fingers moving to that opening (`grasp`: closing on a piece; the motion fails when
+    they close on nothing). `label` names the step in logs and errors."""
+
+    label: str
+    pose: np.ndarray | None = None
+    speed_mps: float = TRANSIT_SPEED_MPS
+    accel_mps2: float = TRANSIT_ACCEL_MPS2
+    angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S
+    angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
+    opening_m: float | None = None
+    grasp: bool = False
+
+    @property
+    def fingers(self) -> bool:
+        """True for a finger move (no arm motion)."""
+        return self.opening_m is not None
+
+
+def transit_legs(here_world: np.ndarray, target_world: np.ndarray, label: str,
+                 transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
+    """The legs of `transit_route` from `here_world` to `target_world`, named after `label`."""
+    route = transit_route(here_world, target_world, transit.z_m)
+    names = ["up to the transit height"] * (len(route) - 2) + ["across", "down"]
+    return [Leg(f"{label}: {name}", pose, transit.speed_mps, transit.accel_mps2,
+                transit.angular_speed_rad_s, transit.angular_accel_rad_s2)
+            for pose, name in zip(route, names, strict=True)]
+
+
+def _raised(pose: np.ndarray, height_m: float) -> np.ndarray:
+    up = pose.copy()
+    up[2, 3] += height_m
+    return up
+
+
+def _lift(label: str, pose: np.ndarray, height_m: float, transit: Transit) -> Leg:
+    """Straight up by `height_m` from `pose`, at the transit's rates."""
+    return Leg(label, _raised(pose, height_m), transit.speed_mps, transit.accel_mps2,
+               transit.angular_speed_rad_s, transit.angular_accel_rad_s2)
+
+
+def strike_rotation(direction: np.ndarray, here_world: np.ndarray) -> np.ndarray:
+    """The tool-down rotation of a strike along `direction` (finger axis along it, the half
+    turn nearer the tool's yaw in `here_world`)."""
+    return down_rotation(nearest_symmetric_yaw(math.atan2(direction[1], direction[0]),
+                                               here_world))
+
+
+def strike_legs(here_world: np.ndarray, path: StrikePath, rotation: np.ndarray,
+                transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
+    """Close the fingers, transit to the start of the strike line, the line through the
+    contact point to where it stops (at the strike's speed and acceleration), retract up."""
+    w = path.waypoints
+    line_end = pose_of(w[2], rotation)
+    return [Leg("close the fingers", opening_m=0.0),
+            *transit_legs(here_world, pose_of(w[0], rotation), "strike", transit),
+            Leg("strike line", line_end, path.speed_mps, path.accel_mps2),
+            _lift("strike: retract", line_end, path.retract_m, transit)]
+
+
+def push_legs(here_world: np.ndarray, start_tcp_m: np.ndarray, end_tcp_m: np.ndarray,
+              speed_mps: float, accel_mps2: float = PUSH_ACCEL_MPS2,
+              transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
+    """Close the fingers, transit down to the push's start (TCP position, world), the push
+    line to its end at `speed_mps`, lift to the transit height. The fingers point along the
+    push (the half turn nearer the tool's yaw)."""
+    a, b = np.asarray(start_tcp_m, float), np.asarray(end_tcp_m, float)
+    rot = down_rotation(nearest_symmetric_yaw(math.atan2(b[1] - a[1], b[0] - a[0]),
+                                              here_world))
+    end = pose_of(b, rot)
+    return [Leg("close the fingers", opening_m=0.0),
+            *transit_legs(here_world, pose_of(a, rot), "push", transit),
+            Leg("push line", end, speed_mps, accel_mps2),
+            _lift("push: lift", end, max(0.0, transit.z_m - b[2]), transit)]
+
+
+def pick_legs(here_world: np.ndarray, piece: str, grasp_tcp_m: np.ndarray, yaw_rad: float,
+              opening_m: float, approach_m: float = PICK_APPROACH_M,
+              descent_speed_mps: float = DESCENT_SPEED_MPS,
+              descent_accel_mps2: float = DESCENT_ACCEL_MPS2,
+              transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
+    """Open the fingers, transit to `approach_m` above the grasp (TCP position, world),
+    descend to it, close on the piece, lift (to the transit height, at least `approach_m`).
+    The finger axis at `yaw_rad` or the half turn nearer the tool's yaw."""
+    g = np.asarray(grasp_tcp_m, float)
+    rot = down_rotation(nearest_symmetric_yaw(yaw_rad, here_world))
+    grasp = pose_of(g, rot)
+    return [Leg("open the fingers", opening_m=opening_m),
+            *transit_legs(here_world, _raised(grasp, approach_m), f"pick {piece}", transit),
+            Leg(f"pick {piece}: descend", grasp, descent_speed_mps, descent_accel_mps2),
+            Leg(f"close on {piece}", opening_m=0.0, grasp=True),
+            _lift(f"pick {piece}: lift", grasp, max(approach_m, transit.z_m - g[2]), transit)]
+
+
+def place_legs(here_world: np.ndarray, piece: str, target_tcp_m: np.ndarray,
+               release_opening_m: float, transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
+    """Transit (tool rotation kept) to the release point (TCP position, world), open the
+    fingers to `release_opening_m`, lift to the transit height."""
+    t = np.asarray(target_tcp_m, float)
+    release = pose_of(t, here_world[:3, :3])
+    return [*transit_legs(here_world, release, f"place {piece}", transit),
+            Leg(f"release {piece}", opening_m=release_opening_m),
+            _lift("place: lift", release, max(0.0, transit.z_m - t[2]), transit)]
 
 
 @dataclass(frozen=True)

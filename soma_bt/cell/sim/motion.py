@@ -35,20 +35,23 @@ from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.paths import (
     ANGULAR_ACCEL_RAD_S2,
     ANGULAR_SPEED_RAD_S,
+    DEFAULT_TRANSIT,
     DESCENT_ACCEL_MPS2,
     DESCENT_SPEED_MPS,
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
     PICK_APPROACH_M,
-    TRANSIT_ACCEL_MPS2,
-    TRANSIT_SPEED_MPS,
-    TRANSIT_Z_M,
+    Leg,
+    Transit,
     Trapezoid,
     down_rotation,
     into_the_table,
     linear_profile,
-    nearest_symmetric_yaw,
+    pick_legs,
+    place_legs,
     pose_of,
+    push_legs,
+    strike_rotation,
     too_fast_for_the_joints,
     transit_route,
 )
@@ -76,21 +79,6 @@ class World(Protocol):
     def step(self, n: int = 1) -> None: ...
 
     def piece_at_body(self, body_id: int) -> str | None: ...
-
-
-@dataclass(frozen=True)
-class Transit:
-    """How the gripper travels between places: up to `z_m` (TCP height above the table) if
-    lower, straight across (never below `z_m`), then straight down."""
-
-    speed_mps: float = TRANSIT_SPEED_MPS
-    accel_mps2: float = TRANSIT_ACCEL_MPS2
-    z_m: float = TRANSIT_Z_M
-    angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S
-    angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
-
-
-DEFAULT_TRANSIT = Transit()
 
 
 def down_quat(yaw_rad: float) -> np.ndarray:
@@ -336,6 +324,14 @@ def linear(m: SimMotion, target_world: np.ndarray, speed_mps: float, accel_mps2:
     return False
 
 
+def follow(m: SimMotion, leg: Leg,
+           stop_when: Callable[[], bool] | None = None) -> Generator[None, None, bool]:
+    """One arm leg of a shared route (`paths.Leg`) as a `linear` move."""
+    assert leg.pose is not None, f"{leg.label} is a finger move"
+    return (yield from linear(m, leg.pose, leg.speed_mps, leg.accel_mps2,
+                              leg.angular_speed_rad_s, leg.angular_accel_rad_s2, stop_when))
+
+
 def joint_move(m: SimMotion, q_goal: np.ndarray, speed_rad_s: float,
                accel_rad_s2: float) -> Body:
     """Synchronised joint-space trapezoidal move of the reference to q_goal."""
@@ -499,9 +495,7 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
         return (f"strike: stopping from {speed_mps:.3f} m/s at {accel_mps2:.2f} m/s^2 takes "
                 f"{d_acc:.3f} m, more than the follow-through {follow_through_m:.3f} m")
     seed = robot.commanded_q if q_seed is None else np.asarray(q_seed, float)
-    current = robot.fk_tcp_world(seed)
-    yaw = nearest_symmetric_yaw(math.atan2(u[1], u[0]), current)
-    rot = down_rotation(yaw)
+    rot = strike_rotation(u, robot.fk_tcp_world(seed))
     start, end = c - approach_m * u, c + follow_through_m * u
     quat = quat_from_matrix(rot)
     q_start = robot.ik_tcp(start, quat, seed)
@@ -576,11 +570,23 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
 
 
 def _transit_to(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
+    _reachable(m, target_world)
+    yield from transit_path(m, target_world, tr)
+
+
+def _reachable(m: SimMotion, target_world: np.ndarray) -> None:
+    """Refuse the motion when the arm cannot reach `target_world` (4x4)."""
     if m.robot.ik_tcp(target_world[:3, 3], quat_from_matrix(target_world[:3, :3]),
                       m.ref.q) is None:
         raise MotionFailed(f"{m.name}: pose {np.round(target_world[:3, 3], 4).tolist()} "
                            "is unreachable")
-    yield from transit_path(m, target_world, tr)
+
+
+def _transit_legs(m: SimMotion, legs: list[Leg]) -> Body:
+    """A route's transit legs, refused first when their end is out of reach."""
+    _reachable(m, legs[-1].pose)
+    for leg in legs:
+        yield from follow(m, leg)
 
 
 def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
@@ -596,16 +602,15 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
         if height_m < 0.001:
             raise MotionFailed(f"push: fingertip height {height_m:.4f} m is below the "
                                "minimum 0.001 m above the table")
-        d = b - a
-        if np.linalg.norm(d) < 1e-6:
+        if np.linalg.norm(b - a) < 1e-6:
             raise MotionFailed("push: start and end coincide")
-        yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), m.ref.tcp_world())
-        rot = down_rotation(yaw)
-        if robot.ik_tcp(b, quat_from_matrix(rot), m.ref.q) is None:
+        close, *approach, line, lift = push_legs(m.ref.tcp_world(), a, b, speed_mps,
+                                                 accel_mps2, transit)
+        if robot.ik_tcp(b, quat_from_matrix(line.pose[:3, :3]), m.ref.q) is None:
             raise MotionFailed(f"push: end {np.round(b, 4).tolist()} is unreachable")
         touched: set[str] = set()
-        robot.command_gripper(0.0)
-        yield from _transit_to(m, pose_of(a, rot), transit)
+        robot.command_gripper(close.opening_m)     # the fingers close during the transit
+        yield from _transit_legs(m, approach)
         if robot.gripper_opening() > 1e-3:
             yield from wait_gripper(m)
 
@@ -613,10 +618,9 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
             touched.update(m.piece_contacts())
             return False
 
-        yield from linear(m, pose_of(b, rot), speed_mps, accel_mps2, stop_when=record)
+        yield from follow(m, line, stop_when=record)
         m.result["touched"] = sorted(touched)
-        yield from linear(m, pose_of(b + np.array([0.0, 0.0, max(0.0, transit.z_m - b[2])]),
-                                   rot), transit.speed_mps, transit.accel_mps2)
+        yield from follow(m, lift)
         yield from settle_arm(m, 0.2)
 
     return SimMotion(world, robot, "push", body, accel_mps2)
@@ -681,14 +685,14 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
         if not 0.0 < opening_m <= robot.gripper.stroke_m:
             raise MotionFailed(f"pick: opening {opening_m:.4f} m outside (0, "
                                f"{robot.gripper.stroke_m:.3f}] m")
-        yaw = nearest_symmetric_yaw(grasp_yaw_rad, m.ref.tcp_world())
-        rot = down_rotation(yaw)
-        quat = quat_from_matrix(rot)
-        above = pose_of(g + np.array([0.0, 0.0, approach_m]), rot)
-        if robot.ik_tcp(g, quat, m.ref.q) is None:
+        # The piece's name is known once it is found under the fingers (labels unused here).
+        open_, *approach, descend, close, lift = pick_legs(
+            m.ref.tcp_world(), "?", g, grasp_yaw_rad, opening_m, approach_m,
+            descent_speed_mps, descent_accel_mps2, transit)
+        if robot.ik_tcp(g, quat_from_matrix(descend.pose[:3, :3]), m.ref.q) is None:
             raise MotionFailed(f"pick: grasp {np.round(g, 4).tolist()} is unreachable")
-        robot.command_gripper(opening_m)
-        yield from _transit_to(m, above, transit)
+        robot.command_gripper(open_.opening_m)     # the fingers open during the transit
+        yield from _transit_legs(m, approach)
         yield from wait_gripper(m, 1.0)
         target_body = _target_under(world, m.ref.tcp_world())
         target = None if target_body is None else world.piece_at_body(target_body)
@@ -696,7 +700,6 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
             raise MotionFailed(f"pick: no piece under the grasp point "
                                f"{np.round(g[:2], 4).tolist()}")
         m.result["target"] = target
-        lift = pose_of(g + np.array([0.0, 0.0, max(approach_m, transit.z_m - g[2])]), rot)
         neighbour: list[str] = []
 
         def touches_neighbour() -> bool:
@@ -704,16 +707,16 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
             neighbour.extend(others)
             return bool(others)
 
-        stopped = yield from linear(m, pose_of(g, rot), descent_speed_mps, descent_accel_mps2,
-                                    stop_when=touches_neighbour)
+        stopped = yield from follow(m, descend, stop_when=touches_neighbour)
         if stopped:
             yield from decelerate(m, 2.0, 8.0)
-            yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+            yield from follow(m, lift)
             yield from settle_arm(m, 0.2)
             raise MotionFailed(f"pick {target}: the gripper touched neighbour "
                                f"{', '.join(sorted(set(neighbour)))} during the descent; "
                                "lifted, nothing grasped")
         yield from settle_arm(m, 0.2, 0.005)
+        assert close.grasp and close.opening_m == 0.0
         yield from close_on(m, target, force_n)
         left, right = (set(m.piece_contacts((link,))) for link in robot.finger_link_ids)
         if left == {target} and right == {target}:
@@ -724,12 +727,12 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
                 m.result["table_at_grasp"] = blocks()
             if on_grasp is not None:
                 on_grasp(m)
-            yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+            yield from follow(m, lift)
             yield from settle_arm(m, 0.2)
             return
         robot.command_gripper(opening_m)
         yield from wait_gripper(m, 0.5)
-        yield from linear(m, lift, transit.speed_mps, transit.accel_mps2)
+        yield from follow(m, lift)
         yield from settle_arm(m, 0.2)
 
         def names(s: set[str]) -> str:
@@ -753,18 +756,19 @@ def place(world: World, robot: SimRobot, place_pos: np.ndarray,
         letter = robot.held_piece
         if letter is None:
             raise MotionFailed("place: nothing is held")
-        rot = m.ref.tcp_world()[:3, :3]
-        yield from _transit_to(m, pose_of(target_pos, rot), transit)
+        *approach, release, lift = place_legs(m.ref.tcp_world(), letter, target_pos,
+                                              robot.gripper.stroke_m, transit)
+        yield from _transit_legs(m, approach)
         yield from settle_arm(m, 0.2, 0.01)
         robot.release()
+        # By default the fingers open 2 cm wider than the piece they held, not to the stroke:
+        # less finger travel beside pieces already in the bin.
         opening = robot.gripper_opening() + 0.02 if release_opening_m is None \
             else release_opening_m
-        robot.command_gripper(min(opening, robot.gripper.stroke_m))
+        robot.command_gripper(min(opening, release.opening_m))
         yield from wait_gripper(m, 0.5)
         m.result["piece"] = letter
-        up = pose_of(target_pos + np.array([0.0, 0.0, max(0.0, transit.z_m - target_pos[2])]),
-                   rot)
-        yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
+        yield from follow(m, lift)
         yield from settle_arm(m, 0.2)
 
     return SimMotion(world, robot, "place", body, transit.accel_mps2)

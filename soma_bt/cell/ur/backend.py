@@ -47,27 +47,23 @@ from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
-    DESCENT_ACCEL_MPS2,
-    DESCENT_SPEED_MPS,
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
-    PICK_APPROACH_M,
-    PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
-    TRANSIT_ACCEL_MPS2,
-    TRANSIT_SPEED_MPS,
-    TRANSIT_Z_M,
+    Leg,
     checked_pick,
     checked_place,
     checked_push,
     checked_strike,
-    down_rotation,
     follow_ik,
     into_the_table,
-    nearest_symmetric_yaw,
+    pick_legs,
+    place_legs,
     pose_of,
+    push_legs,
     strike_kinematics_problem,
-    transit_route,
+    strike_legs,
+    strike_rotation,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
@@ -519,15 +515,11 @@ class UrCell:
         return _Move("linear", target_world, speed, accel, label,
                      base_target=self._base_inv @ target_world)
 
-    def _symmetric_yaw(self, yaw_rad: float) -> float:
-        return nearest_symmetric_yaw(yaw_rad, self._world_tcp())
-
-    def _transit(self, target_world: np.ndarray, label: str) -> list[_Move | _Grip]:
-        """Up to the transit height if lower, across above the target, down to it."""
-        route = transit_route(self._world_tcp(), target_world)
-        names = ["up to the transit height"] * (len(route) - 2) + ["across", "down"]
-        return [self._linear(pose, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, f"{label}: {name}")
-                for pose, name in zip(route, names, strict=True)]
+    def _steps(self, legs: list[Leg]) -> list[_Move | _Grip]:
+        """The controller steps of a shared route (`paths.*_legs`), one per leg."""
+        return [_Grip(leg.opening_m, leg.label, expect_object=leg.grasp) if leg.fingers
+                else self._linear(leg.pose, leg.speed_mps, leg.accel_mps2, leg.label)
+                for leg in legs]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:
         """Refusal reason when a linear target is outside the envelope box or unreachable."""
@@ -600,27 +592,20 @@ class UrCell:
                speed_mps: float) -> UrMotion:
         """Scatter strike: one straight moveL through the contact point at speed_mps."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
-        contact, d, waypoints, accel = (path.contact_m, path.direction, path.waypoints,
-                                        path.accel_mps2)
         snap = self._checked_state()
-        low = into_the_table("strike", float(contact[2]), self.geometry)
+        low = into_the_table("strike", float(path.contact_m[2]), self.geometry)
         if low is not None:
             return self._refused("strike", low)
-        rot = down_rotation(self._symmetric_yaw(math.atan2(d[1], d[0])))
+        rot = strike_rotation(path.direction, self._world_tcp())
         # The controller would stop a strike its joints cannot follow (or slow it down, and
         # the strike would not be the planned one): refuse it before anything is sent.
         problem = strike_kinematics_problem(path, rot, self._base_inv, self.tcp_offset,
                                             np.asarray(snap.q, float))
         if problem is not None:
             return self._refused("strike", problem)
-        start, end = pose_of(waypoints[0], rot), pose_of(waypoints[2], rot)
-        steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
-        steps += self._transit(start, "strike")
-        steps.append(self._linear(end, speed_mps, accel, "strike line"))
-        steps.append(self._linear(pose_of(waypoints[3], rot), TRANSIT_SPEED_MPS,
-                                  TRANSIT_ACCEL_MPS2, "strike: retract"))
+        steps = self._steps(strike_legs(self._world_tcp(), path, rot))
         return self._motion("strike", steps, result={
-            "commanded_speed_mps": speed_mps, "contact_point_m": contact.tolist()})
+            "commanded_speed_mps": speed_mps, "contact_point_m": path.contact_m.tolist()})
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> UrMotion:
         """Closed-gripper push along start -> end, fingertips PUSH_HEIGHT_M above the table."""
@@ -631,13 +616,7 @@ class UrCell:
         b = np.array([end[0], end[1], tcp_z])
         if np.linalg.norm(b - a) < 1e-6:
             return self._refused("push", "push: start and end coincide")
-        rot = down_rotation(self._symmetric_yaw(math.atan2(b[1] - a[1], b[0] - a[0])))
-        steps: list[_Move | _Grip] = [_Grip(0.0, "close the fingers")]
-        steps += self._transit(pose_of(a, rot), "push")
-        steps.append(self._linear(pose_of(b, rot), speed_mps, PUSH_ACCEL_MPS2, "push line"))
-        steps.append(self._linear(pose_of(b + [0.0, 0.0, max(0.0, TRANSIT_Z_M - tcp_z)], rot),
-                                  TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "push: lift"))
-        return self._motion("push", steps)
+        return self._motion("push", self._steps(push_legs(self._world_tcp(), a, b, speed_mps)))
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> UrMotion:
@@ -658,18 +637,8 @@ class UrCell:
         if not 0.0 < opening_m <= self.geometry.stroke_m:
             return self._refused("pick", f"pick: opening {opening_m:.4f} m outside (0, "
                                  f"{self.geometry.stroke_m:.3f}] m", piece)
-        rot = down_rotation(self._symmetric_yaw(yaw_rad))
-        above = pose_of(grasp + np.array([0.0, 0.0, PICK_APPROACH_M]), rot)
-        lift = pose_of(grasp + np.array([0.0, 0.0, max(PICK_APPROACH_M,
-                                                       TRANSIT_Z_M - grasp[2])]), rot)
-        steps: list[_Move | _Grip] = [_Grip(opening_m, "open the fingers")]
-        steps += self._transit(above, f"pick {piece}")
-        steps.append(self._linear(pose_of(grasp, rot), DESCENT_SPEED_MPS, DESCENT_ACCEL_MPS2,
-                                  f"pick {piece}: descend"))
-        steps.append(_Grip(0.0, f"close on {piece}", expect_object=True))
-        steps.append(self._linear(lift, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2,
-                                  f"pick {piece}: lift"))
-        return self._motion("pick", steps, piece)
+        legs = pick_legs(self._world_tcp(), piece, grasp, yaw_rad, opening_m)
+        return self._motion("pick", self._steps(legs), piece)
 
     def place(self) -> UrMotion:
         """Carry the held piece over the bin, lower, open, lift."""
@@ -677,12 +646,8 @@ class UrCell:
             raise CellFault("place: the gripper holds nothing")
         _, target = checked_place(self.envelope, self.config)
         self._checked_state()
-        rot = self._world_tcp()[:3, :3]
-        steps = self._transit(pose_of(target, rot), f"place {self._held}")
-        steps.append(_Grip(self.geometry.stroke_m, f"release {self._held}"))
-        steps.append(self._linear(pose_of(target + [0.0, 0.0, TRANSIT_Z_M - target[2]], rot),
-                                  TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "place: lift"))
-        return self._motion("place", steps, self._held)
+        legs = place_legs(self._world_tcp(), self._held, target, self.geometry.stroke_m)
+        return self._motion("place", self._steps(legs), self._held)
 
     def stop(self) -> None:
         """Stop all motion now (stopL, or the dashboard stop when the link is gone)."""
