@@ -9,6 +9,7 @@ import pytest
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.dryrun import GRIPPER_TIME_S, DryRunCell
+from soma_bt.cell.paths import linear_profile, pick_legs
 from soma_bt.cell.safety import SafetyError
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.soma.formation import load_formation
@@ -113,32 +114,31 @@ def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
         dry.close()
 
 
-def test_dry_run_waits_for_the_fingers_as_the_real_cell() -> None:
-    """Each finger step of a route costs GRIPPER_TIME_S when it changes the opening, as the
-    real cell waits for its gripper: a push from the scan pose after a place (fingers open)
-    takes exactly that much longer than the same push with the fingers already closed."""
+def test_dry_run_times_the_fingers_as_the_real_cell_moves_them() -> None:
+    """The fingers open or close while the arm travels (a push after a place, fingers open,
+    takes no longer than with them closed) and the grasp waits for them where it is (a pick
+    takes its arm legs' time plus GRIPPER_TIME_S)."""
     cfg = CellConfig()
     push = (np.array([-0.18, 0.31, 0.01]), np.array([-0.18, 0.40, 0.01]), 0.08)
     closed, opened = DryRunCell(cfg), DryRunCell(cfg)
     try:
         plain = closed.push(*push)
         assert plain.poll() is MotionStatus.SUCCEEDED
-        pick = opened.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
+        here = cfg.scan_tcp_pose()              # where a dry run starts
+        grasp = np.array([0.0, 0.45, 0.02])
+        pick = opened.pick("V", grasp, 0.0, 0.05)
         assert pick.poll() is MotionStatus.SUCCEEDED
+        arm_s, pose = 0.0, here
+        for leg in pick_legs(here, "V", grasp, 0.0, 0.05):
+            if leg.pose is not None:
+                profile = linear_profile(pose, leg.pose, leg.speed_mps, leg.accel_mps2)
+                arm_s, pose = arm_s + (profile.duration if profile else 0.0), leg.pose
+        assert pick.duration_s == pytest.approx(arm_s + GRIPPER_TIME_S)
         assert opened.place().poll() is MotionStatus.SUCCEEDED
         assert opened.move_to_scan().poll() is MotionStatus.SUCCEEDED
         after_place = opened.push(*push)
         assert after_place.poll() is MotionStatus.SUCCEEDED
-        assert after_place.duration_s - plain.duration_s == pytest.approx(GRIPPER_TIME_S)
-        # with the fingers closed again, the next push waits for nothing in either cell
-        back = (push[1], push[0], 0.08)
-        durations = []
-        for cell in (closed, opened):
-            assert cell.move_to_scan().poll() is MotionStatus.SUCCEEDED
-            motion = cell.push(*back)
-            assert motion.poll() is MotionStatus.SUCCEEDED
-            durations.append(motion.duration_s)
-        assert durations[0] == pytest.approx(durations[1])
+        assert after_place.duration_s == pytest.approx(plain.duration_s)
     finally:
         closed.close()
         opened.close()

@@ -67,16 +67,18 @@ def test_a_push_closes_the_fingers_comes_down_pushes_and_lifts() -> None:
     here = _at(0.0, 0.45, 0.41, 3.0)           # the scan pose is above the transit height
     a, b = np.array([0.0, 0.40, 0.05]), np.array([0.06, 0.40, 0.05])     # along +x
     legs = push_legs(here, a, b, 0.08)
-    assert _labels(legs) == ["close the fingers", "push: across", "push: down", "push line",
-                             "push: lift"]
-    assert legs[0].fingers and legs[0].opening_m == 0.0 and not legs[0].grasp
-    line = legs[3]
+    assert _labels(legs) == ["close the fingers", "push: across", "push: down",
+                             "push: fingers closed", "push line", "push: lift"]
+    # the fingers close while the arm travels, and the push line waits for them
+    assert legs[0].fingers and legs[0].opening_m == 0.0 and not legs[0].wait
+    assert legs[3].fingers_ready and not legs[3].fingers
+    line = legs[4]
     assert np.allclose(legs[2].pose[:3, 3], a) and np.allclose(line.pose[:3, 3], b)
     assert (line.speed_mps, line.accel_mps2) == (0.08, PUSH_ACCEL_MPS2)
     # the fingers point along the push: yaw pi, the half turn nearer the tool's yaw of 3 rad
     assert np.allclose(line.pose[:3, :3], down_rotation(math.pi))
-    assert legs[4].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
-    assert legs[4].speed_mps == TRANSIT_SPEED_MPS
+    assert legs[5].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+    assert legs[5].speed_mps == TRANSIT_SPEED_MPS
 
 
 def test_a_pick_opens_descends_closes_on_the_piece_and_lifts() -> None:
@@ -84,13 +86,16 @@ def test_a_pick_opens_descends_closes_on_the_piece_and_lifts() -> None:
     grasp = np.array([0.0, 0.45, 0.03])
     legs = pick_legs(here, "T", grasp, 0.3, 0.04)
     assert _labels(legs) == ["open the fingers", "pick T: across", "pick T: down",
-                             "pick T: descend", "close on T", "pick T: lift"]
-    assert legs[0].opening_m == 0.04 and not legs[0].grasp
+                             "pick T: fingers open", "pick T: descend", "close on T",
+                             "pick T: lift"]
+    assert legs[0].opening_m == 0.04 and not legs[0].grasp and not legs[0].wait
+    assert legs[3].fingers_ready
     assert legs[2].pose[2, 3] == pytest.approx(0.03 + PICK_APPROACH_M)
-    assert np.allclose(legs[3].pose[:3, 3], grasp) and legs[3].speed_mps == DESCENT_SPEED_MPS
-    assert legs[4].grasp and legs[4].opening_m == 0.0
-    assert legs[5].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
-    assert all(np.allclose(leg.pose[:3, :3], down_rotation(0.3)) for leg in legs[2:4])
+    assert np.allclose(legs[4].pose[:3, 3], grasp) and legs[4].speed_mps == DESCENT_SPEED_MPS
+    # the grasp waits where it is: the lift starts once the fingers hold the piece
+    assert legs[5].grasp and legs[5].opening_m == 0.0 and legs[5].wait
+    assert legs[6].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+    assert all(np.allclose(leg.pose[:3, :3], down_rotation(0.3)) for leg in (legs[2], legs[4]))
 
 
 def test_a_place_keeps_the_tool_rotation_releases_and_lifts() -> None:
@@ -101,7 +106,8 @@ def test_a_place_keeps_the_tool_rotation_releases_and_lifts() -> None:
     assert np.allclose(legs[1].pose[:3, 3], target)
     assert all(np.allclose(leg.pose[:3, :3], down_rotation(1.0)) for leg in legs if leg.pose
                is not None)
-    assert legs[2].opening_m == 0.085 and legs[3].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
+    assert legs[2].opening_m == 0.085 and legs[2].wait
+    assert legs[3].pose[2, 3] == pytest.approx(TRANSIT_Z_M)
 
 
 def test_a_strike_line_crosses_the_contact_at_the_strike_speed_and_retracts() -> None:
@@ -111,11 +117,11 @@ def test_a_strike_line_crosses_the_contact_at_the_strike_speed_and_retracts() ->
     here = _at(0.0, 0.45, 0.41)
     legs = strike_legs(here, path, strike_rotation(path.direction, here))
     assert _labels(legs) == ["close the fingers", "strike: across", "strike: down",
-                             "strike line", "strike: retract"]
+                             "strike: fingers closed", "strike line", "strike: retract"]
     w = path.waypoints
-    assert np.allclose(legs[2].pose[:3, 3], w[0]) and np.allclose(legs[3].pose[:3, 3], w[2])
-    assert (legs[3].speed_mps, legs[3].accel_mps2) == (0.9, path.accel_mps2)
-    assert np.allclose(legs[4].pose[:3, 3], w[3])
+    assert np.allclose(legs[2].pose[:3, 3], w[0]) and np.allclose(legs[4].pose[:3, 3], w[2])
+    assert (legs[4].speed_mps, legs[4].accel_mps2) == (0.9, path.accel_mps2)
+    assert np.allclose(legs[5].pose[:3, 3], w[3])
 
 
 def test_the_simulated_arm_follows_the_shared_push_route() -> None:

@@ -131,6 +131,27 @@ def test_pick_and_place_with_the_robotiq_gripper(rig, cell):
         cell.place()
 
 
+def test_the_fingers_open_during_the_transit_and_the_descent_waits_for_them(rig, cell):
+    """As the simulated arm: the fingers open while the arm travels to the piece, and the
+    descent starts only once they have stopped at the commanded opening."""
+    push = cell.push(np.array([0.0, 0.45, 0.018]), np.array([0.04, 0.45, 0.018]), 0.05)
+    assert push.run(60) is MotionStatus.SUCCEEDED, push.error
+    assert cell.gripper.reading().opening_m < 0.04     # closed (on the fake's 25 mm object)
+    m = cell.pick("T", np.array([0.02, 0.5, 0.02]), 0.0, 0.05)
+    moving_while_the_arm_moves, at_descent = False, None
+    while m.poll() is MotionStatus.RUNNING:
+        reading = cell.gripper.reading()
+        if m.step in ("pick T: across", "pick T: down"):
+            moving_while_the_arm_moves |= reading.moving
+        if m.step == "pick T: descend" and at_descent is None:
+            at_descent = reading
+    assert m.status is MotionStatus.SUCCEEDED, m.error
+    assert moving_while_the_arm_moves
+    assert at_descent is not None and not at_descent.moving
+    assert at_descent.opening_m == pytest.approx(0.05, abs=1e-3)
+    assert cell.place().run(60) is MotionStatus.SUCCEEDED
+
+
 def test_a_grasp_on_nothing_fails_after_opening_and_lifting(rig, cell):
     fake, _ = rig
     fake.dashboard("fake grip_object none")

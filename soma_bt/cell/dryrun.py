@@ -7,11 +7,10 @@ succeeds at its first poll with an estimated duration, and is written to the log
 the `soma_bt.dryrun` logger). The estimate follows the moves the simulated and the real cell
 make: the same transit route (`paths.transit_route`), a trapezoidal profile per leg in which
 the tool's rotation can set the pace (`paths.linear_profile`), joint moves to the scan pose
-timed on the UR5's joints. Strikes, pushes, picks and places follow the legs the real cell
-sends (`paths.strike_legs`, `push_legs`, `pick_legs`, `place_legs`), and as the real cell it
-waits for the fingers at each finger step: GRIPPER_TIME_S when the step changes the opening
-(the simulated arm closes its fingers during the transit instead, so a push after a place
-takes up to GRIPPER_TIME_S less there).
+timed on the UR5's joints. Strikes, pushes, picks and places follow the legs every backend
+makes (`paths.strike_legs`, `push_legs`, `pick_legs`, `place_legs`); a finger move that
+changes the opening takes GRIPPER_TIME_S, during the transit where the route lets the fingers
+move while the arm does.
 
 So that a dry run ends instead of planning the same motions until --max-ticks: a placed piece
 leaves the rendered table (as if carried to the bin), and a push that repeats the previous
@@ -72,26 +71,33 @@ class MoveTime:
     opening_m: float = 0.0
     duration_s: float = 0.0
     legs: list[np.ndarray] = field(default_factory=list)   # where each linear leg ends
+    fingers_busy_s: float = 0.0        # how long the fingers still move
 
     def follow(self, legs: list[Leg]) -> MoveTime:
-        """A shared route (`paths.Leg`): each arm leg a straight rest-to-rest move, each
-        finger step GRIPPER_TIME_S when it changes the opening."""
+        """A shared route (`paths.Leg`): each arm leg a straight rest-to-rest move; a finger
+        move that changes the opening GRIPPER_TIME_S, waited for at once or at the route's
+        next wait for the fingers, and running meanwhile while the arm moves."""
         for leg in legs:
-            if leg.fingers:
+            if leg.pose is not None:
+                profile = linear_profile(self.pose, leg.pose, leg.speed_mps, leg.accel_mps2,
+                                         leg.angular_speed_rad_s, leg.angular_accel_rad_s2)
+                self.wait(0.0 if profile is None else profile.duration)
+                self.pose = np.array(leg.pose, float)
+                self.legs.append(self.pose)
+            elif leg.fingers:
                 if leg.opening_m != self.opening_m:
-                    self.wait(GRIPPER_TIME_S)
+                    self.fingers_busy_s += GRIPPER_TIME_S
                     self.opening_m = float(leg.opening_m)
-                continue
-            profile = linear_profile(self.pose, leg.pose, leg.speed_mps, leg.accel_mps2,
-                                     leg.angular_speed_rad_s, leg.angular_accel_rad_s2)
-            self.duration_s += 0.0 if profile is None else profile.duration
-            self.pose = np.array(leg.pose, float)
-            self.legs.append(self.pose)
+                if leg.wait:
+                    self.wait(self.fingers_busy_s)
+            else:
+                self.wait(self.fingers_busy_s)
         return self
 
     def wait(self, time_s: float) -> MoveTime:
-        """The arm holds still."""
+        """Time passes (the arm moves or holds still); the fingers move meanwhile."""
         self.duration_s += time_s
+        self.fingers_busy_s = max(0.0, self.fingers_busy_s - time_s)
         return self
 
 

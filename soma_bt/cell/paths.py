@@ -186,10 +186,17 @@ DEFAULT_TRANSIT = Transit()
 
 @dataclass(frozen=True)
 class Leg:
-    """One step of a motion's route, in the order every backend makes them: a straight,
-    rest-to-rest TCP move to `pose` (4x4, world) at these rates, or, when `opening_m` is set,
-    the fingers moving to that opening (`grasp`: closing on a piece; the motion fails when
-    they close on nothing). `label` names the step in logs and errors."""
+    """One step of a motion's route, in the order every backend makes them, named by `label`
+    in logs and errors. Three kinds:
+
+    - an arm move (`pose` set): a straight, rest-to-rest TCP move to `pose` (4x4, world) at
+      these rates;
+    - a finger move (`opening_m` set) to that opening. With `wait` the route goes on once the
+      fingers have stopped (`grasp`: they close on a piece, and the motion fails when they
+      close on nothing); without it the fingers move while the arm makes the next legs;
+    - a wait for the fingers (neither set): the route goes on once a finger move started
+      earlier has ended.
+    """
 
     label: str
     pose: np.ndarray | None = None
@@ -199,11 +206,17 @@ class Leg:
     angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
     opening_m: float | None = None
     grasp: bool = False
+    wait: bool = True
 
     @property
     def fingers(self) -> bool:
         """True for a finger move (no arm motion)."""
         return self.opening_m is not None
+
+    @property
+    def fingers_ready(self) -> bool:
+        """True for a wait for the fingers."""
+        return self.pose is None and self.opening_m is None
 
 
 def transit_legs(here_world: np.ndarray, target_world: np.ndarray, label: str,
@@ -237,12 +250,13 @@ def strike_rotation(direction: np.ndarray, here_world: np.ndarray) -> np.ndarray
 
 def strike_legs(here_world: np.ndarray, path: StrikePath, rotation: np.ndarray,
                 transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
-    """Close the fingers, transit to the start of the strike line, the line through the
+    """Transit to the start of the strike line while the fingers close, the line through the
     contact point to where it stops (at the strike's speed and acceleration), retract up."""
     w = path.waypoints
     line_end = pose_of(w[2], rotation)
-    return [Leg("close the fingers", opening_m=0.0),
+    return [Leg("close the fingers", opening_m=0.0, wait=False),
             *transit_legs(here_world, pose_of(w[0], rotation), "strike", transit),
+            Leg("strike: fingers closed"),
             Leg("strike line", line_end, path.speed_mps, path.accel_mps2),
             _lift("strike: retract", line_end, path.retract_m, transit)]
 
@@ -250,15 +264,16 @@ def strike_legs(here_world: np.ndarray, path: StrikePath, rotation: np.ndarray,
 def push_legs(here_world: np.ndarray, start_tcp_m: np.ndarray, end_tcp_m: np.ndarray,
               speed_mps: float, accel_mps2: float = PUSH_ACCEL_MPS2,
               transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
-    """Close the fingers, transit down to the push's start (TCP position, world), the push
-    line to its end at `speed_mps`, lift to the transit height. The fingers point along the
-    push (the half turn nearer the tool's yaw)."""
+    """Transit down to the push's start (TCP position, world) while the fingers close, the
+    push line to its end at `speed_mps`, lift to the transit height. The fingers point along
+    the push (the half turn nearer the tool's yaw)."""
     a, b = np.asarray(start_tcp_m, float), np.asarray(end_tcp_m, float)
     rot = down_rotation(nearest_symmetric_yaw(math.atan2(b[1] - a[1], b[0] - a[0]),
                                               here_world))
     end = pose_of(b, rot)
-    return [Leg("close the fingers", opening_m=0.0),
+    return [Leg("close the fingers", opening_m=0.0, wait=False),
             *transit_legs(here_world, pose_of(a, rot), "push", transit),
+            Leg("push: fingers closed"),
             Leg("push line", end, speed_mps, accel_mps2),
             _lift("push: lift", end, max(0.0, transit.z_m - b[2]), transit)]
 
@@ -268,14 +283,15 @@ def pick_legs(here_world: np.ndarray, piece: str, grasp_tcp_m: np.ndarray, yaw_r
               descent_speed_mps: float = DESCENT_SPEED_MPS,
               descent_accel_mps2: float = DESCENT_ACCEL_MPS2,
               transit: Transit = DEFAULT_TRANSIT) -> list[Leg]:
-    """Open the fingers, transit to `approach_m` above the grasp (TCP position, world),
+    """Transit to `approach_m` above the grasp (TCP position, world) while the fingers open,
     descend to it, close on the piece, lift (to the transit height, at least `approach_m`).
     The finger axis at `yaw_rad` or the half turn nearer the tool's yaw."""
     g = np.asarray(grasp_tcp_m, float)
     rot = down_rotation(nearest_symmetric_yaw(yaw_rad, here_world))
     grasp = pose_of(g, rot)
-    return [Leg("open the fingers", opening_m=opening_m),
+    return [Leg("open the fingers", opening_m=opening_m, wait=False),
             *transit_legs(here_world, _raised(grasp, approach_m), f"pick {piece}", transit),
+            Leg(f"pick {piece}: fingers open"),
             Leg(f"pick {piece}: descend", grasp, descent_speed_mps, descent_accel_mps2),
             Leg(f"close on {piece}", opening_m=0.0, grasp=True),
             _lift(f"pick {piece}: lift", grasp, max(approach_m, transit.z_m - g[2]), transit)]

@@ -604,14 +604,14 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
                                "minimum 0.001 m above the table")
         if np.linalg.norm(b - a) < 1e-6:
             raise MotionFailed("push: start and end coincide")
-        close, *approach, line, lift = push_legs(m.ref.tcp_world(), a, b, speed_mps,
-                                                 accel_mps2, transit)
+        close, *approach, ready, line, lift = push_legs(m.ref.tcp_world(), a, b, speed_mps,
+                                                        accel_mps2, transit)
         if robot.ik_tcp(b, quat_from_matrix(line.pose[:3, :3]), m.ref.q) is None:
             raise MotionFailed(f"push: end {np.round(b, 4).tolist()} is unreachable")
         touched: set[str] = set()
         robot.command_gripper(close.opening_m)     # the fingers close during the transit
         yield from _transit_legs(m, approach)
-        if robot.gripper_opening() > 1e-3:
+        if robot.gripper_opening() > 1e-3:         # ready: closed
             yield from wait_gripper(m)
 
         def record() -> bool:
@@ -686,14 +686,14 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
             raise MotionFailed(f"pick: opening {opening_m:.4f} m outside (0, "
                                f"{robot.gripper.stroke_m:.3f}] m")
         # The piece's name is known once it is found under the fingers (labels unused here).
-        open_, *approach, descend, close, lift = pick_legs(
+        open_, *approach, ready, descend, close, lift = pick_legs(
             m.ref.tcp_world(), "?", g, grasp_yaw_rad, opening_m, approach_m,
             descent_speed_mps, descent_accel_mps2, transit)
         if robot.ik_tcp(g, quat_from_matrix(descend.pose[:3, :3]), m.ref.q) is None:
             raise MotionFailed(f"pick: grasp {np.round(g, 4).tolist()} is unreachable")
         robot.command_gripper(open_.opening_m)     # the fingers open during the transit
         yield from _transit_legs(m, approach)
-        yield from wait_gripper(m, 1.0)
+        yield from wait_gripper(m, 1.0)            # ready: open
         target_body = _target_under(world, m.ref.tcp_world())
         target = None if target_body is None else world.piece_at_body(target_body)
         if target is None:

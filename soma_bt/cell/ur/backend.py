@@ -6,7 +6,10 @@ connection or a stuck call turns into a CellFault within `connect_timeout_s` (co
 `command_timeout_s` (afterwards), never a hang. The child also runs the watchdogs.
 
 Motions are non-blocking. A `UrMotion` is a short program of steps (linear moves, joint moves,
-gripper moves); each `poll()` reads the robot's state through the link (paced at the RTDE
+gripper moves), one per leg of the motion's shared route (`paths.strike_legs`, `push_legs`,
+`pick_legs`, `place_legs`): the fingers open or close while the arm makes the transit, and
+the step before the arm's work waits for them; a grasp or a release waits where it is. Each
+`poll()` reads the robot's state through the link (paced at the RTDE
 rate), turns a fault into FAILED, and either sends the next step's command or checks the
 current one's completion (asynchronous moveL / moveJ, polled through the receive interface:
 the TCP pose / joints at the target and ur_rtde's async progress finished).
@@ -163,11 +166,14 @@ class _Move:
 
 @dataclass
 class _Grip:
-    """A gripper move; `expect_object` fails it when the fingers close on nothing."""
+    """A gripper move (`opening_m`), or a wait for one sent earlier (`opening_m` None).
+    `expect_object` fails it when the fingers close on nothing; without `wait` it is done
+    once sent, and the fingers move during the next steps."""
 
-    opening_m: float
+    opening_m: float | None
     label: str
     expect_object: bool = False
+    wait: bool = True
     sent_at: float | None = None
 
 
@@ -266,7 +272,8 @@ class UrMotion:
     def _start(self, step: _Move | _Grip, snap: RobotSnapshot) -> None:
         cell = self._cell
         if isinstance(step, _Grip):
-            cell.gripper.command(step.opening_m)
+            if step.opening_m is not None:
+                cell.gripper.command(step.opening_m)
             step.sent_at = time.monotonic()
             return
         if step.kind == "linear":
@@ -288,6 +295,8 @@ class UrMotion:
     def _check(self, step: _Move | _Grip, snap: RobotSnapshot, now: float) -> bool:
         assert step.sent_at is not None
         if isinstance(step, _Grip):
+            if not step.wait:
+                return True
             reading = self._cell.gripper.reading()
             if reading.moving and now - step.sent_at < GRIPPER_TIMEOUT_S:
                 return False
@@ -517,8 +526,9 @@ class UrCell:
 
     def _steps(self, legs: list[Leg]) -> list[_Move | _Grip]:
         """The controller steps of a shared route (`paths.*_legs`), one per leg."""
-        return [_Grip(leg.opening_m, leg.label, expect_object=leg.grasp) if leg.fingers
-                else self._linear(leg.pose, leg.speed_mps, leg.accel_mps2, leg.label)
+        return [self._linear(leg.pose, leg.speed_mps, leg.accel_mps2, leg.label)
+                if leg.pose is not None
+                else _Grip(leg.opening_m, leg.label, expect_object=leg.grasp, wait=leg.wait)
                 for leg in legs]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:
