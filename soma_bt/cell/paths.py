@@ -320,11 +320,7 @@ class StrikePath:
     accel_mps2: float
     approach_m: float
     stop_m: float
-
-    @property
-    def retract_m(self) -> float:
-        """How far the TCP lifts once the strike has stopped."""
-        return STRIKE_RETRACT_M
+    retract_m: float = STRIKE_RETRACT_M   # how far the TCP lifts once the strike has stopped
 
     @property
     def waypoints(self) -> list[np.ndarray]:

@@ -42,6 +42,7 @@ from soma_bt.cell.paths import (
     JOINT_SPEED_RAD_S,
     PICK_APPROACH_M,
     Leg,
+    StrikePath,
     Transit,
     Trapezoid,
     down_rotation,
@@ -51,9 +52,9 @@ from soma_bt.cell.paths import (
     place_legs,
     pose_of,
     push_legs,
+    strike_legs,
     strike_rotation,
     too_fast_for_the_joints,
-    transit_route,
 )
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
 from soma_bt.robot import ur5
@@ -351,14 +352,6 @@ def joint_move(m: SimMotion, q_goal: np.ndarray, speed_rad_s: float,
     ref.hold()
 
 
-def transit_path(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
-    """Go up to the transit height if lower, across above the target, then down to it
-    (`paths.transit_route`)."""
-    args = (tr.speed_mps, tr.accel_mps2, tr.angular_speed_rad_s, tr.angular_accel_rad_s2)
-    for pose in transit_route(m.ref.tcp_world(), target_world, tr.z_m):
-        yield from linear(m, pose, *args)
-
-
 def wait_gripper(m: SimMotion, max_time_s: float = 1.0, min_time_s: float = 0.05) -> Body:
     """Hold the arm while the fingers move; ends when they have stopped."""
     m.ref.hold()
@@ -539,9 +532,13 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
         m.result.update(contact=False, contact_piece=None, contact_speed_mps=None,
                         commanded_speed_mps=speed_mps,
                         peak_joint_speed_ratio=plan.peak_joint_speed_ratio)
-        robot.command_gripper(0.0)
-        yield from _transit_to(m, pose_of(plan.start_m, plan.rotation), transit)
-        if robot.gripper_opening() > 1e-3:
+        path = StrikePath(plan.contact_m, plan.direction, speed_mps, accel_mps2, approach_m,
+                          follow_through_m, retract_m)
+        close, *approach, ready, line, retract = strike_legs(m.ref.tcp_world(), path,
+                                                             plan.rotation, transit)
+        robot.command_gripper(close.opening_m)     # the fingers close during the transit
+        yield from _transit_legs(m, approach)
+        if robot.gripper_opening() > 1e-3:         # ready: closed
             yield from wait_gripper(m)
         yield from settle_arm(m, 0.3, 0.005)
         ref = m.ref
@@ -561,17 +558,11 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
                                     contact_speed_after_mps=float(np.linalg.norm(m.tcp_vel)),
                                     contact_time_s=world.sim_time_s,
                                     contact_tcp_m=m.tcp_pos.copy())
-        ref.hold()
-        up = pose_of(plan.end_m + np.array([0.0, 0.0, retract_m]), plan.rotation)
-        yield from linear(m, up, transit.speed_mps, transit.accel_mps2)
+        ref.hold()                                 # the line ends at line.pose
+        yield from follow(m, retract)
         yield from settle_arm(m, 0.2)
 
     return SimMotion(world, robot, "strike", body, accel_mps2)
-
-
-def _transit_to(m: SimMotion, target_world: np.ndarray, tr: Transit) -> Body:
-    _reachable(m, target_world)
-    yield from transit_path(m, target_world, tr)
 
 
 def _reachable(m: SimMotion, target_world: np.ndarray) -> None:
