@@ -16,6 +16,11 @@ finger pads touch the same piece) is completed with a fixed constraint TCP <-> p
 current relative pose; from then on the arm carries the piece through that constraint, and
 `place` removes it. No piece pose is ever set.
 
+The strike, push, pick and place primitives move through the legs of `paths.strike_legs`,
+`push_legs`, `pick_legs` and `place_legs`, the same route the real cell sends and the dry run
+times, and add what only the physics can tell: contacts along the line, the piece under the
+fingers, a neighbour touched during the descent, whether the grasp holds.
+
 Safety envelope checks are the caller's; primitives only refuse what they cannot execute
 (unreachable poses, joint limits or joint speed limits, too short approach for a strike...).
 A refused motion ends FAILED on its first poll without any physics step.
