@@ -712,8 +712,7 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
                                f"{', '.join(sorted(set(neighbour)))} during the descent; "
                                "lifted, nothing grasped")
         yield from settle_arm(m, 0.2, 0.005)
-        assert close.grasp and close.opening_m == 0.0
-        yield from close_on(m, target, force_n)
+        yield from close_on(m, target, force_n)   # the `close` leg, on the piece found
         left, right = (set(m.piece_contacts((link,))) for link in robot.finger_link_ids)
         if left == {target} and right == {target}:
             robot.attach(world.piece_ids[target], target)
