@@ -57,6 +57,7 @@ from soma_bt.cell.paths import (
     StrikePath,
     checked_push,
     checked_strike,
+    nearest_symmetric_yaw,
     strike_path,
 )
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
@@ -573,8 +574,7 @@ class VirtualWorld:
             return refused("push: start and end coincide")
         tcp_z = PUSH_HEIGHT_M + robot.gripper.tcp_above_tip_m
         tool = robot.fk_tcp_world(self.home_q)
-        yaw = math.atan2(d[1], d[0])
-        yaw += math.pi * round((math.atan2(tool[1, 0], tool[0, 0]) - yaw) / math.pi)
+        yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), tool)
         above = np.array([start[0], start[1], tcp_z + PUSH_APPROACH_M])
         q = robot.ik_tcp(above, motion.down_quat(yaw), self.home_q)
         if q is None:
