@@ -16,6 +16,7 @@ from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
 from soma_bt.cell.safety import SafetyError
 from soma_bt.cell.ur.backend import UrCell, ur_config_problems
 from soma_bt.cell.ur.camera import SimulatedCamera
+from soma_bt.cell.ur.gripper import GripperReading
 from soma_bt.soma.formation import load_formation
 
 TIME_SCALE = 3.0
@@ -150,6 +151,32 @@ def test_the_fingers_open_during_the_transit_and_the_descent_waits_for_them(rig,
     assert at_descent is not None and not at_descent.moving
     assert at_descent.opening_m == pytest.approx(0.05, abs=1e-3)
     assert cell.place().run(60) is MotionStatus.SUCCEEDED
+
+
+class _StuckFingers:
+    """A gripper that takes commands and never reports having stopped."""
+
+    def command(self, opening_m: float) -> None:
+        self.commanded = opening_m
+
+    def reading(self) -> GripperReading:
+        return GripperReading(moving=True, opening_m=None, object_detected=None)
+
+
+def test_fingers_that_never_stop_fail_the_push_before_its_line(cell):
+    """The push's wait for the fingers is a guard: fingers still moving GRIPPER_TIMEOUT_S into
+    it fail the motion (the arm at the push start, the line never sent)."""
+    real = cell.gripper
+    cell.gripper = _StuckFingers()
+    try:
+        m = cell.push(np.array([0.0, 0.45, 0.018]), np.array([0.05, 0.45, 0.018]), 0.05)
+        assert m.run(60) is MotionStatus.FAILED
+        assert "the fingers still move 3 s into 'push: fingers closed'" in m.error
+        assert cell.gripper.commanded == 0.0
+        assert np.allclose(cell.tcp_position()[:2], [0.0, 0.45], atol=1e-3)
+        assert cell.fault is None
+    finally:
+        cell.gripper = real
 
 
 def test_a_grasp_on_nothing_fails_after_opening_and_lifting(rig, cell):

@@ -301,8 +301,8 @@ class UrMotion:
             if reading.moving and now - step.sent_at < GRIPPER_TIMEOUT_S:
                 return False
             if reading.moving:
-                raise CellFault(f"gripper: {step.label} still moving after "
-                                f"{GRIPPER_TIMEOUT_S:g} s")
+                raise CellFault(f"gripper: the fingers still move {GRIPPER_TIMEOUT_S:g} s "
+                                f"into {step.label!r}")
             if step.expect_object and reading.object_detected is False:
                 # Like the simulator: open again, lift, then fail.
                 self._pending_error = (f"{self.kind} {self.piece}: the fingers closed on "
