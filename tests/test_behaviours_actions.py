@@ -67,6 +67,21 @@ def test_preempted_motion_is_cancelled() -> None:
     assert cell.cancelled == ["home"]
 
 
+def test_a_motion_leaf_reports_each_step_of_the_route_once() -> None:
+    """The leg the cell says the arm is in goes out as a "step" event when it changes (the
+    recording's text log shows it), once per leg, in order."""
+    cell = FakeCell(THREE_CLUSTERED, polls=6)
+    ctx = TaskContext(cell)
+    steps: list[str] = []
+    ctx.sinks.append(type("S", (), {"on_event": lambda self, e: e.kind == "step" and
+                                    steps.append(e.message)})())
+    node = wired(MoveHome, ctx)
+    while node.tick_once() or node.status == Status.RUNNING:
+        pass
+    assert node.status == Status.SUCCESS
+    assert steps == ["home: approach", "home: work"]
+
+
 def test_failed_motion_fails_the_leaf_with_its_error() -> None:
     cell = FakeCell(THREE_CLUSTERED, polls=1, fail={"home": "joint limit"})
     ctx = TaskContext(cell)

@@ -81,7 +81,8 @@ def perceive_positions(positions: dict[str, np.ndarray], frame: Frame | None = N
 
 
 class FakeMotion:
-    """A motion lasting `polls` polls of 0.1 s robot time each."""
+    """A motion lasting `polls` polls of 0.1 s robot time each: its first half in the step
+    "<kind>: approach", the rest in "<kind>: work"."""
 
     def __init__(self, cell: FakeCell, kind: str, polls: int, effect=None,
                  fail: str | None = None, target: np.ndarray | None = None) -> None:
@@ -90,6 +91,13 @@ class FakeMotion:
         self.error: str | None = None
         self.result: dict = {}
         self.status = MotionStatus.RUNNING
+        self._polls = polls
+
+    @property
+    def step(self) -> str | None:
+        if self.status is not MotionStatus.RUNNING:
+            return None
+        return f"{self.kind}: " + ("approach" if self.left > self._polls / 2 else "work")
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:

@@ -81,6 +81,10 @@ def test_dropped_frame_is_retried_and_the_run_goes_on(tmp_path):
     assert s["counts"]["perceptions"] == 2 and s["counts"]["scatters"] == 1
     texts = log_texts(tmp_path / "r.rrd")
     assert any("capture 2 dropped" in t and "retrying" in t for t in texts)
+    # the recording follows the strike leg by leg
+    legs = [t.split(": ", 1)[1] for t in texts if t.startswith("ExecuteScatter: ")]
+    order = ["strike: across", "strike: down", "strike line", "strike: retract"]
+    assert [leg for leg in legs if leg in order] == order
 
 
 def test_more_dropped_frames_than_retries_fail_clearly_before_any_motion(tmp_path):

@@ -85,4 +85,11 @@ def test_fault_mid_push_fails_the_tree_within_a_second(tmp_path, fault, words):
     assert times["stopped"] - times["fault"] < 1.0
     error = result.summary["error"]
     assert words in error and result.summary["counts"]["pushes"] == 1
-    assert any(words in text for text in log_texts(tmp_path / "r.rrd"))
+    texts = log_texts(tmp_path / "r.rrd")
+    at = next(i for i, text in enumerate(texts) if words in text)
+    assert at > 0
+    # the recording says which leg of the push the arm was in when the fault came
+    legs = [t for t in texts[:at] if t.startswith("ExecutePush: push")]
+    assert legs and legs[-1].split(": ", 1)[1] in (
+        "push: up to the transit height", "push: across", "push: down", "push: fingers closed",
+        "push line", "push: lift")

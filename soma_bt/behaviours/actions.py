@@ -61,13 +61,15 @@ class SomaLeaf(BehaviourWithPorts):
 
 class MotionLeaf(SomaLeaf):
     """Base of the leaves that move the robot: subclasses start the first motion in `start()`
-    and may chain another in `finished()`."""
+    and may chain another in `finished()`. Each leg of a motion's route the cell reports
+    (`Motion.step`) is emitted once, as a "step" event, when the motion enters it."""
 
     def __init__(self, name: str, ctx: TaskContext, **kwargs: Any) -> None:
         super().__init__(name=name, ctx=ctx, **kwargs)
         self.motion: Motion | None = None
         self.motion_status: MotionStatus | None = None
         self._start_error: str | None = None
+        self._step: str | None = None
 
     def start(self) -> Motion | None:
         """Return the first motion, or None after `refuse()` (update() then fails)."""
@@ -84,6 +86,7 @@ class MotionLeaf(SomaLeaf):
     def initialise(self) -> None:
         """Start the motion (checked by the safety envelope before anything moves)."""
         self.motion, self.motion_status, self._start_error = None, None, None
+        self._step = None
         try:
             self.motion = self.start()
         except (SafetyError, CellFault) as exc:
@@ -97,6 +100,10 @@ class MotionLeaf(SomaLeaf):
         if self.motion is None:
             return self.fail(self._start_error or "no motion started")
         self.motion_status = self.motion.poll()
+        step = self.motion.step
+        if step is not None and step != self._step:
+            self._step = step
+            self.ctx.emit("step", self.name, step)
         if self.motion_status is MotionStatus.RUNNING:
             return Status.RUNNING
         if self.motion_status is MotionStatus.FAILED:

@@ -31,10 +31,13 @@ class CellFault(RuntimeError):
 
 @runtime_checkable
 class Motion(Protocol):
-    """A motion in progress. `poll()` advances it by one tick's worth and returns its status."""
+    """A motion in progress. `poll()` advances it by one tick's worth and returns its status.
+    `step` names the leg of its route running now (`paths.Leg.label`, e.g. "pick T:
+    descend"), None when there is none (not started, finished, a motion of one step)."""
 
     error: str | None
     result: dict
+    step: str | None
 
     def poll(self) -> MotionStatus:
         """Advance (sim) or check (real robot); SUCCEEDED / FAILED when finished."""

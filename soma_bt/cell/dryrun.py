@@ -117,6 +117,7 @@ class DryRunMotion:
     error: str | None = None
     result: dict = field(default_factory=dict)
     status: MotionStatus = MotionStatus.RUNNING
+    step: str | None = None            # done at its first poll: no step is ever running
 
     def poll(self) -> MotionStatus:
         """Finish: the robot time advances by the estimated duration; a refused motion (its

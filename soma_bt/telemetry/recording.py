@@ -181,6 +181,8 @@ class Recorder:
                 colors=[_colour(plan.piece)], labels=[f"grasp {plan.piece}"]))
         if kind == "error":
             self.text(f"{event.source}: {event.message}", "ERROR")
+        elif kind == "step":            # the leg of a motion's route the arm has entered
+            self.text(f"{clean_name(event.source).split('.')[-1]}: {event.message}", "DEBUG")
         elif kind in ("action", "picked", "scatter_plan", "push_plan", "scatter_done"):
             source = clean_name(event.source).split(".")[-1]
             self.text(f"{source}: {event.message}")

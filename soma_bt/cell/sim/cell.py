@@ -68,6 +68,11 @@ class SimCellMotion:
         self.result: dict = {}
         self.status = MotionStatus.RUNNING
 
+    @property
+    def step(self) -> str | None:
+        """The route leg the arm is in now (None once finished)."""
+        return self._motion.step if self.status is MotionStatus.RUNNING else None
+
     def poll(self) -> MotionStatus:
         """Advance by one tick's worth of physics; returns the status."""
         if self.status is not MotionStatus.RUNNING:
@@ -205,7 +210,8 @@ class SimCell:
 
     def _joint_move(self, q: np.ndarray, kind: str) -> SimCellMotion:
         self.envelope.check_points([self.config.scan_tcp_pose()[:3, 3]], kind)
-        return self._start(primitives.move_joints(self.world, self.robot, q), kind)
+        return self._start(primitives.move_joints(self.world, self.robot, q,
+                                                  label=f"{kind}: joint move"), kind)
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> SimCellMotion:
@@ -230,7 +236,8 @@ class SimCell:
         _, grasp = checked_pick(self.envelope, grasp_m)
         # The table is recorded the moment the fingers close (the summary's picks[i].table).
         motion = self._start(primitives.pick(self.world, self.robot, grasp, yaw_rad, opening_m,
-                                             on_grasp=lambda *_: self._on_grasp(piece)),
+                                             on_grasp=lambda *_: self._on_grasp(piece),
+                                             piece=piece),
                              "pick", piece)
         self._held = _Held(piece, motion)
         return motion

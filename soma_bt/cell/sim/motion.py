@@ -164,9 +164,10 @@ class SimMotion:
         self.status = MotionStatus.RUNNING
         self.error: str | None = None
         self.result: dict[str, Any] = {}
+        self.step: str | None = None        # the route leg running now (`paths.Leg.label`)
         self.robot_time_s = 0.0
         self.log: list[tuple[float, np.ndarray]] = []
-        self.steps = 0
+        self.steps = 0                      # physics steps so far
         self.stop_accel_mps2 = stop_accel_mps2
         self.stop_angular_accel_rad_s2 = stop_angular_accel_rad_s2
         self.ref = _Reference(robot, world.dt_s)
@@ -244,6 +245,7 @@ class SimMotion:
         error = self._pending_error if self._pending_error is not None else error
         self.error = error
         self.status = MotionStatus.FAILED if error is not None else MotionStatus.SUCCEEDED
+        self.step = None
         self.result["robot_time_s"] = self.robot_time_s
 
     def _stop_body(self) -> Body:
@@ -332,8 +334,9 @@ def linear(m: SimMotion, target_world: np.ndarray, speed_mps: float, accel_mps2:
 
 def follow(m: SimMotion, leg: Leg,
            stop_when: Callable[[], bool] | None = None) -> Generator[None, None, bool]:
-    """One arm leg of a shared route (`paths.Leg`) as a `linear` move."""
+    """One arm leg of a shared route (`paths.Leg`) as a `linear` move (`m.step` names it)."""
     assert leg.pose is not None, f"{leg.label} is a finger move"
+    m.step = leg.label
     return (yield from linear(m, leg.pose, leg.speed_mps, leg.accel_mps2,
                               leg.angular_speed_rad_s, leg.angular_accel_rad_s2, stop_when))
 
@@ -427,8 +430,9 @@ def move_linear(world: World, robot: SimRobot, pos: np.ndarray, quat: np.ndarray
 
 def move_joints(world: World, robot: SimRobot, q: np.ndarray,
                 speed_rad_s: float = JOINT_SPEED_RAD_S,
-                accel_rad_s2: float = JOINT_ACCEL_RAD_S2) -> SimMotion:
-    """Synchronised joint-space move (home / scan poses)."""
+                accel_rad_s2: float = JOINT_ACCEL_RAD_S2,
+                label: str = "joint move") -> SimMotion:
+    """Synchronised joint-space move (home / scan poses); `label` names its one step."""
     q_goal = np.asarray(q, float)
 
     def body(m: SimMotion) -> Body:
@@ -436,6 +440,7 @@ def move_joints(world: World, robot: SimRobot, q: np.ndarray,
         if q_goal.shape != (6,) or np.any(q_goal < lo) or np.any(q_goal > hi):
             raise MotionFailed(f"move_joints: target {np.round(q_goal, 3).tolist()} is outside "
                                "the joint limits")
+        m.step = label
         yield from joint_move(m, q_goal, min(speed_rad_s, float(np.min(m.ref.qd_max))),
                               accel_rad_s2)
         yield from settle_arm(m, 0.2)
@@ -543,9 +548,11 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
                                                              plan.rotation, transit)
         robot.command_gripper(close.opening_m)     # the fingers close during the transit
         yield from _transit_legs(m, approach)
-        if robot.gripper_opening() > 1e-3:         # ready: closed
+        if robot.gripper_opening() > 1e-3:
+            m.step = ready.label
             yield from wait_gripper(m)
         yield from settle_arm(m, 0.3, 0.005)
+        m.step = line.label
         ref = m.ref
         goal = pose_of(plan.start_m, plan.rotation)
         n = math.ceil(plan.profile.duration / ref.dt)
@@ -607,7 +614,8 @@ def push(world: World, robot: SimRobot, start: np.ndarray, end: np.ndarray,
         touched: set[str] = set()
         robot.command_gripper(close.opening_m)     # the fingers close during the transit
         yield from _transit_legs(m, approach)
-        if robot.gripper_opening() > 1e-3:         # ready: closed
+        if robot.gripper_opening() > 1e-3:
+            m.step = ready.label
             yield from wait_gripper(m)
 
         def record() -> bool:
@@ -654,7 +662,8 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
          descent_speed_mps: float = DESCENT_SPEED_MPS,
          descent_accel_mps2: float = DESCENT_ACCEL_MPS2,
          transit: Transit = DEFAULT_TRANSIT,
-         on_grasp: Callable[[SimMotion], None] | None = None) -> SimMotion:
+         on_grasp: Callable[[SimMotion], None] | None = None,
+         piece: str = "the piece") -> SimMotion:
     """Pick the piece under `grasp_pos` (TCP position at the grasp, world): approach above,
     open to `opening_m`, descend, close with `force_n`, lift.
 
@@ -668,7 +677,7 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
 
     `.result`: piece, grasp_time_s (sim time when the fingers closed), table_at_grasp (the
     world's `blocks()` at that moment when the world has it). `on_grasp(motion)` is called at
-    that moment too.
+    that moment too. `piece` (the planned one) names the steps.
     """
     g = _xyz(grasp_pos)
 
@@ -681,15 +690,15 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
         if not 0.0 < opening_m <= robot.gripper.stroke_m:
             raise MotionFailed(f"pick: opening {opening_m:.4f} m outside (0, "
                                f"{robot.gripper.stroke_m:.3f}] m")
-        # The piece's name is known once it is found under the fingers (labels unused here).
         open_, *approach, ready, descend, close, lift = pick_legs(
-            m.ref.tcp_world(), "?", g, grasp_yaw_rad, opening_m, approach_m,
+            m.ref.tcp_world(), piece, g, grasp_yaw_rad, opening_m, approach_m,
             descent_speed_mps, descent_accel_mps2, transit)
         if robot.ik_tcp(g, quat_from_matrix(descend.pose[:3, :3]), m.ref.q) is None:
             raise MotionFailed(f"pick: grasp {np.round(g, 4).tolist()} is unreachable")
         robot.command_gripper(open_.opening_m)     # the fingers open during the transit
         yield from _transit_legs(m, approach)
-        yield from wait_gripper(m, 1.0)            # ready: open
+        m.step = ready.label
+        yield from wait_gripper(m, 1.0)
         target_body = _target_under(world, m.ref.tcp_world())
         target = None if target_body is None else world.piece_at_body(target_body)
         if target is None:
@@ -712,7 +721,8 @@ def pick(world: World, robot: SimRobot, grasp_pos: np.ndarray, grasp_yaw_rad: fl
                                f"{', '.join(sorted(set(neighbour)))} during the descent; "
                                "lifted, nothing grasped")
         yield from settle_arm(m, 0.2, 0.005)
-        yield from close_on(m, target, force_n)   # the `close` leg, on the piece found
+        m.step = close.label
+        yield from close_on(m, target, force_n)
         left, right = (set(m.piece_contacts((link,))) for link in robot.finger_link_ids)
         if left == {target} and right == {target}:
             robot.attach(world.piece_ids[target], target)
@@ -754,6 +764,7 @@ def place(world: World, robot: SimRobot, place_pos: np.ndarray,
         *approach, release, lift = place_legs(m.ref.tcp_world(), letter, target_pos,
                                               robot.gripper.stroke_m, transit)
         yield from _transit_legs(m, approach)
+        m.step = release.label
         yield from settle_arm(m, 0.2, 0.01)
         robot.release()
         # By default the fingers open 2 cm wider than the piece they held, not to the stroke:
