@@ -27,10 +27,10 @@ from soma_bt.cell.paths import (
     place_legs,
     pose_of,
     push_legs,
+    rotation_along,
     strike_joint_speed_ratio,
     strike_kinematics_problem,
     strike_legs,
-    strike_rotation,
     transit_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
@@ -115,7 +115,7 @@ def test_a_strike_line_crosses_the_contact_at_the_strike_speed_and_retracts() ->
     path = checked_strike(envelope, np.array([0.0, 0.40, 0.03]), np.array([0.0, 1.0, 0.0]),
                           0.9)
     here = _at(0.0, 0.45, 0.41)
-    legs = strike_legs(here, path, strike_rotation(path.direction, here))
+    legs = strike_legs(here, path, rotation_along(path.direction, here))
     assert _labels(legs) == ["close the fingers", "strike: across", "strike: down",
                              "strike: fingers closed", "strike line", "strike: retract"]
     w = path.waypoints

@@ -46,9 +46,9 @@ from soma_bt.cell.paths import (
     pick_legs,
     place_legs,
     push_legs,
+    rotation_along,
     strike_kinematics_problem,
     strike_legs,
-    strike_rotation,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
@@ -209,7 +209,7 @@ class DryRunCell:
         """Would strike through the contact point (checked against the strike caps)."""
         path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
         contact, d = path.contact_m, path.direction
-        rot = strike_rotation(d, self._pose)
+        rot = rotation_along(d, self._pose)
         low = into_the_table("strike", float(contact[2]), self._geometry) or \
             strike_kinematics_problem(path, rot, self._base_inv, self._tcp_offset, self._q)
         t = self._moves().follow(strike_legs(self._pose, path, rot))

@@ -241,9 +241,9 @@ def _lift(label: str, pose: np.ndarray, height_m: float, transit: Transit) -> Le
                transit.angular_speed_rad_s, transit.angular_accel_rad_s2)
 
 
-def strike_rotation(direction: np.ndarray, here_world: np.ndarray) -> np.ndarray:
-    """The tool-down rotation of a strike along `direction` (finger axis along it, the half
-    turn nearer the tool's yaw in `here_world`)."""
+def rotation_along(direction: np.ndarray, here_world: np.ndarray) -> np.ndarray:
+    """The tool-down rotation with the finger axis along the horizontal `direction` (of a
+    strike or a push), the half turn nearer the tool's yaw in `here_world`."""
     return down_rotation(nearest_symmetric_yaw(math.atan2(direction[1], direction[0]),
                                                here_world))
 
@@ -268,8 +268,7 @@ def push_legs(here_world: np.ndarray, start_tcp_m: np.ndarray, end_tcp_m: np.nda
     push line to its end at `speed_mps`, lift to the transit height. The fingers point along
     the push (the half turn nearer the tool's yaw)."""
     a, b = np.asarray(start_tcp_m, float), np.asarray(end_tcp_m, float)
-    rot = down_rotation(nearest_symmetric_yaw(math.atan2(b[1] - a[1], b[0] - a[0]),
-                                              here_world))
+    rot = rotation_along(b - a, here_world)
     end = pose_of(b, rot)
     return [Leg("close the fingers", opening_m=0.0, wait=False),
             *transit_legs(here_world, pose_of(a, rot), "push", transit),

@@ -57,8 +57,8 @@ from soma_bt.cell.paths import (
     place_legs,
     pose_of,
     push_legs,
+    rotation_along,
     strike_legs,
-    strike_rotation,
     too_fast_for_the_joints,
 )
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
@@ -498,7 +498,7 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
         return (f"strike: stopping from {speed_mps:.3f} m/s at {accel_mps2:.2f} m/s^2 takes "
                 f"{d_acc:.3f} m, more than the follow-through {follow_through_m:.3f} m")
     seed = robot.commanded_q if q_seed is None else np.asarray(q_seed, float)
-    rot = strike_rotation(u, robot.fk_tcp_world(seed))
+    rot = rotation_along(u, robot.fk_tcp_world(seed))
     start, end = c - approach_m * u, c + follow_through_m * u
     quat = quat_from_matrix(rot)
     q_start = robot.ik_tcp(start, quat, seed)

@@ -64,9 +64,9 @@ from soma_bt.cell.paths import (
     place_legs,
     pose_of,
     push_legs,
+    rotation_along,
     strike_kinematics_problem,
     strike_legs,
-    strike_rotation,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
@@ -606,7 +606,7 @@ class UrCell:
         low = into_the_table("strike", float(path.contact_m[2]), self.geometry)
         if low is not None:
             return self._refused("strike", low)
-        rot = strike_rotation(path.direction, self._world_tcp())
+        rot = rotation_along(path.direction, self._world_tcp())
         # The controller would stop a strike its joints cannot follow (or slow it down, and
         # the strike would not be the planned one): refuse it before anything is sent.
         problem = strike_kinematics_problem(path, rot, self._base_inv, self.tcp_offset,
