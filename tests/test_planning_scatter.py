@@ -9,6 +9,7 @@ from test_planning_helpers import CFG, formation_cell, perceived, true_outcome
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.scatter import (
     ScatterOptions,
+    hypothesis_scenes,
     outcome_value,
     plan_scatter,
     seed_speed,
@@ -152,6 +153,39 @@ def test_a_wider_second_search_singulates_where_the_central_lines_do_not(pool):
         assert plan.rollouts > 100                 # the first search's budget was spent
         assert any(abs(c["offset_m"]) > 1e-3 for c in plan.candidates)  # off-centre lines
         assert sorted(plan.predicted_isolated) == sorted(cell.world.pieces)
+        cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
+        cell.world.settle(3.0)
+        _, iso, lost = true_outcome(cell)
+        assert not lost and sorted(iso) == sorted(cell.world.pieces)
+    finally:
+        cell.close()
+
+
+def test_a_hidden_cube_vision_cannot_place_is_planned_for_both_ways(pool):
+    """random-3-s3 (reality gap 0): V stands with one cube overhanging an empty cell, so from
+    above its lower cube could sit under either top; vision reports the other pose as an
+    alternative (it picks the wrong one here). The planner plans for both hypotheses and
+    takes a strike that singulates in both worlds; it singulates the cell (a strike planned
+    on vision's choice alone isolated only A)."""
+    from soma_bt.cell.sim.cell import SimCell
+    from soma_bt.soma.generate import random_formation
+
+    cell = SimCell(CFG, random_formation(3, 3, flat=False), seed=0)
+    try:
+        scene = perceived(cell)
+        hypotheses = hypothesis_scenes(scene)
+        assert len(hypotheses) == 2
+        v = next(sp for sp in scene.pieces if sp.letter == "V").pose
+        (origin, rotation), = v.alternative_poses
+        other = next(sp for sp in hypotheses[1].pieces if sp.letter == "V").pose
+        assert np.allclose(other.cube_centres_m, v.alternative_cubes_m[0])
+        assert np.allclose(other.origin_m, origin) and not other.alternative_poses
+        truth = next(b for b in cell.world.blocks() if b["piece"] == "V")["cubes"]
+        assert np.abs(np.sort(other.cube_centres_m, axis=0) - np.sort(truth, axis=0)).max() \
+            < 0.003                                   # the alternative is the true pose
+        plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
+                            options=ScatterOptions(), workers=pool)
+        assert plan is not None and sorted(plan.predicted_isolated) == ["A", "L", "V"]
         cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
         cell.world.settle(3.0)
         _, iso, lost = true_outcome(cell)

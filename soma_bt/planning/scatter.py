@@ -35,6 +35,15 @@
    pieces, a bonus for all of them, the minimum gap up to the desired one.
 5. The plan reports the rollout of the chosen strike in the scene's virtual world as its
    prediction.
+6. Hidden parts (up to SMALL_FORMATION pieces). When vision cannot tell between poses of a
+   piece that explain the frame equally well (`PiecePose.alternative_poses`: a cube the
+   camera cannot see, as V's lower cube under an overhang), each alternative is a hypothesis
+   of its own (at most MAX_HYPOTHESES worlds in all): the strike is planned in each, every
+   hypothesis' strike is rolled out in the others' worlds, and the strike that singulates,
+   losing nothing, in the most of them wins (then the scene's own choice). Measured on
+   random-3-s3, whose V vision places the wrong way round: the strike planned on the other
+   hypothesis singulates in both worlds and in the cell; the one planned on vision's choice
+   singulated only in its own world, and not in the cell.
 
 All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the
 rollout budget (`effective_options`: 18 for 6-7 pieces) keeps a decision near 2 s on this
@@ -70,6 +79,7 @@ from soma_bt.planning.virtual_world import (
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
 from soma_bt.soma.distance import clusters
+from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.scene import Scene
 
 LOST_PENALTY = 6.0   # value of one lost piece (a lost piece fails the whole run)
@@ -416,6 +426,28 @@ def planning_pieces(scene: Scene, opts: ScatterOptions) -> list[PerceivedPiece]:
     return pieces
 
 
+MAX_HYPOTHESES = 3
+"""At most this many worlds (the scene's and its hidden-part alternatives) per decision."""
+
+
+def hypothesis_scenes(scene: Scene) -> list[Scene]:
+    """The scene, then the scene with one piece in one of its alternative poses (vision could
+    not tell them apart), up to MAX_HYPOTHESES scenes in all."""
+    out = [scene]
+    for i, sp in enumerate(scene.pieces):
+        for origin, rotation in sp.pose.alternative_poses:
+            if len(out) >= MAX_HYPOTHESES:
+                return out
+            cubes = origin + (PIECES[sp.letter].cells * sp.pose.cube_size_m) @ rotation.T
+            pose = replace(sp.pose, origin_m=origin, rotation=rotation, cube_centres_m=cubes,
+                           position_m=cubes.mean(axis=0), alternative_cubes_m=(),
+                           alternative_poses=())
+            pieces = list(scene.pieces)
+            pieces[i] = replace(sp, pose=pose)
+            out.append(replace(scene, pieces=pieces))
+    return out
+
+
 def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                  tcp_position_m: np.ndarray, *, options: ScatterOptions | None = None,
                  workers: RolloutWorkers | None = None) -> ScatterPlan | None:
@@ -425,6 +457,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     virtual world, built from what it saw, would drop them and predict nothing of the cell;
     measured on seven-e, the assembled cube, whose top view shows 4 of its 7 pieces: the
     strike planned for those 4 threw T and Z off the table), or when no strike is possible.
+    Hidden parts vision could not decide are planned for as hypotheses (module doc, 6.).
     `workers`: a pool to reuse (default: one for this call)."""
     opts = options or ScatterOptions()
     start = time.perf_counter()
@@ -434,23 +467,92 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     if len(pieces) < 2 or all(len(c) == 1 for c in clusters(
             [pc.geometry() for pc in pieces], cfg.task.clearance_m)):
         return None
+    scenes = hypothesis_scenes(scene) if len(pieces) <= SMALL_FORMATION else [scene]
     own_pool = workers is None
     pool = RolloutWorkers() if own_pool else workers
-    vw = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
+    worlds: list[VirtualWorld] = []
     try:
-        found = _plan(vw, cfg, params, effective_options(opts, len(pieces)), pool, start)
-        safe_and_singulating = found is not None and found[1][0] and found[1][1]
-        if len(pieces) <= SMALL_FORMATION and not opts.rollouts and not safe_and_singulating:
-            # No safe singulating strike on the central lines: widen the search.
-            wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
-            if wide is not None and (found is None or wide[1] > found[1]):
-                used = found[0].rollouts if found is not None else 0
-                found = (replace(wide[0], rollouts=wide[0].rollouts + used), wide[1])
-        return None if found is None else found[0]
+        found = []
+        for i, hyp in enumerate(scenes):
+            worlds.append(VirtualWorld.from_pieces(pieces if i == 0 else
+                                                   planning_pieces(hyp, opts),
+                                                   cfg, params, tcp_position_m))
+            found.append(_decide(worlds[-1], cfg, params, opts, len(pieces), pool, start))
+        if len(worlds) == 1 or all(f is None for f in found):
+            return None if found[0] is None else found[0][0]
+        return _across_hypotheses(found, worlds, pool, start)
     finally:
-        vw.close()
+        for vw in worlds:
+            vw.close()
         if own_pool:
             pool.close()
+
+
+def _decide(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
+            n_pieces: int, pool: RolloutWorkers, start: float
+            ) -> tuple[ScatterPlan, tuple, list[RolloutResult]] | None:
+    """The search of one world (widened up to SMALL_FORMATION pieces when the first finds no
+    safe singulating strike): as `_plan`."""
+    found = _plan(vw, cfg, params, effective_options(opts, n_pieces), pool, start)
+    safe_and_singulating = found is not None and found[1][0] and found[1][1]
+    if n_pieces <= SMALL_FORMATION and not opts.rollouts and not safe_and_singulating:
+        # No safe singulating strike on the central lines: widen the search.
+        wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
+        if wide is not None and (found is None or wide[1] > found[1]):
+            used = found[0].rollouts if found is not None else 0
+            found = (replace(wide[0], rollouts=wide[0].rollouts + used), wide[1],
+                     wide[2] + (found[2] if found is not None else []))
+    return found
+
+
+def _across_hypotheses(found: list[tuple[ScatterPlan, tuple, list[RolloutResult]] | None],
+                       worlds: list[VirtualWorld], pool: RolloutWorkers,
+                       start: float) -> ScatterPlan:
+    """Roll each hypothesis' plan, and the other strikes that singulated in its world, out in
+    the other hypotheses' worlds; the strike that singulates, losing nothing, in the most
+    worlds wins (then: safe in the most, then a hypothesis' own choice, then the scene's)."""
+    n_pieces = len(worlds[0].spec.pieces)
+    entries = []                           # (hypothesis, own result or None for the plan)
+    for i, f in enumerate(found):
+        if f is not None:
+            entries.append((i, None))
+            entries.extend((i, r) for r in f[2])
+    jobs, owners = [], []
+    score = []
+    for k, (i, r) in enumerate(entries):
+        plan = found[i][0]
+        if r is None:
+            own_ok = bool(found[i][1][0] and found[i][1][1])
+            strike = Strike(plan.piece, np.asarray(plan.contact_point_m),
+                            np.asarray(plan.direction), plan.speed_mps)
+        else:
+            own_ok, strike = True, r.strike
+        score.append([int(own_ok), int(own_ok or r is not None)])
+        for j, vw in enumerate(worlds):
+            if j != i:
+                jobs.append(RolloutJob(vw.spec, strike))
+                owners.append(k)
+    for k, r in zip(owners, pool.run(jobs), strict=True):
+        safe = r.ok and not r.lost
+        score[k][0] += int(safe and len(r.isolated) == n_pieces)
+        score[k][1] += int(safe)
+    best = max(range(len(entries)),
+               key=lambda k: (*score[k], entries[k][1] is None, -entries[k][0], -k))
+    i, r = entries[best]
+    plan = found[i][0]
+    if r is not None:                      # the prediction of its own world
+        plan = replace(plan, piece=r.strike.piece,
+                       contact_point_m=np.asarray(r.strike.contact_point_m, float),
+                       direction=np.asarray(r.strike.direction, float),
+                       speed_mps=float(r.strike.speed_mps), predicted_min_gap_m=r.min_gap_m,
+                       predicted_isolated=list(r.isolated), predicted_lost=list(r.lost),
+                       predicted_blocks=r.blocks)
+    rollouts = sum(f[0].rollouts for f in found if f is not None) + len(jobs)
+    return replace(plan, rollouts=rollouts, planning_time_s=time.perf_counter() - start)
+
+
+SINGULATING_KEPT = 6
+"""Strikes besides the chosen one that a search keeps for the check across hypotheses."""
 
 
 SMALL_FORMATION = 4
@@ -515,9 +617,12 @@ class _Arm:
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
-          pool: RolloutWorkers, start: float) -> tuple[ScatterPlan, tuple] | None:
-    """One search with `opts` as given: the plan and its strike's ranking key (`_Arm.key`:
-    safe, singulates in the scene's world, ...); None when no strike is possible."""
+          pool: RolloutWorkers, start: float
+          ) -> tuple[ScatterPlan, tuple, list[RolloutResult]] | None:
+    """One search with `opts` as given: the plan, its strike's ranking key (`_Arm.key`:
+    safe, singulates in the scene's world, ...) and the other strikes that singulated in the
+    scene's world, best first (at most SINGULATING_KEPT); None when no strike is
+    possible."""
     spec: WorldSpec = vw.spec
     pieces = list(spec.pieces)
     n = len(pieces)
@@ -620,4 +725,6 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
                        float(best.min_gap_m), list(best.isolated), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described)
-    return plan, chosen.key()
+    others = [a.result for a in sorted(arms, key=lambda a: a.key(), reverse=True)
+              if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
+    return plan, chosen.key(), others

@@ -74,7 +74,8 @@ class PiecePose:
     cube heights below the piece's lowest cubes (0 = on the table); `confidence` in [0, 1];
     `cube_size_m` the cube edge the cubes were placed with; `alternative_cubes_m` the cube
     centres of other poses that explain the image about as well (hidden parts the camera
-    cannot decide between), used to make contacts conservative.
+    cannot decide between), used to make contacts conservative, and `alternative_poses` those
+    poses themselves ((origin_m, rotation) each, as `origin_m` and `rotation`).
     """
 
     letter: str
@@ -88,6 +89,7 @@ class PiecePose:
     confidence: float
     cube_size_m: float
     alternative_cubes_m: tuple[np.ndarray, ...] = ()
+    alternative_poses: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -501,7 +503,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     margin = min(1.0, max(0.0, (hyps[0].score - hyps[1].score) / per_column)) \
         if len(hyps) > 1 else 1.0
     chosen = hyps[0]
-    alternatives: tuple[np.ndarray, ...] = ()
+    rivals: list[_Hypothesis] = []
     if len(tied) > 1:
         cam_z = (np.column_stack([points_xy, np.zeros(len(points_xy))])
                  - frame.camera_to_world[:3, 3]) @ frame.camera_to_world[:3, 2]
@@ -520,7 +522,6 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
         rivals = [tied[int(k)] for k in order[1:]
                   if combined[int(k)] >= combined[int(order[0])] - px_per_sample * per_column
                   and tied[int(k)].base == chosen.base]
-        alternatives = tuple(realise(h)[2] for h in rivals)
         margin = min(1.0, max(0.0, gap / (px_per_sample * per_column)))
     origin, rotation, centres = realise(chosen)
     agree_share = max(0.0, chosen.agree / max(chosen.known, 1.0))
@@ -528,6 +529,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     confidence *= 0.5 + 0.5 * support
     cand, base = chosen.cand, chosen.base
     yaw_total = (yaw + cand.turn * math.pi / 2 + math.pi) % (2 * math.pi) - math.pi
+    realised = [realise(h) for h in rivals]
     return PiecePose(letter, origin, rotation, centres, centres.mean(axis=0), yaw_total,
                      cand.rest_index, int(base), float(min(1.0, confidence)), cube_m,
-                     alternatives)
+                     tuple(r[2] for r in realised), tuple((r[0], r[1]) for r in realised))
