@@ -138,6 +138,14 @@ def test_strikes_planned_from_frames_singulate_in_the_simulated_reality(pool):
     assert singulated == list(SHIPPED), "; ".join(report)
 
 
+def assert_strike_singulates(cell, plan) -> None:
+    """Strike the simulated cell as planned; every piece ends isolated, none lost."""
+    cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
+    cell.world.settle(3.0)
+    _, iso, lost = true_outcome(cell)
+    assert not lost and sorted(iso) == sorted(cell.world.pieces)
+
+
 def test_a_wider_second_search_singulates_where_the_central_lines_do_not(pool):
     """random-3-s1 (a seeded mixed formation; reality gap 0): no strike on the 16 central
     lines singulates it without risking a piece, so the planner widens its search (more
@@ -153,10 +161,7 @@ def test_a_wider_second_search_singulates_where_the_central_lines_do_not(pool):
         assert plan.rollouts > 100                 # the first search's budget was spent
         assert any(abs(c["offset_m"]) > 1e-3 for c in plan.candidates)  # off-centre lines
         assert sorted(plan.predicted_isolated) == sorted(cell.world.pieces)
-        cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
-        cell.world.settle(3.0)
-        _, iso, lost = true_outcome(cell)
-        assert not lost and sorted(iso) == sorted(cell.world.pieces)
+        assert_strike_singulates(cell, plan)
     finally:
         cell.close()
 
@@ -186,9 +191,6 @@ def test_a_hidden_cube_vision_cannot_place_is_planned_for_both_ways(pool):
         plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
                             options=ScatterOptions(), workers=pool)
         assert plan is not None and sorted(plan.predicted_isolated) == ["A", "L", "V"]
-        cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
-        cell.world.settle(3.0)
-        _, iso, lost = true_outcome(cell)
-        assert not lost and sorted(iso) == sorted(cell.world.pieces)
+        assert_strike_singulates(cell, plan)
     finally:
         cell.close()
