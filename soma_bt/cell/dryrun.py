@@ -33,7 +33,6 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
-    PUSH_HEIGHT_M,
     Leg,
     Trapezoid,
     checked_pick,
@@ -46,6 +45,7 @@ from soma_bt.cell.paths import (
     pick_legs,
     place_legs,
     push_legs,
+    push_tcp_points,
     rotation_along,
     strike_kinematics_problem,
     strike_legs,
@@ -230,8 +230,7 @@ class DryRunCell:
                             "in a dry run, so the plan cannot progress); every distinct motion "
                             "has been planned and logged")
         self._last_push = (start.copy(), end.copy())
-        tcp_z = PUSH_HEIGHT_M + self._geometry.tcp_above_tip_m
-        a, b = np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z])
+        a, b = push_tcp_points(start, end, self._geometry)
         t = self._moves().follow(push_legs(self._pose, a, b, speed_mps))
         return self._motion("push", f"push {np.round(start, 3).tolist()} -> "
                                     f"{np.round(end, 3).tolist()} at {speed_mps:.2f} m/s", t)

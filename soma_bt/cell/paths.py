@@ -277,6 +277,15 @@ def push_legs(here_world: np.ndarray, start_tcp_m: np.ndarray, end_tcp_m: np.nda
             _lift("push: lift", end, max(0.0, transit.z_m - b[2]), transit)]
 
 
+def push_tcp_points(start_m: np.ndarray, end_m: np.ndarray,
+                    geometry: GripperGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """The TCP positions (world) of a push from `start_m` to `end_m` (their x, y) with the
+    fingertips PUSH_HEIGHT_M above the table."""
+    tcp_z = PUSH_HEIGHT_M + geometry.tcp_above_tip_m
+    return (np.array([start_m[0], start_m[1], tcp_z]),
+            np.array([end_m[0], end_m[1], tcp_z]))
+
+
 def pick_legs(here_world: np.ndarray, piece: str, grasp_tcp_m: np.ndarray, yaw_rad: float,
               opening_m: float, approach_m: float = PICK_APPROACH_M,
               descent_speed_mps: float = DESCENT_SPEED_MPS,

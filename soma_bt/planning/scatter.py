@@ -79,7 +79,6 @@ from soma_bt.planning.virtual_world import (
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
 from soma_bt.soma.distance import clusters
-from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.scene import Scene
 
 LOST_PENALTY = 6.0   # value of one lost piece (a lost piece fails the whole run)
@@ -435,10 +434,10 @@ def hypothesis_scenes(scene: Scene) -> list[Scene]:
     not tell them apart), up to MAX_HYPOTHESES scenes in all."""
     out = [scene]
     for i, sp in enumerate(scene.pieces):
-        for origin, rotation in sp.pose.alternative_poses:
+        for (origin, rotation), cubes in zip(sp.pose.alternative_poses,
+                                             sp.pose.alternative_cubes_m, strict=True):
             if len(out) >= MAX_HYPOTHESES:
                 return out
-            cubes = origin + (PIECES[sp.letter].cells * sp.pose.cube_size_m) @ rotation.T
             pose = replace(sp.pose, origin_m=origin, rotation=rotation, cube_centres_m=cubes,
                            position_m=cubes.mean(axis=0), alternative_cubes_m=(),
                            alternative_poses=())

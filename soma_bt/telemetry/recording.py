@@ -179,12 +179,12 @@ class Recorder:
             self.rec.log("world/pick/grasp", rr.LineStrips3D(
                 [[plan.grasp_m - half, plan.grasp_m + half]], radii=0.002,
                 colors=[_colour(plan.piece)], labels=[f"grasp {plan.piece}"]))
+        source = clean_name(event.source).split(".")[-1]
         if kind == "error":
             self.text(f"{event.source}: {event.message}", "ERROR")
         elif kind == "step":            # the leg of a motion's route the arm has entered
-            self.text(f"{clean_name(event.source).split('.')[-1]}: {event.message}", "DEBUG")
+            self.text(f"{source}: {event.message}", "DEBUG")
         elif kind in ("action", "picked", "scatter_plan", "push_plan", "scatter_done"):
-            source = clean_name(event.source).split(".")[-1]
             self.text(f"{source}: {event.message}")
             if kind == "action" and data.get("phase") == "start":
                 self.log_tcp_path()

@@ -75,7 +75,8 @@ class PiecePose:
     `cube_size_m` the cube edge the cubes were placed with; `alternative_cubes_m` the cube
     centres of other poses that explain the image about as well (hidden parts the camera
     cannot decide between), used to make contacts conservative, and `alternative_poses` those
-    poses themselves ((origin_m, rotation) each, as `origin_m` and `rotation`).
+    poses themselves ((origin_m, rotation) each, as `origin_m` and `rotation`; in the same
+    order).
     """
 
     letter: str

@@ -52,7 +52,6 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
-    PUSH_HEIGHT_M,
     Leg,
     checked_pick,
     checked_place,
@@ -64,6 +63,7 @@ from soma_bt.cell.paths import (
     place_legs,
     pose_of,
     push_legs,
+    push_tcp_points,
     rotation_along,
     strike_kinematics_problem,
     strike_legs,
@@ -621,9 +621,7 @@ class UrCell:
         """Closed-gripper push along start -> end, fingertips PUSH_HEIGHT_M above the table."""
         _, start, end, _ = checked_push(self.envelope, start_m, end_m, speed_mps)
         self._checked_state()
-        tcp_z = PUSH_HEIGHT_M + self.geometry.tcp_above_tip_m
-        a = np.array([start[0], start[1], tcp_z])
-        b = np.array([end[0], end[1], tcp_z])
+        a, b = push_tcp_points(start, end, self.geometry)
         if np.linalg.norm(b - a) < 1e-6:
             return self._refused("push", "push: start and end coincide")
         return self._motion("push", self._steps(push_legs(self._world_tcp(), a, b, speed_mps)))
