@@ -519,14 +519,14 @@ def _across_hypotheses(found: list[tuple[ScatterPlan, tuple, list[RolloutResult]
     jobs, owners = [], []
     score = []
     for k, (i, r) in enumerate(entries):
-        plan = found[i][0]
-        if r is None:
-            own_ok = bool(found[i][1][0] and found[i][1][1])
+        plan, key = found[i][0], found[i][1]
+        if r is None:                      # its own world, as its search ranked it
+            own_safe, own_done = bool(key[0]), bool(key[0] and key[1])
             strike = Strike(plan.piece, np.asarray(plan.contact_point_m),
                             np.asarray(plan.direction), plan.speed_mps)
-        else:
-            own_ok, strike = True, r.strike
-        score.append([int(own_ok), int(own_ok or r is not None)])
+        else:                              # it singulated there, losing nothing
+            own_safe, own_done, strike = True, True, r.strike
+        score.append([int(own_done), int(own_safe)])
         for j, vw in enumerate(worlds):
             if j != i:
                 jobs.append(RolloutJob(vw.spec, strike))
