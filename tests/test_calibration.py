@@ -12,11 +12,14 @@ from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics import cli
 from soma_bt.physics.calibration import (
+    CalibrationError,
     CalibrationPlan,
     FixedCamera,
     SegmentationTracker,
     pair_placements,
     placements,
+    plan_for_events,
+    replay_corrected,
     run_calibration,
     strike_placement,
     vertex_placement,
@@ -114,6 +117,33 @@ def test_simulated_calibration_recovers_the_reality(calibration):
         assert abs(err.relative_error) < limit, (err.name, err.estimated, err.true)
 
 
+def test_the_events_give_back_the_plan_that_recorded_them(calibration):
+    _, rec = calibration
+    assert plan_for_events(rec.events) == CalibrationPlan(
+        strike_letters=("L", "T", "A"), pairs=(("T", "L"), ("L", "T"), ("T", "A"), ("A", "T")))
+    rec.events.strikes[1].commanded_speed_mps = 0.4
+    try:
+        with pytest.raises(CalibrationError, match="strikes run at 2 different speeds"):
+            plan_for_events(rec.events)
+    finally:
+        rec.events.strikes[1].commanded_speed_mps = rec.events.strikes[0].commanded_speed_mps
+
+
+def test_replay_removes_the_estimators_bias_on_the_gripper_restitution(calibration):
+    cfg, rec = calibration
+    raw = estimate(rec.tracks, rec.events, nominal_params(cfg))
+    replay = replay_corrected(cfg, raw, plan_for_events(rec.events), nominal_params(cfg))
+    true = rec.true_params.restitution_piece_gripper
+    # the impact model reads pybullet's restitution high (measured: +4.5 % here, 0.03 in the
+    # replay too); the replay shows it, and the corrected value is within 2 %
+    assert raw.params.restitution_piece_gripper > true * 1.03
+    assert [c.name for c in replay.corrections] == ["restitution_piece_gripper"]
+    assert replay.estimate.params.restitution_piece_gripper == pytest.approx(true, rel=0.02)
+    # nothing else moved: frictions and masses show no bias beyond their errors
+    assert replay.estimate.params.friction_piece_table == raw.params.friction_piece_table
+    assert replay.estimate.params.mass_kg == raw.params.mass_kg
+
+
 def test_calibration_tracks_come_from_frames(calibration):
     _, rec = calibration
     t = np.array(sorted({p.time_s for p in rec.tracks}))
@@ -157,6 +187,7 @@ def test_cli_simulated_calibration_prints_errors(tmp_path, capsys):
                  "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "gap 0.1" in text and "friction_piece_table.L" in text and "%" in text
+    assert "replayed the experiments in the virtual world" in text
     assert saved.exists() and events_path_for(saved).exists()
     cfg = CellConfig()
     cfg.reality.gap = 0.1
@@ -164,11 +195,19 @@ def test_cli_simulated_calibration_prints_errors(tmp_path, capsys):
     est = load_params(out, nominal_params(cfg))
     assert est.friction_piece_table["L"] == pytest.approx(true.friction_piece_table["L"],
                                                           rel=0.1)
-    # the saved recording gives the same estimate again
-    assert _run(["--tracks", str(saved), "--out", str(tmp_path / "q.toml")]) == 0
+    # the saved recording gives the same estimate again, replayed as the simulated one was
+    assert _run(["--tracks", str(saved), "--replay", "--out", str(tmp_path / "q.toml")]) == 0
+    assert "replayed the experiments" in capsys.readouterr().out
     again = load_params(tmp_path / "q.toml", nominal_params(cfg))
     assert again.friction_piece_table["L"] == pytest.approx(est.friction_piece_table["L"],
                                                             rel=1e-4)
+    assert again.restitution_piece_gripper == pytest.approx(est.restitution_piece_gripper,
+                                                            rel=1e-4)
+    # without the replay, tracks are estimated as they are: the gripper restitution reads high
+    assert _run(["--tracks", str(saved), "--out", str(tmp_path / "r.toml")]) == 0
+    assert "replayed" not in capsys.readouterr().out
+    plain = load_params(tmp_path / "r.toml", nominal_params(cfg))
+    assert plain.restitution_piece_gripper > est.restitution_piece_gripper + 0.01
 
 
 @pytest.mark.parametrize("argv,message", [

@@ -14,6 +14,7 @@ from soma_bt.physics.estimation import (
     TrackError,
     TrackPoint,
     compare_params,
+    correct_by_replay,
     estimate,
     events_path_for,
     fit_slide,
@@ -135,6 +136,60 @@ def test_estimator_recovers_known_parameters_from_noisy_tracks(truth):
     assert any("friction_piece_piece" in n for n in est.notes)
     text = params_to_toml(est.params)
     assert "restitution_piece_piece" in text
+
+
+def test_mass_standard_errors_are_the_relative_errors_of_the_fit(truth):
+    cfg, true = truth
+    errors, sigmas = [], []
+    for seed in range(4):
+        est = estimate(*synthetic_calibration(true, np.random.default_rng(10 + seed)),
+                       nominal_params(cfg))
+        for k in LETTERS:
+            errors.append(est.params.mass_kg[k] / true.mass_kg[k] - 1.0)
+            sigmas.append(est.sigma[f"mass_kg.{k}"])
+    # relative errors of a few per cent at most (the free scale, fixed by the weighed total,
+    # once inflated them to ~5, i.e. 500 %), and they cover the errors actually made
+    assert max(sigmas) < 0.03
+    z = np.asarray(errors) / np.asarray(sigmas)
+    assert np.mean(np.abs(z) < 3.0) > 0.9
+
+
+def _shifted(est, **changes):
+    """A copy of est.params with some values changed, as a replay would read them back."""
+    from dataclasses import replace
+    return type(est)(replace(est.params, **changes), est.strike_fits, est.pair_fits,
+                     dict(est.sigma), [])
+
+
+def test_replay_corrects_only_the_bias_beyond_three_standard_errors(truth):
+    cfg, true = truth
+    est = estimate(*synthetic_calibration(true, np.random.default_rng(5)), nominal_params(cfg))
+    p, sig = est.params, est.sigma
+    read = dict(p.mass_kg)
+    read["L"] *= 1.0 + 5.0 * sig["mass_kg.L"]  # a bias
+    read["V"] *= 1.0 + 1.0 * sig["mass_kg.V"]  # noise
+    friction = dict(p.friction_piece_table)
+    friction["T"] += 1.5 * sig["friction_piece_table.T"]  # noise
+    replayed = _shifted(est, mass_kg=read, friction_piece_table=friction,
+                        restitution_piece_gripper=p.restitution_piece_gripper
+                        + 8.0 * sig["restitution_piece_gripper"])
+    fixed, corrections = correct_by_replay(est, replayed)
+    assert {c.name for c in corrections} == {"restitution_piece_gripper", "mass_kg.L"}
+    q = fixed.params
+    assert q.restitution_piece_gripper == pytest.approx(
+        p.restitution_piece_gripper - 8.0 * sig["restitution_piece_gripper"])
+    assert q.friction_piece_table == p.friction_piece_table
+    assert q.restitution_piece_piece == p.restitution_piece_piece
+    # L lighter by its bias, and the weighed total kept
+    assert sum(q.mass_kg.values()) == pytest.approx(sum(p.mass_kg.values()))
+    ratio = {k: q.mass_kg[k] / p.mass_kg[k] for k in LETTERS}
+    assert ratio["L"] / ratio["V"] == pytest.approx(1.0 / (1.0 + 5.0 * sig["mass_kg.L"]))
+    assert ratio["V"] == pytest.approx(ratio["T"])
+    assert any("restitution_piece_gripper" in n and "by replay" in n for n in fixed.notes)
+    # a replay that reads everything back: nothing to correct, and the note says so
+    same, none = correct_by_replay(est, est)
+    assert none == [] and same.params == est.params
+    assert any("nothing corrected" in n for n in same.notes)
 
 
 def test_estimator_without_pairs_keeps_defaults_and_says_so(truth):

@@ -290,10 +290,11 @@ def params_path(out_dir: Path, seed: int, gap: float) -> Path:
 def calibrate(out_dir: Path, seed: int, gap: float) -> Path:
     """What a user of the cell does before running at an unknown reality: the paper's §4
     calibration (`soma-bt estimate`: strike and pair experiments filmed and tracked in the
-    simulated cell of this seed and reality gap, then estimated). Writes and returns
-    `params_path`; an existing file is kept (a resumed campaign plans with the same values)."""
+    simulated cell of this seed and reality gap, estimated, and corrected by replay in the
+    virtual world, as the command does by default). Writes and returns `params_path`; an
+    existing file is kept (a resumed campaign plans with the same values)."""
     from soma_bt.cell.config import CellConfig
-    from soma_bt.physics.calibration import run_calibration
+    from soma_bt.physics.calibration import plan_for_events, replay_corrected, run_calibration
     from soma_bt.physics.estimation import estimate
     from soma_bt.physics.params import nominal_params, params_to_toml
 
@@ -303,11 +304,13 @@ def calibrate(out_dir: Path, seed: int, gap: float) -> Path:
     cfg = CellConfig()
     cfg.reality.gap = float(gap)
     rec = run_calibration(cfg, seed)
-    est = estimate(rec.tracks, rec.events, nominal_params(cfg))
+    raw = estimate(rec.tracks, rec.events, nominal_params(cfg))
+    est = replay_corrected(cfg, raw, plan_for_events(rec.events), nominal_params(cfg)).estimate
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(params_to_toml(est.params, comment=f"soma-bt bench calibration: simulated "
-                                  f"cell, reality seed {seed}, gap {gap:g}"), encoding="utf-8")
+                                  f"cell, reality seed {seed}, gap {gap:g}, corrected by "
+                                  "replay"), encoding="utf-8")
     tmp.replace(path)
     return path
 
@@ -546,7 +549,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
     for seed, gap in sorted({(j.seed, j.gap) for j in todo if job_params(j, settings)}):
         if not params_path(settings.out_dir, seed, gap).is_file():
             stream.write(f"bench: calibrating the reality of seed {seed}, gap {gap:g} "
-                         "(soma-bt estimate in the simulated cell, about 45 s)\n")
+                         "(soma-bt estimate in the simulated cell, about 90 s)\n")
             stream.flush()
             calibrate(settings.out_dir, seed, gap)
     n_workers = max(1, min(n_workers or default_jobs(), len(todo)))

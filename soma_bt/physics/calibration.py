@@ -30,9 +30,13 @@ from soma_bt.cell.sim.motion import MotionStatus
 from soma_bt.cell.sim.world import quaternion_from_matrix
 from soma_bt.physics.estimation import (
     CalibrationEvents,
+    Correction,
+    Estimate,
     PairExperiment,
     StrikeExperiment,
     TrackPoint,
+    correct_by_replay,
+    estimate,
 )
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.pieces import LETTERS, PIECES
@@ -444,3 +448,50 @@ def run_calibration(cfg: CellConfig, seed: int = 0, plan: CalibrationPlan | None
                                  time.perf_counter() - wall, rec.frame_log)
     finally:
         cell.close()
+
+
+def plan_for_events(events: CalibrationEvents) -> CalibrationPlan:
+    """The calibration plan that recorded `events`, assuming the experiments were set out as this
+    module sets them out (placements, gaps, start position): its strikes and pairs in order, at
+    their commanded (else measured) speeds. Raises CalibrationError when the speeds differ
+    between experiments of one kind, which this module's plans never do."""
+    def speed(values: list[float | None], what: str, default: float) -> float:
+        given = sorted({round(v, 6) for v in values if v is not None})
+        if len(given) > 1:
+            raise CalibrationError(f"the {what} run at {len(given)} different speeds: not a "
+                                   "soma-bt calibration plan, so it cannot be replayed")
+        return given[0] if given else default
+
+    base = CalibrationPlan()
+    return CalibrationPlan(
+        strike_letters=tuple(s.piece for s in events.strikes),
+        pairs=tuple((q.striker, q.target) for q in events.pairs),
+        strike_speed_mps=speed([s.commanded_speed_mps or s.gripper_speed_mps
+                                for s in events.strikes], "strikes", base.strike_speed_mps),
+        pair_speed_mps=speed([q.commanded_speed_mps or q.gripper_speed_mps
+                              for q in events.pairs], "pair collisions", base.pair_speed_mps),
+        weigh_pieces=events.total_mass_kg is not None)
+
+
+@dataclass
+class Replay:
+    """An estimate corrected by replay (`estimation.correct_by_replay`)."""
+
+    estimate: Estimate  # corrected
+    raw: Estimate  # what the estimator read from the recorded experiments
+    replayed: Estimate  # what it read from the replay whose truth was `raw`
+    corrections: list[Correction]
+    wall_time_s: float
+
+
+def replay_corrected(cfg: CellConfig, raw: Estimate, plan: CalibrationPlan,
+                     defaults: PhysicalParams) -> Replay:
+    """Replay `plan` in a simulated cell whose truth is `raw.params` (the virtual world the
+    planner will use: same engine, same contact settings), estimate from its tracks as from the
+    recorded ones, and correct `raw` by the estimator's bias that shows. About as long as the
+    calibration itself (35-45 s for the full plan here)."""
+    wall = time.perf_counter()
+    rec = run_calibration(cfg, plan=plan, true_params=raw.params)
+    replayed = estimate(rec.tracks, rec.events, defaults)
+    corrected, fixes = correct_by_replay(raw, replayed)
+    return Replay(corrected, raw, replayed, fixes, time.perf_counter() - wall)

@@ -57,6 +57,12 @@ def register(subparsers: Any) -> None:
                         help="events sidecar of --tracks (default: <tracks>.events.toml)")
     parser.add_argument("--save-tracks", metavar="CSV",
                         help="sim: also write the recorded tracks (and their events sidecar)")
+    parser.add_argument("--replay", action=argparse.BooleanOptionalAction, default=None,
+                        help="replay the experiments in the virtual world with the estimate as "
+                             "its truth and remove the estimator's bias that shows (about as "
+                             "long as the calibration; default: on for the simulated "
+                             "calibration, off for --tracks, whose experiments must then have "
+                             "been set out as the simulated calibration sets them out)")
     parser.add_argument("--out", required=True, metavar="FILE", help="parameter file to write")
     parser.set_defaults(func=run_estimate)
 
@@ -160,6 +166,20 @@ def run_estimate(args: argparse.Namespace) -> int:
         est = estimate(tracks, events, defaults)
     except EstimationError as exc:
         return _fail(str(exc))
+    if args.replay if args.replay is not None else args.tracks is None:
+        from soma_bt.physics.calibration import (
+            CalibrationError,
+            plan_for_events,
+            replay_corrected,
+        )
+
+        try:
+            replay = replay_corrected(cfg, est, plan_for_events(events), defaults)
+        except (CalibrationError, EstimationError) as exc:
+            return _fail(f"replay: {exc}")
+        est = replay.estimate
+        print(f"replayed the experiments in the virtual world in {replay.wall_time_s:.1f} s: "
+              f"{len(replay.corrections)} parameter(s) corrected for the estimator's bias")
     _print_estimate(est, true, letters)
     source = (f"simulated calibration, seed {args.seed}, gap {cfg.reality.gap:g}"
               if true is not None else f"tracks {args.tracks}")

@@ -48,7 +48,7 @@ from __future__ import annotations
 import csv
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -608,7 +608,10 @@ def solve_restitution_and_masses(fits: list[PairFit], masses_kg: dict[str, float
     resid = a[:-1] @ logm - b[:-1]
     dof = max(len(fits) - (len(letters) - 1), 1)
     scale2 = max(float(resid @ resid) / dof, 1.0) if len(fits) > len(letters) - 1 else 1.0
-    cov = np.linalg.pinv(a.T @ a) * scale2
+    # the covariance within the gauge (mean log mass fixed: the scale comes from the weighed
+    # total, not from these ratios); the gauge row itself would add the free scale's variance
+    w_rows = a[:-1]
+    cov = np.linalg.pinv(w_rows.T @ w_rows) * scale2
     total = total_mass_kg if total_mass_kg is not None else sum(masses_kg[k] for k in letters)
     m = np.exp(logm)
     m *= total / m.sum()
@@ -700,6 +703,88 @@ def estimate(tracks: list[TrackPoint], events: CalibrationEvents, defaults: Phys
                             restitution_piece_piece=float(e_pp),
                             restitution_piece_gripper=float(e_pg), source="<estimated>")
     return Estimate(params, strike_fits, pair_fits, sigma, notes)
+
+
+# --- the estimator's own bias, measured by replay --------------------------------------------
+
+REPLAY_THRESHOLD_SIGMA = 3.0
+
+
+@dataclass(frozen=True)
+class Correction:
+    """One parameter corrected by replay: the estimate, what the estimator read back from a
+    replay whose truth was that estimate, and the corrected value (estimate - bias)."""
+
+    name: str
+    estimated: float
+    replayed: float
+    corrected: float
+    sigma: float
+
+
+def _relative(name: str) -> bool:
+    return name.startswith("mass_kg.")
+
+
+def _get(params: PhysicalParams, name: str) -> float:
+    kind, _, letter = name.partition(".")
+    value = getattr(params, kind)
+    return float(value[letter] if letter else value)
+
+
+def correct_by_replay(est: Estimate, replayed: Estimate,
+                      threshold_sigma: float = REPLAY_THRESHOLD_SIGMA
+                      ) -> tuple[Estimate, list[Correction]]:
+    """Remove the estimator's own bias: `replayed` is what `estimate` read from the same
+    experiments replayed in the virtual world with `est.params` as its truth, so replayed - est
+    is the bias the method adds in that physics (measured: the impact model reads the
+    piece-gripper restitution 0.022-0.026 high in pybullet, 8-12 standard errors, for three
+    different realities). A parameter is corrected (est - bias; masses by their ratio, then
+    scaled back to the same total) only where the bias exceeds `threshold_sigma` standard
+    errors of the estimate: below that the difference is the replay's noise, and subtracting
+    it would double the estimate's variance. Returns the corrected Estimate and the
+    corrections made."""
+    fixes: list[Correction] = []
+    values: dict[str, float] = {}
+    for name, sig in est.sigma.items():
+        a, b = _get(est.params, name), _get(replayed.params, name)
+        if _relative(name):
+            bias, spread = b / a - 1.0, sig
+            fixed = a / (1.0 + bias)
+        else:
+            bias, spread = b - a, sig
+            fixed = a - bias
+        if abs(bias) > threshold_sigma * spread:
+            values[name] = fixed
+            fixes.append(Correction(name, a, b, fixed, sig))
+    p = est.params
+    masses = dict(p.mass_kg)
+    fixed_masses = {n.partition(".")[2]: v for n, v in values.items() if _relative(n)}
+    if fixed_masses:
+        fitted = [k for k in masses if f"mass_kg.{k}" in est.sigma]
+        total = sum(masses[k] for k in fitted)
+        masses.update(fixed_masses)
+        scale = total / sum(masses[k] for k in fitted)
+        masses.update({k: masses[k] * scale for k in fitted})
+    friction = dict(p.friction_piece_table)
+    friction.update({n.partition(".")[2]: v for n, v in values.items()
+                     if n.startswith("friction_piece_table.")})
+
+    def restitution(name: str, value: float) -> float:
+        return float(min(max(values.get(name, value), 0.0), 1.0))
+
+    params = replace(p, mass_kg=masses, friction_piece_table=friction,
+                     restitution_piece_piece=restitution("restitution_piece_piece",
+                                                         p.restitution_piece_piece),
+                     restitution_piece_gripper=restitution("restitution_piece_gripper",
+                                                           p.restitution_piece_gripper))
+    notes = list(est.notes)
+    notes += [f"{c.name}: {c.estimated:.4g} corrected to {c.corrected:.4g} by replay (read "
+              f"back as {c.replayed:.4g})" for c in fixes]
+    if not fixes:
+        notes.append(f"replay: no bias above {threshold_sigma:g} standard errors, "
+                     "nothing corrected")
+    return Estimate(params, est.strike_fits, est.pair_fits, dict(est.sigma), notes), fixes
 
 
 # --- comparison -------------------------------------------------------------------------------
