@@ -123,7 +123,7 @@ def test_the_events_give_back_the_plan_that_recorded_them(calibration):
         strike_letters=("L", "T", "A"), pairs=(("T", "L"), ("L", "T"), ("T", "A"), ("A", "T")))
     rec.events.strikes[1].commanded_speed_mps = 0.4
     try:
-        with pytest.raises(CalibrationError, match="strikes run at 2 different speeds"):
+        with pytest.raises(CalibrationError, match="strikes were commanded at 2 different"):
             plan_for_events(rec.events)
     finally:
         rec.events.strikes[1].commanded_speed_mps = rec.events.strikes[0].commanded_speed_mps
@@ -222,6 +222,21 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, message, mo
     assert _run([*argv, "--out", "p.toml"]) == 2
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1 and message in lines[0]
+
+
+def test_cli_refuses_to_replay_experiments_it_did_not_plan(tmp_path, capsys):
+    cfg = CellConfig()
+    pts, events = synthetic_calibration(draw_true_params(cfg, 3), np.random.default_rng(0))
+    for k, s in enumerate(events.strikes):
+        s.commanded_speed_mps = 0.3 + 0.05 * k
+    tracks = tmp_path / "tracks.csv"
+    write_tracks_csv(tracks, pts)
+    write_events(events_path_for(tracks), events)
+    out = tmp_path / "p.toml"
+    assert _run(["--tracks", str(tracks), "--replay", "--out", str(out)]) == 2
+    text = capsys.readouterr().out.strip().splitlines()
+    assert text[-1].startswith("estimate: replay: the strikes were commanded at 7 different")
+    assert not out.exists()
 
 
 def test_cli_bad_csv_line(tmp_path, capsys):

@@ -453,23 +453,29 @@ def run_calibration(cfg: CellConfig, seed: int = 0, plan: CalibrationPlan | None
 def plan_for_events(events: CalibrationEvents) -> CalibrationPlan:
     """The calibration plan that recorded `events`, assuming the experiments were set out as this
     module sets them out (placements, gaps, start position): its strikes and pairs in order, at
-    their commanded (else measured) speeds. Raises CalibrationError when the speeds differ
-    between experiments of one kind, which this module's plans never do."""
-    def speed(values: list[float | None], what: str, default: float) -> float:
-        given = sorted({round(v, 6) for v in values if v is not None})
+    their commanded speeds (else the mean measured one). Raises CalibrationError when the
+    commanded speeds differ between experiments of one kind, which this module's plans never
+    do."""
+    def speed(commanded: list[float | None], measured: list[float | None], what: str,
+              default: float) -> float:
+        given = sorted({round(v, 6) for v in commanded if v is not None})
         if len(given) > 1:
-            raise CalibrationError(f"the {what} run at {len(given)} different speeds: not a "
-                                   "soma-bt calibration plan, so it cannot be replayed")
-        return given[0] if given else default
+            raise CalibrationError(f"the {what} were commanded at {len(given)} different "
+                                   "speeds: not a soma-bt calibration plan, so they cannot be "
+                                   "replayed")
+        seen = [v for v in measured if v is not None]
+        return given[0] if given else float(np.mean(seen)) if seen else default
 
     base = CalibrationPlan()
     return CalibrationPlan(
         strike_letters=tuple(s.piece for s in events.strikes),
         pairs=tuple((q.striker, q.target) for q in events.pairs),
-        strike_speed_mps=speed([s.commanded_speed_mps or s.gripper_speed_mps
-                                for s in events.strikes], "strikes", base.strike_speed_mps),
-        pair_speed_mps=speed([q.commanded_speed_mps or q.gripper_speed_mps
-                              for q in events.pairs], "pair collisions", base.pair_speed_mps),
+        strike_speed_mps=speed([s.commanded_speed_mps for s in events.strikes],
+                               [s.gripper_speed_mps for s in events.strikes], "strikes",
+                               base.strike_speed_mps),
+        pair_speed_mps=speed([q.commanded_speed_mps for q in events.pairs],
+                             [q.gripper_speed_mps for q in events.pairs], "pair collisions",
+                             base.pair_speed_mps),
         weigh_pieces=events.total_mass_kg is not None)
 
 
