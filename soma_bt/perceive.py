@@ -77,12 +77,14 @@ def run_perceive(args: argparse.Namespace) -> int:
             cv2.imwrite(str(out / f"{name}.png"), image)
         print(f"{len(scene.pieces)} pieces seen in {elapsed_ms:.0f} ms; clusters: "
               f"{' '.join(''.join(c) for c in scene.clusters) or 'none'}; isolated: "
-              f"{''.join(scene.isolated) or 'none'}; missing: {''.join(scene.missing) or 'none'}")
+              f"{''.join(scene.isolated) or 'none'}; missing: {''.join(scene.missing) or 'none'}"
+              + (f"; tilted (pose unreliable): {''.join(scene.tilted)}" if scene.tilted else ""))
         for piece in scene.pieces:
             pose = piece.pose
             print(f"  {piece.letter}: at {np.round(pose.position_m, 4).tolist()} yaw "
                   f"{math.degrees(pose.yaw_rad):6.1f} deg, rest pose {pose.rest_index}, "
-                  f"confidence {piece.confidence:.2f}")
+                  f"confidence {piece.confidence:.2f}, explains {100 * pose.explained:.0f} % "
+                  "of its depth")
         print(f"wrote {out}/scene.json and overlays")
         return 0
     finally:

@@ -38,11 +38,13 @@ class FakePiece:
     position_m: np.ndarray
     mask: np.ndarray = field(default_factory=lambda: np.zeros((8, 8), bool))
     contours: list = field(default_factory=list)
+    explained: float = 1.0  # share of its depth the pose explains (vision's PiecePose)
 
     @property
     def pose(self) -> SimpleNamespace:
         """The toy piece's pose: one cube at its position."""
-        return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3))
+        return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3),
+                               explained=self.explained)
 
     def block(self) -> dict:
         """The piece as one cube (BLOCK form)."""

@@ -13,8 +13,9 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     FakeCell,
     clean_blackboard,
     install_fakes,
+    perceive_positions,
 )
-from test_recording_helpers import rows_per_entity
+from test_recording_helpers import log_texts, rows_per_entity
 
 from soma_bt.behaviours.context import RunStats
 from soma_bt.cell.config import CellConfig
@@ -61,6 +62,21 @@ def test_recorder_logs_true_blocks_and_errors(tmp_path: Path) -> None:
     rows = rows_per_entity(tmp_path / "r.rrd")
     assert rows["/world/pieces/true"] == 1 and rows["/log"] == 1
     assert "/stats/counts/picks" in rows
+
+
+def test_recorder_warns_of_pieces_whose_pose_explains_too_little(tmp_path: Path) -> None:
+    scene = perceive_positions({"T": np.array([0.0, 0.4, 0.0125]),
+                                "V": np.array([0.2, 0.4, 0.0125])})
+    scene.pieces[0].explained = 0.22
+    assert scene.tilted == ["T"]
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    rec.set_time(1, 0.5)
+    rec.log_scene(scene)
+    rec.close()
+    texts = log_texts(tmp_path / "r.rrd")
+    assert [t for t in texts if t.startswith("vision:")] == [
+        "vision: T lies on no face (standing on an edge or leaning): its pose explains 22 % of "
+        "its depth and may be a cube off"]
 
 
 def test_summary_has_the_contract_fields(tmp_path: Path) -> None:

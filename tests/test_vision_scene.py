@@ -178,3 +178,54 @@ def test_pieces_resting_on_hidden_ones_are_named(results):
     assert resting_on_unseen({"T": lifted}, S) == ["T"]
     # ... unless the cube under its stem is seen
     assert resting_on_unseen({"T": lifted, "V": np.array([[0.0, 0.4, S / 2]])}, S) == []
+
+
+ARCH_QUAT = np.array([-0.284829, -0.64714, 0.65911, -0.256236])
+"""V as a strike left it on random-7-s9: an arch on two cube edges, its third cube up."""
+
+
+def _arch_scene(flat: dict[str, float]) -> tuple:
+    """V standing as an arch at x = -0.01 m beside flat pieces at these x (m), y = 0.43 m;
+    the perceived scene and the true cube centres."""
+    world = SimWorld(CFG, nominal_params(CFG))
+    try:
+        world.add_piece("V", np.array([-0.01, 0.43, 0.0357]), ARCH_QUAT, pitch_m=S + 0.0005)
+        rot = np.eye(3)
+        for letter, x in flat.items():
+            world.add_piece(letter, ev.resting_origin(letter, rot, np.array([x, 0.43]), S),
+                            quaternion_from_matrix(rot))
+        world.settle(0.3)
+        cubes = {k: world.cube_centres(k) for k in world.pieces}
+        frame, _ = render(world.client, ev.scan_camera(), CFG.camera)
+    finally:
+        world.close()
+    return perceive(frame, CFG), cubes
+
+
+def test_a_piece_standing_on_edges_is_reported_tilted(results):
+    scene, cubes = _arch_scene({"L": 0.08})
+    z = cubes["V"][:, 2]
+    assert np.ptp(z) > 0.01 and z.min() > S / 2 + 0.003  # it still stands on its edges
+    assert scene.tilted == ["V"]
+    assert scene.piece("V").pose.explained < 0.5 < 0.9 < scene.piece("L").pose.explained
+    data = scene.to_json()
+    assert data["tilted"] == ["V"]
+    assert {p["piece"]: p["explained"] < 0.7 for p in data["pieces"]} == {"V": True, "L": False}
+    # every piece lying on a face in the regression scenes explains its depth
+    assert all(not sc.tilted for sc, _ in results)
+    assert min(p.pose.explained for sc, _ in results for p in sc.pieces) > 0.85
+
+
+def test_a_tilted_piece_waits_for_its_neighbours_before_it_is_picked(results):
+    # V (tilted) 41 mm from L: isolated, but within clearance + a cube
+    scene, _ = _arch_scene({"L": 0.08})
+    assert scene.isolated == ["L", "V"]
+    assert scene.pickable() == ["L"]
+    assert scene.pickable(["L"]) == ["V"]        # nothing near it any more
+    # with L in a cluster with Z, nothing is picked first: the cluster is pushed
+    scene, _ = _arch_scene({"L": 0.08, "Z": 0.17})
+    assert scene.isolated == ["V"] and scene.clusters == [["L", "Z"]]
+    assert scene.pickable() == []
+    assert scene.pickable(["L"]) == ["V"]
+    # pieces lying on faces are pickable as soon as they are isolated
+    assert all(sc.pickable() == sc.isolated for sc, _ in results)

@@ -253,6 +253,11 @@ class Recorder:
         blocks = perceived_blocks(scene)
         if blocks:
             self.log_blocks("perceived", blocks)
+        for letter in scene.tilted:
+            explained = by_letter[letter].pose.explained
+            self.text(f"vision: {letter} lies on no face (standing on an edge or leaning): its "
+                      f"pose explains {100 * explained:.0f} % of its depth and may be a cube off",
+                      "WARN")
 
     def log_scatter_plan(self, plan: Any) -> None:
         """The planned strike, the strikes considered and the virtual world's rest state."""

@@ -29,6 +29,7 @@ from soma_bt.vision.contacts import (
     ContactResult,
     Overlap,
     find_contacts,
+    footprint_gap_m,
     raster_pitch_for,
 )
 from soma_bt.vision.overlay import draw_overlays
@@ -43,6 +44,12 @@ from soma_bt.vision.segmentation import (
 )
 
 SCENE_SCHEMA = "soma-bt/scene/1"
+TILTED_EXPLAINED = 0.7
+"""A pose that explains less than this share of its piece's visible depth (`PiecePose.explained`)
+marks the piece as tilted: standing on an edge or leaning, in no orientation vision models, so
+its pose (and any grasp or push planned on it) may be a cube off. Measured: 0.89-1.0 for every
+piece of the shipped and 26 random formations; 0.22 (T), 0.33 (A), 0.40 (V) for the pieces a
+strike on random-7-s9 left standing on edges, whose poses were 18-19 mm off."""
 
 
 @dataclass
@@ -152,6 +159,37 @@ class Scene:
                        isolated=sorted(g[0] for g in groups if len(g) == 1),
                        missing=[k for k in self.missing if k not in gone])
 
+    @property
+    def tilted(self) -> list[str]:
+        """The pieces whose pose explains less than TILTED_EXPLAINED of their visible depth:
+        not lying on a face (standing on an edge, leaning), so their poses are unreliable."""
+        return [p.letter for p in self.pieces if p.pose.explained < TILTED_EXPLAINED]
+
+    def pickable(self, picked: Iterable[str] = ()) -> list[str]:
+        """The isolated pieces, not in `picked`, that a grasp may be planned on. A tilted piece
+        counts only while every other piece left is at least the clearance plus one cube away:
+        its pose may be a cube off, and a grasp planned on it can push it that far (measured on
+        random-7-s9 at reality gap 0.2: T, standing on edges 29 mm from V, was moved to 11 mm
+        from V by the closing fingers). It waits for its neighbours to be picked or pushed
+        away, unless nothing else can be done: no other piece to pick and no cluster left to
+        push. Scene order (LETTERS)."""
+        gone = set(picked)
+        left = [k for k in self.isolated if k not in gone]
+        tilted = set(self.tilted) & set(left)
+        if not tilted:
+            return left
+        others = [p for p in self.pieces if p.letter not in gone]
+        far_m = self.clearance_m + min(p.pose.cube_size_m for p in others)
+
+        def clear(letter: str) -> bool:
+            fp = next(p.footprint for p in others if p.letter == letter)
+            return all(footprint_gap_m(fp, p.footprint, self.grid.pitch_m) >= far_m
+                       for p in others if p.letter != letter)
+
+        ready = [k for k in left if k not in tilted or clear(k)]
+        clusters_left = any(sum(k not in gone for k in c) >= 2 for c in self.clusters)
+        return ready if ready or clusters_left else left
+
     def resting_on_unseen(self) -> list[str]:
         """The perceived pieces that rest on something the camera does not see (see the
         module function `resting_on_unseen`): pieces are hidden beneath them."""
@@ -172,6 +210,7 @@ class Scene:
                 "origin": vec(pose.origin_m), "quaternion": vec(quaternion_xyzw(pose.rotation), 6),
                 "yaw_deg": round(math.degrees(pose.yaw_rad), 2), "rest_index": pose.rest_index,
                 "base_level": pose.base_level, "confidence": round(p.confidence, 3),
+                "explained": round(pose.explained, 3),
                 "truncated": p.truncated, "cubes": [vec(c) for c in pose.cube_centres_m]})
         contacts = []
         for c in self.contacts:
@@ -184,7 +223,8 @@ class Scene:
                           "direction": vec(a.direction_xy, 4), "reliable": a.reliable}})
         return {"schema": SCENE_SCHEMA, "time_s": self.frame.time_s,
                 "clearance": self.clearance_m, "pieces": pieces, "clusters": self.clusters,
-                "isolated": self.isolated, "contacts": contacts, "missing": self.missing}
+                "isolated": self.isolated, "tilted": self.tilted, "contacts": contacts,
+                "missing": self.missing}
 
     def overlays(self) -> dict[str, np.ndarray]:
         """BGR uint8 debug images: `masks`, `thick_contours`, `overlaps`, `arrows` over the
