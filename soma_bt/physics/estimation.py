@@ -748,13 +748,9 @@ def correct_by_replay(est: Estimate, replayed: Estimate,
     values: dict[str, float] = {}
     for name, sig in est.sigma.items():
         a, b = _get(est.params, name), _get(replayed.params, name)
-        if _relative(name):
-            bias, spread = b / a - 1.0, sig
-            fixed = a / (1.0 + bias)
-        else:
-            bias, spread = b - a, sig
-            fixed = a - bias
-        if abs(bias) > threshold_sigma * spread:
+        bias = b / a - 1.0 if _relative(name) else b - a   # masses: relative, as their sigma
+        fixed = a / (1.0 + bias) if _relative(name) else a - bias
+        if abs(bias) > threshold_sigma * sig:
             values[name] = fixed
             fixes.append(Correction(name, a, b, fixed, sig))
     p = est.params
