@@ -170,23 +170,6 @@ def test_pick_nearest_isolated_picks_places_and_records(monkeypatch: pytest.Monk
     assert node.status == Status.FAILURE      # nothing isolated is left to pick
 
 
-def test_pick_takes_only_pieces_the_scene_calls_pickable(monkeypatch: pytest.MonkeyPatch
-                                                         ) -> None:
-    # V is the nearest, but the scene says it must wait (as a tilted piece near a neighbour)
-    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35)}, polls=2)
-    install_fakes(monkeypatch, cell)
-    ctx = TaskContext(cell)
-    scene = scene_of(cell)
-    scene.pickable = lambda picked=(): [k for k in ("T",) if k not in picked]  # type: ignore
-    put("scene", scene)
-    node = wired(PickNearestIsolated, ctx, scene="scene", picked="picked")
-    for _ in range(4):
-        node.tick_once()
-    assert node.status == Status.SUCCESS and get("picked") == ["T"]
-    node.tick_once()
-    assert node.status == Status.FAILURE and cell.picked == ["T"]
-
-
 def test_push_plan_leaves_picked_pieces_out_and_executes(monkeypatch: pytest.MonkeyPatch
                                                          ) -> None:
     cell = FakeCell(THREE_CLUSTERED, polls=1)

@@ -59,17 +59,6 @@ def test_picked_pieces_are_left_out(ctx: TaskContext) -> None:
     assert status_of(AllPicked, ctx, ["T", "V", "L"]) == Status.SUCCESS
 
 
-def test_a_tilted_piece_near_a_cluster_is_not_offered_for_picking(ctx: TaskContext) -> None:
-    from test_vision_scene import _arch_scene
-
-    scene, _ = _arch_scene({"L": 0.08, "Z": 0.17})   # V on edges 41 mm from the L+Z cluster
-    py_trees.blackboard.Blackboard.set("/scene", scene)
-    assert scene.isolated == ["V"]
-    assert status_of(AnyIsolated, ctx, []) == Status.FAILURE
-    assert status_of(AnyCluster, ctx, []) == Status.SUCCESS
-    assert status_of(AnyIsolated, ctx, ["L"]) == Status.SUCCESS
-
-
 def test_all_picked_wants_every_expected_piece(ctx: TaskContext) -> None:
     ctx.expected = ["V", "L", "T", "Z"]
     assert status_of(AllPicked, ctx, ["T", "V", "L"]) == Status.FAILURE

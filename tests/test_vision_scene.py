@@ -214,18 +214,3 @@ def test_a_piece_standing_on_edges_is_reported_tilted(results):
     # every piece lying on a face in the regression scenes explains its depth
     assert all(not sc.tilted for sc, _ in results)
     assert min(p.pose.explained for sc, _ in results for p in sc.pieces) > 0.85
-
-
-def test_a_tilted_piece_waits_for_its_neighbours_before_it_is_picked(results):
-    # V (tilted) 41 mm from L: isolated, but within clearance + a cube
-    scene, _ = _arch_scene({"L": 0.08})
-    assert scene.isolated == ["L", "V"]
-    assert scene.pickable() == ["L"]
-    assert scene.pickable(["L"]) == ["V"]        # nothing near it any more
-    # with L in a cluster with Z, nothing is picked first: the cluster is pushed
-    scene, _ = _arch_scene({"L": 0.08, "Z": 0.17})
-    assert scene.isolated == ["V"] and scene.clusters == [["L", "Z"]]
-    assert scene.pickable() == []
-    assert scene.pickable(["L"]) == ["V"]
-    # pieces lying on faces are pickable as soon as they are isolated
-    assert all(sc.pickable() == sc.isolated for sc, _ in results)

@@ -278,8 +278,7 @@ class ExecuteScatter(MotionLeaf, register=False):
 
 class PickNearestIsolated(MotionLeaf, register=False):
     """Pick the isolated piece nearest the gripper that has not been picked yet and place it
-    in the bin, with a bounded number of attempts per piece. A tilted piece (vision's pose
-    explains too little of it) waits while a neighbour is near (`Scene.pickable`).
+    in the bin, with a bounded number of attempts per piece.
 
     Reads `scene` and its own `picked`; writes `picked` (the letter appended) once the piece is
     in the bin, and rewrites it without the pieces seen back on the table since their pick.
@@ -335,8 +334,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
             return None
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
-            allowed = set(scene.pickable(picked))
-            for letter in (k for k in order if k in allowed):
+            for letter in (k for k in order if k not in picked):
                 # a retry takes the next-best grasp, not the one that just failed
                 self.plan = plan_pick(scene, letter, self.ctx.cfg,
                                       rank=self.ctx.pick_attempts.get(letter, 0))

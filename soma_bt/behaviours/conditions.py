@@ -31,9 +31,8 @@ def remaining_clusters(scene: Any, picked: list[str]) -> list[list[str]]:
 
 
 def remaining_isolated(scene: Any, picked: list[str]) -> list[str]:
-    """Isolated pieces of the scene not yet picked that a grasp may be planned on
-    (`Scene.pickable`: a tilted piece waits while a neighbour is near)."""
-    return list(scene.pickable(picked))
+    """Isolated pieces of the scene not yet picked."""
+    return [k for k in scene.isolated if k not in set(picked)]
 
 
 class AllPicked(SomaLeaf, register=False):
@@ -205,8 +204,7 @@ class AllIsolated(SomaLeaf, register=False):
 
 
 class AnyIsolated(SomaLeaf, register=False):
-    """Some piece not yet picked is isolated and may be grasped (`Scene.pickable`: a tilted
-    piece waits while a neighbour is near).
+    """Some piece not yet picked is isolated (graspable).
 
     Reads `scene`, `picked`. SUCCESS when there is one, else FAILURE.
     """

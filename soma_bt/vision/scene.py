@@ -29,7 +29,6 @@ from soma_bt.vision.contacts import (
     ContactResult,
     Overlap,
     find_contacts,
-    footprint_gap_m,
     raster_pitch_for,
 )
 from soma_bt.vision.overlay import draw_overlays
@@ -164,31 +163,6 @@ class Scene:
         """The pieces whose pose explains less than TILTED_EXPLAINED of their visible depth:
         not lying on a face (standing on an edge, leaning), so their poses are unreliable."""
         return [p.letter for p in self.pieces if p.pose.explained < TILTED_EXPLAINED]
-
-    def pickable(self, picked: Iterable[str] = ()) -> list[str]:
-        """The isolated pieces, not in `picked`, that a grasp may be planned on. A tilted piece
-        counts only while every other piece left is at least the clearance plus one cube away:
-        its pose may be a cube off, and a grasp planned on it can push it that far (measured on
-        random-7-s9 at reality gap 0.2: T, standing on edges 29 mm from V, was moved to 11 mm
-        from V by the closing fingers). It waits for its neighbours to be picked or pushed
-        away, unless nothing else can be done: no other piece to pick and no cluster left to
-        push. Scene order (LETTERS)."""
-        gone = set(picked)
-        left = [k for k in self.isolated if k not in gone]
-        tilted = set(self.tilted) & set(left)
-        if not tilted:
-            return left
-        others = [p for p in self.pieces if p.letter not in gone]
-        far_m = self.clearance_m + min(p.pose.cube_size_m for p in others)
-
-        def clear(letter: str) -> bool:
-            fp = next(p.footprint for p in others if p.letter == letter)
-            return all(footprint_gap_m(fp, p.footprint, self.grid.pitch_m) >= far_m
-                       for p in others if p.letter != letter)
-
-        ready = [k for k in left if k not in tilted or clear(k)]
-        clusters_left = any(sum(k not in gone for k in c) >= 2 for c in self.clusters)
-        return ready if ready or clusters_left else left
 
     def resting_on_unseen(self) -> list[str]:
         """The perceived pieces that rest on something the camera does not see (see the
