@@ -216,8 +216,7 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
     def perceive(frame, cfg, hsv=None):
         return perceive_positions(dict(cell.positions), frame)
 
-    def plan_scatter(scene, cfg, params, tcp_position_m, thorough=False):
-        cell.calls.append(f"plan_scatter thorough={thorough}")
+    def plan_scatter(scene, cfg, params, tcp_position_m):
         centre = np.mean([p.position_m for p in scene.pieces], axis=0)
         return ScatterPlan(piece=scene.pieces[0].letter, contact_point_m=centre,
                            direction=np.array([0.0, 1.0, 0.0]), speed_mps=0.8,

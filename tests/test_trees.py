@@ -71,9 +71,6 @@ def test_singulation_trees_pick_every_piece(monkeypatch: pytest.MonkeyPatch, nam
     assert stats.pushes == (0 if name == "hybrid" else 1)
     assert stats.perceptions >= 2
     assert cell.calls[-1] == "home"
-    # hybrid pushes when the usual scatter search finds nothing: no thorough search
-    assert [c for c in cell.calls if c.startswith("plan_scatter")] == (
-        ["plan_scatter thorough=False"] if name == "hybrid" else [])
 
 
 def test_scatter_once_strikes_and_picks_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -84,9 +81,6 @@ def test_scatter_once_strikes_and_picks_nothing(monkeypatch: pytest.MonkeyPatch)
     tick_until_done(root)
     assert root.status == Status.SUCCESS
     assert ctx.stats.scatters == 1 and ctx.stats.picks == 0 and cell.picked == []
-    # its one strike is all it does: the planner may search on
-    assert [c for c in cell.calls if c.startswith("plan_scatter")] == [
-        "plan_scatter thorough=True"]
 
 
 def test_a_lost_piece_makes_the_tree_fail(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -225,19 +225,10 @@ class PlanScatter(SomaLeaf, register=False):
     Reads `scene`; writes `scatter_plan` (ScatterPlan). SUCCESS with a plan; FAILURE when no
     strike is found, or when perceived pieces rest on pieces the camera cannot see (the
     virtual world cannot be built: the tree pushes instead). Its wall time counts as planning.
-
-    Parameter `thorough` (default false): on a formation of up to four pieces, search a third,
-    much longer time (about 30 s more) when the usual searches find no strike that singulates
-    without risking a piece; for trees where this strike is the only action (scatter_once).
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
     OUTPUT_PORTS = {bb.SCATTER_PLAN: PortInformation(ScatterPlan, True, "the planned strike")}
-
-    def __init__(self, name: str, ctx: TaskContext, thorough: bool = False,
-                 **kwargs: Any) -> None:
-        super().__init__(name=name, ctx=ctx, **kwargs)
-        self.thorough = parameter(thorough, bool)
 
     def update(self) -> Status:
         """Call the scatter planner."""
@@ -246,8 +237,7 @@ class PlanScatter(SomaLeaf, register=False):
         scene = self.get_input(bb.SCENE)
         tcp = self.ctx.cell.tcp_position()
         with self.ctx.timed("planning"):
-            plan = plan_scatter(scene, self.ctx.cfg, self.ctx.params, tcp,
-                                thorough=self.thorough)
+            plan = plan_scatter(scene, self.ctx.cfg, self.ctx.params, tcp)
         if plan is None:
             hidden = scene.resting_on_unseen()
             if hidden:

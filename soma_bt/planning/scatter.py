@@ -449,8 +449,7 @@ def hypothesis_scenes(scene: Scene) -> list[Scene]:
 
 def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                  tcp_position_m: np.ndarray, *, options: ScatterOptions | None = None,
-                 workers: RolloutWorkers | None = None,
-                 thorough: bool = False) -> ScatterPlan | None:
+                 workers: RolloutWorkers | None = None) -> ScatterPlan | None:
     """Plan one scatter strike for a perceived scene with estimated parameters (never the
     truth); returns the plan with its predicted outcome, or None when no piece is clustered,
     when pieces rest on something the camera does not see (`Scene.resting_on_unseen`: the
@@ -458,9 +457,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     measured on seven-e, the assembled cube, whose top view shows 4 of its 7 pieces: the
     strike planned for those 4 threw T and Z off the table), or when no strike is possible.
     Hidden parts vision could not decide are planned for as hypotheses (module doc, 6.).
-    `workers`: a pool to reuse (default: one for this call). `thorough`: up to
-    SMALL_FORMATION pieces, a third, much longer search (`thorough_options`) when the first two
-    find no safe singulating strike: for a tree with no second chance (scatter_once)."""
+    `workers`: a pool to reuse (default: one for this call)."""
     opts = options or ScatterOptions()
     start = time.perf_counter()
     if scene.resting_on_unseen():
@@ -479,8 +476,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
             worlds.append(VirtualWorld.from_pieces(pieces if i == 0 else
                                                    planning_pieces(hyp, opts),
                                                    cfg, params, tcp_position_m))
-            found.append(_decide(worlds[-1], cfg, params, opts, len(pieces), pool, start,
-                                 thorough))
+            found.append(_decide(worlds[-1], cfg, params, opts, len(pieces), pool, start))
         if len(worlds) == 1 or all(f is None for f in found):
             return None if found[0] is None else found[0][0]
         return _across_hypotheses(found, worlds, pool, start)
@@ -492,25 +488,19 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
 
 
 def _decide(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
-            n_pieces: int, pool: RolloutWorkers, start: float, thorough: bool = False
+            n_pieces: int, pool: RolloutWorkers, start: float
             ) -> tuple[ScatterPlan, tuple, list[RolloutResult]] | None:
-    """The search of one world (widened up to SMALL_FORMATION pieces while no stage has found
-    a safe singulating strike: `widened_options`, then with `thorough` `thorough_options`):
-    as `_plan`."""
+    """The search of one world (widened up to SMALL_FORMATION pieces when the first finds no
+    safe singulating strike): as `_plan`."""
     found = _plan(vw, cfg, params, effective_options(opts, n_pieces), pool, start)
-    if n_pieces > SMALL_FORMATION or opts.rollouts:
-        return found
-    stages = [widened_options(opts)] + ([thorough_options(opts)] if thorough else [])
-    for stage in stages:
-        if found is not None and found[1][0] and found[1][1]:
-            break                          # safe and singulating: keep it
-        wide = _plan(vw, cfg, params, stage, pool, start)
-        used = found[0].rollouts if found is not None else 0
+    safe_and_singulating = found is not None and found[1][0] and found[1][1]
+    if n_pieces <= SMALL_FORMATION and not opts.rollouts and not safe_and_singulating:
+        # No safe singulating strike on the central lines: widen the search.
+        wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
         if wide is not None and (found is None or wide[1] > found[1]):
+            used = found[0].rollouts if found is not None else 0
             found = (replace(wide[0], rollouts=wide[0].rollouts + used), wide[1],
                      wide[2] + (found[2] if found is not None else []))
-        elif found is not None and wide is not None:
-            found = (replace(found[0], rollouts=used + wide[0].rollouts), *found[1:])
     return found
 
 
@@ -596,18 +586,6 @@ def widened_options(opts: ScatterOptions) -> ScatterOptions:
     return replace(effective_options(opts, SMALL_FORMATION), rollouts=200,
                    directions=max(opts.directions, 24),
                    offsets=tuple(dict.fromkeys((*opts.offsets, 0.0, -0.5, 0.5))))
-
-
-def thorough_options(opts: ScatterOptions) -> ScatterOptions:
-    """The third search of a small formation, for a tree that gets one strike and no pushes
-    (`PlanScatter search="thorough"`, as in scatter_once), run only when the first two found no
-    strike that singulates without risking a piece: 48 directions, strike lines at quarter-cube
-    offsets up to half a cube, 800 more rollouts (about 30 s here). The strikes that singulate
-    such a formation lie in speed bands a few hundredths of a m/s wide on 1-1.4 % of the lines
-    (benchmarks/strike_grid.py on random-4-s9 and random-4-s0-flat): the second search's 200
-    rollouts miss them."""
-    return replace(widened_options(opts), rollouts=800, directions=max(opts.directions, 48),
-                   offsets=tuple(dict.fromkeys((*opts.offsets, 0.0, -0.5, 0.5, -0.25, 0.25))))
 
 
 @dataclass(eq=False)

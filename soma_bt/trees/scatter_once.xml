@@ -1,23 +1,15 @@
 <?xml version="1.0"?>
 <root BTCPP_format="4" main_tree_to_execute="scatter_once">
   <Include file="perceive.xml"/>
+  <Include file="scatter.xml"/>
 
   <!-- One strike and a look: SUCCESS when every piece is then isolated and none has gone
-       missing from view (off the table). Picks nothing. The strike is the only action, so
-       its planner searches on (thorough) where the usual searches find no strike that
-       singulates; scatter.xml's ScatterOnce, which hybrid uses, pushes instead. -->
+       missing from view (off the table). Picks nothing. -->
   <BehaviorTree ID="scatter_once">
     <Sequence name="scatter_once">
       <SubTree ID="PerceiveScene" name="PerceiveFirst" frame="{frame}" scene="{scene}"/>
-      <Fallback name="ScatterOnce">
-        <AllIsolated name="NothingToScatter" scene="{scene}" picked="{picked}"/>
-        <Sequence name="Scatter">
-          <PlanScatter scene="{scene}" scatter_plan="{scatter_plan}" thorough="true"/>
-          <ExecuteScatter scatter_plan="{scatter_plan}"/>
-          <SubTree ID="PerceiveScene" name="PerceiveAfterScatter" frame="{frame}"
-                   scene="{scene}"/>
-        </Sequence>
-      </Fallback>
+      <SubTree ID="ScatterOnce" name="ScatterOnce" frame="{frame}" scene="{scene}"
+               picked="{picked}" scatter_plan="{scatter_plan}"/>
       <NoneMissing name="NoneLost" picked="{picked}" looks="1"/>
       <AllIsolated name="AllIsolated" scene="{scene}" picked="{picked}"/>
     </Sequence>
