@@ -484,9 +484,7 @@ class Replay:
     """An estimate corrected by replay (`estimation.correct_by_replay`)."""
 
     estimate: Estimate  # corrected
-    raw: Estimate  # what the estimator read from the recorded experiments
-    replayed: Estimate  # what it read from the replay whose truth was `raw`
-    corrections: list[Correction]
+    corrections: list[Correction]  # each with the value read back from the replay
     wall_time_s: float
 
 
@@ -500,4 +498,4 @@ def replay_corrected(cfg: CellConfig, raw: Estimate, plan: CalibrationPlan,
     rec = run_calibration(cfg, plan=plan, true_params=raw.params)
     replayed = estimate(rec.tracks, rec.events, defaults)
     corrected, fixes = correct_by_replay(raw, replayed)
-    return Replay(corrected, raw, replayed, fixes, time.perf_counter() - wall)
+    return Replay(corrected, fixes, time.perf_counter() - wall)
