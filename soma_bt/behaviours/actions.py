@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import py_trees
 from py_trees.common import Status
 from py_trees.ports import BehaviourWithPorts, PortInformation, convert_str_to_type
@@ -445,6 +446,69 @@ class PlanPush(SomaLeaf, register=False):
         return Status.SUCCESS
 
 
+class PlanTiltedPush(SomaLeaf, register=False):
+    """Plan a push that slides a tilted isolated piece (on cube edges, leaning) away from the
+    others before it is picked (`planning.push.plan_tilted_push`): its pose, and so the grasp
+    planned on it, can be a cube off, and fingers closing off-centre shove it that far.
+
+    Pieces are taken nearest the gripper first. A piece that already has the room (the
+    clearance plus `PushOptions.tilted_margin_m` to every other piece, by what the camera saw
+    of it) is passed over; one that has had `max_pushes` such pushes this run (parameter,
+    default 2), or has no such push, is left to be picked as it lies
+    (`TaskContext.left_tilted`). Reads `scene`,
+    `picked`; writes `push_plan`. SUCCESS with a plan; FAILURE, recording no error, when no
+    tilted piece is left to push (the tree then picks).
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+
+    def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.max_pushes = max(0, parameter(max_pushes, int))
+
+    def update(self) -> Status:
+        """Plan the push of the nearest tilted piece that needs and has one."""
+        from soma_bt.behaviours.conditions import remaining_tilted
+        from soma_bt.planning.push import PushOptions, plan_tilted_push, tilted_room_m
+
+        scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
+        tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
+        room = self.ctx.cfg.task.clearance_m + PushOptions().tilted_margin_m
+        tilted = remaining_tilted(scene, [], self.ctx.left_tilted)
+        tilted.sort(key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
+        for letter in tilted:
+            with self.ctx.timed("planning"):
+                near = tilted_room_m(scene, letter)
+                if near >= room:             # room enough, for now: picked as it lies
+                    continue
+                if self.ctx.tilted_pushes.get(letter, 0) >= self.max_pushes:
+                    self._leave(letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the "
+                                        f"nearest piece after {self.max_pushes} pushes")
+                    continue
+                plan = plan_tilted_push(scene, letter, self.ctx.cfg)
+            if plan is None:
+                self._leave(letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the nearest "
+                                    "piece, and no push gives it more room")
+                continue
+            n = self.ctx.tilted_pushes[letter] = self.ctx.tilted_pushes.get(letter, 0) + 1
+            self._set_output(bb.PUSH_PLAN, plan)
+            what = (f"push tilted {letter} away from the others" if plan.pushed == letter else
+                    f"push {plan.pushed} away from tilted {letter}")
+            self.feedback_message = (f"{what} ({letter} {near * 1e3:.0f} mm from the nearest; "
+                                     f"push {n} of {self.max_pushes})")
+            self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
+            return Status.SUCCESS
+        self.feedback_message = "no tilted piece left to push"
+        return Status.FAILURE
+
+    def _leave(self, letter: str, why: str) -> None:
+        """Leave a tilted piece to be picked as it lies."""
+        self.ctx.left_tilted.add(letter)
+        self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
+
+
 class ExecutePush(MotionLeaf, register=False):
     """Push as planned, with the closed gripper.
 
@@ -488,5 +552,6 @@ def without_picked(scene: Any, picked: list[str]) -> Any:
 
 ACTIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
     cls.__name__: cls for cls in (Capture, Perceive, PlanScatter, ExecuteScatter,
-                                  PickNearestIsolated, PlanPush, ExecutePush, MoveHome)
+                                  PickNearestIsolated, PlanPush, PlanTiltedPush, ExecutePush,
+                                  MoveHome)
 }

@@ -219,7 +219,33 @@ class AnyIsolated(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
+def remaining_tilted(scene: Any, picked: list[str], left: set[str]) -> list[str]:
+    """Isolated pieces of the scene not yet picked that stand tilted (`Scene.tilted`: on an
+    edge, leaning), but for those in `left` (the tilted-piece leaf is done with them)."""
+    tilted = set(scene.tilted)
+    return [k for k in remaining_isolated(scene, picked) if k in tilted and k not in left]
+
+
+class AnyTilted(SomaLeaf, register=False):
+    """Some isolated piece not yet picked stands tilted (on cube edges, leaning: its pose
+    explains too little of what the camera sees of it) and the tilted-piece leaf is not done
+    with it (`TaskContext.left_tilted`).
+
+    Reads `scene`, `picked`. SUCCESS when there is one, else FAILURE.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for a tilted isolated unpicked piece."""
+        left = remaining_tilted(self.get_input(bb.SCENE), self.picked_input(),
+                                self.ctx.left_tilted)
+        self.feedback_message = f"tilted: {''.join(left)}" if left else "none tilted"
+        return Status.SUCCESS if left else Status.FAILURE
+
+
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
-    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing,
-                                  NoneGivenUp, TableClear)
+    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyTilted,
+                                  NoneMissing, NoneGivenUp, TableClear)
 }

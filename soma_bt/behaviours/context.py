@@ -100,6 +100,10 @@ class TaskContext:
     many picks of it have been started in this run (each failed grasp, refused place or pick a
     later look undid uses one); `given_up`, the letters whose attempts ran out, each with the
     error that said so.
+
+    What the tilted-piece leaf keeps (`PlanTiltedPush`): `tilted_pushes`, per letter, how many
+    pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
+    with (room enough, pushes used up, or none found): they are picked as they lie.
     """
 
     cell: Cell
@@ -116,6 +120,8 @@ class TaskContext:
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
     last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
+    tilted_pushes: dict[str, int] = field(default_factory=dict)
+    left_tilted: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.params is None:

@@ -85,6 +85,7 @@ from soma_bt.planning.virtual_world import (
     VirtualWorld,
     WorldSpec,
     clip_to_strip,
+    convex_hull_xy,
     perceived_contacts,
     perceived_pieces,
     polygons_overlap,
@@ -137,6 +138,8 @@ class PushOptions:
     workers: int = 1                 # extra rollout processes (0: all in this process)
     robust_margin_m: float = 0.006   # a rolled-out piece counts as isolated from clearance + this
     direction_tolerance_deg: float = 6.0  # candidate directions closer than this are merged
+    tilted_margin_m: float = 0.025   # a tilted piece is picked this far beyond the clearance
+                                     # from the others (its pose can be a cube off)
 
 
 @dataclass
@@ -421,7 +424,7 @@ def _inside_workspace(piece: PerceivedPiece, cfg: CellConfig, margin_m: float) -
 
 
 def _sweep_clear(start_xy: np.ndarray, end_xy: np.ndarray, u: np.ndarray,
-                 pushed: PerceivedPiece, pieces: list[PerceivedPiece], cfg: CellConfig,
+                 pushed: str, pieces: list[PerceivedPiece], cfg: CellConfig,
                  opts: PushOptions) -> bool:
     """True when the closed gripper moving start -> end touches no piece but the pushed one
     (pads at every height; the body over pieces taller than the pads' top)."""
@@ -431,7 +434,7 @@ def _sweep_clear(start_xy: np.ndarray, end_xy: np.ndarray, u: np.ndarray,
     grow = opts.sweep_margin_m
     pads = swept_xy(rectangle_xy(start_xy, u, pad_t + grow, pad_w / 2 + grow), end_xy - start_xy)
     body = swept_xy(rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow), end_xy - start_xy)
-    others = [o for o in pieces if o.letter != pushed.letter]
+    others = [o for o in pieces if o.letter != pushed]
     return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, others)
 
 
@@ -489,7 +492,7 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
                 if not _inside_workspace(pushed.translated(u * length), cfg,
                                          opts.workspace_margin_m):
                     break
-                if not _sweep_clear(start_xy, end_xy, u, pushed, pieces, cfg, opts):
+                if not _sweep_clear(start_xy, end_xy, u, name, pieces, cfg, opts):
                     continue
                 if not start_clear(start_xy, u, pieces, cfg, opts.sweep_margin_m, opts):
                     continue                             # it would come down on the piece
@@ -1078,3 +1081,196 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
     decision.kind, decision.chosen = "fallback", chosen
     return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,
                     chosen.end_m, opts.speed_mps, decision.total_s)
+
+
+# ----------------------------------------------------------------------------------------
+# Room for tilted pieces: pushed away from the others before they are picked
+
+TILTED_DIRECTIONS = 16
+TILTED_MAX_POINTS = 400
+_SEEN_TOL_M = 0.002       # distances between footprints' points are this noisy
+
+
+def _points_distance_xy(a_xy: np.ndarray, b_xy: np.ndarray) -> float:
+    """Smallest distance between two 2-D point sets (inf when one is empty)."""
+    if not len(a_xy) or not len(b_xy):
+        return math.inf
+    d = np.linalg.norm(a_xy[:, None, :] - b_xy[None, :, :], axis=-1)
+    return float(d.min())
+
+
+def _points_to_piece_xy(points_xy: np.ndarray, piece: PerceivedPiece) -> float:
+    """Smallest table-plane distance from 2-D points to a piece's cubes (boxes; each point
+    taken at the height of the cube's centre)."""
+    cubes = piece.cubes_m
+    p = np.zeros((len(points_xy), len(cubes), 3))
+    p[..., :2] = points_xy[:, None, :]
+    p[..., 2] = cubes[None, :, 2]
+    local = (p - cubes[None]) @ np.asarray(piece.rotation, float)
+    out = np.linalg.norm(np.maximum(np.abs(local) - piece.cube_size_m / 2.0, 0.0), axis=-1)
+    return float(out.min()) if out.size else math.inf
+
+
+def _thinned(points: np.ndarray, at_most: int) -> np.ndarray:
+    """Every k-th point, k chosen so that at most `at_most` remain."""
+    step = max(1, int(math.ceil(len(points) / at_most)))
+    return points[::step]
+
+
+@dataclass
+class _Seen:
+    """A piece as the camera saw it (its footprint's world points), and distances from
+    translated copies of it to the other pieces, by their footprints and by their poses."""
+
+    points_m: np.ndarray                                        # (N, 3), thinned
+    others: dict[str, tuple[PerceivedPiece, np.ndarray]]        # letter -> (pose, points xy)
+
+    @classmethod
+    def of(cls, scene: Scene, letter: str) -> _Seen | None:
+        sp = scene.piece(letter)
+        if sp is None or not len(sp.footprint.points_m):
+            return None
+        poses = {p.letter: p for p in perceived_pieces(scene)}
+        others = {p.letter: (poses[p.letter], _thinned(np.asarray(p.footprint.points_m, float),
+                                                       TILTED_MAX_POINTS)[:, :2])
+                  for p in scene.pieces if p.letter != letter}
+        return cls(_thinned(np.asarray(sp.footprint.points_m, float), TILTED_MAX_POINTS), others)
+
+    def distance_m(self, other: str, shift_xy: np.ndarray | None = None) -> float:
+        """Distance to one other piece, this one moved by shift_xy (2,)."""
+        xy = self.points_m[:, :2] + (0.0 if shift_xy is None else np.asarray(shift_xy)[None])
+        pose, pts = self.others[other]
+        return min(_points_distance_xy(xy, pts), _points_to_piece_xy(xy, pose))
+
+    def nearest_m(self, shift_xy: np.ndarray | None = None) -> float:
+        """Distance to the nearest other piece, this one moved by shift_xy (2,)."""
+        return min((self.distance_m(k, shift_xy) for k in self.others), default=math.inf)
+
+
+def tilted_room_m(scene: Scene, letter: str) -> float:
+    """How far a piece is from the nearest other piece by what the camera saw of it (its
+    footprint's points; the others by footprints and poses): unlike its pose's, this holds
+    for a tilted piece too. inf when it is alone or not in the scene."""
+    seen = _Seen.of(scene, letter)
+    return math.inf if seen is None else seen.nearest_m()
+
+
+def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
+                     options: PushOptions | None = None) -> PushPlan | None:
+    """A push that gives a tilted piece (standing on cube edges, leaning: `Scene.tilted`)
+    room: `tilted_margin_m` beyond the clearance from the other pieces.
+
+    Vision fits poses lying on a face, so a tilted piece's pose - and the grasp planned on it -
+    can be a cube off: fingers closing where the pose says shove the piece that far (hybrid
+    random-7-s9 at gap 0.2: T 29 mm from V, its pose 18.5 mm off, shoved to 11 mm from V as
+    the fingers closed). With that much room the shove keeps it isolated. (A push does not lay
+    such a piece flat: measured, pieces standing on two cube edges slide and turn on them, at
+    push height and 15 mm below their top alike; with piece-table friction ~0.3 a push would
+    have to be higher than they are to tip them.)
+
+    The tilted piece itself is slid away from every other piece (`_room_push`); when it has no
+    such push (boxed in by the workspace's edge, say), the pieces too close to it, nearest
+    first, are each slid away from it. None when the piece is not in the scene or nothing can
+    be pushed so."""
+    opts = options or PushOptions()
+    target = cfg.task.clearance_m + opts.tilted_margin_m
+    seen = _Seen.of(scene, letter)
+    if seen is None:
+        return None
+    plan = _room_push(scene, letter, None, target, cfg, opts)
+    if plan is not None:
+        return plan
+    near = sorted((d, k) for k in seen.others if (d := seen.distance_m(k)) < target)
+    for _, other in near:
+        plan = _room_push(scene, other, letter, target, cfg, opts)
+        if plan is not None:
+            return plan
+    return None
+
+
+def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
+               cfg: CellConfig, opts: PushOptions) -> PushPlan | None:
+    """The shortest push sliding `mover` until it is `target_m` from `away_from` (from every
+    other piece when None), planned on what the camera saw of it: its footprint's world
+    points. For each of `TILTED_DIRECTIONS` directions the closed pads come down behind
+    those points (`gap_m` off, on the line through their centre; further back when the
+    gripper body would come down on a part taller than the pads) at push height, and drive
+    the piece the shortest length (`step_m` steps, `min_travel_m` to `max_length_m`) that
+    does it, without the piece coming closer on the way to any other piece than it is now or
+    the clearance. The gripper must come down clear of every piece, its sweep touch no other
+    piece, the piece stay inside the workspace and the path inside the safety envelope. The
+    shortest push wins (ties: the one leaving most room, then the first direction)."""
+    seen = _Seen.of(scene, mover)
+    if seen is None:
+        return None
+    pts = seen.points_m
+    xy = pts[:, :2]
+    centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+
+    def goal(shift_xy: np.ndarray | None = None) -> float:
+        return seen.nearest_m(shift_xy) if away_from is None else seen.distance_m(away_from,
+                                                                                 shift_xy)
+
+    floor = min(seen.nearest_m(), cfg.task.clearance_m) - _SEEN_TOL_M
+    others = [pose for pose, _ in seen.others.values()]
+    g = cfg.gripper_geometry()
+    pad_t, pad_w, pad_z = g.pad_size_m
+    bx, by, _ = g.body_size_m
+    tall = pts[:, 2] > opts.push_tip_height_m + pad_z - 0.002    # what the gripper body meets
+    tcp_z = opts.push_tip_height_m + g.tcp_above_tip_m
+    envelope = SafetyEnvelope.from_config(cfg)
+    lo = np.minimum(np.asarray(cfg.workspace.min_m) + opts.workspace_margin_m, xy.min(axis=0))
+    hi = np.maximum(np.asarray(cfg.workspace.max_m) - opts.workspace_margin_m, xy.max(axis=0))
+    hull = convex_hull_xy(xy)                # (a piece in the margin may stay there)
+    steps = opts.step_m * np.arange(1, int(round(opts.max_length_m / opts.step_m)) + 1)
+    best: tuple[float, float, PushPlan] | None = None
+    for k in range(TILTED_DIRECTIONS):
+        u = _unit(2.0 * math.pi * k / TILTED_DIRECTIONS)
+        n = np.array([-u[1], u[0]])
+        w = float(centre @ n)
+        across = np.abs(xy @ n - w)
+        strip = across <= pad_w / 2 + opts.sweep_margin_m
+        if not np.any(strip):
+            continue
+        rear = float((xy[strip] @ u).min())
+        start_s = rear - pad_t - opts.gap_m
+        under_body = tall & (across <= by / 2 + opts.body_margin_m)
+        if np.any(under_body):                   # run-up: the body comes down clear of it
+            start_s = min(start_s, float((xy[under_body] @ u).min()) - bx / 2
+                          - opts.body_margin_m)
+        start_xy = w * n + start_s * u
+        pads = rectangle_xy(start_xy, u, pad_t + opts.sweep_margin_m,
+                            pad_w / 2 + opts.sweep_margin_m)
+        if polygons_overlap(pads, hull) or not start_clear(start_xy, u, others, cfg,
+                                                           opts.sweep_margin_m, opts):
+            continue
+        length = room = None
+        for s in steps:
+            if best is not None and s > best[0] + 1e-9:
+                break
+            moved = xy + s * u
+            if np.any(moved < lo) or np.any(moved > hi):
+                break
+            if seen.nearest_m(s * u) < floor:
+                break                            # driven towards a neighbour
+            d = goal(s * u)
+            if d >= target_m and s >= opts.min_travel_m - 1e-9:
+                length, room = float(s), d
+                break
+        if length is None or room is None:
+            continue
+        end_xy = w * n + (rear - pad_t + length) * u
+        if not _sweep_clear(start_xy, end_xy, u, mover, others, cfg, opts):
+            continue
+        start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
+        lift = np.array([0.0, 0.0, 0.08])
+        try:
+            envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
+                                min(1.0, cfg.safety.max_accel_mps2), "push")
+        except SafetyError:
+            continue
+        if best is None or length < best[0] - 1e-9 or room > best[1] + 1e-9:
+            partner = away_from if away_from is not None else min(seen.others,
+                                                                  key=seen.distance_m)
+            best = (length, room, PushPlan((mover, partner), mover, start, end, opts.speed_mps))
+    return None if best is None else best[2]

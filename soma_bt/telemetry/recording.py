@@ -182,6 +182,8 @@ class Recorder:
         source = clean_name(event.source).split(".")[-1]
         if kind == "error":
             self.text(f"{event.source}: {event.message}", "ERROR")
+        elif kind == "note":            # a leaf's decision worth a look (not an error)
+            self.text(f"{source}: {event.message}", "WARN")
         elif kind == "step":            # the leg of a motion's route the arm has entered
             self.text(f"{source}: {event.message}", "DEBUG")
         elif kind in ("action", "picked", "scatter_plan", "push_plan", "scatter_done"):

@@ -19,6 +19,27 @@
     </Sequence>
   </BehaviorTree>
 
+  <!-- Before picking: a piece standing on cube edges or leaning (vision: its pose explains too
+       little of what the camera sees) may have a pose, and so a grasp, a cube off, and fingers
+       closing there shove it. Unless it has room for that (the clearance plus a cube to every
+       other piece), it is pushed away from the others and looked at again, each piece at most
+       max_pushes times; then it is picked as it lies. Always SUCCESS. -->
+  <BehaviorTree ID="RoomForTilted" frame="{frame}" scene="{scene}" picked="{picked}"
+                push_plan="{push_plan}">
+    <ForceSuccess name="PushWhileAnyTiltedCrowded">
+      <KeepRunningUntilFailure name="EachTilted">
+        <Sequence name="PushTilted">
+          <AnyTilted scene="{scene}" picked="{picked}"/>
+          <PlanTiltedPush scene="{scene}" picked="{picked}" push_plan="{push_plan}"
+                          max_pushes="2"/>
+          <ExecutePush push_plan="{push_plan}"/>
+          <SubTree ID="PerceiveScene" name="PerceiveAfterTiltedPush" frame="{frame}"
+                   scene="{scene}"/>
+        </Sequence>
+      </KeepRunningUntilFailure>
+    </ForceSuccess>
+  </BehaviorTree>
+
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
        of its contact and look again; or, when a piece is still isolated (its pick failed),
        just look again. FAILURE when none of these applies. -->
@@ -40,7 +61,8 @@
     </Fallback>
   </BehaviorTree>
 
-  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2).
+  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2); a tilted
+       piece is given room before the picks of a round.
        Once every piece seems picked, one last look at the table: a grasp that slipped without
        the gripper noticing leaves its piece in view, that piece counts as not picked, and the
        rounds go on to pick it again. Done only when every piece is picked and that last look
@@ -56,6 +78,8 @@
             <AllPicked scene="{scene}" picked="{picked}"/>
           </Inverter>
           <NoneMissing name="NoneLost" picked="{picked}"/>
+          <SubTree ID="RoomForTilted" name="RoomForTilted" frame="{frame}" scene="{scene}"
+                   picked="{picked}" push_plan="{push_plan}"/>
           <SubTree ID="PickAllIsolated" name="PickIsolated" scene="{scene}" picked="{picked}"/>
           <Fallback name="LastLookOrPush">
             <Sequence name="LastLook">
