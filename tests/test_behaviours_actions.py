@@ -3,6 +3,8 @@ counters."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import py_trees
 import pytest
@@ -24,6 +26,7 @@ from soma_bt.behaviours.actions import (
     PickNearestIsolated,
     PlanPush,
     PlanScatter,
+    PlanTiltedPush,
 )
 from soma_bt.behaviours.context import TaskContext
 from soma_bt.planning.plans import PushPlan, ScatterPlan
@@ -318,3 +321,36 @@ def test_push_plan_rolls_out_with_the_tasks_estimated_parameters(
     plan = wired(PlanPush, ctx, scene="scene", push_plan="push")
     plan.tick_once()
     assert plan.status == Status.SUCCESS and seen == [estimate]
+
+
+def test_tilted_push_for_a_crowded_piece_up_to_max_pushes(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.08, 0.45)}, tilted={"T"})
+    install_fakes(monkeypatch, cell)
+    notes: list[str] = []
+    ctx = TaskContext(cell, sinks=[SimpleNamespace(
+        on_event=lambda e: notes.append(e.message) if e.kind == "note" else None)])
+    put("scene", perceive_positions(dict(cell.positions), tilted={"T"}))
+    put("picked", [])
+    for n in (1, 2):
+        node = wired(PlanTiltedPush, ctx, scene="scene", picked="picked", push_plan="push_plan")
+        node.tick_once()
+        assert node.status == Status.SUCCESS
+        assert get("push_plan").pushed == "T" and ctx.tilted_pushes == {"T": n}
+        assert "push 2 of 2" in node.feedback_message if n == 2 else True
+    node.tick_once()                         # still crowded after max_pushes (2): as it lies
+    assert node.status == Status.FAILURE
+    assert ctx.left_tilted == {"T"} and ctx.errors == []
+    assert notes == ["T is tilted, 30 mm from the nearest piece after 2 pushes: picking it as "
+                     "it lies"]
+
+
+def test_no_tilted_push_for_a_piece_with_room(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.45)}, tilted={"T"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", perceive_positions(dict(cell.positions), tilted={"T"}))
+    node = wired(PlanTiltedPush, ctx, scene="scene", picked="picked", push_plan="push_plan")
+    node.tick_once()
+    assert node.status == Status.FAILURE
+    assert ctx.tilted_pushes == {} and ctx.left_tilted == set() and ctx.errors == []

@@ -19,6 +19,7 @@ from soma_bt.behaviours.conditions import (
     AllPicked,
     AnyCluster,
     AnyIsolated,
+    AnyTilted,
     NoneGivenUp,
     NoneMissing,
     TableClear,
@@ -49,6 +50,22 @@ def test_conditions_on_a_clustered_scene(ctx: TaskContext) -> None:
     assert status_of(AllIsolated, ctx) == Status.FAILURE
     assert status_of(AnyIsolated, ctx) == Status.SUCCESS
     assert status_of(AllPicked, ctx) == Status.FAILURE
+
+
+def test_any_tilted_sees_isolated_unpicked_tilted_pieces_not_left() -> None:
+    cell = FakeCell(THREE_CLUSTERED, tilted={"T"})
+    ctx = TaskContext(cell)
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(cell.positions),
+                                                                    tilted={"T"}))
+    assert status_of(AnyTilted, ctx) == Status.SUCCESS
+    assert status_of(AnyTilted, ctx, ["T"]) == Status.FAILURE       # picked
+    py_trees.blackboard.Blackboard.set("/picked", [])
+    ctx.left_tilted.add("T")                                         # to be picked as it lies
+    assert status_of(AnyTilted, ctx) == Status.FAILURE
+    # a tilted piece in a cluster is the push planner's, not this branch's
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(cell.positions),
+                                                                    tilted={"V"}))
+    assert status_of(AnyTilted, TaskContext(cell)) == Status.FAILURE
 
 
 def test_picked_pieces_are_left_out(ctx: TaskContext) -> None:

@@ -41,6 +41,11 @@ class FakePiece:
     explained: float = 1.0  # share of its depth the pose explains (vision's PiecePose)
 
     @property
+    def centroid_m(self) -> np.ndarray:
+        """Centroid of the visible surface: the position."""
+        return np.asarray(self.position_m, float)
+
+    @property
     def pose(self) -> SimpleNamespace:
         """The toy piece's pose: one cube at its position."""
         return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3),
@@ -53,8 +58,10 @@ class FakePiece:
 
 
 def perceive_positions(positions: dict[str, np.ndarray], frame: Frame | None = None,
-                       clearance_m: float = 0.02) -> Scene:
-    """Clusters and isolated pieces of toy pieces at these positions."""
+                       clearance_m: float = 0.02, tilted: set[str] | frozenset = frozenset()
+                       ) -> Scene:
+    """Clusters and isolated pieces of toy pieces at these positions; the `tilted` ones are
+    perceived standing on edges (their poses explain 0.3 of their depth)."""
     letters = sorted(positions)
     parent = {k: k for k in letters}
 
@@ -76,7 +83,8 @@ def perceive_positions(positions: dict[str, np.ndarray], frame: Frame | None = N
         groups.setdefault(root(k), []).append(k)
     clusters = sorted((g for g in groups.values() if len(g) > 1), key=len, reverse=True)
     isolated = sorted(g[0] for g in groups.values() if len(g) == 1)
-    pieces = [FakePiece(k, np.asarray(positions[k], float)) for k in letters]
+    pieces = [FakePiece(k, np.asarray(positions[k], float), explained=0.3 if k in tilted else 1.0)
+              for k in letters]
     return Scene(frame=frame, pieces=pieces, contacts=contacts, clusters=clusters,  # type: ignore
                  isolated=isolated, missing=[], grid=None, radius_cells=0.0,
                  clearance_m=clearance_m)
@@ -131,13 +139,14 @@ class FakeCell:
     backend = "fake"
 
     def __init__(self, positions: dict[str, tuple[float, float]], polls: int = 3,
-                 fail: dict[str, str] | None = None) -> None:
+                 fail: dict[str, str] | None = None, tilted: set[str] | None = None) -> None:
         self.config = CellConfig()
         self.envelope = SafetyEnvelope.from_config(self.config)
         self.positions = {k: np.array([x, y, 0.0125]) for k, (x, y) in positions.items()}
         self.polls = polls
         self.fail = fail or {}
         self.robot_time = 0.0
+        self.tilted = set(tilted or ())      # pieces standing on edges (a push does not fix it)
         self.tcp = np.array(self.config.scan.tcp_position_m, float)
         self.held: str | None = None
         self.picked: list[str] = []
@@ -214,7 +223,21 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
     """(module, name) -> toy replacement, reading the fake cell's table (tests only)."""
 
     def perceive(frame, cfg, hsv=None):
-        return perceive_positions(dict(cell.positions), frame)
+        return perceive_positions(dict(cell.positions), frame, tilted=cell.tilted)
+
+    def tilted_room_m(scene, letter):
+        at = next(p.position_m for p in scene.pieces if p.letter == letter)
+        return min((float(np.linalg.norm(p.position_m[:2] - at[:2])) - PIECE_SIZE_M
+                    for p in scene.pieces if p.letter != letter), default=np.inf)
+
+    def plan_tilted_push(scene, letter, cfg, options=None):
+        at = next(p.position_m for p in scene.pieces if p.letter == letter)
+        near = min((p for p in scene.pieces if p.letter != letter),
+                   key=lambda p: np.linalg.norm(p.position_m[:2] - at[:2]))
+        d = at - near.position_m
+        d = d / max(np.linalg.norm(d), 1e-9)
+        return PushPlan(pair=(letter, near.letter), pushed=letter, start_m=at,
+                        end_m=at + d * 0.04, speed_mps=0.1)
 
     def plan_scatter(scene, cfg, params, tcp_position_m):
         centre = np.mean([p.position_m for p in scene.pieces], axis=0)
@@ -246,6 +269,8 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
     return {("soma_bt.vision.scene", "perceive"): perceive,
             ("soma_bt.planning.scatter", "plan_scatter"): plan_scatter,
             ("soma_bt.planning.push", "plan_push"): plan_push,
+            ("soma_bt.planning.push", "plan_tilted_push"): plan_tilted_push,
+            ("soma_bt.planning.push", "tilted_room_m"): tilted_room_m,
             ("soma_bt.planning.pick", "order_picks"): order_picks,
             ("soma_bt.planning.pick", "plan_pick"): plan_pick}
 

@@ -8,8 +8,17 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived, true_outcome
+from test_planning_helpers import (
+    CFG,
+    S,
+    cell_with,
+    formation_cell,
+    perceived,
+    true_outcome,
+    yaw_quat,
+)
 
+from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.push import (
@@ -17,8 +26,10 @@ from soma_bt.planning.push import (
     PushOptions,
     fallback_candidates,
     plan_push,
+    plan_tilted_push,
     predict_sweep,
     push_candidates,
+    tilted_room_m,
 )
 from soma_bt.planning.virtual_world import (
     Push,
@@ -361,3 +372,71 @@ def test_a_clean_push_drives_its_piece_at_least_the_minimum_travel():
     assert short is not None and short < 0.006
     assert push_length(t, v, [], u, target, CFG.task.clearance_m, opts) == pytest.approx(
         opts.min_travel_m, abs=opts.step_m)
+
+
+ARCH_QUAT = np.array([-0.284829, -0.64714, 0.65911, -0.256236])  # V on two cube edges, an arch
+
+
+def test_a_crowded_tilted_piece_is_pushed_until_it_has_room():
+    # V stands as an arch 31 mm from a flat L: isolated, but its pose (vision fits it lying on
+    # a face) cannot be trusted to a cube. The push, planned on V's footprint, gives it the
+    # clearance plus a cube (45 mm) in the simulated cell, judged with the true distance.
+    cell = SimCell(CFG, None, seed=0)
+    try:
+        cell.world.add_piece("V", np.array([-0.01, 0.43, 0.0357]), ARCH_QUAT, pitch_m=S + 0.0005)
+        cell.world.add_piece("L", np.array([0.07, 0.43, S / 2]), yaw_quat(0.0))
+        cell.world.settle(1.0)
+        scene = perceived(cell)
+        assert scene.tilted == ["V"] and scene.isolated == ["L", "V"]
+        before = pairwise_distances(cell.world.geometries())[("L", "V")]
+        assert tilted_room_m(scene, "V") == pytest.approx(before, abs=0.002)
+        target = CFG.task.clearance_m + PushOptions().tilted_margin_m
+        assert before < target
+        plan = plan_tilted_push(scene, "V", CFG)
+        assert plan is not None and plan.pushed == "V" and plan.pair == ("V", "L")
+        motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+        while motion.poll() is MotionStatus.RUNNING:
+            pass
+        assert motion.status is MotionStatus.SUCCEEDED, motion.error
+        cell.world.settle(1.0)
+        after = pairwise_distances(cell.world.geometries())[("L", "V")]
+        assert after > target - 0.003 and not cell.world.lost_pieces()
+        assert tilted_room_m(perceived(cell), "V") >= target - 0.003
+    finally:
+        cell.close()
+
+
+def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
+    # the arch in the workspace's corner, L 31 mm from it along the near edge and Z 43 mm
+    # beyond it: V has no push of its own, so L is slid away from it and V is left alone.
+    # (L turns as it goes and falls short of the planned room: the look after it shows that,
+    # and the tree's second push for V makes it up.)
+    lo = np.asarray(CFG.workspace.min_m)
+    cell = SimCell(CFG, None, seed=0)
+    try:
+        y = lo[1] + 0.03
+        cell.world.add_piece("V", np.array([lo[0] + 0.03, y, 0.0357]), ARCH_QUAT,
+                             pitch_m=S + 0.0005)
+        cell.world.add_piece("L", np.array([lo[0] + 0.11, y, S / 2]), yaw_quat(0.0))
+        cell.world.add_piece("Z", np.array([lo[0], lo[1] + 0.10, S / 2]), yaw_quat(0.0))
+        cell.world.settle(1.0)
+        scene = perceived(cell)
+        assert scene.tilted == ["V"] and "V" in scene.isolated
+        target = CFG.task.clearance_m + PushOptions().tilted_margin_m
+        assert pairwise_distances(cell.world.geometries())[("L", "V")] < target
+        v_before = cell.world.cube_centres("V")
+        for _ in range(2):             # as the tree does: push, look, at most twice for V
+            if tilted_room_m(scene, "V") >= target:
+                break
+            plan = plan_tilted_push(scene, "V", CFG)
+            assert plan is not None and plan.pushed == "L" and plan.pair == ("L", "V")
+            motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+            while motion.poll() is MotionStatus.RUNNING:
+                pass
+            assert motion.status is MotionStatus.SUCCEEDED, motion.error
+            cell.world.settle(1.0)
+            scene = perceived(cell)
+        assert pairwise_distances(cell.world.geometries())[("L", "V")] > target - 0.003
+        assert np.abs(cell.world.cube_centres("V") - v_before).max() < 0.002
+    finally:
+        cell.close()

@@ -73,6 +73,24 @@ def test_singulation_trees_pick_every_piece(monkeypatch: pytest.MonkeyPatch, nam
     assert cell.calls[-1] == "home"
 
 
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_a_crowded_tilted_piece_is_pushed_for_room_before_its_pick(
+        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    # T stands on edges 30 mm from V: isolated, but with less room than a cube beyond the
+    # clearance. It is pushed (the toy pushes it 40 mm off) before any pick; a push does not
+    # make it lie flat, and the pick takes it as it lies.
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.08, 0.45)}, tilted={"T"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "T"])
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS
+    assert sorted(cell.picked) == ["T", "V"]
+    assert cell.calls.index("push") < cell.calls.index("pick")
+    assert ctx.tilted_pushes == {"T": 1}     # 70 mm from V after it: room enough
+    assert ctx.stats.pushes == 1 and ctx.errors == []
+
+
 def test_scatter_once_strikes_and_picks_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
     cell = FakeCell(THREE_CLUSTERED)
     install_fakes(monkeypatch, cell)

@@ -1164,9 +1164,9 @@ def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
     can be a cube off: fingers closing where the pose says shove the piece that far (hybrid
     random-7-s9 at gap 0.2: T 29 mm from V, its pose 18.5 mm off, shoved to 11 mm from V as
     the fingers closed). With that much room the shove keeps it isolated. (A push does not lay
-    such a piece flat: measured, pieces standing on two cube edges slide and turn on them, at
-    push height and 15 mm below their top alike; with piece-table friction ~0.3 a push would
-    have to be higher than they are to tip them.)
+    such a piece flat: in that run pieces standing on two cube edges slid and turned on them
+    when pushed. Tipping the V arch over a support edge 18 mm from its centre of mass takes a
+    push higher than 18 mm / friction 0.3 = 60 mm, taller than the piece.)
 
     The tilted piece itself is slid away from every other piece (`_room_push`); when it has no
     such push (boxed in by the workspace's edge, say), the pieces too close to it, nearest
@@ -1205,7 +1205,7 @@ def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
         return None
     pts = seen.points_m
     xy = pts[:, :2]
-    centre = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    centre = xy.mean(axis=0)                  # the push line: through the seen centroid
 
     def goal(shift_xy: np.ndarray | None = None) -> float:
         return seen.nearest_m(shift_xy) if away_from is None else seen.distance_m(away_from,
