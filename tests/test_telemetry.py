@@ -17,7 +17,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 from test_recording_helpers import log_texts, rows_per_entity
 
-from soma_bt.behaviours.context import RunStats
+from soma_bt.behaviours.context import Event, RunStats
 from soma_bt.cell.config import CellConfig
 from soma_bt.run import RunOptions, run
 from soma_bt.telemetry.recording import Recorder
@@ -77,6 +77,15 @@ def test_recorder_warns_of_pieces_whose_pose_explains_too_little(tmp_path: Path)
     assert [t for t in texts if t.startswith("vision:")] == [
         "vision: T lies on no face (standing on an edge or leaning): its pose explains 22 % of "
         "its depth and may be a cube off"]
+
+
+def test_recorder_logs_a_leafs_note(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    rec.set_time(1, 0.5)
+    rec.on_event(Event("note", "hybrid.PlanTiltedPush_947bc8e0-f075-4e1d-bd80-f3d4108969f3",
+                       "T is tilted: picking it as it lies"))
+    rec.close()
+    assert "PlanTiltedPush: T is tilted: picking it as it lies" in log_texts(tmp_path / "r.rrd")
 
 
 def test_summary_has_the_contract_fields(tmp_path: Path) -> None:
