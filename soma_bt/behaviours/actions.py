@@ -454,10 +454,11 @@ class PlanTiltedPush(SomaLeaf, register=False):
     Pieces are taken nearest the gripper first. A piece that already has the room (the
     clearance plus `PushOptions.tilted_margin_m` to every other piece, by what the camera saw
     of it) is passed over; one that has had `max_pushes` such pushes this run (parameter,
-    default 2), or has no such push, is left to be picked as it lies
-    (`TaskContext.left_tilted`). Reads `scene`,
-    `picked`; writes `push_plan`. SUCCESS with a plan; FAILURE, recording no error, when no
-    tilted piece is left to push (the tree then picks).
+    default 2; a push that failed counts), or has no such push, is left to be picked as it
+    lies (`TaskContext.left_tilted`, with a "note" event saying why).
+
+    Reads `scene`, `picked`; writes `push_plan`. SUCCESS with a plan; FAILURE, recording no
+    error, when no tilted piece is left to push (the tree then picks).
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}

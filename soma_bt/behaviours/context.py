@@ -103,7 +103,7 @@ class TaskContext:
 
     What the tilted-piece leaf keeps (`PlanTiltedPush`): `tilted_pushes`, per letter, how many
     pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
-    with (room enough, pushes used up, or none found): they are picked as they lie.
+    with (pushes used up, or none found): they are picked as they lie.
     """
 
     cell: Cell
