@@ -395,9 +395,7 @@ def test_a_crowded_tilted_piece_is_pushed_until_it_has_room():
         plan = plan_tilted_push(scene, "V", CFG)
         assert plan is not None and plan.pushed == "V" and plan.pair == ("V", "L")
         motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
-        while motion.poll() is MotionStatus.RUNNING:
-            pass
-        assert motion.status is MotionStatus.SUCCEEDED, motion.error
+        assert motion.run() is MotionStatus.SUCCEEDED, motion.error
         cell.world.settle(1.0)
         after = pairwise_distances(cell.world.geometries())[("L", "V")]
         assert after > target - 0.003 and not cell.world.lost_pieces()
@@ -431,9 +429,7 @@ def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
             plan = plan_tilted_push(scene, "V", CFG)
             assert plan is not None and plan.pushed == "L" and plan.pair == ("L", "V")
             motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
-            while motion.poll() is MotionStatus.RUNNING:
-                pass
-            assert motion.status is MotionStatus.SUCCEEDED, motion.error
+            assert motion.run() is MotionStatus.SUCCEEDED, motion.error
             cell.world.settle(1.0)
             scene = perceived(cell)
         assert pairwise_distances(cell.world.geometries())[("L", "V")] > target - 0.003

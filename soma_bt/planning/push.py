@@ -438,6 +438,21 @@ def _sweep_clear(start_xy: np.ndarray, end_xy: np.ndarray, u: np.ndarray,
     return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, others)
 
 
+def _enveloped(start_xy: np.ndarray, end_xy: np.ndarray, tcp_z_m: float,
+               envelope: SafetyEnvelope, cfg: CellConfig, opts: PushOptions
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The TCP's start and end (3,) of a push at tcp_z_m, or None when the safety envelope
+    refuses the path (lifted 8 cm above both ends)."""
+    start, end = np.array([*start_xy, tcp_z_m]), np.array([*end_xy, tcp_z_m])
+    lift = np.array([0.0, 0.0, 0.08])
+    try:
+        envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
+                            min(1.0, cfg.safety.max_accel_mps2), "push")
+    except SafetyError:
+        return None
+    return start, end
+
+
 def _directions(contact: PerceivedContact) -> list[tuple[int, np.ndarray]]:
     d = np.asarray(contact.arrow_end_m, float)[:2] - np.asarray(contact.arrow_start_m, float)[:2]
     norm = float(np.linalg.norm(d))
@@ -496,14 +511,10 @@ def push_candidates(contact: PerceivedContact, pieces: list[PerceivedPiece], cfg
                     continue
                 if not start_clear(start_xy, u, pieces, cfg, opts.sweep_margin_m, opts):
                     continue                             # it would come down on the piece
-                start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
-                lift = np.array([0.0, 0.0, 0.08])
-                try:
-                    envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
-                                        min(1.0, cfg.safety.max_accel_mps2), "push")
-                except SafetyError:
+                path = _enveloped(start_xy, end_xy, tcp_z, envelope, cfg, opts)
+                if path is None:
                     break
-                out.append(PushCandidate(contact, name, u, start, end, length, rank, offset))
+                out.append(PushCandidate(contact, name, u, *path, length, rank, offset))
                 break
     return out
 
@@ -1262,13 +1273,10 @@ def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
         end_xy = w * n + (rear - pad_t + length) * u
         if not _sweep_clear(start_xy, end_xy, u, mover, others, cfg, opts):
             continue
-        start, end = np.array([*start_xy, tcp_z]), np.array([*end_xy, tcp_z])
-        lift = np.array([0.0, 0.0, 0.08])
-        try:
-            envelope.check_move([start + lift, start, end, end + lift], opts.speed_mps,
-                                min(1.0, cfg.safety.max_accel_mps2), "push")
-        except SafetyError:
+        path = _enveloped(start_xy, end_xy, tcp_z, envelope, cfg, opts)
+        if path is None:
             continue
+        start, end = path
         if best is None or length < best[0] - 1e-9 or room > best[1] + 1e-9:
             partner = away_from if away_from is not None else min(seen.others,
                                                                   key=seen.distance_m)
