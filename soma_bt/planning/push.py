@@ -1204,12 +1204,13 @@ def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
     """The shortest push sliding `mover` until it is `target_m` from `away_from` (from every
     other piece when None), planned on what the camera saw of it: its footprint's world
     points. For each of `TILTED_DIRECTIONS` directions the closed pads come down behind
-    those points (`gap_m` off, on the line through their centre; further back when the
+    those points (`gap_m` off, on the line through their centroid; further back when the
     gripper body would come down on a part taller than the pads) at push height, and drive
     the piece the shortest length (`step_m` steps, `min_travel_m` to `max_length_m`) that
     does it, without the piece coming closer on the way to any other piece than it is now or
-    the clearance. The gripper must come down clear of every piece, its sweep touch no other
-    piece, the piece stay inside the workspace and the path inside the safety envelope. The
+    the clearance (less `_SEEN_TOL_M`). The gripper must come down clear of every piece, its
+    sweep touch no other piece, the piece stay inside the workspace less its margin (or go
+    no further out than it already is) and the path inside the safety envelope. The
     shortest push wins (ties: the one leaving most room, then the first direction)."""
     seen = _Seen.of(scene, mover)
     if seen is None:
