@@ -451,9 +451,9 @@ class PlanTiltedPush(SomaLeaf, register=False):
     others before it is picked (`planning.push.plan_tilted_push`): its pose, and so the grasp
     planned on it, can be a cube off, and fingers closing off-centre shove it that far.
 
-    Pieces are taken nearest the gripper first. A piece that already has the room (the
-    clearance plus `PushOptions.tilted_margin_m` to every other piece, by what the camera saw
-    of it) is passed over; one that has had `max_pushes` such pushes this run (parameter,
+    Pieces are taken nearest the gripper first. A piece that already has the room
+    (`tilted_room_needed_m`: the clearance plus a cube, to every other piece, by what the
+    camera saw of it) is passed over; one that has had `max_pushes` such pushes this run (parameter,
     default 2; a push that failed counts), or has no such push, is left to be picked as it
     lies (`TaskContext.left_tilted`, with a "note" event saying why).
 
@@ -472,11 +472,11 @@ class PlanTiltedPush(SomaLeaf, register=False):
     def update(self) -> Status:
         """Plan the push of the nearest tilted piece that needs and has one."""
         from soma_bt.behaviours.conditions import remaining_tilted
-        from soma_bt.planning.push import PushOptions, plan_tilted_push, tilted_room_m
+        from soma_bt.planning.push import plan_tilted_push, tilted_room_m, tilted_room_needed_m
 
         scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
         tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
-        room = self.ctx.cfg.task.clearance_m + PushOptions().tilted_margin_m
+        room = tilted_room_needed_m(self.ctx.cfg)
         tilted = remaining_tilted(scene, [], self.ctx.left_tilted)
         tilted.sort(key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
         for letter in tilted:

@@ -70,6 +70,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import MAX_PUSH_LENGTH_M, checked_push
@@ -1102,14 +1103,6 @@ TILTED_MAX_POINTS = 400
 _SEEN_TOL_M = 0.002       # distances between footprints' points are this noisy
 
 
-def _points_distance_xy(a_xy: np.ndarray, b_xy: np.ndarray) -> float:
-    """Smallest distance between two 2-D point sets (inf when one is empty)."""
-    if not len(a_xy) or not len(b_xy):
-        return math.inf
-    d = np.linalg.norm(a_xy[:, None, :] - b_xy[None, :, :], axis=-1)
-    return float(d.min())
-
-
 def _points_to_piece_xy(points_xy: np.ndarray, piece: PerceivedPiece) -> float:
     """Smallest table-plane distance from 2-D points to a piece's cubes (boxes; each point
     taken at the height of the cube's centre)."""
@@ -1133,8 +1126,9 @@ class _Seen:
     """A piece as the camera saw it (its footprint's world points), and distances from
     translated copies of it to the other pieces, by their footprints and by their poses."""
 
+    letter: str
     points_m: np.ndarray                                        # (N, 3), thinned
-    others: dict[str, tuple[PerceivedPiece, np.ndarray]]        # letter -> (pose, points xy)
+    others: dict[str, tuple[PerceivedPiece, cKDTree | None]]    # letter -> (pose, its points)
 
     @classmethod
     def of(cls, scene: Scene, letter: str) -> _Seen | None:
@@ -1142,20 +1136,30 @@ class _Seen:
         if sp is None or not len(sp.footprint.points_m):
             return None
         poses = {p.letter: p for p in perceived_pieces(scene)}
-        others = {p.letter: (poses[p.letter], _thinned(np.asarray(p.footprint.points_m, float),
-                                                       TILTED_MAX_POINTS)[:, :2])
-                  for p in scene.pieces if p.letter != letter}
-        return cls(_thinned(np.asarray(sp.footprint.points_m, float), TILTED_MAX_POINTS), others)
+        others = {}
+        for p in scene.pieces:
+            if p.letter != letter:
+                xy = _thinned(np.asarray(p.footprint.points_m, float), TILTED_MAX_POINTS)[:, :2]
+                others[p.letter] = (poses[p.letter], cKDTree(xy) if len(xy) else None)
+        return cls(letter, _thinned(np.asarray(sp.footprint.points_m, float), TILTED_MAX_POINTS),
+                   others)
 
     def distance_m(self, other: str, shift_xy: np.ndarray | None = None) -> float:
         """Distance to one other piece, this one moved by shift_xy (2,)."""
         xy = self.points_m[:, :2] + (0.0 if shift_xy is None else np.asarray(shift_xy)[None])
-        pose, pts = self.others[other]
-        return min(_points_distance_xy(xy, pts), _points_to_piece_xy(xy, pose))
+        pose, tree = self.others[other]
+        seen = math.inf if tree is None else float(tree.query(xy)[0].min())
+        return min(seen, _points_to_piece_xy(xy, pose))
 
     def nearest_m(self, shift_xy: np.ndarray | None = None) -> float:
         """Distance to the nearest other piece, this one moved by shift_xy (2,)."""
         return min((self.distance_m(k, shift_xy) for k in self.others), default=math.inf)
+
+
+def tilted_room_needed_m(cfg: CellConfig, options: PushOptions | None = None) -> float:
+    """The room a tilted piece is given before its pick: the clearance plus
+    `tilted_margin_m`."""
+    return cfg.task.clearance_m + (options or PushOptions()).tilted_margin_m
 
 
 def tilted_room_m(scene: Scene, letter: str) -> float:
@@ -1169,7 +1173,8 @@ def tilted_room_m(scene: Scene, letter: str) -> float:
 def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
                      options: PushOptions | None = None) -> PushPlan | None:
     """A push that gives a tilted piece (standing on cube edges, leaning: `Scene.tilted`)
-    room: `tilted_margin_m` beyond the clearance from the other pieces.
+    room: `tilted_margin_m` beyond the clearance from the other pieces
+    (`tilted_room_needed_m`).
 
     Vision fits poses lying on a face, so a tilted piece's pose - and the grasp planned on it -
     can be a cube off: fingers closing where the pose says shove the piece that far (hybrid
@@ -1184,25 +1189,26 @@ def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
     first, are each slid away from it. None when the piece is not in the scene or nothing can
     be pushed so."""
     opts = options or PushOptions()
-    target = cfg.task.clearance_m + opts.tilted_margin_m
+    target = tilted_room_needed_m(cfg, opts)
     seen = _Seen.of(scene, letter)
     if seen is None:
         return None
-    plan = _room_push(scene, letter, None, target, cfg, opts)
+    plan = _room_push(seen, None, target, cfg, opts)
     if plan is not None:
         return plan
     near = sorted((d, k) for k in seen.others if (d := seen.distance_m(k)) < target)
     for _, other in near:
-        plan = _room_push(scene, other, letter, target, cfg, opts)
+        mover = _Seen.of(scene, other)
+        plan = None if mover is None else _room_push(mover, letter, target, cfg, opts)
         if plan is not None:
             return plan
     return None
 
 
-def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
-               cfg: CellConfig, opts: PushOptions) -> PushPlan | None:
-    """The shortest push sliding `mover` until it is `target_m` from `away_from` (from every
-    other piece when None), planned on what the camera saw of it: its footprint's world
+def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellConfig,
+               opts: PushOptions) -> PushPlan | None:
+    """The shortest push sliding the piece `seen` until it is `target_m` from `away_from` (from
+    every other piece when None), planned on what the camera saw of it: its footprint's world
     points. For each of `TILTED_DIRECTIONS` directions the closed pads come down behind
     those points (`gap_m` off, on the line through their centroid; further back when the
     gripper body would come down on a part taller than the pads) at push height, and drive
@@ -1212,17 +1218,10 @@ def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
     sweep touch no other piece, the piece stay inside the workspace less its margin (or go
     no further out than it already is) and the path inside the safety envelope. The
     shortest push wins (ties: the one leaving most room, then the first direction)."""
-    seen = _Seen.of(scene, mover)
-    if seen is None:
-        return None
+    mover = seen.letter
     pts = seen.points_m
     xy = pts[:, :2]
     centre = xy.mean(axis=0)                  # the push line: through the seen centroid
-
-    def goal(shift_xy: np.ndarray | None = None) -> float:
-        return seen.nearest_m(shift_xy) if away_from is None else seen.distance_m(away_from,
-                                                                                 shift_xy)
-
     floor = min(seen.nearest_m(), cfg.task.clearance_m) - _SEEN_TOL_M
     others = [pose for pose, _ in seen.others.values()]
     g = cfg.gripper_geometry()
@@ -1263,9 +1262,10 @@ def _room_push(scene: Scene, mover: str, away_from: str | None, target_m: float,
             moved = xy + s * u
             if np.any(moved < lo) or np.any(moved > hi):
                 break
-            if seen.nearest_m(s * u) < floor:
+            nearest = seen.nearest_m(s * u)
+            if nearest < floor:
                 break                            # driven towards a neighbour
-            d = goal(s * u)
+            d = nearest if away_from is None else seen.distance_m(away_from, s * u)
             if d >= target_m and s >= opts.min_travel_m - 1e-9:
                 length, room = float(s), d
                 break
