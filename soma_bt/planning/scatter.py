@@ -439,8 +439,7 @@ def hypothesis_scenes(scene: Scene) -> list[Scene]:
             if len(out) >= MAX_HYPOTHESES:
                 return out
             pose = replace(sp.pose, origin_m=origin, rotation=rotation, cube_centres_m=cubes,
-                           position_m=cubes.mean(axis=0), alternative_cubes_m=(),
-                           alternative_poses=())
+                           position_m=cubes.mean(axis=0), alternative_poses=())
             pieces = list(scene.pieces)
             pieces[i] = replace(sp, pose=pose)
             out.append(replace(scene, pieces=pieces))

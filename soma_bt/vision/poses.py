@@ -72,14 +72,14 @@ class PiecePose:
     listed rest orientation; `rest_index` the index into `rest_poses(letter)` (None when the
     orientation is no rest pose, e.g. lying across other pieces); `base_level` the number of
     cube heights below the piece's lowest cubes (0 = on the table); `confidence` in [0, 1];
-    `cube_size_m` the cube edge the cubes were placed with; `alternative_cubes_m` the cube
-    centres of other poses that explain the image about as well (hidden parts the camera
-    cannot decide between), used to make contacts conservative, and `alternative_poses` those
-    poses themselves ((origin_m, rotation) each, as `origin_m` and `rotation`; in the same
-    order). `explained`: the share of the piece's visible pixels whose depth the pose renders
-    within half the `top_depth_fraction` of a cube (0.89-1.0 on every piece of the shipped and
-    26 random formations; a piece standing on an edge or leaning, which no listed orientation
-    models, explains 0.2-0.4 while its footprint may still fit with confidence 0.99).
+    `cube_size_m` the cube edge the cubes were placed with; `alternative_poses` other poses
+    that explain the image about as well (hidden parts the camera cannot decide between;
+    (origin_m, rotation) each, as `origin_m` and `rotation`), whose cube centres
+    (`alternative_cubes_m`) make contacts conservative. `explained`: the share of the piece's
+    visible pixels whose depth the pose renders within half the `top_depth_fraction` of a cube
+    (0.89-1.0 on every piece of the shipped and 26 random formations; a piece standing on an
+    edge or leaning, which no listed orientation models, explains 0.2-0.4 while its footprint
+    may still fit with confidence 0.99).
     """
 
     letter: str
@@ -92,9 +92,14 @@ class PiecePose:
     base_level: int
     confidence: float
     cube_size_m: float
-    alternative_cubes_m: tuple[np.ndarray, ...] = ()
     alternative_poses: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
     explained: float = 1.0
+
+    @property
+    def alternative_cubes_m(self) -> tuple[np.ndarray, ...]:
+        """Cube centres (N, 3) of each alternative pose, in the order of `alternative_poses`."""
+        cells_m = PIECES[self.letter].cells * self.cube_size_m
+        return tuple(origin + cells_m @ rotation.T for origin, rotation in self.alternative_poses)
 
 
 @dataclass(frozen=True)
@@ -541,5 +546,4 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     realised = [realise(h) for h in rivals]
     return PiecePose(letter, origin, rotation, centres, centres.mean(axis=0), yaw_total,
                      cand.rest_index, int(base), float(min(1.0, confidence)), cube_m,
-                     tuple(r[2] for r in realised), tuple((r[0], r[1]) for r in realised),
-                     explained)
+                     tuple((r[0], r[1]) for r in realised), explained)
