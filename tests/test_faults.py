@@ -12,6 +12,7 @@ import os
 import signal
 import socket
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -192,6 +193,9 @@ def joints(fake) -> list[float]:
 @pytest.mark.parametrize("signum, code, words", [
     # Known flaky: passes alone and with tests/test_ur_run.py, but in the full suite the first
     # ur run of this file sometimes reaches max_ticks before its push (cause not found yet).
+    # A passing run pushes at tick 30, and motions poll at the 125 Hz RTDE rate, so a failing
+    # run has stalled for about 48 s before its push: not a tight tick budget. When it
+    # fails, the warnings summary says where it stood.
     # SIGTERM below and the sim SIGINT test in tests/test_run.py cover the same path.
     pytest.param(signal.SIGINT, 130, "interrupted (SIGINT)", marks=pytest.mark.xfail(
         strict=False, reason="flaky in the full suite: run reaches max_ticks before the push")),
@@ -235,10 +239,14 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
                             recording=tmp_path / "r.rrd", max_ticks=6000),
                  out=progress, cell_factory=lambda inputs: Cell(
                      inputs.cfg, camera=SimulatedCamera(inputs.cfg, inputs.formation)))
-    # (the flaky SIGINT case: say whether the push and the signal happened, and how it ended)
-    assert result.exit_code == code and "signal" in seen, (
-        sorted(seen), result.summary["error"], result.summary["counts"],
-        progress.getvalue()[-3000:])
+    # (the flaky SIGINT case: say whether the push and the signal happened, and how it ended;
+    # as a warning too, because an xfail's assertion message is not printed: a passing run
+    # pushes at tick 30)
+    details = (sorted(seen), result.summary["error"], result.summary["counts"],
+               progress.getvalue()[-3000:])
+    if result.exit_code != code or "signal" not in seen:
+        warnings.warn(f"ur run without the expected signal: {details!r}", stacklevel=1)
+    assert result.exit_code == code and "signal" in seen, details
     assert seen["q_signal"] != seen["q_push"]                 # the arm was moving
     assert seen["stopped"] - seen["signal"] < 1.0
     assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting
