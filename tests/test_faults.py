@@ -193,9 +193,9 @@ def joints(fake) -> list[float]:
 @pytest.mark.parametrize("signum, code, words", [
     # Known flaky: passes alone and with tests/test_ur_run.py, but in the full suite the first
     # ur run of this file sometimes reaches max_ticks before its push (cause not found yet).
-    # A passing run pushes at tick 30, and motions poll at the 125 Hz RTDE rate, so a failing
-    # run has stalled for about 48 s before its push: not a tight tick budget. When it
-    # fails, the warnings summary says where it stood.
+    # A passing run pushes at tick 30 (of 6000), so a failing run has stalled or looped
+    # before its push: no tight tick budget. When it fails, the warnings summary says where
+    # it stood.
     # SIGTERM below and the sim SIGINT test in tests/test_run.py cover the same path.
     pytest.param(signal.SIGINT, 130, "interrupted (SIGINT)", marks=pytest.mark.xfail(
         strict=False, reason="flaky in the full suite: run reaches max_ticks before the push")),
