@@ -22,6 +22,7 @@ commands that simulate nothing do not print pybullet's build banner on stderr.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import secrets
 import signal
@@ -92,6 +93,8 @@ class RunOptions:
     log_dir: Path = Path("logs")
     progress: bool = True
     inject: list[str] = field(default_factory=list)
+    sigint_stops: bool = True  # SIGINT stops the run even where it was ignored (see run);
+                               # the bench's workers say False: their parent decides
 
 
 @dataclass
@@ -296,21 +299,27 @@ class Progress:
 
 
 @contextmanager
-def sigterm_raises(exception: type[BaseException] = Terminated) -> Iterator[None]:
-    """While inside (main thread only), SIGTERM raises `exception` (so whatever the code
-    inside writes on the way out still gets written)."""
+def signal_raises(signum: int, exception: type[BaseException]) -> Iterator[None]:
+    """While inside (main thread only), signal `signum` raises `exception` (so whatever the
+    code inside writes on the way out still gets written), whatever its handler was before,
+    SIG_IGN included; that handler is put back after."""
     def handler(signum: int, frame: Any) -> None:
         raise exception()
 
     try:
-        previous = signal.signal(signal.SIGTERM, handler)
+        previous = signal.signal(signum, handler)
     except ValueError:  # not the main thread: leave signals alone
         yield
         return
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
+
+
+def sigterm_raises(exception: type[BaseException] = Terminated) -> Iterator[None]:
+    """While inside (main thread only), SIGTERM raises `exception`."""
+    return signal_raises(signal.SIGTERM, exception)
 
 
 # --------------------------------------------------------------------------------------------
@@ -380,7 +389,12 @@ def run(options: RunOptions, out: TextIO | None = None,
         if recorder is not None:
             tree_logger = TreeLogger(recorder, root)
             tree.visitors.append(tree_logger.visitor)
-        with sigterm_raises():
+        # SIGINT stops the robot however the process was started: a process started in the
+        # background of a script (`soma-bt run ... &`, nohup) inherits SIGINT ignored, and a
+        # `kill -INT` would then have gone unheard while the arm moved.
+        sigint = (signal_raises(signal.SIGINT, KeyboardInterrupt) if options.sigint_stops
+                  else contextlib.nullcontext())
+        with sigterm_raises(), sigint:
             for _ in range(options.max_ticks):
                 tree.tick()
                 ctx.stats.ticks += 1

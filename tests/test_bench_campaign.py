@@ -92,6 +92,18 @@ def test_exception_in_a_run_becomes_a_failed_row_in_process(tmp_path: Path) -> N
     assert row["key"] == "scatter_once|three-a|0|0"
 
 
+def test_a_bench_run_leaves_ctrl_c_to_the_campaign(tmp_path: Path) -> None:
+    """A worker ignores SIGINT and its runs do not take it over: the parent decides what Ctrl-C
+    means (a run interrupted inside a worker would be booked as a failed row)."""
+    seen: list[bool] = []
+
+    def looking_run(options) -> None:
+        seen.append(options.sigint_stops)
+        raise RuntimeError("seen")
+    execute_job(JOB, Settings(tmp_path), runner=looking_run)
+    assert seen == [False]
+
+
 def test_run_over_its_timeout_becomes_a_timeout_row(tmp_path: Path) -> None:
     t0 = time.monotonic()
     row = execute_job(JOB, Settings(tmp_path, timeout_s=0.3), runner=hanging_run)

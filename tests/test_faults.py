@@ -12,7 +12,6 @@ import os
 import signal
 import socket
 import time
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -191,14 +190,9 @@ def joints(fake) -> list[float]:
 
 
 @pytest.mark.parametrize("signum, code, words", [
-    # Known flaky: passes alone and with tests/test_ur_run.py, but in the full suite the first
-    # ur run of this file sometimes reaches max_ticks before its push (cause not found yet).
-    # A passing run pushes at tick 30 (of 6000), so a failing run has stalled or looped
-    # before its push: no tight tick budget. When it fails, the warnings summary says where
-    # it stood.
-    # SIGTERM below and the sim SIGINT test in tests/test_run.py cover the same path.
-    pytest.param(signal.SIGINT, 130, "interrupted (SIGINT)", marks=pytest.mark.xfail(
-        strict=False, reason="flaky in the full suite: run reaches max_ticks before the push")),
+    # (SIGINT failed here whenever the suite ran as a background job, which starts with SIGINT
+    # ignored, until the run took SIGINT over: tests/test_run.py covers that case on its own)
+    (signal.SIGINT, 130, "interrupted (SIGINT)"),
     (signal.SIGTERM, 143, "terminated (SIGTERM)"),
 ])
 def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path, fake_ur,
@@ -239,14 +233,9 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
                             recording=tmp_path / "r.rrd", max_ticks=6000),
                  out=progress, cell_factory=lambda inputs: Cell(
                      inputs.cfg, camera=SimulatedCamera(inputs.cfg, inputs.formation)))
-    # (the flaky SIGINT case: say whether the push and the signal happened, and how it ended;
-    # as a warning too, because an xfail's assertion message is not printed: a passing run
-    # pushes at tick 30)
-    details = (sorted(seen), result.summary["error"], result.summary["counts"],
-               progress.getvalue()[-3000:])
-    if result.exit_code != code or "signal" not in seen:
-        warnings.warn(f"ur run without the expected signal: {details!r}", stacklevel=1)
-    assert result.exit_code == code and "signal" in seen, details
+    assert result.exit_code == code and "signal" in seen, (
+        sorted(seen), result.summary["error"], result.summary["counts"],
+        progress.getvalue()[-3000:])
     assert seen["q_signal"] != seen["q_push"]                 # the arm was moving
     assert seen["stopped"] - seen["signal"] < 1.0
     assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting

@@ -366,7 +366,8 @@ def execute_job(job: Job, settings: Settings,
                          gap=job.gap, backend="sim", params=job_params(job, settings),
                          summary=summary_path, recording=recording,
                          record=settings.recordings, max_ticks=settings.max_ticks,
-                         log_dir=settings.out_dir / "logs", progress=False)
+                         log_dir=settings.out_dir / "logs", progress=False,
+                         sigint_stops=False)   # the worker ignores Ctrl-C: the parent decides
     summary_path.unlink(missing_ok=True)
     base = {"concurrency": settings.concurrency, "summary_path": summary_path,
             "params": options.params}
