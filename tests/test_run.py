@@ -11,6 +11,8 @@ import re
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -92,54 +94,55 @@ def test_keyboard_interrupt_stops_safely_and_writes_the_summary(monkeypatch, tmp
     assert "stop" in cell.calls and cell.closed
 
 
-def test_sigint_stops_a_run_started_with_sigint_ignored(monkeypatch, tmp_path) -> None:
-    """A process started in the background of a script inherits SIGINT ignored; `kill -INT`
-    must stop its run all the same (safely, summary written), and the ignore is put back."""
-    cell = FakeCell(THREE_CLUSTERED)
+def signal_on_first_push(monkeypatch, cell: FakeCell, signum: int) -> list[int]:
+    """The cell's first push sends `signum` to this process first; returns the signals sent."""
     original = cell.push
+    sent: list[int] = []
 
-    def push_then_int(*args):
-        os.kill(os.getpid(), signal.SIGINT)
+    def push(*args):
+        if not sent:
+            sent.append(signum)
+            os.kill(os.getpid(), signum)
         return original(*args)
-    monkeypatch.setattr(cell, "push", push_then_int)
+    monkeypatch.setattr(cell, "push", push)
+    return sent
+
+
+@contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored, as a process started in the background of a script inherits it."""
     before = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        yield
     finally:
         signal.signal(signal.SIGINT, before)
-    assert result.exit_code == 130 and summary_of(result)["error"] == "interrupted (SIGINT)"
+
+
+def test_sigint_stops_a_run_started_with_sigint_ignored(monkeypatch, tmp_path) -> None:
+    """`kill -INT` stops a run whose process started with SIGINT ignored (safely, summary
+    written), and the ignore is put back after the run."""
+    cell = FakeCell(THREE_CLUSTERED)
+    sent = signal_on_first_push(monkeypatch, cell, signal.SIGINT)
+    with sigint_ignored():
+        result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    assert sent and result.exit_code == 130
+    assert summary_of(result)["error"] == "interrupted (SIGINT)"
     assert "stop" in cell.calls and cell.closed
 
 
 def test_sigint_is_left_alone_when_the_caller_says_so(monkeypatch, tmp_path) -> None:
     """`sigint_stops=False` (the bench's workers): an ignored SIGINT stays ignored."""
     cell = FakeCell(THREE_CLUSTERED)
-    original = cell.push
-    sent: list[int] = []
-
-    def push_then_int(*args):
-        if not sent:
-            sent.append(1)
-            os.kill(os.getpid(), signal.SIGINT)
-        return original(*args)
-    monkeypatch.setattr(cell, "push", push_then_int)
-    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
+    sent = signal_on_first_push(monkeypatch, cell, signal.SIGINT)
+    with sigint_ignored():
         result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push", sigint_stops=False)
-    finally:
-        signal.signal(signal.SIGINT, before)
     assert sent and result.exit_code == 0 and summary_of(result)["error"] is None
 
 
 def test_sigterm_writes_the_summary(monkeypatch, tmp_path) -> None:
     cell = FakeCell(THREE_CLUSTERED)
-    original = cell.push
-
-    def push_then_term(*args):
-        os.kill(os.getpid(), signal.SIGTERM)
-        return original(*args)
-    monkeypatch.setattr(cell, "push", push_then_term)
+    signal_on_first_push(monkeypatch, cell, signal.SIGTERM)
     result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
     assert result.exit_code == 143 and summary_of(result)["error"] == "terminated (SIGTERM)"
     assert signal.getsignal(signal.SIGTERM) is not None
