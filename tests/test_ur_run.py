@@ -38,13 +38,17 @@ def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
         return UrCell(inputs.cfg, camera=twin, gripper=twin.gripper,
                       state_listeners=[twin.observe])
 
-    with FakeUr(time_scale=5.0):
+    # time_scale 2: the twin's physics keeps up with the controller even on a loaded machine
+    # (at 5 it did not, the polls grew 0.1-0.6 s apart, and a strike mis-interpolated from
+    # two or three samples sometimes threw T out of the workspace)
+    with FakeUr(time_scale=2.0):
         result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
                                 cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
                                 recording=tmp_path / "r.rrd", max_ticks=6000),
                      out=io.StringIO(), cell_factory=factory)
     s = result.summary
-    assert result.status == "SUCCESS", s["error"]
+    assert result.status == "SUCCESS", (s["error"], f"the twin's longest gap between polls "
+                                        f"in motion: {twins[0].max_motion_span_s:.3f} s")
     assert s["backend"] == "ur" and s["counts"]["picks"] == 3 and s["counts"]["scatters"] == 1
     assert sorted(twins[0].placed) == ["L", "T", "V"] and twins[0].lost() == []
     assert s["times"]["robot_s"] > 10.0 and s["error"] is None

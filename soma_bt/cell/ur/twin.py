@@ -7,6 +7,12 @@ state the cell reads advances the twin's physics to the controller's clock (the 
 the reported joints, interpolated, with their torque limits), the camera renders the twin,
 the gripper is the twin's (it closes until both pads touch one piece, then holds it by a
 fixed constraint, as the simulated cell does; a piece released over the bin leaves the cell).
+
+The twin sees the arm only at the cell's polls, and its physics runs inside them, so it is
+faithful only while it keeps up: 240 steps per controller second at `time_scale` s is 240 s
+steps per wall second, against pybullet's 1,300-4,300 on this machine. Faster than that, the
+polls grow apart, a strike is interpolated from two or three samples and lands elsewhere.
+`max_motion_span_s` is the longest controller-time gap between two polls while the arm moved.
 """
 
 from __future__ import annotations
@@ -108,11 +114,18 @@ class DigitalTwin:
         self._clock: float | None = None       # controller time of the last observation
         self._q: np.ndarray | None = None
         self._qd = np.zeros(6)
+        self._last_snap_s: float | None = None
+        self.max_motion_span_s = 0.0
 
     # --- following the controller ---------------------------------------------------------
     def observe(self, snap: RobotSnapshot) -> None:
         """Advance physics to the controller's time, the arm tracking the reported joints."""
         q, qd = np.asarray(snap.q, float), np.asarray(snap.qd, float)
+        if self._last_snap_s is not None and self._q is not None \
+                and float(np.max(np.abs(q - self._q))) > 1e-6:
+            self.max_motion_span_s = max(self.max_motion_span_s,
+                                         snap.controller_time_s - self._last_snap_s)
+        self._last_snap_s = snap.controller_time_s
         if self._clock is None or self._q is None:
             self.robot.reset_joints(q, opening_m=self.robot.gripper_opening())
             self._clock, self._q, self._qd = snap.controller_time_s, q, qd
