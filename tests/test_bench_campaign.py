@@ -299,11 +299,15 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
 def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) -> None:
     """The bench's calibration runs the simulated §4 experiments of that reality: its file
     reads back, is closer to the reality's true values than the nominal ones are, and a
-    second call keeps it."""
+    second call keeps it. (Two pieces' experiments, not the default seven: the estimate of
+    every piece is tested in test_calibration; all seven took 2 minutes here, two 25 s.)"""
     from soma_bt.cell.config import CellConfig
+    from soma_bt.physics.calibration import CalibrationPlan
     from soma_bt.physics.params import draw_true_params, load_params, nominal_params
 
-    path = campaign.calibrate(tmp_path, 0, 0.2)
+    letters = ("L", "T")
+    plan = CalibrationPlan(strike_letters=letters, pairs=(("T", "L"), ("L", "T")))
+    path = campaign.calibrate(tmp_path, 0, 0.2, plan)
     assert path == campaign.params_path(tmp_path, 0, 0.2) and path.is_file()
     cfg = CellConfig()
     nominal = nominal_params(cfg)
@@ -313,7 +317,8 @@ def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) 
     for name in ("restitution_piece_gripper", "restitution_piece_piece"):
         e, t, n = getattr(est, name), getattr(true, name), getattr(nominal, name)
         assert abs(e - t) / t < 0.1 and abs(e - t) < abs(n - t), (name, e, t, n)
-    for k, t in true.friction_piece_table.items():
+    for k in letters:
+        t = true.friction_piece_table[k]
         assert abs(est.friction_piece_table[k] - t) / t < 0.1, k
     stamp = path.stat().st_mtime_ns
     assert campaign.calibrate(tmp_path, 0, 0.2) == path and path.stat().st_mtime_ns == stamp

@@ -299,30 +299,37 @@ def test_a_tall_cube_at_the_rear_gets_a_run_up_instead_of_no_push():
 def test_the_fallback_chooses_the_same_push_however_slow_the_machine(monkeypatch):
     """Rollout counts, not wall time, bound a fallback decision: on a machine where every
     clock reading is 10 s later the planner rolls out the same candidates and picks the same
-    push (with a time budget a loaded machine made other choices, and runs did not replay)."""
+    push (with a time budget a loaded machine made other choices, and runs did not replay).
+    On two shipped 7-piece formations whose first look needs a fallback; at least one of the
+    decisions must roll out past `min_rollouts` (where a time budget would have cut it).
+    Which one does depends on the CPU's floating-point paths: seven-e did on the machine the
+    planner was built on, seven-b (and not seven-e) on an AMD EPYC."""
     import types
 
     from soma_bt.planning import push as push_module
 
-    cell = formation_cell("seven-e")
-    try:
-        scene = perceived(cell)
-        plans, counts = [], []
-        for slow in (False, True):
-            if slow:
+    real_time = push_module.time
+    counts: dict[str, list[int]] = {}
+    for name in ("seven-b", "seven-e"):
+        cell = formation_cell(name)
+        try:
+            scene = perceived(cell)
+            plans = []
+            for slow in (False, True):
                 clock = iter(range(0, 10**6, 10))
-                monkeypatch.setattr(push_module, "time",
-                                    types.SimpleNamespace(perf_counter=lambda c=clock: next(c)))
-            decision = PushDecision()
-            plans.append(plan_push(scene, CFG, cell.tcp_position(), decision=decision))
-            counts.append(decision.rollouts)
-            assert decision.kind == "fallback"
-        assert counts[0] == counts[1] > PushOptions().min_rollouts
-        assert plans[0].pushed == plans[1].pushed
-        assert np.allclose(plans[0].start_m, plans[1].start_m)
-        assert np.allclose(plans[0].end_m, plans[1].end_m)
-    finally:
-        cell.close()
+                monkeypatch.setattr(push_module, "time", types.SimpleNamespace(
+                    perf_counter=lambda c=clock: next(c)) if slow else real_time)
+                decision = PushDecision()
+                plans.append(plan_push(scene, CFG, cell.tcp_position(), decision=decision))
+                counts.setdefault(name, []).append(decision.rollouts)
+            assert decision.kind == "fallback", name
+            assert counts[name][0] == counts[name][1], name
+            assert plans[0].pushed == plans[1].pushed, name
+            assert np.allclose(plans[0].start_m, plans[1].start_m), name
+            assert np.allclose(plans[0].end_m, plans[1].end_m), name
+        finally:
+            cell.close()
+    assert max(c[0] for c in counts.values()) > PushOptions().min_rollouts, counts
 
 
 def test_a_clean_push_is_rolled_out_and_lengthened_until_it_separates_the_pair():

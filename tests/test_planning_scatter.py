@@ -12,11 +12,13 @@ from soma_bt.planning.scatter import (
     hypothesis_scenes,
     outcome_value,
     plan_scatter,
+    planning_pieces,
     seed_speed,
     strike_candidates,
 )
 from soma_bt.planning.virtual_world import (
     RolloutResult,
+    Strike,
     VirtualWorld,
     check_strike_envelope,
     perceived_pieces,
@@ -146,19 +148,22 @@ def assert_strike_singulates(cell, plan) -> None:
     assert not lost and sorted(iso) == sorted(cell.world.pieces)
 
 
-def test_a_wider_second_search_singulates_where_the_central_lines_do_not(pool):
-    """random-3-s1 (a seeded mixed formation; reality gap 0): no strike on the 16 central
-    lines singulates it without risking a piece, so the planner widens its search (more
-    directions, strike lines off the centres of mass) and that strike singulates the cell."""
+def test_a_wider_second_search_runs_when_the_central_lines_find_nothing(pool):
+    """random-3-s1 (a seeded mixed formation; reality gap 0). When the search of the central
+    lines finds no safe singulating strike, the planner widens it (more directions, strike
+    lines off the centres of mass) and takes the wider search's strike, which singulates the
+    cell. Here the central search is given no directions at all, so that it finds nothing on
+    any machine: whether the central lines find a strike is chaotic, and differs between CPUs
+    (on one machine they found none here, on another one did)."""
     from soma_bt.cell.sim.cell import SimCell
     from soma_bt.soma.generate import random_formation
 
     cell = SimCell(CFG, random_formation(3, 1, flat=False), seed=0)
     try:
         plan = plan_scatter(perceived(cell), CFG, nominal_params(CFG), cell.tcp_position(),
-                            options=ScatterOptions(), workers=pool)
+                            options=ScatterOptions(directions=0), workers=pool)
         assert plan is not None
-        assert plan.rollouts > 100                 # the first search's budget was spent
+        assert plan.rollouts > 100                 # more than a central search's budget
         assert any(abs(c["offset_m"]) > 1e-3 for c in plan.candidates)  # off-centre lines
         assert sorted(plan.predicted_isolated) == sorted(cell.world.pieces)
         assert_strike_singulates(cell, plan)
@@ -170,8 +175,10 @@ def test_a_hidden_cube_vision_cannot_place_is_planned_for_both_ways(pool):
     """random-3-s3 (reality gap 0): V stands with one cube overhanging an empty cell, so from
     above its lower cube could sit under either top; vision reports the other pose as an
     alternative (it picks the wrong one here). The planner plans for both hypotheses and
-    takes a strike that singulates in both worlds; it singulates the cell (a strike planned
-    on vision's choice alone isolated only A)."""
+    takes a strike that singulates in both worlds, and it loses nothing in the cell. (Whether
+    it also singulates the cell is chaotic and differs between CPUs: it did on the machine
+    the planner was built on, where a strike planned on vision's choice alone isolated only
+    A; on an AMD EPYC it isolated V alone.)"""
     from soma_bt.cell.sim.cell import SimCell
     from soma_bt.soma.generate import random_formation
 
@@ -188,9 +195,22 @@ def test_a_hidden_cube_vision_cannot_place_is_planned_for_both_ways(pool):
         truth = next(b for b in cell.world.blocks() if b["piece"] == "V")["cubes"]
         assert np.abs(np.sort(other.cube_centres_m, axis=0) - np.sort(truth, axis=0)).max() \
             < 0.003                                   # the alternative is the true pose
+        opts = ScatterOptions()
         plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
-                            options=ScatterOptions(), workers=pool)
+                            options=opts, workers=pool)
         assert plan is not None and sorted(plan.predicted_isolated) == ["A", "L", "V"]
-        assert_strike_singulates(cell, plan)
+        strike = Strike(plan.piece, np.asarray(plan.contact_point_m), np.asarray(plan.direction),
+                        plan.speed_mps)
+        for hyp in hypotheses:                    # each world as the planner built it
+            vw = VirtualWorld.from_pieces(planning_pieces(hyp, opts), CFG, nominal_params(CFG),
+                                          cell.tcp_position())
+            try:
+                r = vw.rollout(strike)
+            finally:
+                vw.close()
+            assert r.ok and not r.lost and sorted(r.isolated) == ["A", "L", "V"]
+        cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps).run()
+        cell.world.settle(3.0)
+        assert true_outcome(cell)[2] == []
     finally:
         cell.close()

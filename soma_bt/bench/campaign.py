@@ -27,7 +27,7 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field, replace
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from soma_bt.bench.judge import judge
 from soma_bt.soma.formation import (
@@ -37,6 +37,9 @@ from soma_bt.soma.formation import (
     shipped_formation_names,
 )
 from soma_bt.soma.generate import random_formation
+
+if TYPE_CHECKING:
+    from soma_bt.physics.calibration import CalibrationPlan
 
 ROW_SCHEMA = "soma-bt/bench-row/1"
 RESULTS_FILE = "results.jsonl"
@@ -287,12 +290,14 @@ def params_path(out_dir: Path, seed: int, gap: float) -> Path:
     return out_dir / "params" / f"seed{int(seed)}-gap{float(gap):g}.toml"
 
 
-def calibrate(out_dir: Path, seed: int, gap: float) -> Path:
+def calibrate(out_dir: Path, seed: int, gap: float,
+              plan: CalibrationPlan | None = None) -> Path:
     """What a user of the cell does before running at an unknown reality: the paper's §4
     calibration (`soma-bt estimate`: strike and pair experiments filmed and tracked in the
     simulated cell of this seed and reality gap, estimated, and corrected by replay in the
-    virtual world, as the command does by default). Writes and returns `params_path`; an
-    existing file is kept (a resumed campaign plans with the same values)."""
+    virtual world, as the command does by default). `plan`: which experiments (default:
+    every piece, as the command's default). Writes and returns `params_path`; an existing
+    file is kept (a resumed campaign plans with the same values)."""
     from soma_bt.cell.config import CellConfig
     from soma_bt.physics.calibration import plan_for_events, replay_corrected, run_calibration
     from soma_bt.physics.estimation import estimate
@@ -303,7 +308,7 @@ def calibrate(out_dir: Path, seed: int, gap: float) -> Path:
         return path
     cfg = CellConfig()
     cfg.reality.gap = float(gap)
-    rec = run_calibration(cfg, seed)
+    rec = run_calibration(cfg, seed, plan=plan)
     raw = estimate(rec.tracks, rec.events, nominal_params(cfg))
     est = replay_corrected(cfg, raw, plan_for_events(rec.events), nominal_params(cfg)).estimate
     path.parent.mkdir(parents=True, exist_ok=True)
