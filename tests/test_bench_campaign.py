@@ -299,14 +299,15 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
 def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) -> None:
     """The bench's calibration runs the simulated §4 experiments of that reality: its file
     reads back, is closer to the reality's true values than the nominal ones are, and a
-    second call keeps it. (Two pieces' experiments, not the default seven: the estimate of
-    every piece is tested in test_calibration; all seven took 2 minutes here, two 25 s.)"""
+    second call keeps it. (One strike and one pair collision, not the default seven pieces'
+    experiments: the estimate of every piece is tested in test_calibration; all seven took
+    2 minutes here, these 13 s.)"""
     from soma_bt.cell.config import CellConfig
     from soma_bt.physics.calibration import CalibrationPlan
     from soma_bt.physics.params import draw_true_params, load_params, nominal_params
 
-    letters = ("L", "T")
-    plan = CalibrationPlan(strike_letters=letters, pairs=(("T", "L"), ("L", "T")))
+    letters = ("L",)
+    plan = CalibrationPlan(strike_letters=letters, pairs=(("T", "L"),))
     path = campaign.calibrate(tmp_path, 0, 0.2, plan)
     assert path == campaign.params_path(tmp_path, 0, 0.2) and path.is_file()
     cfg = CellConfig()

@@ -288,26 +288,13 @@ def _sim_run(tmp_path: Path, tree: str, formation: str) -> dict:
     return summary_of(result)
 
 
-def test_sim_scatter_once_three_pieces(tmp_path) -> None:
-    s = _sim_run(tmp_path, "scatter_once", "three-a")
-    assert s["backend"] == "sim" and s["counts"]["scatters"] == 1
-    assert judge(s) == []
-
-
-@pytest.mark.parametrize("tree", ["hybrid", "pure_push"])
-def test_sim_singulation_three_pieces(tmp_path, tree) -> None:
-    pytest.importorskip("soma_bt.planning.pick", reason="pick planner not written yet")
-    if tree == "pure_push":
-        pytest.importorskip("soma_bt.planning.push", reason="push planner not written yet")
-    s = _sim_run(tmp_path, tree, "three-a")
-    assert judge(s) == [], s["error"]
-
-
 @pytest.mark.parametrize(("tree", "formation"), [("hybrid", "seven-a"), ("pure_push", "seven-a"),
                                                  ("scatter_once", "four-a")])
 def test_sim_acceptance_on_packed_shipped_formations(tmp_path, tree, formation) -> None:
     # A sample of issue 5's acceptance (seed 0, gap 0, judged from the true state); the whole
-    # of it - every shipped formation and tree - is benchmarks/acceptance.sh.
+    # of it - every shipped formation and tree - is benchmarks/acceptance.sh. (The same runs
+    # on three-a were tests of their own until the suite grew near 10 minutes on a slower
+    # machine: these cover them.)
     s = _sim_run(tmp_path, tree, formation)
     if tree == "scatter_once":
         size, clearance = s["cube_size"], s["clearance"]
