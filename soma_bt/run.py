@@ -275,9 +275,9 @@ class StateTracker:
 
 
 class Progress:
-    """The live progress line: one line per action, pick, plan and error."""
+    """The live progress line: one line per action, pick, plan, note and error."""
 
-    KINDS = ("action", "picked", "scatter_plan", "push_plan", "scene", "error")
+    KINDS = ("action", "picked", "scatter_plan", "push_plan", "scene", "error", "note")
 
     def __init__(self, ctx: TaskContext, stream: TextIO) -> None:
         self.ctx = ctx

@@ -297,6 +297,63 @@ def test_pick_attempts_without_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     assert ctx.errors[-1] == "Pick: pick attempt 5 at V failed: no grip" and not ctx.given_up
 
 
+def tilted_pick_node(monkeypatch: pytest.MonkeyPatch) -> tuple[FakeCell, TaskContext,
+                                                                 PickNearestIsolated]:
+    """V alone, standing on its edges, and grasps that touch it on one side only."""
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=1, tilted={"V"},
+                    fail={"pick": "touch left: nothing, right: V; no grasp"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    node = PickNearestIsolated(name="Pick", ctx=ctx, max_attempts=2)
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    return cell, ctx, node
+
+
+def look(cell: FakeCell) -> None:
+    put("scene", perceive_positions(dict(cell.positions), cell.capture(), tilted=cell.tilted))
+
+
+def test_a_tilted_piece_whose_attempts_ran_out_is_picked_once_a_look_sees_it_flat(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    cell, ctx, node = tilted_pick_node(monkeypatch)
+    look(cell)
+    assert tick_until_done(node) == Status.FAILURE
+    assert tick_until_done(node) == Status.FAILURE            # the last attempt: no give-up
+    assert ctx.errors[-1].endswith("V stands on its edges: one more look before giving up on "
+                                   "it") and ctx.given_up == {}
+    cell.tilted, cell.fail = set(), {}                        # the grasp laid it on a face
+    look(cell)
+    assert tick_until_done(node) == Status.SUCCESS and get("picked") == ["V"]
+    assert ctx.pick_attempts == {"V": 1} and ctx.attempts_renewed == {"V"}
+    assert cell.calls.count("pick") == 3
+
+
+def test_a_tilted_piece_gets_one_more_look_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell, ctx, node = tilted_pick_node(monkeypatch)
+    look(cell)
+    for _ in range(2):
+        tick_until_done(node)
+    look(cell)                                                # still on its edges: give up
+    assert tick_until_done(node) == Status.FAILURE and set(ctx.given_up) == {"V"}
+    assert ctx.errors[-1] == ("Pick: giving up on V: 2 pick attempts failed (max_attempts 2); "
+                              "last: touch left: nothing, right: V; no grasp (V still stands "
+                              "on its edges after one more look)")
+    assert cell.calls.count("pick") == 2
+    # renewed once, a piece that falls back onto its edges is given up at its last attempt
+    cell, ctx, node = tilted_pick_node(monkeypatch)
+    look(cell)
+    for _ in range(2):
+        tick_until_done(node)
+    cell.tilted = set()
+    look(cell)
+    assert tick_until_done(node) == Status.FAILURE and ctx.attempts_renewed == {"V"}
+    cell.tilted = {"V"}
+    look(cell)
+    assert tick_until_done(node) == Status.FAILURE
+    assert "giving up on V: 2 pick attempts failed" in ctx.errors[-1]
+    assert set(ctx.given_up) == {"V"} and cell.calls.count("pick") == 4
+
+
 def test_push_plan_rolls_out_with_the_tasks_estimated_parameters(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """The fallback's virtual world runs on the parameters the task was given (--params),

@@ -17,7 +17,7 @@ picked (`Perceive`), so the tree picks it again.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import py_trees
@@ -30,6 +30,9 @@ from soma_bt.cell.base import CellFault, Motion, MotionStatus
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.safety import SafetyError
 from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
+
+if TYPE_CHECKING:
+    from soma_bt.vision.scene import Scene
 
 
 def parameter(value: Any, tp: type) -> Any:
@@ -303,6 +306,14 @@ class PickNearestIsolated(MotionLeaf, register=False):
     when the last allowed attempt at it fails, or when it would start a pick while a piece on
     the table, not picked, has no attempt left (its last pick was undone by a look). It then
     moves nothing: once a piece is given up the task cannot succeed, so the tree stops.
+
+    One exception, once per piece: when the last allowed attempt fails at a piece the scene
+    showed tilted (standing on its edges: `Scene.tilted`, whose poses are unreliable), the leaf
+    waits for the next look instead. If that look sees the piece lying on a face, its count
+    starts again; if it still stands on its edges, the leaf gives up. A failed grasp often
+    lays such a piece flat: on pure_push seven-e (one CPU's run of it), B stood 45° on two
+    edges, each of three grasps touched it on one side only, and the third left it on a face,
+    in a pose vision models and the grasps hold.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
@@ -316,6 +327,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self.plan: PickPlan | None = None
         self.stage = "pick"
         self._attempt: str | None = None
+        self._attempt_tilted = False
         self._robot_t0 = 0.0
 
     def start(self) -> Motion | None:
@@ -326,12 +338,15 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self._robot_t0 = self.ctx.cell.robot_time_s
         scene = self.get_input(bb.SCENE)
         picked = self._picked_so_far()
+        self._renew_laid_flat(scene)
         spent = [p.letter for p in scene.pieces
                  if p.letter not in picked and not self._attempts_left(p.letter)]
         if spent:
             k = spent[0]
+            last = self.ctx.tilted_last_look.pop(k, None)
             self.refuse(self.ctx.given_up.get(k) or self._give_up(
-                k, f"{k} was seen on the table again after its place"))
+                k, f"{last} ({k} still stands on its edges after one more look)" if last
+                else f"{k} was seen on the table again after its place"))
             return None
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
@@ -346,6 +361,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
             return None
         p = self.plan
         self._attempt = p.piece
+        self._attempt_tilted = p.piece in scene.tilted
         n = self.ctx.pick_started(p.piece)
         self.ctx.emit("pick_plan", self.name, f"picking {p.piece}", plan=p, scene=scene)
         self.ctx.emit("action", self.name, f"picking {p.piece} (attempt {self._nth(n)})",
@@ -376,6 +392,12 @@ class PickNearestIsolated(MotionLeaf, register=False):
         if k is None:
             return super().fail(message)
         if not self._attempts_left(k):
+            if self._attempt_tilted and k not in self.ctx.attempts_renewed:
+                self.ctx.tilted_last_look[k] = message
+                return super().fail(
+                    f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} "
+                    f"failed: {message}; {k} stands on its edges: one more look before "
+                    "giving up on it")
             return super().fail(self._give_up(k, message))
         return super().fail(f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} "
                             f"failed: {message}")
@@ -385,6 +407,17 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self.stage = "pick"
         self._attempt = None
         super().initialise()
+
+    def _renew_laid_flat(self, scene: Scene) -> None:
+        """Start the count again of each piece waiting for one more look that this scene sees
+        lying on a face (see the class doc)."""
+        seen = {p.letter for p in scene.pieces}
+        for k in [k for k in self.ctx.tilted_last_look if k in seen and k not in scene.tilted]:
+            del self.ctx.tilted_last_look[k]
+            self.ctx.attempts_renewed.add(k)
+            self.ctx.pick_attempts[k] = 0
+            self.ctx.emit("note", self.name, f"{k} lies on a face now: its pick attempts start "
+                          "again")
 
     def _nth(self, n: int) -> str:
         """'n of max_attempts' (just 'n' without a limit)."""

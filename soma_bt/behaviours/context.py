@@ -99,7 +99,9 @@ class TaskContext:
     What the picking leaf keeps (`pick_started`, `give_up`): `pick_attempts`, per letter, how
     many picks of it have been started in this run (each failed grasp, refused place or pick a
     later look undid uses one); `given_up`, the letters whose attempts ran out, each with the
-    error that said so.
+    error that said so; `tilted_last_look`, letters whose last attempt failed while they stood
+    on their edges, waiting for one more look (with that attempt's error), and
+    `attempts_renewed`, those whose count that look started again (once per piece).
 
     What the tilted-piece leaf keeps (`PlanTiltedPush`): `tilted_pushes`, per letter, how many
     pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
@@ -119,6 +121,8 @@ class TaskContext:
     back_on_table: set[str] = field(default_factory=set)
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
+    tilted_last_look: dict[str, str] = field(default_factory=dict)
+    attempts_renewed: set[str] = field(default_factory=set)
     last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
     tilted_pushes: dict[str, int] = field(default_factory=dict)
     left_tilted: set[str] = field(default_factory=set)
