@@ -67,11 +67,14 @@ def test_outcome_value_prefers_isolation_and_punishes_losses():
 
 
 def test_plan_is_safe_reachable_and_explained(pool):
+    # a short search (24 rollouts, not a 3-piece decision's 100-300): what is checked here is
+    # the plan's safety, reach, explanation and replay, not how well it singulates
     cell = formation_cell("three-a")
+    opts = ScatterOptions(rollouts=24)
     try:
         scene = perceived(cell)
         plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
-                            workers=pool)
+                            options=opts, workers=pool)
         assert plan is not None and plan.rollouts > 10
         assert 0.0 < plan.speed_mps <= CFG.safety.max_strike_speed_mps
         from soma_bt.planning.virtual_world import Strike
@@ -82,7 +85,7 @@ def test_plan_is_safe_reachable_and_explained(pool):
         assert any(d["baseline"] for d in plan.candidates)
         # the same scene, the same plan: rollouts are deterministic in any worker
         again = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
-                             workers=pool)
+                             options=opts, workers=pool)
         assert np.allclose(again.contact_point_m, plan.contact_point_m)
         assert again.speed_mps == plan.speed_mps
     finally:
