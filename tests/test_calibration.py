@@ -183,23 +183,26 @@ def test_cli_estimates_from_track_files(tmp_path, capsys):
 def test_cli_simulated_calibration_prints_errors(tmp_path, capsys):
     out = tmp_path / "p.toml"
     saved = tmp_path / "rec.csv"
-    assert _run(["--pieces", "L", "--seed", "2", "--gap", "0.1", "--save-tracks", str(saved),
+    # T alone, the reference (strikes only, 10 s here; with a pair collision both ways, 33 s):
+    # what the pairs give is tested on the module's calibration above
+    assert _run(["--pieces", "T", "--seed", "2", "--gap", "0.1", "--save-tracks", str(saved),
                  "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "gap 0.1" in text and "friction_piece_table.L" in text and "%" in text
+    assert "gap 0.1" in text and "friction_piece_table.T" in text and "%" in text
+    assert "restitution_piece_piece and mass_kg: no pair experiment, defaults kept" in text
     assert "replayed the experiments in the virtual world" in text
     assert saved.exists() and events_path_for(saved).exists()
     cfg = CellConfig()
     cfg.reality.gap = 0.1
     true = draw_true_params(cfg, 2)
     est = load_params(out, nominal_params(cfg))
-    assert est.friction_piece_table["L"] == pytest.approx(true.friction_piece_table["L"],
+    assert est.friction_piece_table["T"] == pytest.approx(true.friction_piece_table["T"],
                                                           rel=0.1)
     # the saved recording gives the same estimate again, replayed as the simulated one was
     assert _run(["--tracks", str(saved), "--replay", "--out", str(tmp_path / "q.toml")]) == 0
     assert "replayed the experiments" in capsys.readouterr().out
     again = load_params(tmp_path / "q.toml", nominal_params(cfg))
-    assert again.friction_piece_table["L"] == pytest.approx(est.friction_piece_table["L"],
+    assert again.friction_piece_table["T"] == pytest.approx(est.friction_piece_table["T"],
                                                             rel=1e-4)
     assert again.restitution_piece_gripper == pytest.approx(est.restitution_piece_gripper,
                                                             rel=1e-4)

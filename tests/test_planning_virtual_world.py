@@ -10,7 +10,7 @@ from test_planning_helpers import CFG, formation_cell, perceived
 from soma_bt.cell.paths import checked_strike
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.physics.params import nominal_params
-from soma_bt.planning.scatter import plan_scatter, strike_candidates
+from soma_bt.planning.scatter import ScatterOptions, plan_scatter, strike_candidates
 from soma_bt.planning.virtual_world import (
     Strike,
     VirtualWorld,
@@ -95,8 +95,10 @@ def test_virtual_world_predicts_the_reality_at_gap_zero():
             try:
                 scene = perceived(cell)
                 start = {pc.letter: pc.centroid_m for pc in perceived_pieces(scene)}
+                # a short search (40 rollouts): the prediction of whatever strike it picks
+                # is what is checked
                 plan = plan_scatter(scene, CFG, nominal_params(CFG), cell.tcp_position(),
-                                    workers=pool)
+                                    options=ScatterOptions(rollouts=40), workers=pool)
                 motion = cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
                 motion.run()
                 assert motion.error is None
