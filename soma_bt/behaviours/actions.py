@@ -327,7 +327,6 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self.plan: PickPlan | None = None
         self.stage = "pick"
         self._attempt: str | None = None
-        self._attempt_tilted = False
         self._robot_t0 = 0.0
 
     def start(self) -> Motion | None:
@@ -361,7 +360,6 @@ class PickNearestIsolated(MotionLeaf, register=False):
             return None
         p = self.plan
         self._attempt = p.piece
-        self._attempt_tilted = p.piece in scene.tilted
         n = self.ctx.pick_started(p.piece)
         self.ctx.emit("pick_plan", self.name, f"picking {p.piece}", plan=p, scene=scene)
         self.ctx.emit("action", self.name, f"picking {p.piece} (attempt {self._nth(n)})",
@@ -391,16 +389,16 @@ class PickNearestIsolated(MotionLeaf, register=False):
         k, self._attempt = self._attempt, None
         if k is None:
             return super().fail(message)
-        if not self._attempts_left(k):
-            if self._attempt_tilted and k not in self.ctx.attempts_renewed:
-                self.ctx.tilted_last_look[k] = message
-                return super().fail(
-                    f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} "
-                    f"failed: {message}; {k} stands on its edges: one more look before "
-                    "giving up on it")
-            return super().fail(self._give_up(k, message))
-        return super().fail(f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} "
-                            f"failed: {message}")
+        failed = f"pick attempt {self._nth(self.ctx.pick_attempts.get(k, 0))} at {k} failed: " \
+                 f"{message}"
+        if self._attempts_left(k):
+            return super().fail(failed)
+        # the scene the attempt was planned on (no look runs while this leaf does)
+        if k in self.get_input(bb.SCENE).tilted and k not in self.ctx.attempts_renewed:
+            self.ctx.tilted_last_look[k] = message
+            return super().fail(f"{failed}; {k} stands on its edges: one more look before "
+                                "giving up on it")
+        return super().fail(self._give_up(k, message))
 
     def initialise(self) -> None:
         """Start with the grasp."""
