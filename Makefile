@@ -3,6 +3,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_JOBS ?= 2
 
 .PHONY: run test lint bench clean
 
@@ -17,8 +18,13 @@ $(STAMP): $(BIN)/python pyproject.toml
 run: $(STAMP)
 	$(BIN)/soma-bt run --tree hybrid --formation seven-a --seed 0
 
+# The suite in two parts: the tests that compute run on TEST_JOBS workers (pytest-xdist); then the
+# ones that talk to the fake UR controller in real time (marker `realtime`) run alone, one at a
+# time, as their latency checks and the standard UR ports need. Both parts always run.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	@$(BIN)/python -m pytest -q -n $(TEST_JOBS) -m "not realtime"; computed=$$?; \
+	$(BIN)/python -m pytest -q -m realtime; realtime=$$?; \
+	test $$computed -eq 0 && test $$realtime -eq 0
 
 lint: $(STAMP)
 	$(BIN)/ruff check soma_bt tests benchmarks

@@ -18,6 +18,10 @@ from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
 from soma_bt.cell.fake_ur.robot import FakeRobot, matrix_to_pose, pose_to_matrix
 from soma_bt.robot import ur5
 
+# These tests talk to the fake UR controller in real time on the standard UR ports
+# (ur_rtde cannot change them): `make test` runs them alone, one at a time.
+pytestmark = pytest.mark.realtime
+
 HOST = "127.0.0.1"
 
 

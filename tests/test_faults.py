@@ -189,6 +189,7 @@ def joints(fake) -> list[float]:
     return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("signum, code, words", [
     # (SIGINT failed here whenever the suite ran as a background job, which starts with SIGINT
     # ignored, until the run took SIGINT over: tests/test_run.py covers that case on its own)
@@ -264,6 +265,7 @@ def rtde_listener() -> Iterator[socket.socket | None]:
         listener.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("what, words", [
     ("formation", "Q: unknown letter"),
     ("tree", "unknown node <Grab>"),

@@ -19,6 +19,10 @@ from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.gripper import GripperReading
 from soma_bt.soma.formation import load_formation
 
+# These tests talk to the fake UR controller in real time on the standard UR ports
+# (ur_rtde cannot change them): `make test` runs them alone, one at a time.
+pytestmark = pytest.mark.realtime
+
 TIME_SCALE = 3.0
 
 

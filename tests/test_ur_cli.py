@@ -54,6 +54,7 @@ def test_check_backend_ur_adds_the_real_cell_checks(tmp_path, capsys):
     assert f"{path}: ur.connect_timeout_s: must be >= 1.0 s" in capsys.readouterr().out
 
 
+@pytest.mark.realtime                 # listens on the standard RTDE port
 @pytest.mark.parametrize("body, key", [
     ('[ur]\nrobot_host = "127.0.0.1"\nconnect_timeout_s = 0.5\n', "ur.connect_timeout_s"),
     ('[ur]\nrobot_host = "not a host"\n', "ur.robot_host"),

@@ -17,6 +17,10 @@ from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
 
+# These tests talk to the fake UR controller in real time on the standard UR ports
+# (ur_rtde cannot change them): `make test` runs them alone, one at a time.
+pytestmark = pytest.mark.realtime
+
 FAULT_LATENCY_S = 1.0
 PUSH = (np.array([0.0, 0.45, 0.018]), np.array([0.1, 0.45, 0.018]), 0.04)
 

@@ -17,6 +17,10 @@ from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.gripper import RobotiqGripper, ToolIoGripper
 
+# These tests talk to the fake UR controller in real time on the standard UR ports
+# (ur_rtde cannot change them): `make test` runs them alone, one at a time.
+pytestmark = pytest.mark.realtime
+
 
 def wait_still(gripper: RobotiqGripper, timeout_s: float = 3.0):
     deadline = time.monotonic() + timeout_s

@@ -19,6 +19,10 @@ from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.twin import DigitalTwin
 from soma_bt.run import RunOptions, run
 
+# These tests talk to the fake UR controller in real time on the standard UR ports
+# (ur_rtde cannot change them): `make test` runs them alone, one at a time.
+pytestmark = pytest.mark.realtime
+
 
 @pytest.fixture(autouse=True)
 def standard_ports(monkeypatch):
