@@ -66,6 +66,23 @@ def test_outcome_value_prefers_isolation_and_punishes_losses():
     assert a > b > c
 
 
+def test_a_seven_piece_strike_is_valued_by_the_groups_it_leaves():
+    # after a 7-piece strike every group of n pieces takes n - 1 pushes: four groups with one
+    # piece isolated beat two groups with one isolated, which the isolated count alone ties
+    def result(groups: list[list[str]], lost: list[str] = ()) -> RolloutResult:
+        iso = sorted(g[0] for g in groups if len(g) == 1)
+        return RolloutResult(None, [], 0.0, iso, list(lost), groups=groups)
+
+    four = outcome_value(result([["A", "B"], ["L", "P"], ["T", "V"], ["Z"]]), 7, 0.03)
+    two = outcome_value(result([["A", "B", "L", "P", "T", "V"], ["Z"]]), 7, 0.03)
+    three_none = outcome_value(result([["A", "B", "L"], ["P", "T"], ["V", "Z"]]), 7, 0.03)
+    lost = outcome_value(result([["A"], ["B"], ["L"], ["P"], ["T"], ["V"]], ["Z"]), 7, 0.03)
+    assert four > three_none > two > lost
+    # up to four pieces the isolated count still decides
+    assert (outcome_value(result([["A"], ["B", "L", "T"]]), 4, 0.03)
+            > outcome_value(result([["A", "B"], ["L", "T"]]), 4, 0.03))
+
+
 def test_plan_is_safe_reachable_and_explained(pool):
     # a short search (24 rollouts, not a 3-piece decision's 100-300): what is checked here is
     # the plan's safety, reach, explanation and replay, not how well it singulates

@@ -298,16 +298,25 @@ def border_risk(r: RolloutResult, cfg: CellConfig, border_m: float) -> int:
 
 def outcome_value(r: RolloutResult, n_pieces: int, desired_gap_m: float,
                   cfg: CellConfig | None = None, border_m: float = 0.0) -> float:
-    """How good a predicted outcome is: isolated pieces, a bonus for all of them, the minimum
-    gap up to the desired one, a heavy penalty per lost piece and half of it per piece at
-    rest near the workspace border (-inf when the strike was refused)."""
+    """How good a predicted outcome is (-inf when the strike was refused): a heavy penalty per
+    lost piece and half of it per piece at rest near the workspace border, plus
+
+    - up to SMALL_FORMATION pieces, where one strike can singulate them: the isolated
+      pieces, a bonus for all of them and the minimum gap up to the desired one;
+    - on more, where it cannot (the best of 5,500-6,700 strikes on a 7-piece formation
+      isolates 5) and pushes part what it leaves, one push per piece beyond one in each
+      group: the groups it leaves (isolated pieces count as groups of one), so the fewest
+      pushes, with a tenth per isolated piece to break ties. This is the paper's "scatter
+      the initial cluster of seven blocks into several small groups"."""
     if not r.ok:
         return -math.inf
     done = not r.lost and len(r.isolated) == n_pieces
-    gap = min(max(r.min_gap_m, 0.0), desired_gap_m) / desired_gap_m
     risk = border_risk(r, cfg, border_m) if cfg is not None and border_m > 0 else 0
-    return (len(r.isolated) + (1.0 if done else 0.0) + 0.5 * gap
-            - LOST_PENALTY * len(r.lost) - 0.5 * LOST_PENALTY * risk)
+    penalty = LOST_PENALTY * len(r.lost) + 0.5 * LOST_PENALTY * risk
+    if n_pieces > SMALL_FORMATION:
+        return len(r.groups) + 0.1 * len(r.isolated) + (1.0 if done else 0.0) - penalty
+    gap = min(max(r.min_gap_m, 0.0), desired_gap_m) / desired_gap_m
+    return len(r.isolated) + (1.0 if done else 0.0) + 0.5 * gap - penalty
 
 
 @dataclass(eq=False)
@@ -558,18 +567,28 @@ SMALL_FORMATION = 4
 
 
 def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
-    """The options a decision on `n_pieces` runs with. The defaults are tuned for 6-7 pieces
-    (18 rollouts, about 2 s on this 2-core machine). Up to SMALL_FORMATION pieces, unless the
-    caller set `rollouts`: one strike can singulate them, but the speeds that do lie in narrow
-    bands (measured on four-c: 7 of 237 candidate x speed rollouts on a 0.1 m/s grid), so the
-    feedback search takes finer steps (x1.06..x1.35) over 6 rounds with 70 % of a 100-rollout
-    budget (their rollouts are cheap: ~4 s per decision). Five or six pieces: 160 / n."""
+    """The options a decision on `n_pieces` runs with, unless the caller set `rollouts`.
+
+    - Up to SMALL_FORMATION pieces: one strike can singulate them, but the speeds that do lie
+      in narrow bands (measured on four-c: 7 of 237 candidate x speed rollouts on a 0.1 m/s
+      grid), so the feedback search takes finer steps (x1.06..x1.35) over 6 rounds with 70 %
+      of a 100-rollout budget (their rollouts are cheap: ~4 s per decision).
+    - 6-7 pieces: 36 rollouts, three quarters of them for the feedback search (9 candidate
+      strikes of 3 rounds each; the rest checks the best on uncertainty samples), the strikes
+      valued by the groups they leave (`outcome_value`). Against 18 rollouts split in halves
+      (3 candidates) valued by the isolated pieces, on 35 seven-piece formations at reality
+      gap 0 on the AMD EPYC: the strikes left 3.00 groups instead of 2.21, hybrid pushed 4.66
+      times instead of 5.29, and singulation_s fell 42.6 -> 40.3 s although planning took
+      1.3 s more per run.
+    - Five pieces: 160 / n rollouts."""
     if opts.rollouts:
         return opts
     if n_pieces <= SMALL_FORMATION:
         return replace(opts, rollouts=100, iterations=6, search_share=0.7,
                        step_range=(1.06, 1.35))
-    return replace(opts, rollouts=18 if n_pieces >= 6 else int(160 / max(n_pieces, 1)))
+    if n_pieces >= 6:
+        return replace(opts, rollouts=36, search_share=0.75)
+    return replace(opts, rollouts=int(160 / max(n_pieces, 1)))
 
 
 def widened_options(opts: ScatterOptions) -> ScatterOptions:

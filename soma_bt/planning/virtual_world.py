@@ -67,7 +67,7 @@ from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.distance import PieceGeometry, isolated, pairwise_distances
+from soma_bt.soma.distance import PieceGeometry, clusters, isolated, pairwise_distances
 from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.scene import Scene
 
@@ -348,6 +348,8 @@ class RolloutResult:
     wall_s: float = 0.0
     error: str | None = None             # the strike was refused (nothing simulated)
     tag: str = ""                        # caller's label (e.g. parameter sample)
+    groups: list[list[str]] = field(default_factory=list)  # clusters at the clearance,
+    # isolated pieces as groups of one (not lost pieces), largest first
 
     @property
     def ok(self) -> bool:
@@ -686,9 +688,10 @@ class VirtualWorld:
         geoms = [g for g in world.geometries() if g.letter not in lost]
         dists = pairwise_distances(geoms)
         clearance = self.cfg.task.clearance_m
+        groups = clusters(geoms, clearance)
         return RolloutResult(
             strike, world.blocks(), min(dists.values()) if dists else math.inf,
-            isolated(geoms, clearance) if len(geoms) > 1 else [g.letter for g in geoms],
+            sorted(g[0] for g in groups if len(g) == 1),
             sorted(lost), contact.get("piece"), contact.get("speed"), rest,
             world.sim_time_s - t0, int(round((world.sim_time_s - t0) / world.dt_s)),
-            time.perf_counter() - t_wall, None, tag)
+            time.perf_counter() - t_wall, None, tag, groups)
