@@ -117,6 +117,8 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
     plan = wired(PlanScatter, ctx, scene="scene", scatter_plan="plan")
     plan.tick_once()
     assert plan.status == Status.SUCCESS and isinstance(get("plan"), ScatterPlan)
+    letters = " ".join(p.letter for p in scene_of(cell).pieces)
+    assert plan.feedback_message.endswith(f"4 rollouts, predicted to leave {letters}")
     strike = wired(ExecuteScatter, ctx, scatter_plan="plan")
     strike.tick_once()
     assert strike.status == Status.RUNNING

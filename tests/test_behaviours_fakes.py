@@ -244,7 +244,8 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
         return ScatterPlan(piece=scene.pieces[0].letter, contact_point_m=centre,
                            direction=np.array([0.0, 1.0, 0.0]), speed_mps=0.8,
                            predicted_min_gap_m=0.03, rollouts=4,
-                           predicted_blocks=[p.block() for p in scene.pieces])
+                           predicted_blocks=[p.block() for p in scene.pieces],
+                           predicted_groups=[[p.letter] for p in scene.pieces])
 
     def plan_push(scene, cfg, tcp_position_m, params=None):
         for cluster in scene.clusters:

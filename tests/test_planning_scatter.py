@@ -98,6 +98,11 @@ def test_plan_is_safe_reachable_and_explained(pool):
         strike = Strike(plan.piece, plan.contact_point_m, plan.direction, plan.speed_mps)
         assert check_strike_envelope(strike, CFG) is None
         assert plan.predicted_blocks and plan.planning_time_s > 0
+        # the predicted groups hold every piece not lost once; their singletons are isolated
+        groups = plan.predicted_groups
+        assert sorted(k for g in groups for k in g) == sorted(
+            p.letter for p in scene.pieces if p.letter not in plan.predicted_lost)
+        assert sorted(g[0] for g in groups if len(g) == 1) == sorted(plan.predicted_isolated)
         assert any(d["chosen"] for d in plan.candidates)
         assert any(d["baseline"] for d in plan.candidates)
         # the same scene, the same plan: rollouts are deterministic in any worker

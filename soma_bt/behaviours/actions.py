@@ -249,8 +249,10 @@ class PlanScatter(SomaLeaf, register=False):
                                  "camera cannot see, so the virtual world cannot predict a strike")
             return self.fail("no scatter strike found for this scene")
         self._set_output(bb.SCATTER_PLAN, plan)
+        predicted = " ".join("+".join(g) for g in plan.predicted_groups)
         self.feedback_message = (f"strike {plan.piece} at {plan.speed_mps:.2f} m/s, "
-                                 f"{plan.rollouts} rollouts")
+                                 f"{plan.rollouts} rollouts"
+                                 + (f", predicted to leave {predicted}" if predicted else ""))
         self.ctx.emit("scatter_plan", self.name, self.feedback_message, plan=plan, scene=scene)
         return Status.SUCCESS
 

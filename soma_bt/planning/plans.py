@@ -22,6 +22,8 @@ class ScatterPlan:
     planning_time_s: float = 0.0    # wall-clock seconds spent deciding
     predicted_blocks: list[dict] = field(default_factory=list)  # BLOCKs at rest (virtual)
     candidates: list[dict] = field(default_factory=list)        # other strikes considered
+    predicted_groups: list[list[str]] = field(default_factory=list)  # clusters at rest, the
+    # isolated pieces as groups of one (what the planner valued on 6-7 pieces)
 
 
 @dataclass
