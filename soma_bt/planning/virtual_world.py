@@ -596,7 +596,7 @@ class VirtualWorld:
         return PushRolloutResult(
             push, [pc for pc in self.current_pieces() if pc.letter not in lost],
             min(dists.values()) if dists else math.inf,
-            isolated(geoms, clearance) if len(geoms) > 1 else [g.letter for g in geoms],
+            isolated(geoms, clearance, dists),
             sorted(lost), list(m.result.get("touched", [])), rest, world.sim_time_s - t0,
             time.perf_counter() - t_wall)
 
@@ -688,7 +688,7 @@ class VirtualWorld:
         geoms = [g for g in world.geometries() if g.letter not in lost]
         dists = pairwise_distances(geoms)
         clearance = self.cfg.task.clearance_m
-        groups = clusters(geoms, clearance)
+        groups = clusters(geoms, clearance, dists)
         return RolloutResult(
             strike, world.blocks(), min(dists.values()) if dists else math.inf,
             sorted(g[0] for g in groups if len(g) == 1),

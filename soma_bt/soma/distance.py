@@ -151,12 +151,17 @@ def group(letters: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
     return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
 
 
-def clusters(pieces: list[PieceGeometry], clearance_m: float) -> list[list[str]]:
-    """Connected groups of pieces closer than the clearance; singletons are isolated pieces."""
+def clusters(pieces: list[PieceGeometry], clearance_m: float,
+             distances: dict[tuple[str, str], float] | None = None) -> list[list[str]]:
+    """Connected groups of pieces closer than the clearance; singletons are isolated pieces.
+    `distances`: the pieces' `pairwise_distances`, when the caller has them already."""
+    distances = pairwise_distances(pieces) if distances is None else distances
     return group([p.letter for p in pieces],
-                 [pair for pair, d in pairwise_distances(pieces).items() if d < clearance_m])
+                 [pair for pair, d in distances.items() if d < clearance_m])
 
 
-def isolated(pieces: list[PieceGeometry], clearance_m: float) -> list[str]:
-    """Letters of the pieces at least `clearance_m` from every other piece."""
-    return sorted(g[0] for g in clusters(pieces, clearance_m) if len(g) == 1)
+def isolated(pieces: list[PieceGeometry], clearance_m: float,
+             distances: dict[tuple[str, str], float] | None = None) -> list[str]:
+    """Letters of the pieces at least `clearance_m` from every other piece (`distances` as
+    for `clusters`)."""
+    return sorted(g[0] for g in clusters(pieces, clearance_m, distances) if len(g) == 1)
