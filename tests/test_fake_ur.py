@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from soma_bt.cell.fake_ur import rtde
-from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr, FakeUrError, busy_ports
 from soma_bt.cell.fake_ur.robot import FakeRobot, matrix_to_pose, pose_to_matrix
 from soma_bt.robot import ur5
 
@@ -183,6 +183,21 @@ def test_fake_exits_when_its_parent_dies_and_on_bad_options():
     bad = subprocess.run([sys.executable, "-m", "soma_bt.cell.fake_ur", "--inject", "nope@1"],
                          capture_output=True, text=True, timeout=20)
     assert bad.returncode == 2 and "unknown fault 'nope'" in bad.stderr
+
+
+def test_fake_removes_its_log_unless_kept_and_a_failed_start_says_why():
+    with FakeUr.off_standard_ports() as f:
+        log_path = f.log_path
+        assert log_path is not None and log_path.exists()
+    assert not log_path.exists()
+    with FakeUr.off_standard_ports(keep_log=True) as kept:
+        pass
+    assert kept.log_path is not None and kept.log_path.exists()
+    kept.log_path.unlink()
+    bad = FakeUr.off_standard_ports(inject=["nope@1"])
+    with pytest.raises(FakeUrError, match="unknown fault 'nope'"):
+        bad.start()
+    assert bad.log_path is not None and not bad.log_path.exists()
 
 
 def test_robot_model_moves_stops_and_pauses():

@@ -3,13 +3,15 @@
 import colorsys
 import math
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pybullet as p
 import pytest
 
 from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
-from soma_bt.cell.sim.urdf import ur5_gripper_urdf
+from soma_bt.cell.sim.urdf import ur5_gripper_urdf, write_urdf
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 
@@ -150,3 +152,17 @@ def test_urdf_colours_are_low_saturation_greys():
     for rgba in colours:
         r, g, b, _ = (float(v) for v in rgba.split())
         assert colorsys.rgb_to_hsv(r, g, b)[1] < 0.1
+
+
+def test_processes_with_one_set_up_share_one_urdf_file(tmp_path):
+    first = write_urdf(ur5.UR5, GripperGeometry(), CAMERA)
+    again = write_urdf(ur5.UR5, GripperGeometry(), CAMERA)
+    other = write_urdf(ur5.UR5, GripperGeometry(), CAMERA @ pose_matrix([0, 0, 0.01], [0, 0, 0, 1]))
+    script = ("import numpy as np; from soma_bt.cell.sim.urdf import write_urdf; "
+              "from soma_bt.robot import ur5; from soma_bt.robot.gripper import GripperGeometry; "
+              f"print(write_urdf(ur5.UR5, GripperGeometry(), np.array({CAMERA.tolist()})))")
+    elsewhere = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                               check=True).stdout.strip()
+    assert first == again and str(first) == elsewhere and first.read_text().startswith("<")
+    assert other != first and other.parent == first.parent
+    assert write_urdf(ur5.UR5, GripperGeometry(), CAMERA, directory=tmp_path).parent == tmp_path

@@ -57,7 +57,11 @@ def busy_ports(ports: dict[str, int] | None = None) -> list[str]:
 
 @dataclass
 class FakeUr:
-    """A fake controller subprocess on 127.0.0.1; exits with its parent or its lifetime."""
+    """A fake controller subprocess on 127.0.0.1; exits with its parent or its lifetime.
+
+    Its stderr goes to a temporary log file (`log()`), removed by `stop()` unless
+    `keep_log` is set: a test suite starts hundreds of fakes.
+    """
 
     inject: list[str] = field(default_factory=list)
     rtde_port: int = 30004
@@ -68,6 +72,7 @@ class FakeUr:
     max_lifetime_s: float = 300.0
     time_scale: float = 1.0
     verbose: bool = False
+    keep_log: bool = False
     process: subprocess.Popen | None = None
     log_path: Path | None = None
 
@@ -106,8 +111,10 @@ class FakeUr:
                     break
         finally:
             selector.close()
-        self.stop()
-        raise FakeUrError(f"fake UR controller did not start: {self.log()}")
+        self.stop(keep_log=True)
+        text = self.log()
+        self._remove_log()
+        raise FakeUrError(f"fake UR controller did not start: {text}")
 
     def log(self) -> str:
         """What the fake wrote on stderr so far."""
@@ -140,8 +147,8 @@ class FakeUr:
         """The subprocess is alive."""
         return self.process is not None and self.process.poll() is None
 
-    def stop(self) -> None:
-        """Terminate it (kill after 2 s)."""
+    def stop(self, keep_log: bool | None = None) -> None:
+        """Terminate it (kill after 2 s); remove its log unless kept."""
         if self.process is None:
             return
         if self.process.poll() is None:
@@ -153,6 +160,12 @@ class FakeUr:
                 self.process.wait(timeout=2.0)
         if self.process.stdout is not None:
             self.process.stdout.close()
+        if not (self.keep_log if keep_log is None else keep_log):
+            self._remove_log()
+
+    def _remove_log(self) -> None:
+        if self.log_path is not None:
+            self.log_path.unlink(missing_ok=True)
 
     def __enter__(self) -> FakeUr:
         return self.start() if self.process is None else self

@@ -205,10 +205,13 @@ def ur5_gripper_urdf(params: UR5Params, gripper: GripperGeometry,
 
 def write_urdf(params: UR5Params, gripper: GripperGeometry, camera_in_flange: np.ndarray,
                directory: Path | None = None) -> Path:
-    """Write the URDF into a per-process temporary directory (or `directory`); returns its
-    path. The file name carries a hash of the text, so different set-ups never collide."""
+    """Write the URDF into one temporary directory per user (or `directory`); returns its
+    path. The file name carries a hash of the text, so different set-ups never collide and
+    every process with the same set-up shares one file (written atomically), instead of
+    each leaving a directory of its own behind."""
     text = ur5_gripper_urdf(params, gripper, camera_in_flange)
-    folder = (Path(tempfile.gettempdir()) / f"soma_bt_urdf_{os.getpid()}"
+    user = os.getuid() if hasattr(os, "getuid") else "user"
+    folder = (Path(tempfile.gettempdir()) / f"soma_bt_urdf_{user}"
               if directory is None else Path(directory))
     folder.mkdir(parents=True, exist_ok=True)
     digest = hashlib.sha1(text.encode("utf-8")).hexdigest()[:12]
