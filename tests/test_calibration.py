@@ -2,6 +2,9 @@
 
 import argparse
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -21,6 +24,7 @@ from soma_bt.physics.calibration import (
     plan_for_events,
     replay_corrected,
     run_calibration,
+    scale_reading_kg,
     strike_placement,
     vertex_placement,
 )
@@ -103,6 +107,21 @@ def calibration():
     plan = CalibrationPlan(strike_letters=("L", "T", "A"),
                            pairs=(("T", "L"), ("L", "T"), ("T", "A"), ("A", "T")))
     return cfg, run_calibration(cfg, seed=1, plan=plan)
+
+
+def test_the_scale_reads_the_same_in_every_process():
+    # The weighed mass enters the estimate; summed in a set's order, its last bit followed
+    # the process's string hash seed and so did every gap > 0 run planned with it.
+    cfg = CellConfig()
+    cfg.reality.gap = 0.2
+    masses = draw_true_params(cfg, 0).mass_kg
+    script = ("import sys; from soma_bt.physics.calibration import scale_reading_kg; "
+              f"print(repr(scale_reading_kg({masses!r}, set('{''.join(LETTERS)}'))))")
+    readings = {subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                               check=True, env={**os.environ, "PYTHONHASHSEED": str(seed)}
+                               ).stdout.strip() for seed in range(4)}
+    assert readings == {repr(scale_reading_kg(masses, LETTERS))}
+    assert float(readings.pop()) == pytest.approx(sum(masses.values()), rel=1e-12)
 
 
 def test_simulated_calibration_recovers_the_reality(calibration):

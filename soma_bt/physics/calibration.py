@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -390,6 +390,14 @@ def _tcp_height(cell: SimCell) -> float:
     return cell.robot.gripper.tcp_above_tip_m + 0.006
 
 
+def scale_reading_kg(mass_kg: Mapping[str, float], letters: Iterable[str]) -> float:
+    """What a scale reads with the pieces `letters` on it: their masses summed in letter
+    order. A fixed order, because a set of letters iterates in the order of the process's
+    hash seed and a float sum's last bit follows the order: summed as the set came, the
+    estimate (and every run planned with it) differed between processes."""
+    return float(sum(mass_kg[k] for k in sorted(set(letters))))
+
+
 def run_calibration(cfg: CellConfig, seed: int = 0, plan: CalibrationPlan | None = None,
                     tracker: Tracker | None = None, keep_frames: bool = False,
                     true_params: PhysicalParams | None = None) -> CalibrationRecord:
@@ -443,7 +451,7 @@ def run_calibration(cfg: CellConfig, seed: int = 0, plan: CalibrationPlan | None
         assert truth is not None
         if plan.weigh_pieces:
             weighed = set(plan.strike_letters) | {k for pair in plan.pairs for k in pair}
-            events.total_mass_kg = float(sum(truth.mass_kg[k] for k in weighed))
+            events.total_mass_kg = scale_reading_kg(truth.mass_kg, weighed)
         return CalibrationRecord(rec.tracks, events, truth, rec.frames,
                                  time.perf_counter() - wall, rec.frame_log)
     finally:
