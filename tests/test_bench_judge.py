@@ -111,6 +111,16 @@ def test_scatter_once_is_judged_on_after_scatter_not_the_status() -> None:
     assert v.success
 
 
+def test_the_groups_a_strike_left_are_judged_for_every_tree() -> None:
+    v = judge(summary(after_scatter=CLOSE))
+    assert v.success and v.groups_after_scatter == [["L", "V"], ["T"]]
+    assert v.isolated_after_scatter == ["T"]
+    v = judge(summary(tree="scatter_once", order=(), after_scatter=APART))
+    assert sorted(map(tuple, v.groups_after_scatter or [])) == [("L",), ("T",), ("V",)]
+    v = judge(summary())  # no strike
+    assert v.groups_after_scatter is None and v.isolated_after_scatter is None
+
+
 def test_scatter_once_outside_the_workspace_or_missing_fails() -> None:
     out = [block("V", -0.15, 0.45), block("L", -0.02, 0.45), block("T", 0.25, 0.45)]
     v = judge(summary(tree="scatter_once", order=(), after_scatter=out))

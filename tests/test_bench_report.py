@@ -14,8 +14,11 @@ from soma_bt.bench.report import (
     PLOTS,
     aggregate,
     paired_ratio,
+    pushes_left,
     render_markdown,
     short_error,
+    strike_pays_table,
+    strike_table,
     write_report,
 )
 
@@ -75,6 +78,43 @@ def test_markdown_has_our_table_the_paper_targets_and_failures() -> None:
     assert "hybrid, 7 pieces: success ≥ 95 % | 67 % **missed**" in md
     assert "pure_push, 7 pieces: singulation_s pure_push / hybrid ≥ 3 | 4.00 met" in md
     assert "not picked ×1" in md and "PlanPush: no push found for the remaining clusters [" in md
+
+
+def struck(base: dict, groups: list[str] | None) -> dict:
+    return {**base, "groups_after_scatter": None if groups is None else [list(g) for g in groups]}
+
+
+STRUCK = [
+    struck(row("hybrid", "seven-a", 0, 0.0, True, 20.0, pushes=4), ["ABLPZ", "T", "V"]),
+    struck(row("hybrid", "seven-b", 0, 0.0, True, 30.0, pushes=3), ["ABL", "PZ", "TV"]),
+    struck(row("hybrid", "seven-d", 0, 0.0, True, 40.0, pushes=5), ["ABLPZ", "TV"]),
+    struck(row("hybrid", "seven-e", 0, 0.0, True, 50.0, pushes=9), None),  # no strike
+    struck(row("hybrid", "seven-c", 0, 0.0, False, 60.0), ["ABLPZTV"]),
+    *(row("pure_push", f"seven-{x}", 0, 0.0, True, t, pushes=6)
+      for x, t in zip("abcde", (35.0, 36.0, 37.0, 38.0, 39.0), strict=True)),
+    struck(row("scatter_once", "three-a", 0, 0.0, False, 0.6, pushes=0, pieces=3), ["LT", "V"]),
+]
+
+
+def test_after_the_strike_counts_groups_isolated_pieces_and_the_pushes_they_leave() -> None:
+    assert pushes_left([["A", "B", "L"], ["T"], ["P", "Z"]]) == 3
+    lines = strike_table(STRUCK)
+    assert lines[2] == ("| hybrid | 7 | 0 | 4 | 2.25 | 0.50 | 4.75 | 3.25 | "
+                        "5+1+1 ×1, 3+2+2 ×1, 5+2 ×1, 7 ×1 |")
+    assert lines[3] == "| scatter_once | 3 | 0 | 1 | 2.00 | 1.00 | 1.00 | 0.00 | 2+1 ×1 |"
+    assert len(lines) == 4  # pure_push never strikes
+
+
+def test_when_the_strike_pays_pairs_successful_runs_by_the_largest_group_left() -> None:
+    lines = strike_pays_table(STRUCK)
+    assert lines[2:] == [
+        "| 7 | 0 | no strike | 1 | 50.00 s | 39.00 s | 9.00 | 6.00 |",
+        "| 7 | 0 | 3 | 1 | 30.00 s | 36.00 s | 3.00 | 6.00 |",
+        "| 7 | 0 | 5 | 2 | 30.00 s | 36.50 s | 4.50 | 6.00 |",
+    ]  # seven-c: hybrid failed
+    md = render_markdown(STRUCK, aggregate(STRUCK))
+    assert "## After the strike" in md and lines[3] in md
+    assert "## After the strike" not in render_markdown(ROWS, aggregate(ROWS))
 
 
 def test_short_error_drops_tree_path_and_uuid() -> None:

@@ -270,6 +270,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "failed_grasps": verdict.failed_grasps if verdict else 0,
         "lost": verdict.lost if verdict else [],
         "isolated_after_scatter": verdict.isolated_after_scatter if verdict else None,
+        "groups_after_scatter": verdict.groups_after_scatter if verdict else None,
         "error": error,
         "summary": str(summary_path) if summary_path is not None and summary is not None
         else None,

@@ -42,6 +42,7 @@ class Verdict:
     failed_grasps: int = 0
     lost: list[str] = field(default_factory=list)
     isolated_after_scatter: list[str] | None = None
+    groups_after_scatter: list[list[str]] | None = None  # clusters, isolated pieces as ones
 
 
 def _geometries(blocks: list[dict], size_m: float) -> list[PieceGeometry]:
@@ -64,6 +65,21 @@ def check_pick(pick: dict[str, Any], size_m: float, clearance_m: float) -> PickC
     return PickCheck(letter, d >= clearance_m, nearest, d, failed)
 
 
+def after_scatter_groups(summary: dict[str, Any]) -> list[list[str]] | None:
+    """The pieces' groups at the clearance once they came to rest after the strike (an
+    isolated piece is a group of one), from the true `after_scatter`; None without a strike."""
+    after = summary.get("after_scatter")
+    if after is None:
+        return None
+    blocks = after.get("blocks", [])
+    return clusters(_geometries(blocks, float(summary["cube_size"])),
+                    float(summary["clearance"]))
+
+
+def _singles(groups: list[list[str]] | None) -> list[str] | None:
+    return None if groups is None else sorted(g[0] for g in groups if len(g) == 1)
+
+
 def _inside(block: dict, lo: np.ndarray, hi: np.ndarray) -> bool:
     com = np.asarray(block["cubes"], float).mean(axis=0)
     return bool(com[2] >= 0.0 and np.all(com[:2] >= lo) and np.all(com[:2] <= hi))
@@ -71,7 +87,6 @@ def _inside(block: dict, lo: np.ndarray, hi: np.ndarray) -> bool:
 
 def judge_scatter(summary: dict[str, Any]) -> Verdict:
     """scatter_once: every piece isolated and inside the workspace in `after_scatter`."""
-    size, clearance = float(summary["cube_size"]), float(summary["clearance"])
     expected = sorted(b["piece"] for b in summary.get("initial", {}).get("blocks", []))
     lost = sorted(summary.get("lost", []))
     after = summary.get("after_scatter")
@@ -88,14 +103,14 @@ def judge_scatter(summary: dict[str, Any]) -> Verdict:
     outside = sorted(b["piece"] for b in blocks if not _inside(b, lo, hi))
     if outside:
         reasons.append(f"outside the workspace: {','.join(outside)}")
-    groups = clusters(_geometries(blocks, size), clearance)
-    singles = sorted(g[0] for g in groups if len(g) == 1)
+    groups = after_scatter_groups(summary) or []
     joined = ["+".join(g) for g in groups if len(g) > 1]
     if joined:
         reasons.append(f"clustered: {' '.join(joined)}")
     if not expected:
         reasons.append("no initial state")
-    return Verdict(not reasons, reasons, lost=lost, isolated_after_scatter=singles)
+    return Verdict(not reasons, reasons, lost=lost, isolated_after_scatter=_singles(groups),
+                   groups_after_scatter=groups)
 
 
 def judge_picking(summary: dict[str, Any]) -> Verdict:
@@ -126,8 +141,10 @@ def judge_picking(summary: dict[str, Any]) -> Verdict:
         reasons.append(f"picked twice: {','.join(twice)}")
     if not expected:
         reasons.append("no initial state")
+    groups = after_scatter_groups(summary)
     return Verdict(not reasons, reasons, picked=picked, unsafe_picks=unsafe,
-                   failed_grasps=sum(c.failed for c in checks), lost=lost)
+                   failed_grasps=sum(c.failed for c in checks), lost=lost,
+                   isolated_after_scatter=_singles(groups), groups_after_scatter=groups)
 
 
 def judge(summary: dict[str, Any], scatter_only: bool | None = None) -> Verdict:

@@ -290,6 +290,71 @@ def target_table(rows: Sequence[dict], groups: Sequence[GroupStats]) -> list[str
     return lines
 
 
+def _groups(row: dict) -> list[list[str]] | None:
+    groups = row.get("groups_after_scatter")
+    return None if groups is None else [list(g) for g in groups]
+
+
+def pushes_left(groups: Sequence[Sequence[str]]) -> int:
+    """Pushes the groups leave if each push parts one cluster in two: sum of (size - 1)."""
+    return sum(len(g) - 1 for g in groups)
+
+
+def _sizes(groups: Sequence[Sequence[str]]) -> str:
+    return "+".join(str(n) for n in sorted((len(g) for g in groups), reverse=True))
+
+
+def strike_table(rows: Sequence[dict]) -> list[str]:
+    """What the strikes left, per group of runs with a strike (`groups_after_scatter`): the
+    groups at the clearance, the isolated pieces, the pushes those groups leave, the pushes
+    the runs took and the commonest group sizes."""
+    lines = ["| tree | pieces | gap | strikes | groups | isolated | pushes the groups leave | "
+             "pushes | commonest groups |", "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for (tree, pieces, gap), group in group_rows(rows).items():
+        struck = [(r, g) for r in group if (g := _groups(r)) is not None]
+        if not struck:
+            continue
+        shapes = Counter(_sizes(g) for _, g in struck)
+        lines.append(
+            f"| {tree} | {pieces} | {gap:g} | {len(struck)} | "
+            f"{statistics.fmean(len(g) for _, g in struck):.2f} | "
+            f"{statistics.fmean(sum(len(x) == 1 for x in g) for _, g in struck):.2f} | "
+            f"{statistics.fmean(pushes_left(g) for _, g in struck):.2f} | "
+            f"{statistics.fmean(float(r['counts']['pushes']) for r, _ in struck):.2f} | "
+            + ", ".join(f"{k} ×{n}" for k, n in shapes.most_common(4)) + " |")
+    return lines
+
+
+def strike_pays_table(rows: Sequence[dict]) -> list[str]:
+    """hybrid against pure_push on the same (formation, seed, gap), both successful, by the
+    largest group hybrid's strike left ("no strike" when it planned none)."""
+    pure = {(r["formation"], r["seed"], float(r["gap"])): r for r in rows
+            if r["tree"] == "pure_push" and r["success"]}
+    cells: dict[tuple[int, float, int], list[tuple[dict, dict]]] = defaultdict(list)
+    for r in rows:
+        other = pure.get((r["formation"], r["seed"], float(r["gap"])))
+        if r["tree"] != "hybrid" or not r["success"] or other is None:
+            continue
+        groups = _groups(r)
+        largest = max((len(g) for g in groups), default=0) if groups is not None else 0
+        cells[(int(r["pieces"]), float(r["gap"]), largest)].append((r, other))
+    lines = ["| pieces | gap | largest group after the strike | pairs | hybrid singulation_s | "
+             "pure_push singulation_s | hybrid pushes | pure_push pushes |",
+             "|---:|---:|---|---:|---:|---:|---:|---:|"]
+    for (pieces, gap, largest), pairs in sorted(cells.items()):
+        hy, pp = ([p[side] for p in pairs] for side in (0, 1))
+        lines.append(f"| {pieces} | {gap:g} | {largest or 'no strike'} | {len(pairs)} | "
+                     f"{_row_mean(hy, 'times', 'singulation_s'):.2f} s | "
+                     f"{_row_mean(pp, 'times', 'singulation_s'):.2f} s | "
+                     f"{_row_mean(hy, 'counts', 'pushes'):.2f} | "
+                     f"{_row_mean(pp, 'counts', 'pushes'):.2f} |")
+    return lines
+
+
+def _row_mean(rows: Sequence[dict], part: str, name: str) -> float:
+    return statistics.fmean(float(r[part][name]) for r in rows)
+
+
 _UUID = re.compile(r"_[0-9a-f]{8}-[0-9a-f-]{27,}")
 
 
@@ -340,6 +405,19 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
     targets = target_table(rows, groups)
     if len(targets) > 2:
         parts += ["## Targets", "", *targets, ""]
+    strikes = strike_table(rows)
+    if len(strikes) > 2:
+        parts += ["## After the strike", "",
+                  "The true state once the pieces came to rest after each strike: groups at "
+                  "the clearance (an isolated piece is a group of one). Were each push to part "
+                  "one cluster in two, groups of n1, ..., nk pieces would leave (n1 - 1) + ... "
+                  "+ (nk - 1) pushes; the runs' pushes include those that give a tilted piece "
+                  "room.", "", *strikes, ""]
+        pays = strike_pays_table(rows)
+        if len(pays) > 2:
+            parts += ["When the strike pays: hybrid against pure_push on the same formation, "
+                      "seed and gap (both successful), by the largest group hybrid's strike "
+                      "left.", "", *pays, ""]
     failures = failure_table(rows)
     if len(failures) > 2:
         parts += ["## Failures", "", *failures, ""]
