@@ -12,7 +12,7 @@
 #   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2
 #   scatter_once:                    every shipped formation and 10 seeded random ones per
 #                                    piece count (3, 4, 7), gaps 0 and 0.2
-# 346 runs (210 + 30 + 24 + 82), about 90 min on this 2-core machine. Rows already in
+# 346 runs (210 + 30 + 24 + 82), about 2.5 h on the 2-core AMD EPYC. Rows already in
 # $OUT/results.jsonl are skipped, so a stopped campaign resumes; use a fresh OUT after
 # changing the planners, or the old rows are kept.
 #
