@@ -290,11 +290,6 @@ def target_table(rows: Sequence[dict], groups: Sequence[GroupStats]) -> list[str
     return lines
 
 
-def _groups(row: dict) -> list[list[str]] | None:
-    groups = row.get("groups_after_scatter")
-    return None if groups is None else [list(g) for g in groups]
-
-
 def pushes_left(groups: Sequence[Sequence[str]]) -> int:
     """Pushes the groups leave if each push parts one cluster in two: sum of (size - 1)."""
     return sum(len(g) - 1 for g in groups)
@@ -311,7 +306,7 @@ def strike_table(rows: Sequence[dict]) -> list[str]:
     lines = ["| tree | pieces | gap | strikes | groups | isolated | pushes the groups leave | "
              "pushes | commonest groups |", "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for (tree, pieces, gap), group in group_rows(rows).items():
-        struck = [(r, g) for r in group if (g := _groups(r)) is not None]
+        struck = [(r, g) for r in group if (g := r.get("groups_after_scatter")) is not None]
         if not struck:
             continue
         shapes = Counter(_sizes(g) for _, g in struck)
@@ -335,7 +330,7 @@ def strike_pays_table(rows: Sequence[dict]) -> list[str]:
         other = pure.get((r["formation"], r["seed"], float(r["gap"])))
         if r["tree"] != "hybrid" or not r["success"] or other is None:
             continue
-        groups = _groups(r)
+        groups = r.get("groups_after_scatter")
         largest = max((len(g) for g in groups), default=0) if groups is not None else 0
         cells[(int(r["pieces"]), float(r["gap"]), largest)].append((r, other))
     lines = ["| pieces | gap | largest group after the strike | pairs | hybrid singulation_s | "
