@@ -377,22 +377,34 @@ def wait_gripper(m: SimMotion, max_time_s: float = 1.0, min_time_s: float = 0.05
 def close_on(m: SimMotion, target: str, force_n: float | None, max_time_s: float = 1.0) -> Body:
     """Close the fingers at the finger speed (force limit `force_n`) until both pads touch
     `target` (then the fingers stop there: the pads press no harder than needed, which keeps
-    pybullet's contacts between light pieces and strong motors stable) or they stall."""
+    pybullet's contacts between light pieces and strong motors stable) or they stall. A pad
+    that springs off the piece as they stop (a bounce: seen on a P standing on its edges, held
+    by one pad 1 mm away) closes on again, as a real gripper keeps squeezing."""
     robot = m.robot
     robot.command_gripper(0.0, force_n)
     m.ref.hold()
     still = 0
-    for _ in range(int(max_time_s / m.ref.dt)):
+    steps = int(max_time_s / m.ref.dt)
+    while steps > 0:
         yield
-        left, right = (m.piece_contacts((link,)) for link in robot.finger_link_ids)
-        if target in left and target in right:
+        steps -= 1
+        if _both_pads_touch(m, target):
             robot.hold_fingers(force_n)
             for _ in range(4):
                 yield
-            return
+            steps -= 4
+            if _both_pads_touch(m, target):
+                return
+            robot.command_gripper(0.0, force_n)
+            continue
         still = still + 1 if np.max(np.abs(robot.finger_velocities())) < 2e-3 else 0
         if still >= 6:
             return
+
+
+def _both_pads_touch(m: SimMotion, target: str) -> bool:
+    left, right = (m.piece_contacts((link,)) for link in m.robot.finger_link_ids)
+    return target in left and target in right
 
 
 def _xyz(point: np.ndarray | tuple, z: float | None = None) -> np.ndarray:
