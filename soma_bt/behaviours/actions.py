@@ -211,7 +211,7 @@ class Perceive(SomaLeaf, register=False):
             return self.fail(f"vision: {exc}")
         self.ctx.stats.perceptions += 1
         letters = [p.letter for p in scene.pieces]
-        for k in self.ctx.looked(letters, {p.letter: p.pose.cube_centres_m
+        for k in self.ctx.looked(letters, {p.letter: p.fitted_pose.cube_centres_m
                                            for p in scene.pieces}):
             self.ctx.error(self.name, f"{k} is on the table again after its place (it slipped "
                                       "or fell out): not picked, it will be picked again")

@@ -11,6 +11,14 @@ length. Rows whose cubes are not contiguous are skipped. A candidate is kept whe
   within `margin_m` of any neighbour's footprint (the finger-clearance check),
 - the grasp pose is reachable (UR5 inverse kinematics).
 
+A piece standing on its edges (vision's free fit of a `Scene.tilted` piece: no face down)
+is grasped across a canonical axis that lies level (within `LEVEL_TOLERANCE`): the faces
+normal to it stand vertical. Its rows are the lines of cubes along that axis; the pads'
+sweep may graze the piece's own cubes by `EDGE_OWN_TOLERANCE_M` (the fit's error). A P on two
+cube edges is so grasped across its hub and the cube beside it, 50 mm wide, by the L-shaped
+face on one side and the raised cube's face on the other. When no such grasp is valid the
+piece is planned in its face-lying pose, as before the fit.
+
 The best candidate is the narrowest grasp nearest the piece's centre of mass (across one cube
 where possible), with the widest finger slack that stays clear of the neighbours.
 """
@@ -33,12 +41,14 @@ from soma_bt.planning.virtual_world import (
 )
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.pieces import LETTERS
+from soma_bt.soma.pieces import LETTERS, PIECES
 from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
 SLACKS_M = (0.010, 0.008, 0.006, 0.004)   # finger clearance to the piece per side, tried in turn
 _HOME_SEED = np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
+LEVEL_TOLERANCE = 0.17           # |z component| of a canonical axis counted level (~10 deg)
+EDGE_OWN_TOLERANCE_M = 0.002     # own cubes the pads may graze on a piece on its edges
 
 
 @dataclass(frozen=True)
@@ -50,6 +60,7 @@ class GraspCandidate:
     width_m: float
     offset_m: float              # horizontal distance of the grasp centre from the COM
     fingertip_z_m: float
+    own_tolerance_m: float = 0.0  # how far the pads' sweep may reach into the piece's cubes
 
     @property
     def yaw_rad(self) -> float:
@@ -73,8 +84,16 @@ def horizontal_axes(piece: PerceivedPiece) -> list[np.ndarray]:
     return out
 
 
+def lies_on_a_face(piece: PerceivedPiece) -> bool:
+    """Whether every canonical axis of the piece is level or vertical (a face down)."""
+    z = np.abs(np.asarray(piece.rotation, float)[2, :])
+    return bool(np.all(np.minimum(z, 1.0 - z) < LEVEL_TOLERANCE))
+
+
 def grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandidate]:
     """Every row grasp of the piece (see the module doc), before any clearance check."""
+    if not lies_on_a_face(piece):
+        return edge_grasp_candidates(piece, cfg)
     size = piece.cube_size_m
     pitch = piece.cube_pitch_m
     g = cfg.gripper_geometry()
@@ -107,6 +126,41 @@ def grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandid
     return out
 
 
+def edge_grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandidate]:
+    """Row grasps of a piece on its edges: across each level canonical axis, on each line of
+    cubes along it (see the module doc); none when no axis lies level."""
+    size = piece.cube_size_m
+    g = cfg.gripper_geometry()
+    rot = np.asarray(piece.rotation, float)
+    cells = PIECES[piece.letter].cells
+    cubes = piece.cubes_m
+    com = piece.centroid_m[:2]
+    tip = max(0.004, piece.top_m() + 0.002 - g.pad_size_m[2])
+    out = []
+    for k in range(3):
+        if abs(rot[2, k]) >= LEVEL_TOLERANCE:
+            continue
+        a = rot[:2, k] / np.linalg.norm(rot[:2, k])
+        b = np.array([-a[1], a[0]])
+        rest = [j for j in range(3) if j != k]
+        rows: dict[tuple[int, int], list[int]] = {}
+        for i, cell in enumerate(cells):
+            rows.setdefault((int(cell[rest[0]]), int(cell[rest[1]])), []).append(i)
+        for members in rows.values():
+            steps = sorted(int(cells[i, k]) for i in members)
+            if steps[-1] - steps[0] + 1 != len(steps):
+                continue                                    # a hole in the row
+            along = (cubes[members, :2] - com) @ a
+            width = float(along.max() - along.min() + size)
+            if width > g.stroke_m - 2 * SLACKS_M[-1]:
+                continue
+            centre = com + 0.5 * (along.min() + along.max()) * a \
+                + float(((cubes[members, :2] - com) @ b).mean()) * b
+            out.append(GraspCandidate(a, centre, width, float(np.linalg.norm(centre - com)),
+                                      tip, EDGE_OWN_TOLERANCE_M))
+    return out
+
+
 def _pad_rects(c: GraspCandidate, opening_m: float, cfg: CellConfig,
                grow_m: float = 0.0) -> list[np.ndarray]:
     """Footprints of the two open finger pads (grown by `grow_m`)."""
@@ -133,7 +187,7 @@ def finger_clearance(c: GraspCandidate, opening_m: float, piece: PerceivedPiece,
     # Own cubes: the pads sweep from the open position to the row's end faces.
     pad_t = cfg.gripper_geometry().pad_size_m[0]
     for sign in (1.0, -1.0):
-        inner = c.width_m / 2
+        inner = c.width_m / 2 + c.own_tolerance_m
         outer = opening_m / 2 + pad_t
         centre = c.centre_xy + sign * 0.5 * (inner + outer) * c.axis_xy
         sweep = rectangle_xy(centre, c.axis_xy, 0.5 * (outer - inner) - 1e-4,
@@ -192,13 +246,34 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
     """Grasp and place for one perceived piece; None when the piece is not in the scene or no
     grasp keeps both open fingers at least `margin_m` from every neighbour. `rank` picks the
     rank-th best grasp (cycling through the valid ones): a retry after a failed grasp tries
-    the next one instead of repeating what just failed."""
+    the next one instead of repeating what just failed. A piece on its edges with no valid
+    grasp across a level axis is planned in its face-lying pose (see the module doc)."""
     start = time.perf_counter()
     pieces = perceived_pieces(scene)
     piece = next((pc for pc in pieces if pc.letter == letter), None)
     if piece is None:
         return None
     others = [pc for pc in pieces if pc.letter != letter]
+    valid = _valid_grasps(piece, others, cfg, margin_m)
+    if not valid and not lies_on_a_face(piece):
+        face = scene.piece(letter).pose
+        piece = PerceivedPiece(letter, np.asarray(face.origin_m, float),
+                               np.asarray(face.rotation, float), float(face.cube_size_m),
+                               piece.confidence)
+        valid = _valid_grasps(piece, others, cfg, margin_m)
+    if not valid:
+        return None
+    valid.sort(key=lambda v: (v[0], v[1]))
+    _, _, c, opening = valid[rank % len(valid)]
+    grasp = np.array([*c.centre_xy, c.fingertip_z_m + cfg.gripper_geometry().tcp_above_tip_m])
+    return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
+                    time.perf_counter() - start)
+
+
+def _valid_grasps(piece: PerceivedPiece, others: list[PerceivedPiece], cfg: CellConfig,
+                  margin_m: float) -> list[tuple[float, int, GraspCandidate, float]]:
+    """(score, index, candidate, opening) of every grasp that clears the neighbours by
+    `margin_m` and is reachable, with the widest slack that does; lower scores are better."""
     tcp_above_tip = cfg.gripper_geometry().tcp_above_tip_m
     valid: list[tuple[float, int, GraspCandidate, float]] = []
     for i, c in enumerate(grasp_candidates(piece, cfg)):
@@ -217,13 +292,7 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
                      - 0.2 * slack - 0.05 * min(clear, 0.02))
             valid.append((score, i, c, opening))
             break
-    if not valid:
-        return None
-    valid.sort(key=lambda v: (v[0], v[1]))
-    _, _, c, opening = valid[rank % len(valid)]
-    grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
-    return PickPlan(letter, grasp, c.yaw_rad, float(opening), place_position(cfg, letter),
-                    time.perf_counter() - start)
+    return valid
 
 
 def order_picks(scene: Scene, tcp_position_m: np.ndarray) -> list[str]:

@@ -440,9 +440,12 @@ MAX_HYPOTHESES = 3
 
 def hypothesis_scenes(scene: Scene) -> list[Scene]:
     """The scene, then the scene with one piece in one of its alternative poses (vision could
-    not tell them apart), up to MAX_HYPOTHESES scenes in all."""
+    not tell them apart), up to MAX_HYPOTHESES scenes in all. A piece fitted on its edges
+    has none (its alternatives are of the face-lying pose its fit replaces)."""
     out = [scene]
     for i, sp in enumerate(scene.pieces):
+        if sp.tilted_pose is not None:
+            continue
         for (origin, rotation), cubes in zip(sp.pose.alternative_poses,
                                              sp.pose.alternative_cubes_m, strict=True):
             if len(out) >= MAX_HYPOTHESES:

@@ -175,10 +175,11 @@ class PerceivedContact:
 
 
 def perceived_pieces(scene: Scene) -> list[PerceivedPiece]:
-    """The pieces of a vision `Scene` as planner pieces (missing pieces are simply absent)."""
+    """The pieces of a vision `Scene` as planner pieces (missing pieces are simply absent), each
+    in its `fitted_pose` (a piece standing on its edges in its free fit, when it has one)."""
     out = []
     for sp in scene.pieces:
-        pose = sp.pose
+        pose = sp.fitted_pose
         out.append(PerceivedPiece(sp.letter, np.asarray(pose.origin_m, float),
                                   np.asarray(pose.rotation, float), float(pose.cube_size_m),
                                   float(sp.confidence)))

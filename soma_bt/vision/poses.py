@@ -46,6 +46,13 @@ from soma_bt.soma.pieces import (
 )
 from soma_bt.vision.segmentation import PieceMask, Segmentation
 
+TILTED_EXPLAINED = 0.7
+"""A pose that explains less than this share of its piece's visible depth (`PiecePose.explained`)
+marks the piece as tilted: standing on an edge or leaning, in no orientation vision models, so
+its pose (and any grasp or push planned on it) may be a cube off. Measured: 0.89-1.0 for every
+piece of the shipped and 26 random formations; 0.22 (T), 0.33 (A), 0.40 (V) for the pieces a
+strike on random-7-s9 left standing on edges, whose poses were 18-19 mm off. `vision.tilted`
+fits such pieces freely, and keeps a fit only when it explains at least this share."""
 MAX_LEVEL = 4  # highest column top considered, in cube heights above the table
 _SAMPLE_FRACTIONS = (0.2, 0.5, 0.8)  # sample grid on a cube top, as fractions of its edge
 
@@ -433,7 +440,7 @@ def _render_score(frame: Frame, uv_in: np.ndarray, d_in: np.ndarray, uv_out: np.
     return float(good.sum() - (~good).sum() - blocked.sum())
 
 
-def _render_pixels(frame: Frame, piece: PieceMask, labels: np.ndarray, pad_px: int,
+def render_pixels(frame: Frame, piece: PieceMask, labels: np.ndarray, pad_px: int,
                    step: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (every `step`-th row and column) of the piece's mask and of the rest of its
     bounding box padded by `pad_px`, with their depths, for `_render_score`."""
@@ -518,7 +525,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
         cam_z = (np.column_stack([points_xy, np.zeros(len(points_xy))])
                  - frame.camera_to_world[:3, 3]) @ frame.camera_to_world[:3, 2]
         cube_px = int(math.ceil(frame.intrinsics[0, 0] * cube_m / float(np.median(cam_z))))
-        uv_in, d_in, uv_out, d_out = _render_pixels(frame, piece, seg.labels, cube_px + 2)
+        uv_in, d_in, uv_out, d_out = render_pixels(frame, piece, seg.labels, cube_px + 2)
         # One evidence sample stands for about this many render pixels (step 2).
         px_per_sample = (cube_px / 2.0) ** 2 / len(_SAMPLE_FRACTIONS) ** 2
         combined = [_render_score(frame, uv_in, d_in, uv_out, d_out, realise(h)[2], rot_yaw,
@@ -534,7 +541,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
                   and tied[int(k)].base == chosen.base]
         margin = min(1.0, max(0.0, gap / (px_per_sample * per_column)))
     origin, rotation, centres = realise(chosen)
-    uv_mask, d_mask, _, _ = _render_pixels(frame, piece, seg.labels, 0)
+    uv_mask, d_mask, _, _ = render_pixels(frame, piece, seg.labels, 0)
     explained = float(np.mean(np.abs(render_depth(frame, uv_mask, centres, rot_yaw, cube_m)
                                      - d_mask) < params.top_depth_fraction * cube_m / 2)) \
         if len(d_mask) else 0.0

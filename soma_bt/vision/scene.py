@@ -32,7 +32,7 @@ from soma_bt.vision.contacts import (
     raster_pitch_for,
 )
 from soma_bt.vision.overlay import draw_overlays
-from soma_bt.vision.poses import PiecePose, PoseParams, estimate_pose
+from soma_bt.vision.poses import TILTED_EXPLAINED, PiecePose, PoseParams, estimate_pose
 from soma_bt.vision.raster import Footprint, TableGrid, build_footprints, complete_footprint
 from soma_bt.vision.segmentation import (
     HsvRange,
@@ -41,14 +41,9 @@ from soma_bt.vision.segmentation import (
     load_hsv,
     segment,
 )
+from soma_bt.vision.tilted import TiltedFitParams, fit_tilted_pose
 
 SCENE_SCHEMA = "soma-bt/scene/1"
-TILTED_EXPLAINED = 0.7
-"""A pose that explains less than this share of its piece's visible depth (`PiecePose.explained`)
-marks the piece as tilted: standing on an edge or leaning, in no orientation vision models, so
-its pose (and any grasp or push planned on it) may be a cube off. Measured: 0.89-1.0 for every
-piece of the shipped and 26 random formations; 0.22 (T), 0.33 (A), 0.40 (V) for the pieces a
-strike on random-7-s9 left standing on edges, whose poses were 18-19 mm off."""
 
 
 @dataclass
@@ -66,7 +61,8 @@ class VisionParams:
     `isolation_margin_m`: pieces closer than clearance + this count as touching (the Scene's
     `clearance_m`), so a piece judged isolated is safe to pick despite the perception error
     at the threshold (a campaign without it picked pieces 19.7-19.9 mm from a neighbour; set
-    0 to measure the raw agreement with the true distances).
+    0 to measure the raw agreement with the true distances); `tilted`: the free fit of a
+    piece standing on its edges (`vision.tilted`), None to fit none.
     """
 
     raster_pitch_m: float = 0.0005
@@ -77,13 +73,16 @@ class VisionParams:
     isolation_margin_m: float = 0.0015
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     poses: PoseParams = field(default_factory=PoseParams)
+    tilted: TiltedFitParams | None = field(default_factory=TiltedFitParams)
 
 
 @dataclass
 class ScenePiece:
     """One perceived piece: mask (H, W) bool, external contours (pixels), centroid of its
-    visible surface points (3,), the estimated pose, its confidence, the top-down footprint and
-    whether the image border cuts it."""
+    visible surface points (3,), the estimated pose (lying on a face), its confidence, the
+    top-down footprint, whether the image border cuts it and, for a piece standing on its
+    edges (`Scene.tilted`), the free 3-D pose fitted to its depth (`vision.tilted`; None when
+    no fit explains it)."""
 
     letter: str
     mask: np.ndarray
@@ -93,6 +92,13 @@ class ScenePiece:
     confidence: float
     footprint: Footprint
     truncated: bool
+    tilted_pose: PiecePose | None = None
+
+    @property
+    def fitted_pose(self) -> PiecePose:
+        """The pose that explains the piece best: the tilted fit when there is one, else the
+        face-lying pose. Planners and the summary use this one."""
+        return self.pose if self.tilted_pose is None else self.tilted_pose
 
     @property
     def contour(self) -> np.ndarray:
@@ -100,10 +106,12 @@ class ScenePiece:
         return max(self.contours, key=lambda c: cv2.contourArea(c))
 
     def block(self) -> dict:
-        """The perceived piece in the run summary's BLOCK form (DESIGN §5)."""
+        """The perceived piece (its `fitted_pose`) in the run summary's BLOCK form
+        (DESIGN §5)."""
+        pose = self.fitted_pose
         return {"piece": self.letter,
-                "quaternion": [round(float(v), 6) for v in quaternion_xyzw(self.pose.rotation)],
-                "cubes": np.round(self.pose.cube_centres_m, 6).tolist()}
+                "quaternion": [round(float(v), 6) for v in quaternion_xyzw(pose.rotation)],
+                "cubes": np.round(pose.cube_centres_m, 6).tolist()}
 
 
 @dataclass
@@ -171,8 +179,9 @@ class Scene:
         return resting_on_unseen({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
 
     def to_json(self) -> dict:
-        """JSON-ready summary: pieces with their pose, clusters, isolated, contacts with the
-        3-D (and pixel) push arrows, missing letters."""
+        """JSON-ready summary: pieces with their pose (and, for a tilted piece, `tilted_fit`:
+        the free fit's origin, quaternion, cubes and explained share, or None), clusters,
+        isolated, contacts with the 3-D (and pixel) push arrows, missing letters."""
         def vec(a: np.ndarray, nd: int = 5) -> list[float]:
             return [round(float(v), nd) for v in np.asarray(a).ravel()]
 
@@ -186,6 +195,13 @@ class Scene:
                 "base_level": pose.base_level, "confidence": round(p.confidence, 3),
                 "explained": round(pose.explained, 3),
                 "truncated": p.truncated, "cubes": [vec(c) for c in pose.cube_centres_m]})
+            fit = p.tilted_pose
+            if p.letter in self.tilted:
+                pieces[-1]["tilted_fit"] = None if fit is None else {
+                    "origin": vec(fit.origin_m),
+                    "quaternion": vec(quaternion_xyzw(fit.rotation), 6),
+                    "cubes": [vec(c) for c in fit.cube_centres_m],
+                    "explained": round(fit.explained, 3)}
         contacts = []
         for c in self.contacts:
             a = c.arrow
@@ -329,8 +345,10 @@ def perceive(frame: Frame, cfg: CellConfig,
             fp = complete_footprint(fp, grid, cubes, pose.rotation, cube,
                                     params.completion_shrink_m)
             footprints[letter] = fp
+        tilted = fit_tilted_pose(frame, seg, letter, pose, table_z, params.tilted) \
+            if params.tilted is not None and pose.explained < TILTED_EXPLAINED else None
         pieces[letter] = ScenePiece(letter, mask.mask, mask.contours, fp.points_m.mean(axis=0),
-                                    pose, pose.confidence, fp, mask.touches_border)
+                                    pose, pose.confidence, fp, mask.touches_border, tilted)
     t3 = time.perf_counter()
     result: ContactResult = find_contacts(grid, {k: footprints[k] for k in pieces}, clearance)
     t4 = time.perf_counter()
