@@ -39,6 +39,7 @@ class FakePiece:
     mask: np.ndarray = field(default_factory=lambda: np.zeros((8, 8), bool))
     contours: list = field(default_factory=list)
     explained: float = 1.0  # share of its depth the pose explains (vision's PiecePose)
+    tilted_pose: SimpleNamespace | None = None  # vision's free fit of a tilted piece
 
     @property
     def centroid_m(self) -> np.ndarray:
@@ -50,6 +51,11 @@ class FakePiece:
         """The toy piece's pose: one cube at its position."""
         return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3),
                                explained=self.explained)
+
+    @property
+    def fitted_pose(self) -> SimpleNamespace:
+        """The free fit when there is one, else the pose (as vision's ScenePiece)."""
+        return self.pose if self.tilted_pose is None else self.tilted_pose
 
     def block(self) -> dict:
         """The piece as one cube (BLOCK form)."""

@@ -19,7 +19,8 @@ from soma_bt.planning.virtual_world import (
     swept_xy,
 )
 from soma_bt.soma.distance import isolated, pairwise_distances
-from soma_bt.soma.formation import load_formation
+from soma_bt.soma.formation import load_formation, matrix_from_quaternion_xyzw
+from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.scene import perceive
 
 CFG = CellConfig()
@@ -37,6 +38,32 @@ def cell_with(cfg: CellConfig, placements: list[tuple[str, float, float, float]]
     cell = SimCell(cfg, None, seed=seed)
     for letter, x, y, yaw in placements:
         cell.world.add_piece(letter, np.array([x, y, S / 2]), yaw_quat(yaw))
+    cell.world.settle(1.0)
+    return cell
+
+
+ON_EDGES_QUAT = {
+    "P-hub": np.array([0.514483, -0.484709, 0.707048, -0.021179]),
+    "P-side": np.array([0.856939, 0.345277, 0.354901, -0.143122]),
+    "B": np.array([-0.440961, 0.811869, 0.182624, 0.336259]),
+}
+"""Pieces left standing on two cube edges by campaign runs (c007004, gap 0): P with its hub's
+neighbours down on random-7-s59, P with a raised neighbour on random-7-s81, B on
+random-7-s81."""
+
+
+def on_edges_cell(cfg: CellConfig, letter: str, quat_xyzw: np.ndarray, xy: tuple[float, float],
+                  seed: int = 0) -> SimCell:
+    """A simulated cell with one piece in a given (tilted) attitude, its centre of mass over
+    (x, y), its lowest corner on the table, settled (set-up only)."""
+    cell = SimCell(cfg, None, seed=seed)
+    pitch = S + 0.0005
+    rot = matrix_from_quaternion_xyzw(quat_xyzw)
+    offsets = (PIECES[letter].cells * pitch) @ rot.T
+    corners = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]) * S / 2
+    lowest = float((offsets[:, None, :] + corners @ rot.T)[..., 2].min())
+    origin = np.array([*(np.asarray(xy) - offsets[:, :2].mean(axis=0)), 1e-4 - lowest])
+    cell.world.add_piece(letter, origin, np.asarray(quat_xyzw, float), pitch_m=pitch)
     cell.world.settle(1.0)
     return cell
 

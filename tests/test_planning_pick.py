@@ -6,16 +6,27 @@ import math
 
 import numpy as np
 import pytest
-from test_planning_helpers import CFG, S, cell_with, formation_cell, perceived
+from test_planning_helpers import (
+    CFG,
+    ON_EDGES_QUAT,
+    S,
+    cell_with,
+    formation_cell,
+    on_edges_cell,
+    perceived,
+)
 
 from soma_bt.planning.pick import (
+    edge_grasp_candidates,
     finger_clearance,
     grasp_candidates,
+    lies_on_a_face,
     order_picks,
     place_position,
     plan_pick,
 )
-from soma_bt.planning.virtual_world import perceived_pieces
+from soma_bt.planning.virtual_world import PerceivedPiece, perceived_pieces
+from soma_bt.soma.formation import matrix_from_quaternion_xyzw
 
 
 def test_grasp_is_across_one_cube_and_near_the_centre_of_mass():
@@ -117,5 +128,41 @@ def test_planned_grasps_of_scattered_pieces_hold(letter):
         assert plan is not None
         m = cell.pick(letter, plan.grasp_m, plan.yaw_rad, plan.opening_m)
         assert m.run().value == "SUCCEEDED", m.error
+    finally:
+        cell.close()
+
+
+def test_a_piece_on_its_edges_is_grasped_across_its_level_axis():
+    rot = matrix_from_quaternion_xyzw(ON_EDGES_QUAT["P-hub"])
+    tilted = PerceivedPiece("P", np.array([0.0, 0.44, 0.018]), rot, S)
+    flat = PerceivedPiece("P", np.array([0.0, 0.44, S / 2]), np.eye(3), S)
+    assert lies_on_a_face(flat) and not lies_on_a_face(tilted)
+    level = rot[:2, 2] / np.linalg.norm(rot[:2, 2])        # canonical z lies level here
+    assert abs(rot[2, 2]) < 0.05
+    cands = grasp_candidates(tilted, CFG)
+    assert [c.centre_xy.tolist() for c in cands] == \
+        [c.centre_xy.tolist() for c in edge_grasp_candidates(tilted, CFG)]
+    # one grasp per line of cubes along z: the hub and its raised neighbour, and each foot
+    assert sorted(round(c.width_m, 4) for c in cands) == [S, S, 2 * S]
+    assert all(abs(abs(float(c.axis_xy @ level)) - 1.0) < 1e-9 for c in cands)
+    assert all(c.own_tolerance_m > 0 for c in cands)
+    # the pads reach the raised cube's face: their tops are above the piece
+    pad_z = CFG.gripper_geometry().pad_size_m[2]
+    assert all(c.fingertip_z_m + pad_z > tilted.top_m() for c in cands)
+
+
+@pytest.mark.parametrize("name", ["P-hub", "P-side"])
+def test_a_p_standing_on_two_edges_is_picked_and_placed(name):
+    cell = on_edges_cell(CFG, "P", ON_EDGES_QUAT[name], (0.02, 0.44))
+    try:
+        scene = perceived(cell)
+        assert scene.tilted == ["P"] and scene.piece("P").tilted_pose is not None
+        plan = plan_pick(scene, "P", CFG)
+        assert plan is not None
+        assert 2 * S < plan.opening_m <= 2 * S + 0.02          # across hub and neighbour
+        m = cell.pick("P", plan.grasp_m, plan.yaw_rad, plan.opening_m)
+        assert m.run().value == "SUCCEEDED", m.error
+        assert cell.place().run().value == "SUCCEEDED"
+        assert cell.picked == ["P"] and cell.true_blocks() == []
     finally:
         cell.close()

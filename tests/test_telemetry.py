@@ -4,6 +4,7 @@ summary has the contract's fields."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -68,15 +69,19 @@ def test_recorder_warns_of_pieces_whose_pose_explains_too_little(tmp_path: Path)
     scene = perceive_positions({"T": np.array([0.0, 0.4, 0.0125]),
                                 "V": np.array([0.2, 0.4, 0.0125])})
     scene.pieces[0].explained = 0.22
-    assert scene.tilted == ["T"]
+    scene.pieces[1].explained = 0.31
+    scene.pieces[1].tilted_pose = SimpleNamespace(explained=0.97)    # vision fitted it freely
+    assert scene.tilted == ["T", "V"]
     rec = Recorder(tmp_path / "r.rrd", CellConfig())
     rec.set_time(1, 0.5)
     rec.log_scene(scene)
     rec.close()
     texts = log_texts(tmp_path / "r.rrd")
     assert [t for t in texts if t.startswith("vision:")] == [
-        "vision: T lies on no face (standing on an edge or leaning): its pose explains 22 % of "
-        "its depth and may be a cube off"]
+        "vision: T lies on no face (standing on an edge or leaning): its face-lying pose "
+        "explains 22 % of its depth; no free pose explains it: it may be a cube off",
+        "vision: V lies on no face (standing on an edge or leaning): its face-lying pose "
+        "explains 31 % of its depth; fitted on its edges, its free pose explains 97 %"]
 
 
 def test_recorder_logs_a_leafs_note(tmp_path: Path) -> None:

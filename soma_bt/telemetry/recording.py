@@ -256,10 +256,13 @@ class Recorder:
         if blocks:
             self.log_blocks("perceived", blocks)
         for letter in scene.tilted:
-            explained = by_letter[letter].pose.explained
+            piece = by_letter[letter]
+            fit = getattr(piece, "tilted_pose", None)
+            found = (f"; fitted on its edges, its free pose explains {100 * fit.explained:.0f} %"
+                     if fit is not None else "; no free pose explains it: it may be a cube off")
             self.text(f"vision: {letter} lies on no face (standing on an edge or leaning): its "
-                      f"pose explains {100 * explained:.0f} % of its depth and may be a cube off",
-                      "WARN")
+                      f"face-lying pose explains {100 * piece.pose.explained:.0f} % of its depth"
+                      f"{found}", "WARN")
 
     def log_scatter_plan(self, plan: Any) -> None:
         """The planned strike, the strikes considered and the virtual world's rest state."""
