@@ -21,6 +21,7 @@ from test_planning_helpers import (
 from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
+from soma_bt.planning.pick import plan_pick
 from soma_bt.planning.push import (
     PushDecision,
     PushOptions,
@@ -414,8 +415,10 @@ def test_a_crowded_tilted_piece_is_pushed_until_it_has_room():
 def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
     # the arch in the workspace's corner, L 31 mm from it along the near edge and Z 43 mm
     # beyond it: V has no push of its own, so L is slid away from it and V is left alone.
-    # (L turns as it goes and falls short of the planned room: the look after it shows that,
-    # and the tree's second push for V makes it up.)
+    # L turns as it goes and falls short of the planned room; the look after each push shows
+    # that. With V's free fit (vision.tilted) the pads may no longer come down in the 37 mm
+    # between V and L, so the second push comes from the side and gains less: as the tree
+    # does after two pushes, V is then picked as it lies, by the grasp planned on its fit.
     lo = np.asarray(CFG.workspace.min_m)
     cell = SimCell(CFG, None, seed=0)
     try:
@@ -428,7 +431,8 @@ def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
         scene = perceived(cell)
         assert scene.tilted == ["V"] and "V" in scene.isolated
         target = CFG.task.clearance_m + PushOptions().tilted_margin_m
-        assert pairwise_distances(cell.world.geometries())[("L", "V")] < target
+        room = [pairwise_distances(cell.world.geometries())[("L", "V")]]
+        assert room[0] < target
         v_before = cell.world.cube_centres("V")
         for _ in range(2):             # as the tree does: push, look, at most twice for V
             if tilted_room_m(scene, "V") >= target:
@@ -438,8 +442,14 @@ def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
             motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
             assert motion.run() is MotionStatus.SUCCEEDED, motion.error
             cell.world.settle(1.0)
+            assert cell.move_to_scan().run() is MotionStatus.SUCCEEDED
             scene = perceived(cell)
-        assert pairwise_distances(cell.world.geometries())[("L", "V")] > target - 0.003
+            room.append(pairwise_distances(cell.world.geometries())[("L", "V")])
+        assert room[1] > room[0] + 0.004 and room[-1] >= room[1]
         assert np.abs(cell.world.cube_centres("V") - v_before).max() < 0.002
+        pick = plan_pick(scene, "V", CFG)
+        assert pick is not None
+        motion = cell.pick("V", pick.grasp_m, pick.yaw_rad, pick.opening_m)
+        assert motion.run() is MotionStatus.SUCCEEDED, motion.error
     finally:
         cell.close()
