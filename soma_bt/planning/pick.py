@@ -35,6 +35,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.planning.plans import PickPlan
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
+    perceived_piece,
     perceived_pieces,
     polygon_distance,
     rectangle_xy,
@@ -256,10 +257,8 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
     others = [pc for pc in pieces if pc.letter != letter]
     valid = _valid_grasps(piece, others, cfg, margin_m)
     if not valid and not lies_on_a_face(piece):
-        face = scene.piece(letter).pose
-        piece = PerceivedPiece(letter, np.asarray(face.origin_m, float),
-                               np.asarray(face.rotation, float), float(face.cube_size_m),
-                               piece.confidence)
+        sp = scene.piece(letter)
+        piece = perceived_piece(sp, sp.pose)
         valid = _valid_grasps(piece, others, cfg, margin_m)
     if not valid:
         return None

@@ -69,7 +69,8 @@ from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.distance import PieceGeometry, clusters, isolated, pairwise_distances
 from soma_bt.soma.pieces import PIECES
-from soma_bt.vision.scene import Scene
+from soma_bt.vision.poses import PiecePose
+from soma_bt.vision.scene import Scene, ScenePiece
 
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
 PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
@@ -177,13 +178,15 @@ class PerceivedContact:
 def perceived_pieces(scene: Scene) -> list[PerceivedPiece]:
     """The pieces of a vision `Scene` as planner pieces (missing pieces are simply absent), each
     in its `fitted_pose` (a piece standing on its edges in its free fit, when it has one)."""
-    out = []
-    for sp in scene.pieces:
-        pose = sp.fitted_pose
-        out.append(PerceivedPiece(sp.letter, np.asarray(pose.origin_m, float),
-                                  np.asarray(pose.rotation, float), float(pose.cube_size_m),
-                                  float(sp.confidence)))
-    return out
+    return [perceived_piece(sp) for sp in scene.pieces]
+
+
+def perceived_piece(sp: ScenePiece, pose: PiecePose | None = None) -> PerceivedPiece:
+    """One perceived piece as a planner piece, in `pose` (default: its `fitted_pose`)."""
+    pose = sp.fitted_pose if pose is None else pose
+    return PerceivedPiece(sp.letter, np.asarray(pose.origin_m, float),
+                          np.asarray(pose.rotation, float), float(pose.cube_size_m),
+                          float(sp.confidence))
 
 
 def perceived_contacts(scene: Scene) -> list[PerceivedContact]:

@@ -166,7 +166,8 @@ def _make_candidates(letter: str) -> tuple[_Candidate, ...]:
 _CANDIDATES = MappingProxyType({k: _make_candidates(k) for k in LETTERS})
 
 
-def _rot_z(angle_rad: float) -> np.ndarray:
+def rot_z(angle_rad: float) -> np.ndarray:
+    """Rotation (3x3) by `angle_rad` about the vertical."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -441,7 +442,7 @@ def _render_score(frame: Frame, uv_in: np.ndarray, d_in: np.ndarray, uv_out: np.
 
 
 def render_pixels(frame: Frame, piece: PieceMask, labels: np.ndarray, pad_px: int,
-                   step: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                  step: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixels (every `step`-th row and column) of the piece's mask and of the rest of its
     bounding box padded by `pad_px`, with their depths, for `_render_score`."""
     height, width = labels.shape
@@ -503,7 +504,7 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
     hyps = _match(top, contra, free, (na, nc), letter, params)
     if not hyps:
         return None
-    rot_yaw = _rot_z(yaw)
+    rot_yaw = rot_z(yaw)
 
     def realise(hyp: _Hypothesis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rotation = rot_yaw @ hyp.cand.rotation.astype(float)

@@ -31,7 +31,13 @@ from scipy.spatial.transform import Rotation
 
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import PIECES, ROTATIONS
-from soma_bt.vision.poses import TILTED_EXPLAINED, PiecePose, render_depth, render_pixels
+from soma_bt.vision.poses import (
+    TILTED_EXPLAINED,
+    PiecePose,
+    render_depth,
+    render_pixels,
+    rot_z,
+)
 from soma_bt.vision.segmentation import Segmentation
 
 
@@ -67,11 +73,6 @@ def _tilted_attitudes(letter: str) -> list[np.ndarray]:
         seen.add(key)
         out.append(rot)
     return out
-
-
-def _rot_z(angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _corner_offsets(cube_m: float) -> np.ndarray:
@@ -154,11 +155,10 @@ def fit_tilted_pose(frame: Frame, seg: Segmentation, letter: str, rest_pose: Pie
     corners = _corner_offsets(cube)
     for attitude in _tilted_attitudes(letter):
         for k in range(params.yaws):
-            rot = _rot_z(yaw0 + k * 2 * math.pi / params.yaws) @ attitude
+            rot = rot_z(yaw0 + k * 2 * math.pi / params.yaws) @ attitude
             centres = problem.offsets_m @ rot.T
             lowest = float((centres[:, None, :] + corners @ rot.T)[..., 2].min())
-            shift = np.array([*(centre_xy - centres[:, :2].mean(axis=0)), table_z_m - lowest])
-            origin = shift
+            origin = np.array([*(centre_xy - centres[:, :2].mean(axis=0)), table_z_m - lowest])
             starts.append((problem.cost(origin, rot), origin, rot))
     starts.append((problem.cost(rest_pose.origin_m, rest_pose.rotation),
                    np.asarray(rest_pose.origin_m, float), np.asarray(rest_pose.rotation, float)))
@@ -166,9 +166,9 @@ def fit_tilted_pose(frame: Frame, seg: Segmentation, letter: str, rest_pose: Pie
 
     scale = params.scale_fraction * cube
     best: tuple[float, np.ndarray, np.ndarray] | None = None
+    mean_offset = problem.offsets_m.mean(axis=0)
     for _, origin0, rot0 in starts[:params.refined]:
         com0 = problem.centres(origin0, rot0).mean(axis=0)
-        mean_offset = problem.offsets_m.mean(axis=0)
 
         def pose(x: np.ndarray, rot0: np.ndarray = rot0, com0: np.ndarray = com0,
                  mean_offset: np.ndarray = mean_offset) -> tuple[np.ndarray, np.ndarray]:
