@@ -24,6 +24,7 @@ from soma_bt.planning.virtual_world import (
     perceived_pieces,
 )
 from soma_bt.planning.workers import RolloutWorkers
+from soma_bt.soma.distance import clusters, geometry_from_block
 
 SHIPPED = ["three-a", "three-b", "three-c", "four-a", "four-b", "four-c"]
 
@@ -58,7 +59,7 @@ def test_candidates_reach_their_piece_first_and_the_baseline_has_max_impulse():
 
 def test_outcome_value_prefers_isolation_and_punishes_losses():
     def result(iso: list[str], lost: list[str], gap: float) -> RolloutResult:
-        return RolloutResult(None, [], gap, iso, lost)
+        return RolloutResult(None, [], gap, lost, groups=[[k] for k in iso])
 
     a = outcome_value(result(["A", "B", "C"], [], 0.03), 3, 0.03)
     b = outcome_value(result(["A"], [], 0.001), 3, 0.03)
@@ -70,8 +71,7 @@ def test_a_seven_piece_strike_is_valued_by_the_groups_it_leaves():
     # after a 7-piece strike every group of n pieces takes n - 1 pushes: four groups with one
     # piece isolated beat two groups with one isolated, which the isolated count alone ties
     def result(groups: list[list[str]], lost: list[str] = ()) -> RolloutResult:
-        iso = sorted(g[0] for g in groups if len(g) == 1)
-        return RolloutResult(None, [], 0.0, iso, list(lost), groups=groups)
+        return RolloutResult(None, [], 0.0, list(lost), groups=groups)
 
     four = outcome_value(result([["A", "B"], ["L", "P"], ["T", "V"], ["Z"]]), 7, 0.03)
     two = outcome_value(result([["A", "B", "L", "P", "T", "V"], ["Z"]]), 7, 0.03)
@@ -98,11 +98,15 @@ def test_plan_is_safe_reachable_and_explained(pool):
         strike = Strike(plan.piece, plan.contact_point_m, plan.direction, plan.speed_mps)
         assert check_strike_envelope(strike, CFG) is None
         assert plan.predicted_blocks and plan.planning_time_s > 0
-        # the predicted groups hold every piece not lost once; their singletons are isolated
+        # the predicted groups hold every piece not lost once, and are the clusters of the
+        # predicted blocks at the clearance
         groups = plan.predicted_groups
         assert sorted(k for g in groups for k in g) == sorted(
             p.letter for p in scene.pieces if p.letter not in plan.predicted_lost)
-        assert sorted(g[0] for g in groups if len(g) == 1) == sorted(plan.predicted_isolated)
+        at_rest = [geometry_from_block(b, CFG.task.cube_size_m) for b in plan.predicted_blocks
+                   if b["piece"] not in plan.predicted_lost]
+        assert sorted(map(sorted, clusters(at_rest, CFG.task.clearance_m))) == sorted(
+            map(sorted, groups))
         assert any(d["chosen"] for d in plan.candidates)
         assert any(d["baseline"] for d in plan.candidates)
         # the same scene, the same plan: rollouts are deterministic in any worker

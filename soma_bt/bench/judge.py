@@ -15,7 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from soma_bt.soma.distance import PieceGeometry, clusters, geometry_from_block, piece_distance
+from soma_bt.soma.distance import (
+    PieceGeometry,
+    clusters,
+    geometry_from_block,
+    piece_distance,
+    singletons,
+)
 
 SCATTER_ONLY_TREES = ("scatter_once",)
 
@@ -77,7 +83,7 @@ def after_scatter_groups(summary: dict[str, Any]) -> list[list[str]] | None:
 
 
 def _singles(groups: list[list[str]] | None) -> list[str] | None:
-    return None if groups is None else sorted(g[0] for g in groups if len(g) == 1)
+    return None if groups is None else singletons(groups)
 
 
 def _inside(block: dict, lo: np.ndarray, hi: np.ndarray) -> bool:

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from soma_bt.soma.distance import singletons
+
 
 @dataclass
 class ScatterPlan:
@@ -16,7 +18,6 @@ class ScatterPlan:
     direction: np.ndarray           # (3,) horizontal unit vector of the strike
     speed_mps: float                # TCP speed at contact
     predicted_min_gap_m: float      # smallest predicted piece-to-piece distance at rest
-    predicted_isolated: list[str] = field(default_factory=list)
     predicted_lost: list[str] = field(default_factory=list)
     rollouts: int = 0               # virtual-world simulations run to decide
     planning_time_s: float = 0.0    # wall-clock seconds spent deciding
@@ -24,6 +25,11 @@ class ScatterPlan:
     candidates: list[dict] = field(default_factory=list)        # other strikes considered
     predicted_groups: list[list[str]] = field(default_factory=list)  # clusters at rest, the
     # isolated pieces as groups of one (what the planner valued on 6-7 pieces)
+
+    @property
+    def predicted_isolated(self) -> list[str]:
+        """The pieces predicted isolated at rest (the groups of one), sorted."""
+        return singletons(self.predicted_groups)
 
 
 @dataclass

@@ -555,7 +555,7 @@ def _across_hypotheses(found: list[tuple[ScatterPlan, tuple, list[RolloutResult]
                        contact_point_m=np.asarray(r.strike.contact_point_m, float),
                        direction=np.asarray(r.strike.direction, float),
                        speed_mps=float(r.strike.speed_mps), predicted_min_gap_m=r.min_gap_m,
-                       predicted_isolated=list(r.isolated), predicted_lost=list(r.lost),
+                       predicted_lost=list(r.lost),
                        predicted_blocks=r.blocks, predicted_groups=list(r.groups))
     rollouts = sum(f[0].rollouts for f in found if f is not None) + len(jobs)
     return replace(plan, rollouts=rollouts, planning_time_s=time.perf_counter() - start)
@@ -743,7 +743,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         described.append(d)
     plan = ScatterPlan(best.strike.piece, np.asarray(best.strike.contact_point_m, float),
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
-                       float(best.min_gap_m), list(best.isolated), list(best.lost), used,
+                       float(best.min_gap_m), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described,
                        list(best.groups))
     others = [a.result for a in sorted(arms, key=lambda a: a.key(), reverse=True)

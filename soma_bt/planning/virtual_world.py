@@ -67,7 +67,13 @@ from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
-from soma_bt.soma.distance import PieceGeometry, clusters, isolated, pairwise_distances
+from soma_bt.soma.distance import (
+    PieceGeometry,
+    clusters,
+    isolated,
+    pairwise_distances,
+    singletons,
+)
 from soma_bt.soma.pieces import PIECES
 from soma_bt.vision.poses import PiecePose
 from soma_bt.vision.scene import Scene, ScenePiece
@@ -342,7 +348,6 @@ class RolloutResult:
     strike: Strike
     blocks: list[dict]
     min_gap_m: float
-    isolated: list[str]
     lost: list[str]
     contact_piece: str | None = None     # the piece the gripper touched first
     contact_speed_mps: float | None = None
@@ -359,6 +364,11 @@ class RolloutResult:
     def ok(self) -> bool:
         """True when the strike ran."""
         return self.error is None
+
+    @property
+    def isolated(self) -> list[str]:
+        """The pieces isolated at rest (the groups of one), sorted."""
+        return singletons(self.groups)
 
 
 @dataclass(frozen=True)
@@ -537,7 +547,7 @@ class VirtualWorld:
         t0 = world.sim_time_s
         plan = self.plan(strike)
         if isinstance(plan, str):
-            return RolloutResult(strike, [], 0.0, [], [], error=plan, tag=tag)
+            return RolloutResult(strike, [], 0.0, [], error=plan, tag=tag)
         contact: dict[str, Any] = {}
         if mode == "full":
             path = strike.path(self.cfg)
@@ -546,7 +556,7 @@ class VirtualWorld:
                               path.retract_m)
             m.run()
             if m.error:
-                return RolloutResult(strike, [], 0.0, [], [], error=m.error, tag=tag)
+                return RolloutResult(strike, [], 0.0, [], error=m.error, tag=tag)
             contact = {"piece": m.result.get("contact_piece"),
                        "speed": m.result.get("contact_speed_mps")}
             rest = self._until_rest(t0 + max_time_s + m.robot_time_s)
@@ -694,8 +704,7 @@ class VirtualWorld:
         clearance = self.cfg.task.clearance_m
         groups = clusters(geoms, clearance, dists)
         return RolloutResult(
-            strike, world.blocks(), min(dists.values()) if dists else math.inf,
-            sorted(g[0] for g in groups if len(g) == 1),
-            sorted(lost), contact.get("piece"), contact.get("speed"), rest,
+            strike, world.blocks(), min(dists.values()) if dists else math.inf, sorted(lost),
+            contact.get("piece"), contact.get("speed"), rest,
             world.sim_time_s - t0, int(round((world.sim_time_s - t0) / world.dt_s)),
             time.perf_counter() - t_wall, None, tag, groups)

@@ -54,7 +54,7 @@ class RolloutJob:
 
     def failed(self, error: str) -> RolloutResult:
         """The result of a rollout that could not run."""
-        return RolloutResult(self.strike, [], 0.0, [], [], error=error, tag=self.tag)
+        return RolloutResult(self.strike, [], 0.0, [], error=error, tag=self.tag)
 
 
 @dataclass(frozen=True)

@@ -164,4 +164,9 @@ def isolated(pieces: list[PieceGeometry], clearance_m: float,
              distances: dict[tuple[str, str], float] | None = None) -> list[str]:
     """Letters of the pieces at least `clearance_m` from every other piece (`distances` as
     for `clusters`)."""
-    return sorted(g[0] for g in clusters(pieces, clearance_m, distances) if len(g) == 1)
+    return singletons(clusters(pieces, clearance_m, distances))
+
+
+def singletons(groups: list[list[str]]) -> list[str]:
+    """The letters of the groups of one (the isolated pieces of `clusters`), sorted."""
+    return sorted(g[0] for g in groups if len(g) == 1)

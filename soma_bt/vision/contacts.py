@@ -29,7 +29,7 @@ from itertools import combinations
 import cv2
 import numpy as np
 
-from soma_bt.soma.distance import group
+from soma_bt.soma.distance import group, singletons
 from soma_bt.vision.raster import Footprint, TableGrid
 
 
@@ -151,7 +151,7 @@ def find_contacts(grid: TableGrid, footprints: dict[str, Footprint],
         if hit is not None:
             result.overlaps.append(Overlap((a, b), *hit))
     result.clusters = group(sorted(footprints), [o.pair for o in result.overlaps])
-    result.isolated = sorted(g[0] for g in result.clusters if len(g) == 1)
+    result.isolated = singletons(result.clusters)
     return result
 
 

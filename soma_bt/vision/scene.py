@@ -22,7 +22,7 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
-from soma_bt.soma.distance import group
+from soma_bt.soma.distance import group, singletons
 from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.arrows import PushArrow, push_arrow
 from soma_bt.vision.contacts import (
@@ -163,7 +163,7 @@ class Scene:
         groups = group(sorted(p.letter for p in pieces), [c.pair for c in contacts])
         return replace(self, pieces=pieces, contacts=contacts,
                        clusters=[g for g in groups if len(g) > 1],
-                       isolated=sorted(g[0] for g in groups if len(g) == 1),
+                       isolated=singletons(groups),
                        missing=[k for k in self.missing if k not in gone])
 
     @property
@@ -373,6 +373,6 @@ def perceive(frame: Frame, cfg: CellConfig,
     groups = group(letters, [c.pair for c in contacts])
     ordered = [pieces[k] for k in LETTERS if k in pieces]
     return Scene(frame, ordered, contacts, [g for g in groups if len(g) > 1],
-                 sorted(g[0] for g in groups if len(g) == 1),
+                 singletons(groups),
                  [k for k in LETTERS if k not in pieces], grid, result.radius_cells, clearance,
                  timings)
