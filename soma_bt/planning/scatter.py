@@ -46,11 +46,11 @@
    singulated only in its own world, and not in the cell.
 
 All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the
-rollout budget (`effective_options`: 18 for 6-7 pieces) keeps a decision near 2 s on this
-machine. Up to four pieces the search is longer, and a second, wider one follows when the
-first finds no safe singulating strike (`widened_options`). The outcome of a strike on a
-packed formation is chaotic (sub-millimetre differences change which pieces separate): see
-benchmarks/planning.py.
+rollout budget (`effective_options`: 36 for 6-7 pieces) keeps a 7-piece decision near 3 s on
+2 cores (benchmarks/planning.py). Up to four pieces the search is longer, and a second,
+wider one follows when the first finds no safe singulating strike (`widened_options`). The
+outcome of a strike on a packed formation is chaotic (sub-millimetre differences change which
+pieces separate): see benchmarks/planning.py.
 """
 
 from __future__ import annotations
