@@ -87,7 +87,8 @@ LOSS_SPEED_MARGIN = 0.9  # a strike within 10 % of a speed that lost a piece cou
 
 @dataclass
 class ScatterOptions:
-    """Knobs of the scatter planner (defaults tuned for <= 2 s per decision on 2 cores)."""
+    """Knobs of the scatter planner (the budgets of `effective_options`: about 3 s per 7-piece
+    decision on 2 cores, 4-5 s per 3-4-piece one)."""
 
     margin_m: float = 0.01            # desired gap = clearance + margin
     directions: int = 16              # strike directions tried around the formation
