@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from soma_bt.bench.judge import judge
+from soma_bt.processes import main_script_hidden
 from soma_bt.soma.formation import (
     FormationError,
     load_formation,
@@ -573,7 +574,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
         parent, child = mp.Pipe()
         proc = mp.Process(target=worker_main, args=(next_id, child, settings), daemon=False,
                           name=f"soma-bt-bench-{next_id}")
-        with _child_env(n_workers):
+        with _child_env(n_workers), main_script_hidden():
             proc.start()
         child.close()
         w = _Worker(next_id, proc, parent)

@@ -6,7 +6,8 @@ holds no pybullet client and no threads), so they are cheap to start and safe to
 process that logs to Rerun or runs its own simulator. Each job carries its `WorldSpec`; a
 worker keeps the last few worlds it built (keyed by the spec's content hash), so consecutive
 rollouts of one decision rebuild only the pieces. pybullet DIRECT is deterministic: a job gives
-the same result in any worker and in-process.
+the same result in any worker and in-process. Workers start without the caller's main script
+(`main_script_hidden`): a user's script without the `__main__` guard is not run again in them.
 
 Jobs: `RolloutJob` (a scatter strike, `VirtualWorld.rollout`) and `PushJob` (a push,
 `VirtualWorld.rollout_push`). With `n_workers=0` the pool runs the jobs in the calling process
@@ -33,6 +34,7 @@ from soma_bt.planning.virtual_world import (
     VirtualWorld,
     WorldSpec,
 )
+from soma_bt.processes import main_script_hidden
 
 _PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
 CACHE_WORLDS = 10   # virtual worlds a worker keeps (a decision's scene and its samples)
@@ -148,7 +150,8 @@ class RolloutWorkers:
                 for _ in range(self.n_workers):
                     ours, theirs = ctx.Pipe()
                     proc = ctx.Process(target=_worker_main, args=(theirs,), daemon=True)
-                    proc.start()
+                    with main_script_hidden():
+                        proc.start()
                     theirs.close()
                     self._procs.append(proc)
                     self._conns.append(ours)
@@ -168,8 +171,7 @@ class RolloutWorkers:
 
     def run(self, jobs: Sequence[Job]) -> list[Result]:
         """Run the jobs (in parallel when there are workers); results in job order. If a
-        worker process cannot run (e.g. a main script without the `__main__` guard that
-        process pools need), the pool falls back to running in this process."""
+        worker process cannot run, the pool falls back to running in this process."""
         start = time.perf_counter()
         results: list[Result | None] = [None] * len(jobs)
         if self._conns:
