@@ -33,3 +33,14 @@ def test_console_script_entry_point_runs():
     proc = subprocess.run([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "seven-a" in proc.stdout
+
+
+def test_output_piped_into_a_reader_that_stops_early_is_no_crash():
+    # `soma-bt tree show hybrid | head -1`: the reader closes the pipe before the command
+    # writes; the command must end quietly, not with a BrokenPipeError traceback.
+    proc = subprocess.Popen([sys.executable, "-m", "soma_bt.cli", "tree", "show", "hybrid"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert b"Traceback" not in err and b"BrokenPipeError" not in err, err.decode()
+    assert proc.returncode == 1
