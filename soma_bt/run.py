@@ -85,6 +85,7 @@ class RunOptions:
     backend: str = "sim"
     cell: Path | None = None
     params: Path | None = None
+    hsv: Path | None = None
     summary: Path | None = None
     recording: Path | None = None
     record: bool = True
@@ -119,6 +120,7 @@ class Inputs:
     tree_name: str
     params: PhysicalParams
     faults: FaultPlan | None = None
+    hsv: dict | None = None          # vision's colour ranges by letter (None: the built-in ones)
 
 
 def prepare(options: RunOptions) -> Inputs:
@@ -183,11 +185,19 @@ def prepare(options: RunOptions) -> Inputs:
                 params = load_params(options.params, params)
             except ParamsError as exc:
                 problems.append(str(exc))
+    hsv: dict | None = None
+    if options.hsv is not None:
+        from soma_bt.vision.segmentation import HsvFileError, load_hsv
+
+        try:
+            hsv = load_hsv(options.hsv)
+        except HsvFileError as exc:
+            problems.append(str(exc))
     if problems:
         raise InputError("\n".join(problems))
     assert cfg is not None and formation is not None and tree_file is not None
     assert params is not None
-    return Inputs(cfg, formation, tree_file, tree_file.stem, params, faults)
+    return Inputs(cfg, formation, tree_file, tree_file.stem, params, faults, hsv)
 
 
 def make_cell(backend: str, inputs: Inputs, seed: int) -> Cell:
@@ -358,7 +368,8 @@ def run(options: RunOptions, out: TextIO | None = None,
     record = RunRecord(tree=inputs.tree_name, backend=cell.backend, formation=formation_label,
                        seed=options.seed,
                        recording=str(recording_path) if recording_path else None)
-    ctx = TaskContext(cell, params=inputs.params, expected=inputs.formation.letters)
+    ctx = TaskContext(cell, params=inputs.params, hsv=inputs.hsv,
+                      expected=inputs.formation.letters)
     injector = getattr(cell, "injector", None)
     if injector is not None:     # injected faults show in the progress lines and the recording
         injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
@@ -493,6 +504,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=BACKENDS, default="sim")
     p.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
     p.add_argument("--params", type=Path, help="estimated physical parameters (TOML)")
+    p.add_argument("--hsv", type=Path, help="the pieces' colour ranges (TOML, from `soma-bt "
+                   "vision calibrate`; default: the built-in ranges)")
     p.add_argument("--summary", type=Path, help="summary JSON (default: beside the .rrd)")
     p.add_argument("--recording", type=Path, help="the .rrd to write (default: logs/<run>.rrd)")
     p.add_argument("--no-recording", action="store_true", help="write no .rrd")
@@ -521,9 +534,9 @@ def _run_command(args: argparse.Namespace) -> int:
     options = RunOptions(
         tree=args.tree, formation=None if args.random_pieces is not None else args.formation,
         random_pieces=args.random_pieces, seed=args.seed, gap=args.gap, backend=args.backend,
-        cell=args.cell, params=args.params, summary=args.summary, recording=args.recording,
-        record=not args.no_recording, images=not args.no_images, max_ticks=args.max_ticks,
-        progress=not args.quiet, inject=list(args.inject))
+        cell=args.cell, params=args.params, hsv=args.hsv, summary=args.summary,
+        recording=args.recording, record=not args.no_recording, images=not args.no_images,
+        max_ticks=args.max_ticks, progress=not args.quiet, inject=list(args.inject))
     try:
         result = run(options)
     except InputError as exc:

@@ -200,6 +200,25 @@ def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
         run(RunOptions(tree=str(bad_tree), progress=False))
 
 
+def test_hsv_file_reaches_vision(tmp_path, capsys) -> None:
+    """`--hsv`: the calibrated colour ranges are the ones vision segments with (a range no
+    pixel of T falls in hides T), and a malformed file is refused before anything moves."""
+    hsv = tmp_path / "hsv.toml"
+    hsv.write_text("[T]\nh = [90, 90]\ns = [254, 255]\nv = [254, 255]\n")
+    result = run(RunOptions(tree="perceive", formation="three-a", hsv=hsv, log_dir=tmp_path,
+                            progress=False, images=False))
+    assert result.status == "SUCCESS"
+    assert result.context is not None and result.context.seen == {"V", "L"}
+    plain = run(RunOptions(tree="perceive", formation="three-a", log_dir=tmp_path,
+                           progress=False, images=False))
+    assert plain.context is not None and plain.context.seen == {"V", "L", "T"}
+    hsv.write_text("[T]\nh = [90]\n")
+    summary = tmp_path / "refused.json"
+    assert cli(["run", "--quiet", "--hsv", str(hsv), "--summary", str(summary)]) == 2
+    assert f"{hsv}: T.h: expected [lo, hi] integers" in capsys.readouterr().err
+    assert not summary.exists()
+
+
 def test_tree_show_and_check(tmp_path, capsys) -> None:
     assert cli(["tree", "show", "hybrid"]) == 0
     out = capsys.readouterr().out
