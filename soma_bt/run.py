@@ -520,7 +520,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "frame; @N-M = a range")
     p.set_defaults(func=_run_command)
 
-    tree = subparsers.add_parser("tree", help="behaviour tree files: show, check")
+    tree = subparsers.add_parser("tree", help="behaviour tree files: show, check, nodes")
     sub = tree.add_subparsers(dest="tree_command", required=True)
     show = sub.add_parser("show", help="print a tree as text")
     show.add_argument("tree", help="shipped tree name or tree file")
@@ -528,6 +528,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     check = sub.add_parser("check", help="validate tree files")
     check.add_argument("files", nargs="+")
     check.set_defaults(func=_check_command)
+    nodes = sub.add_parser("nodes", help="the node tags a tree file can use, with their ports "
+                                         "and parameters")
+    nodes.set_defaults(func=_nodes_command)
 
 
 def _run_command(args: argparse.Namespace) -> int:
@@ -555,6 +558,16 @@ def _show_command(args: argparse.Namespace) -> int:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
     print(render_tree(root))
+    return EXIT_SUCCESS
+
+
+def _nodes_command(args: argparse.Namespace) -> int:
+    from soma_bt.behaviours.registry import describe_nodes
+
+    print("tag                      kind      ports (in/out, blackboard type) and parameters=type")
+    print(describe_nodes())
+    print("and py_trees' Sequence, Selector/Fallback, Parallel, SubTree, SubTreePlus and "
+          "decorators by class name")
     return EXIT_SUCCESS
 
 

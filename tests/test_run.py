@@ -230,6 +230,10 @@ def test_tree_show_and_check(tmp_path, capsys) -> None:
     out = capsys.readouterr().out
     assert "hybrid: ok" in out and f"{bad}:3: missing subtree 'x'" in out
     assert cli(["tree", "show", str(bad)]) == 2
+    assert cli(["tree", "nodes"]) == 0
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines() if line}
+    assert "scene: in Scene" in rows["PlanPush"] and "push_plan: out PushPlan" in rows["PlanPush"]
+    assert "num_attempts=int" in rows["RetryUntilSuccessful"]
 
 
 BANNER = "pybullet build time"
@@ -252,6 +256,7 @@ def test_importing_pybullet_prints_its_banner_on_stderr() -> None:
 @pytest.mark.parametrize("argv", [
     ["tree", "check", "soma_bt/trees/hybrid.xml"],
     ["tree", "show", "hybrid"],
+    ["tree", "nodes"],
     ["formation", "list"],
     ["--help"],
 ])

@@ -117,7 +117,7 @@ def node_registry(ctx: TaskContext | None, extra: dict[str, Any] | None = None) 
 
 
 def describe_nodes() -> str:
-    """A table of the soma_bt and control nodes with their ports (for `tree show --nodes`)."""
+    """A table of the soma_bt and control nodes with their ports (`soma-bt tree nodes`)."""
     lines = []
     for tag, entry in {**SOMA_NODES, **CONTROL_NODES}.items():
         spec = spec_of(tag, entry)
