@@ -266,6 +266,22 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
     ('  <BehaviorTree ID="t">\n    <PickNearestIsolated scene="{scene}" max_attempts="twice"/>'
      '\n  </BehaviorTree>\n</root>\n', 4,
      "parameter 'max_attempts' of <PickNearestIsolated> takes int"),
+    # py_trees' parser reads any memory other than true/false as false
+    ('  <BehaviorTree ID="t">\n    <Sequence memory="yes">\n      <MoveHome/>\n'
+     '    </Sequence>\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'memory' of <Sequence> takes true or false, not 'yes'"),
+    # the parser cannot build these: refused by the check, not by a run's tree build
+    ('  <BehaviorTree ID="t">\n    <Parallel policy="success_on_selected">\n'
+     '      <MoveHome/>\n    </Parallel>\n  </BehaviorTree>\n</root>\n', 4,
+     "policy 'success_on_selected' of <Parallel> is not read by py_trees' parser"),
+    ('  <BehaviorTree ID="t">\n    <Sequence name="s">\n      <Sequence>\n'
+     '        <MoveHome name="home"/>\n      </Sequence>\n      <MoveHome name="home"/>\n'
+     '    </Sequence>\n  </BehaviorTree>\n</root>\n', 8, "two nodes would be named 's.home'"),
+    ('  <Include file="t.xml"/>\n  <BehaviorTree ID="t">\n    <MoveHome/>\n'
+     '  </BehaviorTree>\n</root>\n', 3, "'t.xml' includes the file being loaded"),
+    ('  <BehaviorTree ID="t">\n    <ReactiveSequence memory="true">\n      <MoveHome/>\n'
+     '    </ReactiveSequence>\n  </BehaviorTree>\n</root>\n', 4,
+     "py_trees' parser refuses it"),
 ])
 def test_bad_files_are_refused_with_file_line_reason(tmp_path: Path, body: str, line: int,
                                                      words: str) -> None:

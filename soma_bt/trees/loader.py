@@ -34,7 +34,8 @@ from soma_bt.behaviours.registry import NodeSpec, node_registry, spec_of, static
 SHIPPED_DIR = Path(__file__).resolve().parent
 _KEY = re.compile(r"^\{([A-Za-z_][A-Za-z0-9_./-]*)\}$")
 _SUBTREE_TAGS = ("subtree", "subtreeplus")
-_PARALLEL_POLICIES = ("success_on_all", "success_on_one", "success_on_selected")
+_PARALLEL_POLICIES = ("success_on_all", "success_on_one")   # success_on_selected: the parser
+                                                              # cannot say which children
 
 
 @dataclass
@@ -167,6 +168,8 @@ class _Checker:
         self.trees: dict[str, ET.Element] = {}
         self.main_doc_trees: list[str] = []
         self.main_root: ET.Element | None = None
+        self.main_path: Path | None = None
+        self.names: dict[str, ET.Element] = {}
         self.uses: dict[str, list[_Use]] = {}
         self._counter = 0
 
@@ -201,7 +204,7 @@ class _Checker:
         for elem in root.iter():
             self.where[id(elem)] = (name, lines.get(id(elem), 0))
         if main:
-            self.main_root = root
+            self.main_root, self.main_path = root, resolved
         if root.tag != "root":
             self.problem(root, f'the document element is <{root.tag}>; expected '
                                f'<root BTCPP_format="4">')
@@ -241,6 +244,12 @@ class _Checker:
         candidates = [Path(src)] if Path(src).is_absolute() else [d / src for d in dirs]
         for c in candidates:
             if c.is_file():
+                if c.resolve() == self.main_path:
+                    # py_trees' parser would read the main file's trees a second time and
+                    # refuse the file with an ID collision.
+                    self.problem(elem, f"'{src}' includes the file being loaded "
+                                       f"({self.main_path.name}): remove the include")
+                    return
                 self.load(c, visited)
                 return
         self.problem(elem, f"included file '{src}' not found (looked in "
@@ -379,9 +388,18 @@ class _Checker:
                     self.problem(elem, f"parameter '{attr}' of <{tag}> takes a value, not a "
                                        f"blackboard key")
                 elif tag.lower() == "parallel" and spec.cls is py_trees.composites.Parallel:
-                    if value not in _PARALLEL_POLICIES:
+                    if value == "success_on_selected":
+                        self.problem(elem, f"policy '{value}' of <{tag}> is not read by "
+                                           "py_trees' parser (it cannot say which children); "
+                                           f"use {' or '.join(_PARALLEL_POLICIES)}")
+                    elif value not in _PARALLEL_POLICIES:
                         self.problem(elem, f"policy '{value}' of <{tag}> must be one of "
                                            f"{', '.join(_PARALLEL_POLICIES)}")
+                elif (attr == "memory" and spec.cls is py_trees.composites.Sequence
+                      and tag not in self.registry and value.lower() not in ("true", "false")):
+                    # py_trees' parser reads any other word as false
+                    self.problem(elem, f"wrong type: parameter 'memory' of <{tag}> takes true "
+                                       f"or false, not '{value}'")
                 elif not _convertible(value, tp):
                     self.problem(elem, f"wrong type: parameter '{attr}' of <{tag}> takes "
                                        f"{_type_name(tp)}, not '{value}'")
@@ -468,6 +486,34 @@ class _Checker:
         for kid in elem:
             self.wire(kid, table, ns, stack)
 
+    def check_names(self, elem: ET.Element, prefix: str, anchor: ET.Element | None,
+                    stack: list[str]) -> None:
+        """Refuse two nodes py_trees' parser would give the same dotted name (it refuses the
+        tree). It names a node `prefix.name` when the node has a name, else something unique;
+        an unnamed parent passes its prefix on to its children, a SubTree adds its own name.
+        `anchor` is the SubTree of the main tree a node comes in by (reported instead)."""
+        if elem.tag.lower() in _SUBTREE_TAGS:
+            sid, name = elem.get("ID"), elem.get("name")
+            if not name or not sid or sid not in self.trees or sid in stack:
+                return    # an unnamed instance gets a unique name: all below it is unique
+            for kid in self.trees[sid]:
+                self.check_names(kid, f"{prefix}.{name}" if prefix else name,
+                                 anchor if anchor is not None else elem, stack + [sid])
+            return
+        name = elem.get("name")
+        if name:
+            full = f"{prefix}.{name}" if prefix else name
+            where = anchor if anchor is not None else elem
+            if full in self.names:
+                self.problem(where, f"two nodes would be named '{full}' (the other at "
+                                    f"{self.at(self.names[full])}): py_trees' parser needs "
+                                    "unique names; rename one, or name their parents apart")
+            else:
+                self.names[full] = where
+            prefix = full
+        for kid in elem:
+            self.check_names(kid, prefix, anchor, stack)
+
     @staticmethod
     def _resolve(key: str, table: dict[str, Any], ns: str) -> Any:
         if key not in table:
@@ -520,12 +566,46 @@ def check_tree_file(path: str | Path, extra_nodes: dict[str, Any] | None = None,
     main = checker.main_tree(path, main_tree_id)
     if not checker.problems:
         # A file without a main tree is a library of subtrees: wire each of its own trees.
-        for tid in [main] if main is not None else checker.main_doc_trees:
+        tids = [main] if main is not None else checker.main_doc_trees
+        for tid in tids:
             for kid in checker.trees[tid]:
                 checker.wire(kid, {}, "/", [tid])
+                checker.check_names(kid, "", None, [tid])
             checker.check_types()
             checker.uses.clear()
+            checker.names.clear()
+        if not checker.problems and not extra_nodes:
+            # What the checks above do not foresee, py_trees' parser refuses when it builds
+            # the tree: build each one once (no task context, so a user's leaves, which may
+            # need it, are left to build_tree).
+            for tid in tids:
+                checker.problems += _parse_problems(path, tid, checker)
     return checker.problems, main
+
+
+def _parse(path: Path, main: str | None, registry: dict[str, Any]) -> py_trees.behaviour.Behaviour:
+    return bt_xml.parse_behaviour_tree_xml(str(path), main_tree_id=main, node_registry=registry,
+                                           search_paths=[str(SHIPPED_DIR)])
+
+
+_FAILED_TAG = re.compile(r"instantiate '([^']+)'")
+
+
+def _parse_problems(path: Path, tid: str, checker: _Checker) -> list[TreeProblem]:
+    """The refusal of py_trees' parser building tree `tid`, at the first element of the tag it
+    names (if it names one)."""
+    try:
+        _parse(path, tid, node_registry(None))
+    except Exception as exc:  # noqa: BLE001 - whatever the parser raises, refuse the file
+        match = _FAILED_TAG.search(str(exc))
+        tag = match.group(1).lower() if match else None
+        elem = next((e for root in checker.keep for e in root.iter()
+                     if tag is not None and e.tag.lower() == tag), None)
+        file, line = checker.where.get(id(elem), (str(path), None)) if elem is not None \
+            else (str(path), None)
+        return [TreeProblem(file, line, f"py_trees' parser refuses it: "
+                                        f"{type(exc).__name__}: {exc}")]
+    return []
 
 
 def build_tree(path: str | Path, ctx: TaskContext | None,
@@ -542,9 +622,7 @@ def build_tree(path: str | Path, ctx: TaskContext | None,
         raise TreeError(problems)
     registry = node_registry(ctx, extra_nodes)
     try:
-        return bt_xml.parse_behaviour_tree_xml(str(path), main_tree_id=main,
-                                               node_registry=registry,
-                                               search_paths=[str(SHIPPED_DIR)])
+        return _parse(path, main, registry)
     except Exception as exc:  # noqa: BLE001 - whatever the parser raises, refuse the file
         raise TreeError([TreeProblem(str(path), None, f"{type(exc).__name__}: {exc}")]) from exc
 
