@@ -43,7 +43,12 @@ from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
 from soma_bt.planning.plans import ScatterPlan
-from soma_bt.soma.formation import Formation, FormationError, load_formation
+from soma_bt.soma.formation import (
+    Formation,
+    FormationError,
+    load_formation,
+    placement_problems,
+)
 from soma_bt.soma.generate import random_formation
 from soma_bt.telemetry.recording import Recorder, TreeLogger, perceived_blocks
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
@@ -152,6 +157,12 @@ def prepare(options: RunOptions) -> Inputs:
         problems += [str(p) for p in exc.problems]
     except ValueError as exc:
         problems.append(f"--random-pieces {options.random_pieces}: {exc}")
+    if cfg is not None and formation is not None:   # set up in this cell, before it is built
+        problems += [str(p) for p in placement_problems(
+            formation, cfg.task.cube_size_m, cfg.workspace.min_m, cfg.workspace.max_m)]
+    for flag, out in (("--summary", options.summary), ("--recording", options.recording)):
+        if out is not None and Path(out).is_dir():   # else found out only as the run ends
+            problems.append(f"{flag} {out}: is a directory (give a file name)")
     faults: FaultPlan | None = None
     if options.inject:
         from soma_bt.cell.sim.faults import FaultSyntaxError, parse_faults

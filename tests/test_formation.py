@@ -20,6 +20,7 @@ from soma_bt.soma.formation import (
     matrix_from_quaternion_xyzw,
     parse_formation,
     piece_poses_world,
+    placement_problems,
     quaternion_xyzw_from_matrix,
     save_formation,
     shipped_formation_names,
@@ -159,6 +160,20 @@ def test_space_inside_row() -> None:
     problems = _problems(_toml("VV L\nV.LL\n...L"))
     problem = _only(problems, None)
     assert "space" in problem.reason and "row 1 column 3" in problem.reason
+
+
+def test_indentation_mixing_tabs_and_spaces_is_named_once() -> None:
+    problems = _problems(_toml("\tVVLLL\n    V..TL\n\t..TTT"))
+    assert [p.reason for p in problems] == [
+        "layer 1: indentation mixes tabs and spaces (a tab before rows 1, 3): indent every "
+        "row the same way"]
+
+
+@pytest.mark.parametrize("name", ["a/b", "../../etc/x", "a\\b", "a\\u0007b"])
+def test_a_name_that_is_not_a_file_name_is_refused(name: str) -> None:
+    text = DESIGN_EXAMPLE.replace('"three-a"', f'"{name}"')
+    problem = _only(_problems(text), None)
+    assert "'name'" in problem.reason and "names the run's files" in problem.reason
 
 
 def test_letter_used_for_two_pieces() -> None:
@@ -315,6 +330,37 @@ def test_check_formation_file(tmp_path: Path) -> None:
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b"\xff\xfe\x00name")
     assert "cannot read" in check_formation(binary)[0].reason
+
+
+def test_a_byte_order_mark_is_read_past(tmp_path: Path) -> None:
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + DESIGN_EXAMPLE.encode())
+    assert check_formation(path) == [] and load_formation(path).name == "three-a"
+
+
+# --- fitting the cell ------------------------------------------------------------------------
+
+WORKSPACE = ([-0.22, 0.28], [0.22, 0.62])
+
+
+def test_a_formation_fits_the_workspace_at_its_centre() -> None:
+    assert placement_problems(load_formation("seven-a"), 0.025, *WORKSPACE) == []
+
+
+@pytest.mark.parametrize("extra", ["centre = [5.0, 5.0]", "centre = [0.21, 0.45]",
+                                   "gap = 0.5", "centre = [0.19, 0.45]\nyaw_deg = 90"])
+def test_pieces_outside_the_workspace_are_named(extra: str) -> None:
+    f = parse_formation(DESIGN_EXAMPLE.replace("layers", f"{extra}\nlayers"), "off.toml")
+    problems = placement_problems(f, 0.025, *WORKSPACE)
+    assert problems and all("cubes lie outside the workspace" in p.reason for p in problems)
+    assert {p.letter for p in problems} <= {"V", "L", "T"}
+    assert str(problems[0]).startswith(f"off.toml: {problems[0].letter}: ")
+
+
+def test_a_cube_size_other_than_the_cells_is_refused() -> None:
+    f = parse_formation(DESIGN_EXAMPLE.replace("layers", "cube_size = 0.03\nlayers"), "c.toml")
+    (problem,) = placement_problems(f, 0.025, *WORKSPACE)
+    assert "cube_size 0.03 m differs from the cell's task.cube_size_m 0.025 m" in str(problem)
 
 
 def test_load_by_name_and_by_path(tmp_path: Path) -> None:

@@ -50,6 +50,18 @@ def test_check_reports_each_problem(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert len(lines) == 5
 
 
+def test_check_fits_the_formation_to_the_cell(tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "big.toml"
+    path.write_text(VALID.replace("layers", "cube_size = 0.03\nlayers"))
+    assert main(["formation", "check", str(path)]) == 2
+    assert "differs from the cell's task.cube_size_m 0.025 m" in capsys.readouterr().out
+    cell = tmp_path / "cell.toml"
+    cell.write_text("[task]\ncube_size_m = 0.03\n")
+    assert main(["formation", "check", "--cell", str(cell), str(path)]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"{path}: ok"]
+
+
 def test_show_shipped_and_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["formation", "show", "four-c"]) == 0
     out = capsys.readouterr().out

@@ -186,6 +186,32 @@ def test_bad_input_exits_2_before_anything_moves(tmp_path, capsys, argv, words) 
     assert not (tmp_path / "s.json").exists()
 
 
+OFF_WORKSPACE = 'name = "off"\ncentre = [5.0, 5.0]\nlayers = ["""\nVV\nV.\n"""]\n'
+BIG_CUBES = 'name = "big"\ncube_size = 0.03\nlayers = ["""\nVV\nV.\n"""]\n'
+PARSER_REFUSES = ('<root BTCPP_format="4"><BehaviorTree ID="t"><ReactiveSequence memory="true">'
+                  "<MoveHome/></ReactiveSequence></BehaviorTree></root>")
+
+
+@pytest.mark.parametrize(("name", "text", "flag", "words"), [
+    ("off.toml", OFF_WORKSPACE, "--formation", "V: 3 of its 3 cubes lie outside the workspace"),
+    ("big.toml", BIG_CUBES, "--formation", "cube_size 0.03 m differs from the cell's"),
+    ("t.xml", PARSER_REFUSES, "--tree", "py_trees' parser refuses it"),
+    ("dir", None, "--recording", "is a directory"),
+])
+def test_input_found_bad_only_once_set_up_is_refused_first(tmp_path, capsys, name, text, flag,
+                                                          words) -> None:
+    path = tmp_path / name
+    if text is None:
+        path.mkdir()
+    else:
+        path.write_text(text)
+    code = cli(["run", "--quiet", "--summary", str(tmp_path / "s.json"), flag, str(path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+    assert not (tmp_path / "s.json").exists()          # the run never started
+
+
 def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
     bad_cell = tmp_path / "cell.toml"
     bad_cell.write_text("[safety]\nmax_speed_mps = -1\n")

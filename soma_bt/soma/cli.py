@@ -12,6 +12,7 @@ from soma_bt.soma.formation import (
     FormationError,
     check_formation,
     load_formation,
+    placement_problems,
     save_formation,
     shipped_formation_names,
     support_cells,
@@ -34,6 +35,9 @@ def register(subparsers: Any) -> None:
 
     check = commands.add_parser("check", help="validate formation files")
     check.add_argument("files", nargs="+", metavar="FILE", help="formation TOML files")
+    check.add_argument("--cell", type=Path, metavar="FILE",
+                       help="cell file the formations must fit (cube size, workspace); "
+                            "default: the built-in cell")
     check.set_defaults(func=run_check)
 
     show = commands.add_parser("show", help="print a formation's layers and pieces")
@@ -54,10 +58,21 @@ def register(subparsers: Any) -> None:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    """Validate each file; print `FILE: ok` or one line per problem. Returns the exit code."""
+    """Validate each file, and that it fits the cell as `soma-bt run` sets it up; print
+    `FILE: ok` or one line per problem. Returns the exit code."""
+    from soma_bt.cell.config import CellConfigError, load_cell_config
+
+    try:
+        cfg = load_cell_config(args.cell)
+    except CellConfigError as exc:
+        print(exc)
+        return EXIT_INVALID
     status = EXIT_OK
     for file in args.files:
         problems = check_formation(file)
+        if not problems:
+            problems = placement_problems(load_formation(Path(file)), cfg.task.cube_size_m,
+                                          cfg.workspace.min_m, cfg.workspace.max_m)
         if problems:
             status = EXIT_INVALID
             for problem in problems:

@@ -175,6 +175,9 @@ def _check_settings(data: dict[str, Any], source: str) -> tuple[list[FormationPr
         bad("missing key 'name'")
     elif not isinstance(data["name"], str) or not data["name"].strip():
         bad("'name' must be a non-empty string")
+    elif any(c in "/\\" or not c.isprintable() for c in data["name"]):
+        bad(f"'name' {data['name']!r} must not hold '/', '\\' or control characters (it "
+            "names the run's files)")
     else:
         settings["name"] = data["name"]
     if "description" in data:
@@ -231,6 +234,16 @@ def _read_grid(
     for z, rows in enumerate(layers, start=1):
         if not rows:
             problems.append(FormationProblem(source, None, f"layer {z} is empty (no rows)"))
+            shape_ok = False
+            continue
+        indents = [row[: len(row) - len(row.lstrip())] for row in rows]
+        if any("\t" in indent for indent in indents):
+            # common indentation made of tabs on some rows and spaces on others is not common
+            tabbed = [str(r) for r, indent in enumerate(indents, start=1) if "\t" in indent]
+            problems.append(FormationProblem(
+                source, None, f"layer {z}: indentation mixes tabs and spaces (a tab before "
+                              f"row{'s' if len(tabbed) > 1 else ''} {', '.join(tabbed)}): "
+                              "indent every row the same way"))
             shape_ok = False
             continue
         width = len(rows[0])
@@ -412,7 +425,7 @@ def parse_formation(text: str, source: str) -> Formation:
 def _read_text(path: Path, source: str) -> str:
     """Read a formation file, turning OS and encoding errors into FormationError."""
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
     except FileNotFoundError as exc:
         raise FormationError([FormationProblem(source, None, "file not found")]) from exc
     except IsADirectoryError as exc:
@@ -513,6 +526,36 @@ def save_formation(formation: Formation, path: str | Path) -> Path:
 
 
 # --- world placement ------------------------------------------------------------------------
+
+
+def placement_problems(formation: Formation, cube_size_m: float,
+                       workspace_min_xy_m: Sequence[float],
+                       workspace_max_xy_m: Sequence[float]) -> list[FormationProblem]:
+    """Check a formation against the cell it is set up in: its cube size is the cell's, and
+    every cube, at the formation's centre (default the workspace centre) and yaw, lies inside
+    the workspace. Returns one problem per piece that does not."""
+    source = formation.source
+    if formation.cube_size_m is not None and abs(formation.cube_size_m - cube_size_m) > 1e-9:
+        return [FormationProblem(source, None, f"cube_size {formation.cube_size_m:g} m differs "
+                                               f"from the cell's task.cube_size_m "
+                                               f"{cube_size_m:g} m")]
+    lo = np.asarray(workspace_min_xy_m, dtype=float)
+    hi = np.asarray(workspace_max_xy_m, dtype=float)
+    centre = formation.centre_xy_m or tuple((lo + hi) / 2.0)
+    yaw = math.radians(formation.yaw_deg)
+    # a cube's footprint is its square turned by the yaw: half its bounding box
+    half = cube_size_m / 2.0 * (abs(math.cos(yaw)) + abs(math.sin(yaw)))
+    problems = []
+    for letter, cubes in cube_centres_world(formation, cube_size_m, centre, yaw).items():
+        xy = cubes[:, :2]
+        outside = int(np.sum(np.any((xy - half < lo - 1e-9) | (xy + half > hi + 1e-9), axis=1)))
+        if outside:
+            problems.append(FormationProblem(
+                source, letter, f"{outside} of its {len(xy)} cubes lie outside the workspace "
+                                f"[{lo[0]:g}, {lo[1]:g}]..[{hi[0]:g}, {hi[1]:g}] m (formation "
+                                f"centre [{centre[0]:g}, {centre[1]:g}] m, yaw "
+                                f"{formation.yaw_deg:g} deg)"))
+    return problems
 
 
 def _yaw_matrix(yaw_rad: float) -> np.ndarray:
