@@ -57,6 +57,20 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
     ({"workspace": {"min_m": [0.3, 0.3], "max_m": [0.2, 0.6]}}, "workspace.max_m", "larger"),
     ({"physics": {"mass_ratios": {"Q": 1.0}}}, "physics.mass_ratios", "unknown piece"),
     ({"safety": {"max_strike_speed_mps": 0.1}}, "safety.max_strike_speed_mps", "at least"),
+    ({"task": {"cube_size": 0.025}}, "task.cube_size", "unknown key (did you mean cube_size_m?)"),
+    # what a run would find out only when the motion or the look is refused
+    ({"bin": {"centre_m": [0.6, 0.3]}}, "bin.centre_m", "bin must lie on the table"),
+    ({"safety": {"tcp_min_m": [0.0, 0.05, 0.004]}}, "safety.tcp_min_m",
+     "the safety box must hold the workspace"),
+    ({"scan": {"tcp_position_m": [0.0, 0.535, 0.9]}}, "scan.tcp_position_m",
+     "outside the safety box"),
+    ({"robot": {"base_position_m": [2.0, 0.0, 0.0]},
+      "table": {"size_m": [5.0, 5.0]}, "safety": {"tcp_max_m": [3.0, 0.75, 0.7]}},
+     "scan.tcp_position_m", "out of the UR5's reach"),
+    ({"scan": {"tcp_rpy_deg": [0.0, 0.0, 0.0]}}, "scan",
+     "the camera does not see the whole workspace: workspace corner [-0.22, 0.28] is at depth"),
+    ({"scan": {"tcp_position_m": [0.0, 0.535, 0.2]}}, "scan",
+     "the camera does not see the whole workspace: workspace corner [-0.22, 0.28] is at pixel"),
 ])
 def test_bad_values_are_refused_naming_key_and_reason(data, key, words):
     with pytest.raises(CellConfigError) as err:
@@ -78,6 +92,16 @@ def test_toml_syntax_error_names_the_file(tmp_path):
     with pytest.raises(CellConfigError) as err:
         load_cell_config(path)
     assert str(path) in str(err.value) and "TOML syntax error" in str(err.value)
+
+
+def test_a_file_that_is_not_text_is_refused_and_a_byte_order_mark_read_past(tmp_path):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\x82\xff[task]\n")
+    with pytest.raises(CellConfigError, match="cannot read: not UTF-8 text"):
+        load_cell_config(binary)
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf[task]\nclearance_m = 0.03\n")
+    assert load_cell_config(bom).task.clearance_m == 0.03
 
 
 def test_missing_file_is_refused(tmp_path):

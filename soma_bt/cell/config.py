@@ -9,6 +9,7 @@ are all driven by those declarations, so the three can never disagree.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.soma.pieces import LETTERS
 
@@ -249,6 +251,11 @@ class CellConfig:
         """4x4 world pose of the robot base."""
         return pose_matrix(self.robot.base_position_m, [0.0, 0.0, self.robot.base_yaw_deg])
 
+    def scan_camera_pose(self) -> np.ndarray:
+        """4x4 world pose of the camera's optical frame with the TCP at the scan pose."""
+        return (self.scan_tcp_pose() @ np.linalg.inv(self.gripper_geometry().tcp_transform())
+                @ self.camera_in_flange())
+
 
 def rpy_matrix(rpy_deg: list[float] | np.ndarray) -> np.ndarray:
     """Rotation matrix of roll, pitch, yaw (degrees; fixed axes x, y, z: R = Rz Ry Rx)."""
@@ -373,7 +380,9 @@ def config_from_dict(data: dict, source: str = "<dict>") -> CellConfig:
         fields = {f.name: f for f in dataclasses.fields(section)}
         for key, value in raw.items():
             if key not in fields:
-                problems.append(ConfigProblem(source, f"{name}.{key}", "unknown key"))
+                close = difflib.get_close_matches(key, list(fields), n=1)
+                hint = f" (did you mean {close[0]}?)" if close else ""
+                problems.append(ConfigProblem(source, f"{name}.{key}", f"unknown key{hint}"))
                 continue
             coerced, reason = _coerce(value, fields[key])
             if reason:
@@ -413,10 +422,57 @@ def _cross_checks(cfg: CellConfig) -> list[ConfigProblem]:
     b_hi = np.asarray(cfg.bin.centre_m) + np.asarray(cfg.bin.size_m) / 2
     if np.all(b_hi > lo) and np.all(b_lo < hi):
         out.append(ConfigProblem(src, "bin.centre_m", "bin overlaps the workspace"))
+    if np.any(b_lo < t_lo) or np.any(b_hi > t_hi):
+        out.append(ConfigProblem(src, "bin.centre_m", "bin must lie on the table"))
+    # Every push and pick is over the workspace, every place over the bin, every capture at
+    # the scan pose: outside the safety box, each of them would be refused mid-run.
+    if np.any(lo < s_lo[:2]) or np.any(hi > s_hi[:2]):
+        out.append(ConfigProblem(src, "safety.tcp_min_m" if np.any(lo < s_lo[:2])
+                                 else "safety.tcp_max_m",
+                                 "the safety box must hold the workspace in x and y"))
+    bin_xy = np.asarray(cfg.bin.centre_m)
+    if np.any(bin_xy < s_lo[:2]) or np.any(bin_xy > s_hi[:2]):
+        out.append(ConfigProblem(src, "bin.centre_m", "bin centre outside the safety box "
+                                                      "(safety.tcp_min_m, tcp_max_m) in x, y"))
+    scan = np.asarray(cfg.scan.tcp_position_m)
+    if np.any(scan < s_lo) or np.any(scan > s_hi):
+        out.append(ConfigProblem(src, "scan.tcp_position_m", "outside the safety box "
+                                                             "(safety.tcp_min_m, tcp_max_m)"))
+    elif ur5.elbow_up(np.linalg.inv(cfg.robot_base_pose()) @ cfg.scan_tcp_pose(),
+                      tool_offset=cfg.gripper_geometry().tcp_transform()) is None:
+        out.append(ConfigProblem(src, "scan.tcp_position_m", "out of the UR5's reach from "
+                                                             "robot.base_position_m"))
+    else:
+        out += _view_problems(cfg)
     missing = [k for k in LETTERS if k not in cfg.physics.mass_ratios]
     if missing:
         out.append(ConfigProblem(src, "physics.mass_ratios", f"missing {', '.join(missing)}"))
     return out
+
+
+def _view_problems(cfg: CellConfig) -> list[ConfigProblem]:
+    """From the scan pose, the camera must see every corner of the workspace on the table,
+    within its depth range: vision sees only what is in the frame."""
+    cam = cfg.scan_camera_pose()
+    lo, hi = cfg.workspace.min_m, cfg.workspace.max_m
+    corners = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    world_to_cam = np.linalg.inv(cam)
+    in_cam = corners @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    c = cfg.camera
+    for corner, point in zip(corners, in_cam, strict=True):
+        where = f"workspace corner [{corner[0]:g}, {corner[1]:g}]"
+        if not c.near_m <= point[2] <= c.far_m:
+            reason = (f"{where} is at depth {point[2]:.3f} m, outside camera.near_m.."
+                      f"far_m [{c.near_m:g}, {c.far_m:g}]")
+        else:
+            u, v = (cfg.intrinsics() @ point)[:2] / point[2]
+            if 0.0 <= u <= c.width_px - 1 and 0.0 <= v <= c.height_px - 1:
+                continue
+            reason = (f"{where} is at pixel ({u:.0f}, {v:.0f}), outside the "
+                      f"{c.width_px}x{c.height_px} image")
+        return [ConfigProblem(cfg.source, "scan", "from the scan pose the camera does not see "
+                                                  f"the whole workspace: {reason}")]
+    return []
 
 
 def load_cell_config(path: str | Path | None) -> CellConfig:
@@ -425,10 +481,14 @@ def load_cell_config(path: str | Path | None) -> CellConfig:
         return CellConfig()
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
     except OSError as exc:
         raise CellConfigError([ConfigProblem(str(path), "", f"cannot read: {exc.strerror}")]) \
             from exc
+    except UnicodeDecodeError as exc:
+        raise CellConfigError([ConfigProblem(str(path), "", f"cannot read: not UTF-8 text "
+                                                            f"({exc.reason} at byte "
+                                                            f"{exc.start})")]) from exc
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
