@@ -193,7 +193,7 @@ def prepare(options: RunOptions) -> Inputs:
             try:
                 params = load_params(options.params, params)
             except ParamsError as exc:
-                problems.append(str(exc))
+                problems += exc.problems
     if problems:
         raise InputError("\n".join(problems))
     assert cfg is not None and formation is not None and tree_file is not None

@@ -4,6 +4,7 @@ simulated reality (the reality gap), and estimated values for the virtual world 
 
 from __future__ import annotations
 
+import difflib
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +16,12 @@ from soma_bt.soma.pieces import LETTERS, PIECES
 
 
 class ParamsError(ValueError):
-    """A parameter file was refused."""
+    """A parameter file was refused; `problems` holds one line per problem (`FILE: key:
+    reason`)."""
+
+    def __init__(self, problems: list[str] | str) -> None:
+        self.problems = [problems] if isinstance(problems, str) else list(problems)
+        super().__init__("\n".join(self.problems))
 
 
 @dataclass
@@ -84,33 +90,64 @@ def params_to_toml(params: PhysicalParams, comment: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+_LIMITS = {"friction_piece_piece": (0.0, 2.0), "restitution_piece_piece": (0.0, 1.0),
+           "restitution_piece_gripper": (0.0, 1.0)}
+_PER_PIECE = {"mass_kg": (1e-6, 10.0), "friction_piece_table": (0.0, 10.0)}
+
+
 def load_params(path: str | Path, defaults: PhysicalParams) -> PhysicalParams:
-    """Read a parameter file; keys it omits keep `defaults`. Raises ParamsError naming the key."""
+    """Read a parameter file; keys it omits keep `defaults`. Raises ParamsError naming the key
+    of every problem."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParamsError(f"{path}: {exc}") from exc
+        text = path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
+    except OSError as exc:
+        raise ParamsError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f"{path}: cannot read: not UTF-8 text ({exc.reason} at byte "
+                          f"{exc.start})") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"{path}: TOML syntax error: {exc}") from exc
     out = PhysicalParams(dict(defaults.mass_kg), dict(defaults.friction_piece_table),
                          defaults.friction_piece_piece, defaults.restitution_piece_piece,
                          defaults.restitution_piece_gripper, source=str(path))
-    limits = {"friction_piece_piece": (0.0, 2.0), "restitution_piece_piece": (0.0, 1.0),
-              "restitution_piece_gripper": (0.0, 1.0)}
+    problems: list[str] = []
     for key, value in data.items():
-        if key in limits:
-            _check(path, key, value, *limits[key])
-            setattr(out, key, float(value))
-        elif key in ("mass_kg", "friction_piece_table") and isinstance(value, dict):
+        if key in _LIMITS:
+            reason = _check(value, *_LIMITS[key])
+            if reason:
+                problems.append(f"{path}: {key}: {reason}")
+            else:
+                setattr(out, key, float(value))
+        elif key in _PER_PIECE:
+            if not isinstance(value, dict):
+                problems.append(f"{path}: {key}: expected a table of piece letters "
+                                f"([{key}] with V = ..., L = ...), got {value!r}")
+                continue
             for letter, v in value.items():
                 if letter not in LETTERS:
-                    raise ParamsError(f"{path}: {key}.{letter}: unknown piece letter")
-                _check(path, f"{key}.{letter}", v, 1e-6 if key == "mass_kg" else 0.0, 10.0)
-                getattr(out, key)[letter] = float(v)
+                    problems.append(f"{path}: {key}.{letter}: unknown piece letter (pieces are "
+                                    f"{' '.join(LETTERS)})")
+                    continue
+                reason = _check(v, *_PER_PIECE[key])
+                if reason:
+                    problems.append(f"{path}: {key}.{letter}: {reason}")
+                else:
+                    getattr(out, key)[letter] = float(v)
         else:
-            raise ParamsError(f"{path}: {key}: unknown key")
+            known = [*_LIMITS, *_PER_PIECE]
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f"did you mean {close[0]}?" if close else f"known: {', '.join(known)}"
+            problems.append(f"{path}: {key}: unknown key ({hint})")
+    if problems:
+        raise ParamsError(problems)
     return out
 
 
-def _check(path: Path, key: str, value: object, lo: float, hi: float) -> None:
+def _check(value: object, lo: float, hi: float) -> str | None:
+    """Why a value is not a number in [lo, hi] (None when it is)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
-        raise ParamsError(f"{path}: {key}: expected a number in [{lo}, {hi}], got {value!r}")
+        return f"expected a number in [{lo}, {hi}], got {value!r}"
+    return None
