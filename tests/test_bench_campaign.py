@@ -16,6 +16,7 @@ import pytest
 from soma_bt.bench import campaign
 from soma_bt.bench import cli as bench_cli
 from soma_bt.bench.campaign import (
+    BenchInputError,
     FormationSpec,
     Job,
     Settings,
@@ -128,6 +129,14 @@ def test_crashing_runs_in_workers_never_stop_the_campaign(tmp_path: Path) -> Non
     assert len(outcome.new_rows) == 2  # the dead worker was replaced for the second run
     assert all(r["status"] == "ERROR" and "worker died" in r["error"]
                for r in outcome.new_rows)
+
+
+def test_a_formation_that_does_not_fit_the_cell_is_refused_before_the_campaign(
+        tmp_path: Path) -> None:
+    off = tmp_path / "off.toml"
+    off.write_text('name = "off"\ncentre = [5.0, 5.0]\nlayers = ["""\nVV\nV.\n"""]\n')
+    with pytest.raises(BenchInputError, match="V: 3 of its 3 cubes lie outside the workspace"):
+        plan_formations([3], [str(off)], 0, tmp_path)
 
 
 def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:

@@ -33,6 +33,7 @@ from soma_bt.bench.judge import judge
 from soma_bt.soma.formation import (
     FormationError,
     load_formation,
+    placement_problems,
     save_formation,
     shipped_formation_names,
 )
@@ -153,6 +154,9 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
     in `pieces`), plus `n_random` seeded random ones per piece count, alternately flat
     (flattest rest poses) and mixed (random rest poses), saved under `out_dir/formations/`.
     Raises BenchInputError."""
+    from soma_bt.cell.config import CellConfig
+
+    cell = CellConfig()
     problems: list[str] = []
     specs: list[FormationSpec] = []
     if formations is None:
@@ -166,6 +170,11 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
                 f = load_formation(item)
             except FormationError as exc:
                 problems += [str(p) for p in exc.problems]
+                continue
+            misplaced = placement_problems(f, cell.task.cube_size_m, cell.workspace.min_m,
+                                           cell.workspace.max_m)   # the runs' default cell
+            if misplaced:   # else every run of it would be refused, one by one
+                problems += [str(p) for p in misplaced]
                 continue
             shipped = f.source.startswith("<shipped:")
             source = item if shipped else str(Path(item).resolve())
