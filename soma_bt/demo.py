@@ -19,7 +19,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
-from soma_bt.soma.formation import Formation, FormationError, cube_centres_world, load_formation
+from soma_bt.soma.formation import (
+    Formation,
+    FormationError,
+    cube_centres_world,
+    load_formation,
+    placement_problems,
+)
 
 if TYPE_CHECKING:
     from soma_bt.cell.sim.cell import SimCell
@@ -40,10 +46,16 @@ def load_inputs(cell_file: Path | None, formation: str) -> tuple[CellConfig, For
     """The cell file (None: the defaults) and the formation of a simulated-cell command; None,
     after printing why, when either is refused."""
     try:
-        return load_cell_config(cell_file), load_formation(formation)
+        cfg, form = load_cell_config(cell_file), load_formation(formation)
     except (CellConfigError, FormationError) as err:
         print(err)
         return None
+    misplaced = placement_problems(form, cfg.task.cube_size_m, cfg.workspace.min_m,
+                                   cfg.workspace.max_m)
+    if misplaced:    # refused as `soma-bt run` refuses it, before the cell is built
+        print("\n".join(str(p) for p in misplaced))
+        return None
+    return cfg, form
 
 
 def run_demo(args: argparse.Namespace) -> int:

@@ -3,6 +3,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from soma_bt.cli import main
 
 
@@ -26,6 +28,16 @@ def test_demo_refuses_bad_formation_before_anything_runs(tmp_path, capsys):
     bad.write_text('name = "x"\nlayers = ["""\nVVQ\n"""]\n')
     assert main(["demo", "--formation", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "Q" in capsys.readouterr().out
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command", ["demo", "perceive"])
+def test_a_formation_the_cell_cannot_set_up_is_refused_before_it_is_built(tmp_path, capsys,
+                                                                          command):
+    big = tmp_path / "f.toml"
+    big.write_text('name = "x"\ncube_size = 0.03\nlayers = ["""\nVV\nV.\n"""]\n')
+    assert main([command, "--formation", str(big), "--out", str(tmp_path / "o")]) == 2
+    assert "cube_size 0.03 m differs from the cell's" in capsys.readouterr().out
     assert not (tmp_path / "o").exists()
 
 
