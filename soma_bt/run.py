@@ -22,7 +22,6 @@ commands that simulate nothing do not print pybullet's build banner on stderr.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import secrets
 import signal
@@ -38,7 +37,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import py_trees
 from py_trees.common import Status
 
-from soma_bt.behaviours.context import Event, TaskContext
+from soma_bt.behaviours.context import Event, RunStats, TaskContext
 from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
@@ -322,6 +321,73 @@ def sigterm_raises(exception: type[BaseException] = Terminated) -> Iterator[None
     return signal_raises(signal.SIGTERM, exception)
 
 
+class RunSignals:
+    """SIGTERM (and SIGINT when `sigint`) for the whole of a run, from before the cell is built
+    to the last byte of the summary and the recording (main thread only; elsewhere signals are
+    left alone).
+
+    The first signal raises (Terminated / KeyboardInterrupt) wherever the run is, so the run
+    stops the robot and writes its files on the way out. Any later signal, and any signal once
+    `finishing()` was called, is only noted on stderr: a second Ctrl-C or a supervisor's
+    repeated SIGTERM must not cut the stop or the summary short. SIGINT is taken over even
+    where it was ignored (a process started in the background of a script, `soma-bt run ... &`
+    or nohup, inherits SIGINT ignored, and a `kill -INT` would have gone unheard while the arm
+    moved). The handlers before are put back on exit.
+    """
+
+    def __init__(self, sigint: bool = True) -> None:
+        self.signums = [signal.SIGTERM] + ([signal.SIGINT] if sigint else [])
+        self._previous: dict[int, Any] = {}
+        self._raised = False
+        self._holding = False
+        self._pending: int | None = None
+
+    @staticmethod
+    def _raise(signum: int) -> None:
+        raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self._raised:
+            sys.stderr.write(f"soma-bt: {signal.Signals(signum).name} while stopping: the robot "
+                             "is being stopped and the summary written first\n")
+            sys.stderr.flush()
+            return
+        self._raised = True
+        if self._holding:
+            self._pending = signum
+            return
+        self._raise(signum)
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """A signal arriving inside is raised at its end (for what must not be left half
+        done, such as the recording's set-up: its stream would be lost with it)."""
+        self._holding = True
+        try:
+            yield
+        finally:
+            self._holding = False
+            if self._pending is not None:
+                signum, self._pending = self._pending, None
+                self._raise(signum)
+
+    def finishing(self) -> None:
+        """From now on signals are noted, not raised."""
+        self._raised = True
+
+    def __enter__(self) -> RunSignals:
+        for signum in self.signums:
+            try:
+                self._previous[signum] = signal.signal(signum, self._handler)
+            except ValueError:  # not the main thread
+                break
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
+
+
 # --------------------------------------------------------------------------------------------
 # The run
 
@@ -344,57 +410,54 @@ def _paths(options: RunOptions, inputs: Inputs) -> tuple[Path | None, Path]:
 
 def run(options: RunOptions, out: TextIO | None = None,
         cell_factory: Callable[[Inputs], Cell] | None = None) -> RunResult:
-    """Run a tree on a backend; see the module docstring. Raises InputError on bad input.
+    """Run a tree on a backend; see the module docstring. Raises InputError on bad input and
+    CellFault when the cell cannot be set up.
 
     `cell_factory` replaces the backend's cell (tests use it to inject a cell).
     """
     out = out if out is not None else sys.stdout
     inputs = prepare(options)
     recording_path, summary_path = _paths(options, inputs)
-    cell = cell_factory(inputs) if cell_factory else make_cell(options.backend, inputs,
-                                                               options.seed)
     formation_label = (inputs.formation.name if options.random_pieces is not None
                        else str(options.formation))
-    record = RunRecord(tree=inputs.tree_name, backend=cell.backend, formation=formation_label,
+    record = RunRecord(tree=inputs.tree_name, backend=options.backend, formation=formation_label,
                        seed=options.seed,
                        recording=str(recording_path) if recording_path else None)
-    ctx = TaskContext(cell, params=inputs.params, expected=inputs.formation.letters)
-    injector = getattr(cell, "injector", None)
-    if injector is not None:     # injected faults show in the progress lines and the recording
-        injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
-    if cell.backend == "dry-run":  # and so do a dry run's motions, with their routes
-        def dry_run_note(message: str, route_m: list[Any]) -> None:
-            ctx.emit("action", "dry-run", message, phase="note", route_m=route_m)
-
-        cell.notify = dry_run_note  # type: ignore[attr-defined]
+    cell: Cell | None = None
+    ctx: TaskContext | None = None
     recorder: Recorder | None = None
     tree_logger: TreeLogger | None = None
     exit_code = EXIT_FAILURE
     root: py_trees.behaviour.Behaviour | None = None
     status = Status.INVALID
     tracker: StateTracker | None = None
-    try:
-        tracker = StateTracker(record, cell)
-        ctx.sinks.append(tracker)
-        if options.record:
-            recorder = Recorder(recording_path, inputs.cfg, images=options.images)
-            recorder.set_time(0, _clock(cell))
-            recorder.log_blocks("true" if tracker.truth else "perceived", record.initial)
-            ctx.sinks.append(recorder)
-        if options.progress:
-            ctx.sinks.append(Progress(ctx, out))
-        py_trees.blackboard.Blackboard.clear()
-        root = build_tree(inputs.tree_file, ctx)
-        tree = py_trees.trees.BehaviourTree(root)
-        if recorder is not None:
-            tree_logger = TreeLogger(recorder, root)
-            tree.visitors.append(tree_logger.visitor)
-        # SIGINT stops the robot however the process was started: a process started in the
-        # background of a script (`soma-bt run ... &`, nohup) inherits SIGINT ignored, and a
-        # `kill -INT` would then have gone unheard while the arm moved.
-        sigint = (signal_raises(signal.SIGINT, KeyboardInterrupt) if options.sigint_stops
-                  else contextlib.nullcontext())
-        with sigterm_raises(), sigint:
+    injector = None
+    # Signals are taken over before the cell is built and kept until the files are written:
+    # an interrupt at any moment of the run ends in a stopped robot, a summary and a recording.
+    with RunSignals(sigint=options.sigint_stops) as signals:
+        try:
+            if options.record:
+                with signals.held():
+                    recorder = Recorder(recording_path, inputs.cfg, images=options.images)
+            cell = cell_factory(inputs) if cell_factory else make_cell(options.backend, inputs,
+                                                                       options.seed)
+            record.backend = cell.backend
+            ctx = TaskContext(cell, params=inputs.params, expected=inputs.formation.letters)
+            injector = _notify_to(ctx, cell)
+            tracker = StateTracker(record, cell)
+            ctx.sinks.append(tracker)
+            if recorder is not None:
+                recorder.set_time(0, _clock(cell))
+                recorder.log_blocks("true" if tracker.truth else "perceived", record.initial)
+                ctx.sinks.append(recorder)
+            if options.progress:
+                ctx.sinks.append(Progress(ctx, out))
+            py_trees.blackboard.Blackboard.clear()
+            root = build_tree(inputs.tree_file, ctx)
+            tree = py_trees.trees.BehaviourTree(root)
+            if recorder is not None:
+                tree_logger = TreeLogger(recorder, root)
+                tree.visitors.append(tree_logger.visitor)
             for _ in range(options.max_ticks):
                 tree.tick()
                 ctx.stats.ticks += 1
@@ -409,22 +472,34 @@ def run(options: RunOptions, out: TextIO | None = None,
                     break
             else:
                 record.error = f"stopped after --max-ticks {options.max_ticks} ticks"
-        exit_code = EXIT_SUCCESS if status == Status.SUCCESS else EXIT_FAILURE
-        if status == Status.FAILURE and ctx.errors:
-            record.error = ctx.errors[-1]
-    except KeyboardInterrupt:
-        record.error, exit_code = "interrupted (SIGINT)", EXIT_SIGINT
-    except Terminated:
-        record.error, exit_code = "terminated (SIGTERM)", EXIT_SIGTERM
-    except Exception as exc:  # noqa: BLE001 - any crash still gets its summary
-        record.error = f"{type(exc).__name__}: {exc}"
-        exit_code = EXIT_FAILURE
-        traceback.print_exc()
-    finally:
-        if root is not None:
-            status = root.status
-        summary = _finish(root, cell, ctx, record, tracker,
-                          recorder, status, inputs, summary_path)
+            exit_code = EXIT_SUCCESS if status == Status.SUCCESS else EXIT_FAILURE
+            if status == Status.FAILURE and ctx.errors:
+                record.error = ctx.errors[-1]
+        except KeyboardInterrupt:
+            signals.finishing()
+            record.error, exit_code = "interrupted (SIGINT)", EXIT_SIGINT
+        except Terminated:
+            signals.finishing()
+            record.error, exit_code = "terminated (SIGTERM)", EXIT_SIGTERM
+        except Exception as exc:  # noqa: BLE001 - any crash still gets its summary
+            signals.finishing()
+            if cell is None and isinstance(exc, CellFault):
+                # The cell could not be set up (no robot, no camera): nothing ran, no summary;
+                # the caller reports the fault.
+                if recorder is not None and recording_path is not None:
+                    recorder.close()
+                    recording_path.unlink(missing_ok=True)
+                raise
+            record.error = f"{type(exc).__name__}: {exc}"
+            exit_code = EXIT_FAILURE
+            traceback.print_exc()
+        finally:
+            signals.finishing()
+            if cell is not None or record.error is not None:
+                if root is not None:
+                    status = root.status
+                summary = _finish(root, cell, ctx, record, tracker,
+                                  recorder, status, inputs, summary_path)
     if options.progress:
         for fault in injector.unfired() if injector is not None else []:
             from soma_bt.cell.sim.faults import EVENT_OF
@@ -439,19 +514,35 @@ def run(options: RunOptions, out: TextIO | None = None,
     return RunResult(status.value, exit_code, summary, summary_path, recording_path, ctx)
 
 
+def _notify_to(ctx: TaskContext, cell: Cell) -> Any:
+    """Route the cell's own notes into the run's events; returns the cell's fault injector."""
+    injector = getattr(cell, "injector", None)
+    if injector is not None:     # injected faults show in the progress lines and the recording
+        injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
+    if cell.backend == "dry-run":  # and so do a dry run's motions, with their routes
+        def dry_run_note(message: str, route_m: list[Any]) -> None:
+            ctx.emit("action", "dry-run", message, phase="note", route_m=route_m)
+
+        cell.notify = dry_run_note  # type: ignore[attr-defined]
+    return injector
+
+
 def _clock(cell: Cell) -> float:
     return float(getattr(cell, "sim_time_s", cell.robot_time_s))
 
 
-def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell, ctx: TaskContext,
-            record: RunRecord, tracker: StateTracker | None, recorder: Recorder | None,
-            status: Status, inputs: Inputs, summary_path: Path) -> dict:
-    """Stop the robot, write the summary and the end of the recording, release the cell."""
+def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell | None,
+            ctx: TaskContext | None, record: RunRecord, tracker: StateTracker | None,
+            recorder: Recorder | None, status: Status, inputs: Inputs,
+            summary_path: Path) -> dict:
+    """Stop the robot, write the summary and the end of the recording, release the cell
+    (`cell` None: the run was interrupted while the cell was being set up)."""
     record.status = status.value
     try:
         if root is not None and root.status == Status.RUNNING:
             root.stop(Status.INVALID)   # preempt: running motions are cancelled safely
-        cell.stop()
+        if cell is not None:
+            cell.stop()
     except Exception as exc:  # noqa: BLE001 - keep going: the summary must be written
         record.error = record.error or f"stopping: {type(exc).__name__}: {exc}"
     if tracker is not None:
@@ -459,19 +550,26 @@ def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell, ctx: TaskCont
             tracker.finish(inputs.formation.letters)
         except Exception as exc:  # noqa: BLE001
             record.error = record.error or f"final state: {type(exc).__name__}: {exc}"
-    summary = build_summary(record, inputs.cfg, ctx.stats, cell.robot_time_s)
-    write_summary(summary_path, summary)
-    if recorder is not None:
+    stats = ctx.stats if ctx is not None else RunStats()
+    robot_s = cell.robot_time_s if cell is not None else 0.0
+    summary = build_summary(record, inputs.cfg, stats, robot_s)
+    try:
+        write_summary(summary_path, summary)
+    finally:
         try:
-            recorder.set_time(ctx.stats.ticks, _clock(cell))
-            if tracker is not None and tracker.truth is not None:
-                recorder.log_blocks("true", record.final)
-            recorder.log_stats(ctx.stats, cell.robot_time_s, force=True)
-            if record.error:
-                recorder.text(f"run: {record.error}", "ERROR")
+            if recorder is not None:
+                try:
+                    recorder.set_time(stats.ticks, _clock(cell) if cell is not None else 0.0)
+                    if tracker is not None and tracker.truth is not None:
+                        recorder.log_blocks("true", record.final)
+                    recorder.log_stats(stats, robot_s, force=True)
+                    if record.error:
+                        recorder.text(f"run: {record.error}", "ERROR")
+                finally:
+                    recorder.close()
         finally:
-            recorder.close()
-    cell.close()
+            if cell is not None:
+                cell.close()
     return summary
 
 

@@ -11,6 +11,8 @@ import json
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -168,6 +170,93 @@ def test_scatter_once_fails_when_a_piece_is_missing_after_the_strike(monkeypatch
                             record=False, progress=False), cell_factory=lambda inputs: cell)
     assert result.status == "FAILURE" and result.exit_code == 1
     assert "lost: T missing from view" in result.summary["error"]
+
+
+# --- Ctrl-C / SIGTERM to a `soma-bt run` process -------------------------------------------------
+
+def soma_bt_run(tmp_path: Path, tree: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "RERUN"}
+    env["PYTHONUNBUFFERED"] = "1"
+    script = Path(sys.executable).with_name("soma-bt")
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "soma_bt.cli"]
+    return subprocess.Popen([*command, "run", "--tree", tree, "--formation", "three-a",
+                             "--gap", "0", "--no-images", "--summary", str(tmp_path / "s.json"),
+                             "--recording", str(tmp_path / "r.rrd")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            cwd=tmp_path)
+
+
+@pytest.mark.parametrize("signum, tree, line", [
+    (signal.SIGINT, "hybrid", "Perceive: 3 pieces"),         # while the strike is planned
+    (signal.SIGTERM, "pure_push", "ExecutePush: pushing"),    # mid-push
+    (signal.SIGTERM, "pure_push", "picking V"),               # mid-pick
+])
+def test_signal_to_a_soma_bt_run_process_writes_summary_and_recording(tmp_path, signum, tree,
+                                                                      line):
+    # (a second signal while the run stops is tested in-process below: from outside, it
+    # cannot be timed to land there)
+    proc = soma_bt_run(tmp_path, tree)
+    assert proc.stdout is not None
+    seen = []
+    for text in proc.stdout:
+        seen.append(text)
+        if line in text:
+            proc.send_signal(signum)
+            break
+    try:
+        rest, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    code, words = {signal.SIGINT: (130, "interrupted (SIGINT)"),
+                   signal.SIGTERM: (143, "terminated (SIGTERM)")}[signum]
+    assert proc.returncode == code, "".join(seen) + rest
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["status"] != "SUCCESS" and s["error"] == words
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+
+
+@pytest.mark.parametrize("first", [signal.SIGINT, signal.SIGTERM])
+def test_a_second_signal_while_the_run_stops_does_not_lose_the_summary(monkeypatch, tmp_path,
+                                                                         first):
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    real_push, real_stop = cell.push, cell.stop
+
+    def push(*args):
+        os.kill(os.getpid(), first)
+        return real_push(*args)
+
+    def stop():
+        os.kill(os.getpid(), signal.SIGINT)   # Ctrl-C again while the robot is being stopped
+        real_stop()
+    monkeypatch.setattr(cell, "push", push)
+    monkeypatch.setattr(cell, "stop", stop)
+    result = run(RunOptions(tree="pure_push", formation="three-a", progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd"),
+                 cell_factory=lambda inputs: cell)
+    words = "interrupted (SIGINT)" if first == signal.SIGINT else "terminated (SIGTERM)"
+    assert result.exit_code == (130 if first == signal.SIGINT else 143)
+    assert json.loads((tmp_path / "s.json").read_text())["error"] == words
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+    assert "stop" in cell.calls and cell.closed
+
+
+def test_ctrl_c_while_the_cell_is_set_up_writes_summary_and_recording(monkeypatch, tmp_path):
+    # e.g. while the ur backend connects (up to connect_timeout_s): nothing has moved yet
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+
+    def connecting(inputs):
+        os.kill(os.getpid(), signal.SIGINT)
+        return cell
+    result = run(RunOptions(tree="pure_push", formation="three-a", progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd"),
+                 cell_factory=connecting)
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert result.exit_code == 130 and s["error"] == "interrupted (SIGINT)"
+    assert s["status"] == "INVALID" and s["counts"]["ticks"] == 0
+    assert "run: interrupted (SIGINT)" in log_texts(tmp_path / "r.rrd")
 
 
 # --- Ctrl-C / SIGTERM during a ur run against the fake controller ------------------------------
