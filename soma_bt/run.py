@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import secrets
 import signal
 import sys
@@ -388,6 +389,29 @@ class RunSignals:
             signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
 
 
+def output_problems(recording: Path | None, summary: Path) -> list[str]:
+    """Why the run's files could not be written (checked before anything moves, so that a
+    run is not made only to lose its summary at the end); empty when they can."""
+    problems = []
+    if recording is not None and recording.resolve() == summary.resolve():
+        problems.append(f"--summary {summary}: the same file as the recording")
+    for what, path in (("--recording", recording), ("--summary", summary)):
+        if path is None:
+            continue
+        if path.is_dir():
+            problems.append(f"{what} {path}: is a directory")
+            continue
+        parent = path.parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            problems.append(f"{what} {path}: {parent} is not a directory")
+        elif not os.access(parent, os.W_OK | os.X_OK) or (
+                path.exists() and not os.access(path, os.W_OK)):
+            problems.append(f"{what} {path}: not writable")
+    return problems
+
+
 # --------------------------------------------------------------------------------------------
 # The run
 
@@ -410,14 +434,17 @@ def _paths(options: RunOptions, inputs: Inputs) -> tuple[Path | None, Path]:
 
 def run(options: RunOptions, out: TextIO | None = None,
         cell_factory: Callable[[Inputs], Cell] | None = None) -> RunResult:
-    """Run a tree on a backend; see the module docstring. Raises InputError on bad input and
-    CellFault when the cell cannot be set up.
+    """Run a tree on a backend; see the module docstring. Raises InputError on bad input (the
+    run's files not writable included) and CellFault when the cell cannot be set up.
 
     `cell_factory` replaces the backend's cell (tests use it to inject a cell).
     """
     out = out if out is not None else sys.stdout
     inputs = prepare(options)
     recording_path, summary_path = _paths(options, inputs)
+    problems = output_problems(recording_path, summary_path)
+    if problems:
+        raise InputError("\n".join(problems))
     formation_label = (inputs.formation.name if options.random_pieces is not None
                        else str(options.formation))
     record = RunRecord(tree=inputs.tree_name, backend=options.backend, formation=formation_label,

@@ -200,6 +200,34 @@ def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
         run(RunOptions(tree=str(bad_tree), progress=False))
 
 
+@pytest.mark.parametrize(("where", "words"), [
+    ("summary under a file", "afile is not a directory"),
+    ("summary is a directory", "is a directory"),
+    ("recording under a file", "afile is not a directory"),
+    ("summary is the recording", "the same file as the recording"),
+])
+def test_unwritable_summary_or_recording_is_refused_before_anything_moves(tmp_path, capsys,
+                                                                           where, words) -> None:
+    # Not at the end of the run, when the summary could no longer be written.
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "adir").mkdir()
+    argv = {"summary under a file": ["--summary", str(tmp_path / "afile" / "s.json")],
+            "summary is a directory": ["--summary", str(tmp_path / "adir")],
+            "recording under a file": ["--summary", str(tmp_path / "s.json"),
+                                       "--recording", str(tmp_path / "afile" / "r.rrd")],
+            "summary is the recording": ["--summary", str(tmp_path / "r.rrd"),
+                                         "--recording", str(tmp_path / "r.rrd")]}[where]
+    assert cli(["run", "--quiet", "--formation", "three-a", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0]
+    built: list[object] = []
+    with pytest.raises(InputError, match=words):
+        run(RunOptions(formation="three-a", progress=False, log_dir=tmp_path,
+                       summary=Path(argv[1]), recording=Path(argv[3]) if len(argv) > 2 else None),
+            cell_factory=lambda inputs: built.append(inputs))
+    assert built == [] and not (tmp_path / "s.json").exists()
+
+
 def test_tree_show_and_check(tmp_path, capsys) -> None:
     assert cli(["tree", "show", "hybrid"]) == 0
     out = capsys.readouterr().out
