@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -331,6 +332,62 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
     assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["error"] == words and s["backend"] == "ur" and s["counts"]["pushes"] == 1
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+
+
+UR_RUN = """
+import sys
+from pathlib import Path
+from soma_bt.run import RunOptions, run
+from soma_bt.cell.ur.backend import UrCell
+from soma_bt.cell.ur.camera import SimulatedCamera
+out = Path(sys.argv[1])
+result = run(RunOptions(tree="pure_push", formation="three-a", backend="ur", cell=out / "cell.toml",
+                        summary=out / "s.json", recording=out / "r.rrd", images=False),
+             cell_factory=lambda inputs: UrCell(inputs.cfg, camera=SimulatedCamera(
+                 inputs.cfg, inputs.formation)))
+sys.exit(result.exit_code)
+"""
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("signum, code, words", [
+    (signal.SIGINT, 130, "interrupted (SIGINT)"),
+    (signal.SIGTERM, 143, "terminated (SIGTERM)"),
+])
+def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_path, fake_ur,
+                                                                           signum, code, words):
+    # A terminal's Ctrl-C (and a supervisor's stop) reaches every process of the run, the
+    # ur_rtde link process too: it used to die at once, so no stopL reached the controller.
+    ur_cell_file(tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "RERUN"}
+    env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen([sys.executable, "-c", UR_RUN, str(tmp_path)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    assert proc.stdout is not None
+    seen = []
+    for text in proc.stdout:
+        seen.append(text)
+        if "ExecutePush: pushing" in text:
+            time.sleep(0.5)                                   # the arm is on its way
+            at_signal = fake_ur.dashboard("fake state")
+            os.killpg(proc.pid, signum)
+            break
+    try:
+        rest, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    output = "".join(seen) + rest
+    assert proc.returncode == code, output[-3000:]
+    assert "Traceback" not in output
+    after = fake_ur.dashboard("fake state")
+    count = int(re.search(r"commands=(\d+)", at_signal)[1])
+    sent = re.search(r"commands=(\d+) last=(\S+)", after)
+    new = [int(c) for c in sent[2].split(",")][-(int(sent[1]) - count):]
+    assert 33 in new and new[-1] == 255, (at_signal, after)   # stopL, then stopScript
+    assert json.loads((tmp_path / "s.json").read_text())["error"] == words
     assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
 
 

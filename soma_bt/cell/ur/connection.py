@@ -14,6 +14,8 @@ script over port 30003) and, for a tool-output gripper, `RTDEIOInterface`. Betwe
 - runs the executive watchdog: while the arm moves, a parent silent for more than
   `watchdog_s` (the executive stalled) gets the robot stopped (`stopL`) and the fact reported;
 - stops the robot and exits when the parent goes away.
+It ignores SIGINT and SIGTERM (a Ctrl-C reaches the whole process group): the parent stops the
+arm through it first.
 Every command is preceded by an `isConnected()` check. A request answers with a
 `RobotSnapshot`-shaped dict or a value, or an error string; the parent decides what is a fault.
 """
@@ -23,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -227,7 +230,14 @@ class _Child:
 
 
 def _child_main(conn: Connection) -> None:
-    """Entry point of the child: read the options, connect, report, serve."""
+    """Entry point of the child: read the options, connect, report, serve.
+
+    The child ignores SIGINT and SIGTERM: a terminal's Ctrl-C reaches the whole foreground
+    process group, and a supervisor may signal every process of the run, but the child must
+    live until the parent has stopped the arm through it (the parent decides what a signal
+    means). It still leaves, stopping the arm, when the parent closes it or goes away."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         opts = conn.recv()
         child = _Child(conn, opts)
