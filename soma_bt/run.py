@@ -422,13 +422,13 @@ def _paths(options: RunOptions, inputs: Inputs) -> tuple[Path | None, Path]:
             f"{secrets.token_hex(3)}")
     recording = None
     if options.record:
-        recording = options.recording or options.log_dir / f"{name}.rrd"
+        recording = Path(options.recording or Path(options.log_dir) / f"{name}.rrd")
     if options.summary is not None:
-        summary = options.summary
+        summary = Path(options.summary)
     elif recording is not None:
         summary = recording.with_suffix(".json")
     else:
-        summary = options.log_dir / f"{name}.json"
+        summary = Path(options.log_dir) / f"{name}.json"
     return recording, summary
 
 
