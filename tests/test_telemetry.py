@@ -115,3 +115,27 @@ def test_summary_has_the_contract_fields(tmp_path: Path) -> None:
     record.after_scatter = []
     path = write_summary(tmp_path / "s.json", build_summary(record, CellConfig(), stats, 1.0))
     assert '"after_scatter"' in path.read_text() and np.isfinite(times["total_s"])
+
+
+def test_two_runs_writing_one_summary_path_at_once_each_leave_a_whole_file(tmp_path) -> None:
+    # Two runs given the same --summary used to share one temporary file: one run's rename
+    # took the other's, which then crashed at its very end.
+    import json
+    import threading
+
+    path = tmp_path / "s.json"
+    errors: list[str] = []
+
+    def writer(n: int) -> None:
+        for i in range(200):
+            try:
+                write_summary(path, {"run": n, "i": i, "pad": "x" * 20000})
+            except OSError as exc:
+                errors.append(repr(exc))
+    threads = [threading.Thread(target=writer, args=(n,)) for n in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and json.loads(path.read_text())["i"] == 199
+    assert [p.name for p in tmp_path.iterdir()] == ["s.json"]       # no temporary left

@@ -2,13 +2,17 @@
 
 `RunRecord` collects the states as the run goes (the run orchestration fills it from the sim
 backend's evaluation hooks, or from perception on the other backends); `build_summary` turns
-it into the contract's JSON object and `write_summary` writes it atomically.
+it into the contract's JSON object and `write_summary` writes it atomically
+(a temporary file of its own, renamed: two runs given the same path each leave a whole file,
+the last one's) and as strict JSON (non-finite numbers become null).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,14 +72,33 @@ def write_summary(path: str | Path, summary: dict[str, Any]) -> Path:
     """Write the summary JSON (via a temporary file, so a reader never sees half of it)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=1, default=_jsonable) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    text = json.dumps(_finite(summary), indent=1, default=_jsonable, allow_nan=False) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 
 def _jsonable(value: Any) -> Any:
     """numpy scalars and arrays as plain JSON values."""
     if hasattr(value, "tolist"):
-        return value.tolist()
+        return _finite(value.tolist())
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def _finite(value: Any) -> Any:
+    """The value with every NaN / infinite float as None (null): JSON has no NaN, and a
+    summary must stay readable after a physics blow-up."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
