@@ -127,6 +127,37 @@ def test_bad_inject_values_exit_2_with_one_line(tmp_path, capsys, value, words):
     assert not (tmp_path / "s.json").exists()
 
 
+@pytest.mark.parametrize("blow_up, words", [
+    ("nan", "pose is no longer finite"),            # of L, or of a piece it touched
+    ("fling", "L flies at 100 m/s"),                 # pybullet's speed clamp
+])
+def test_physics_blow_up_mid_push_is_a_cell_fault_and_the_summary_stays_json(tmp_path, blow_up,
+                                                                              words):
+    import math
+
+    import pybullet as p
+
+    from soma_bt.cell.sim.cell import SimCell
+
+    class BlowingUp(SimCell):
+        def push(self, *args):
+            motion = super().push(*args)             # the push starts, then the physics breaks
+            v = [math.nan] * 3 if blow_up == "nan" else [0.0, 0.0, 300.0]
+            p.resetBaseVelocity(self.world.piece_ids["L"], v, [0.0, 0.0, 0.0],
+                                physicsClientId=self.world.client)
+            return motion
+    result = run(RunOptions(tree="pure_push", formation="three-a", gap=0.0, progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd",
+                            images=False, max_ticks=3000),
+                 cell_factory=lambda inputs: BlowingUp(inputs.cfg, inputs.formation))
+    text = (tmp_path / "s.json").read_text()
+    s = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the summary"))
+    assert result.exit_code == 1 and s["status"] == "FAILURE"
+    assert "physics: the simulation blew up" in s["error"] and words in s["error"]
+    assert s["counts"]["pushes"] == 1 and s["counts"]["picks"] == 0 and "L" in s["lost"]
+    assert any(words in t for t in log_texts(tmp_path / "r.rrd"))
+
+
 # --- a slip the gripper cannot notice (no object detection): the next look catches it ----------
 
 def test_piece_seen_back_on_the_table_after_its_place_is_picked_again(monkeypatch, tmp_path):

@@ -8,6 +8,11 @@ safety envelope before anything moves.
 Evaluation hooks (`true_blocks`, `lost`, `picks_log`) expose the simulator's true state for the
 run summary and the tests; behaviours and planners must never read them (DESIGN §2).
 
+A physics blow-up (a piece's or the arm's state no longer finite, or a piece faster than
+`MAX_PIECE_SPEED_MPS`, which no motion of the cell can cause) is a cell fault, as a protective
+stop is on the real cell: the motion running is stopped safely (decelerate and hold) and ends
+FAILED with it, and every later command raises CellFault with it (`fault`).
+
 A piece placed in the bin is taken out of the simulation once released: it has left the cell,
 and keeping it would only cost contact computations. A place counts as a pick only when the
 piece ends in the bin; a place with an empty gripper (the grasp slipped) is refused.
@@ -44,6 +49,8 @@ from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, draw_true_params
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.formation import Formation
+
+MAX_PIECE_SPEED_MPS = 20.0    # beyond this a piece was not moved by the cell: physics blew up
 
 
 @dataclass
@@ -91,6 +98,15 @@ class SimCellMotion:
                     break
         self._cell._robot_time_s += world.sim_time_s - t0
         self._cell._tcp_path.append(self._cell.tcp_position())
+        blew_up = self._cell.physics_fault()
+        if blew_up is not None:
+            self._motion.cancel(blew_up)          # decelerate and hold (no-op when it ended)
+            while self._motion.poll(self._cell.options.steps_per_poll) is MotionStatus.RUNNING:
+                pass
+            self.status = MotionStatus.FAILED
+            self.error = blew_up
+            self._cell._motion_finished(self)
+            return self.status
         self.status = status
         if self.status is not MotionStatus.RUNNING:
             self.result.update(self._motion.result)
@@ -161,6 +177,7 @@ class SimCell:
         self._picked: list[str] = []
         self.injector = FaultInjector(self.faults) if self.faults and self.faults.faults \
             else None
+        self.fault: str | None = None    # a physics blow-up: the cell refuses every command
         if self.formation is not None:
             self.place_formation(self.formation)
         self.world.settle(self.options.settle_time_s, min_time_s=self.options.settle_time_s)
@@ -183,7 +200,9 @@ class SimCell:
 
     def capture(self) -> Frame:
         """Render one RGB-D frame from the eye-in-hand camera at its current pose (raises
-        CellFault for an injected dropped frame)."""
+        CellFault for an injected dropped frame, or after a physics blow-up)."""
+        if self.fault is not None:
+            raise CellFault(self.fault)
         if self.injector is not None:
             self.injector.before_capture(self)
         frame, _ = sim_camera.render(self.world.client, self.robot.camera_pose(),
@@ -257,7 +276,30 @@ class SimCell:
     def stop(self) -> None:
         """Hold the arm where it is (protective stop)."""
         q = self.robot.joint_positions()
-        self.robot.command_joints(q, np.zeros_like(q))
+        if np.all(np.isfinite(q)):
+            self.robot.command_joints(q, np.zeros_like(q))
+
+    def physics_fault(self) -> str | None:
+        """The cell's fault after a physics blow-up (see the module docstring), checked now;
+        None while the physics is sound."""
+        if self.fault is not None:
+            return self.fault
+        problem = None
+        if not np.all(np.isfinite(self.robot.joint_positions())):
+            problem = "the arm's joint state is no longer finite"
+        for k, (lin, ang) in self.world.velocities().items():
+            if problem is not None:
+                break
+            if not (np.all(np.isfinite(self.world.piece_pose(k)[0])) and np.all(np.isfinite(lin))
+                    and np.all(np.isfinite(ang))):
+                problem = f"{k}'s pose is no longer finite"
+            elif (speed := float(np.linalg.norm(lin))) > MAX_PIECE_SPEED_MPS:
+                problem = (f"{k} flies at {speed:.0f} m/s (no motion of the cell moves a piece "
+                           f"faster than {MAX_PIECE_SPEED_MPS:g} m/s)")
+        if problem is not None:
+            self.fault = (f"physics: the simulation blew up: {problem}; the arm was stopped and "
+                          "the cell takes no more commands")
+        return self.fault
 
     def close(self) -> None:
         """Disconnect the simulator."""
@@ -266,6 +308,8 @@ class SimCell:
     # --- internals --------------------------------------------------------------------------
     def _start(self, motion: primitives.SimMotion, kind: str,
                piece: str | None = None) -> SimCellMotion:
+        if self.fault is not None:
+            raise CellFault(self.fault)
         if self.injector is not None:
             self.injector.on_motion(self, kind)
         return SimCellMotion(self, motion, kind, piece)

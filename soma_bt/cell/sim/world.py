@@ -302,12 +302,15 @@ class SimWorld:
 
     def lost_pieces(self) -> list[str]:
         """Pieces that left the table or the workspace (their centre of mass is outside the
-        workspace rectangle, or below the table top)."""
+        workspace rectangle, below the table top or above the robot's reach - the safety box's
+        top -, or no longer a finite point: the physics blew up)."""
         lo = np.asarray(self.cfg.workspace.min_m)
         hi = np.asarray(self.cfg.workspace.max_m)
+        ceiling = float(self.cfg.safety.tcp_max_m[2])
         lost = []
         for k in self.pieces:
             com = self.cube_centres(k).mean(axis=0)
-            if com[2] < 0.0 or np.any(com[:2] < lo) or np.any(com[:2] > hi):
+            if not np.all(np.isfinite(com)) or com[2] < 0.0 or com[2] > ceiling \
+                    or np.any(com[:2] < lo) or np.any(com[:2] > hi):
                 lost.append(k)
         return lost
