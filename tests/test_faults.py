@@ -9,8 +9,11 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -124,6 +127,37 @@ def test_bad_inject_values_exit_2_with_one_line(tmp_path, capsys, value, words):
     assert not (tmp_path / "s.json").exists()
 
 
+@pytest.mark.parametrize("blow_up, words", [
+    ("nan", "pose is no longer finite"),            # of L, or of a piece it touched
+    ("fling", "L flies at 100 m/s"),                 # pybullet's speed clamp
+])
+def test_physics_blow_up_mid_push_is_a_cell_fault_and_the_summary_stays_json(tmp_path, blow_up,
+                                                                              words):
+    import math
+
+    import pybullet as p
+
+    from soma_bt.cell.sim.cell import SimCell
+
+    class BlowingUp(SimCell):
+        def push(self, *args):
+            motion = super().push(*args)             # the push starts, then the physics breaks
+            v = [math.nan] * 3 if blow_up == "nan" else [0.0, 0.0, 300.0]
+            p.resetBaseVelocity(self.world.piece_ids["L"], v, [0.0, 0.0, 0.0],
+                                physicsClientId=self.world.client)
+            return motion
+    result = run(RunOptions(tree="pure_push", formation="three-a", gap=0.0, progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd",
+                            images=False, max_ticks=3000),
+                 cell_factory=lambda inputs: BlowingUp(inputs.cfg, inputs.formation))
+    text = (tmp_path / "s.json").read_text()
+    s = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in the summary"))
+    assert result.exit_code == 1 and s["status"] == "FAILURE"
+    assert "physics: the simulation blew up" in s["error"] and words in s["error"]
+    assert s["counts"]["pushes"] == 1 and s["counts"]["picks"] == 0 and "L" in s["lost"]
+    assert any(words in t for t in log_texts(tmp_path / "r.rrd"))
+
+
 # --- a slip the gripper cannot notice (no object detection): the next look catches it ----------
 
 def test_piece_seen_back_on_the_table_after_its_place_is_picked_again(monkeypatch, tmp_path):
@@ -168,6 +202,93 @@ def test_scatter_once_fails_when_a_piece_is_missing_after_the_strike(monkeypatch
                             record=False, progress=False), cell_factory=lambda inputs: cell)
     assert result.status == "FAILURE" and result.exit_code == 1
     assert "lost: T missing from view" in result.summary["error"]
+
+
+# --- Ctrl-C / SIGTERM to a `soma-bt run` process -------------------------------------------------
+
+def soma_bt_run(tmp_path: Path, tree: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "RERUN"}
+    env["PYTHONUNBUFFERED"] = "1"
+    script = Path(sys.executable).with_name("soma-bt")
+    command = [str(script)] if script.exists() else [sys.executable, "-m", "soma_bt.cli"]
+    return subprocess.Popen([*command, "run", "--tree", tree, "--formation", "three-a",
+                             "--gap", "0", "--no-images", "--summary", str(tmp_path / "s.json"),
+                             "--recording", str(tmp_path / "r.rrd")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            cwd=tmp_path)
+
+
+@pytest.mark.parametrize("signum, tree, line", [
+    (signal.SIGINT, "hybrid", "Perceive: 3 pieces"),         # while the strike is planned
+    (signal.SIGTERM, "pure_push", "ExecutePush: pushing"),    # mid-push
+    (signal.SIGTERM, "pure_push", "picking V"),               # mid-pick
+])
+def test_signal_to_a_soma_bt_run_process_writes_summary_and_recording(tmp_path, signum, tree,
+                                                                      line):
+    # (a second signal while the run stops is tested in-process below: from outside, it
+    # cannot be timed to land there)
+    proc = soma_bt_run(tmp_path, tree)
+    assert proc.stdout is not None
+    seen = []
+    for text in proc.stdout:
+        seen.append(text)
+        if line in text:
+            proc.send_signal(signum)
+            break
+    try:
+        rest, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    code, words = {signal.SIGINT: (130, "interrupted (SIGINT)"),
+                   signal.SIGTERM: (143, "terminated (SIGTERM)")}[signum]
+    assert proc.returncode == code, "".join(seen) + rest
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["status"] != "SUCCESS" and s["error"] == words
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+
+
+@pytest.mark.parametrize("first", [signal.SIGINT, signal.SIGTERM])
+def test_a_second_signal_while_the_run_stops_does_not_lose_the_summary(monkeypatch, tmp_path,
+                                                                         first):
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    real_push, real_stop = cell.push, cell.stop
+
+    def push(*args):
+        os.kill(os.getpid(), first)
+        return real_push(*args)
+
+    def stop():
+        os.kill(os.getpid(), signal.SIGINT)   # Ctrl-C again while the robot is being stopped
+        real_stop()
+    monkeypatch.setattr(cell, "push", push)
+    monkeypatch.setattr(cell, "stop", stop)
+    result = run(RunOptions(tree="pure_push", formation="three-a", progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd"),
+                 cell_factory=lambda inputs: cell)
+    words = "interrupted (SIGINT)" if first == signal.SIGINT else "terminated (SIGTERM)"
+    assert result.exit_code == (130 if first == signal.SIGINT else 143)
+    assert json.loads((tmp_path / "s.json").read_text())["error"] == words
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+    assert "stop" in cell.calls and cell.closed
+
+
+def test_ctrl_c_while_the_cell_is_set_up_writes_summary_and_recording(monkeypatch, tmp_path):
+    # e.g. while the ur backend connects (up to connect_timeout_s): nothing has moved yet
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+
+    def connecting(inputs):
+        os.kill(os.getpid(), signal.SIGINT)
+        return cell
+    result = run(RunOptions(tree="pure_push", formation="three-a", progress=False,
+                            summary=tmp_path / "s.json", recording=tmp_path / "r.rrd"),
+                 cell_factory=connecting)
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert result.exit_code == 130 and s["error"] == "interrupted (SIGINT)"
+    assert s["status"] == "INVALID" and s["counts"]["ticks"] == 0
+    assert "run: interrupted (SIGINT)" in log_texts(tmp_path / "r.rrd")
 
 
 # --- Ctrl-C / SIGTERM during a ur run against the fake controller ------------------------------
@@ -242,6 +363,62 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
     assert seen["q_close"][0] == seen["q_close"][1]            # stopped, before disconnecting
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["error"] == words and s["backend"] == "ur" and s["counts"]["pushes"] == 1
+    assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
+
+
+UR_RUN = """
+import sys
+from pathlib import Path
+from soma_bt.run import RunOptions, run
+from soma_bt.cell.ur.backend import UrCell
+from soma_bt.cell.ur.camera import SimulatedCamera
+out = Path(sys.argv[1])
+result = run(RunOptions(tree="pure_push", formation="three-a", backend="ur", cell=out / "cell.toml",
+                        summary=out / "s.json", recording=out / "r.rrd", images=False),
+             cell_factory=lambda inputs: UrCell(inputs.cfg, camera=SimulatedCamera(
+                 inputs.cfg, inputs.formation)))
+sys.exit(result.exit_code)
+"""
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("signum, code, words", [
+    (signal.SIGINT, 130, "interrupted (SIGINT)"),
+    (signal.SIGTERM, 143, "terminated (SIGTERM)"),
+])
+def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_path, fake_ur,
+                                                                           signum, code, words):
+    # A terminal's Ctrl-C (and a supervisor's stop) reaches every process of the run, the
+    # ur_rtde link process too: it used to die at once, so no stopL reached the controller.
+    ur_cell_file(tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "RERUN"}
+    env["PYTHONUNBUFFERED"] = "1"
+    proc = subprocess.Popen([sys.executable, "-c", UR_RUN, str(tmp_path)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    assert proc.stdout is not None
+    seen = []
+    for text in proc.stdout:
+        seen.append(text)
+        if "ExecutePush: pushing" in text:
+            time.sleep(0.5)                                   # the arm is on its way
+            at_signal = fake_ur.dashboard("fake state")
+            os.killpg(proc.pid, signum)
+            break
+    try:
+        rest, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    output = "".join(seen) + rest
+    assert proc.returncode == code, output[-3000:]
+    assert "Traceback" not in output
+    after = fake_ur.dashboard("fake state")
+    count = int(re.search(r"commands=(\d+)", at_signal)[1])
+    sent = re.search(r"commands=(\d+) last=(\S+)", after)
+    new = [int(c) for c in sent[2].split(",")][-(int(sent[1]) - count):]
+    assert 33 in new and new[-1] == 255, (at_signal, after)   # stopL, then stopScript
+    assert json.loads((tmp_path / "s.json").read_text())["error"] == words
     assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
 
 
