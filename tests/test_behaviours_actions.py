@@ -61,6 +61,33 @@ def test_capture_runs_while_moving_then_writes_the_frame() -> None:
     assert cell.calls == ["scan", "capture"]
 
 
+def test_capture_retries_a_frame_without_depth_then_gives_up() -> None:
+    """A frame the camera delivers with no depth readings is a camera fault: tried again on
+    the next tick, and after `retries` + 1 such frames the leaf fails saying why."""
+    cell = FakeCell(THREE_CLUSTERED, polls=1)
+    good = cell.capture
+    frames = iter([False, True])
+
+    def capture():
+        frame = good()
+        if not next(frames, False):
+            frame.depth_m = np.zeros_like(frame.depth_m)
+        return frame
+
+    cell.capture = capture
+    node = wired(Capture, TaskContext(cell), frame="frame")
+    statuses = [node.tick_once() or node.status for _ in range(2)]
+    assert statuses == [Status.RUNNING, Status.SUCCESS]
+    assert float(get("frame").depth_m.min()) > 0
+    frames = iter([])                                 # no good frame any more
+    ctx = TaskContext(cell)
+    node = Capture(name="Capture", ctx=ctx, retries=1)
+    node.setup_ports({"frame": "/frame"})
+    statuses = [node.tick_once() or node.status for _ in range(2)]
+    assert statuses == [Status.RUNNING, Status.FAILURE]
+    assert "camera: unusable frame: depth readings at 0% of the pixels" in ctx.errors[-1]
+
+
 def test_preempted_motion_is_cancelled() -> None:
     cell = FakeCell(THREE_CLUSTERED, polls=10)
     node = wired(MoveHome, TaskContext(cell))

@@ -168,7 +168,7 @@ class FakeCell:
     def capture(self) -> Frame:
         self.calls.append("capture")
         k = self.config.intrinsics()
-        return Frame(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.float32), k,
+        return Frame(np.zeros((8, 8, 3), np.uint8), np.full((8, 8), 0.4, np.float32), k,
                      self.config.scan_tcp_pose(), self.robot_time)
 
     def tcp_position(self) -> np.ndarray:

@@ -132,11 +132,12 @@ class MotionLeaf(SomaLeaf):
 
 
 class Capture(MotionLeaf, register=False):
-    """Move to the scan pose, then take one RGB-D frame; a dropped (or late) frame is tried
-    again on the next tick, `retries` times (parameter, default 2; below 0 counts as 0).
+    """Move to the scan pose, then take one RGB-D frame; a dropped (or late) frame, or one
+    vision cannot use (`Frame.defect`: e.g. no depth readings), is tried again on the next
+    tick, `retries` times (parameter, default 2; below 0 counts as 0).
 
     Writes `frame` (Frame). RUNNING while moving and retrying; SUCCESS once the frame is
-    written; FAILURE if the move is refused or fails, or the camera delivered nothing
+    written; FAILURE if the move is refused or fails, or the camera delivered nothing usable
     `retries` + 1 times in a row.
     """
 
@@ -175,6 +176,9 @@ class Capture(MotionLeaf, register=False):
         self.attempts += 1
         try:
             frame = self.ctx.cell.capture()
+            problem = frame.defect()
+            if problem is not None:          # delivered, but nothing vision could use
+                raise CellFault(f"camera: unusable frame: {problem}")
         except CellFault as exc:
             reason = str(exc) if str(exc).startswith("camera") else f"camera: {exc}"
             if self.attempts > self.retries:

@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# Least share of pixels with a depth reading for a frame to be used: a depth stream that
+# delivers (almost) nothing, all zeros or NaN, is a camera fault, not an empty table.
+MIN_DEPTH_COVERAGE = 0.2
+
 
 @dataclass
 class Frame:
@@ -21,6 +25,29 @@ class Frame:
     intrinsics: np.ndarray
     camera_to_world: np.ndarray
     time_s: float = 0.0
+
+    def defect(self) -> str | None:
+        """Why vision cannot use this frame (array shapes or types, a calibration that is not
+        finite, a depth stream with readings at under `MIN_DEPTH_COVERAGE` of the pixels),
+        or None when it can."""
+        rgb, depth = np.asarray(self.rgb), np.asarray(self.depth_m)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            return f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}"
+        if depth.shape != rgb.shape[:2]:
+            return f"depth shape {depth.shape} differs from rgb {rgb.shape[:2]}"
+        k, pose = np.asarray(self.intrinsics), np.asarray(self.camera_to_world)
+        if k.shape != (3, 3) or pose.shape != (4, 4):
+            return "the frame needs 3x3 intrinsics and a 4x4 camera_to_world"
+        if not (np.all(np.isfinite(k)) and np.all(np.isfinite(pose))):
+            return "intrinsics or camera_to_world not finite"
+        if depth.size == 0:
+            return "an empty frame"
+        with np.errstate(invalid="ignore"):
+            coverage = float(np.count_nonzero(np.isfinite(depth) & (depth > 0))) / depth.size
+        if coverage < MIN_DEPTH_COVERAGE:
+            return (f"depth readings at {coverage:.0%} of the pixels (at least "
+                    f"{MIN_DEPTH_COVERAGE:.0%} needed): the depth stream delivered no image")
+        return None
 
     @property
     def size(self) -> tuple[int, int]:

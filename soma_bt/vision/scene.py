@@ -274,14 +274,9 @@ def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
 
 
 def _check_frame(frame: Frame) -> None:
-    rgb, depth = np.asarray(frame.rgb), np.asarray(frame.depth_m)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"frame.rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"frame.depth_m shape {depth.shape} differs from rgb {rgb.shape[:2]}")
-    if np.asarray(frame.intrinsics).shape != (3, 3) or \
-            np.asarray(frame.camera_to_world).shape != (4, 4):
-        raise ValueError("frame needs 3x3 intrinsics and a 4x4 camera_to_world")
+    problem = frame.defect()
+    if problem is not None:
+        raise ValueError(f"frame: {problem}")
 
 
 def _resolve_hsv(hsv: Mapping[str, HsvRange] | str | Path | None) -> Mapping[str, HsvRange] | None:

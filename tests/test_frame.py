@@ -1,0 +1,43 @@
+"""`Frame.defect`: what makes a camera frame unusable for vision."""
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.cell.frame import MIN_DEPTH_COVERAGE, Frame
+
+
+def frame(depth: np.ndarray | None = None, **kw) -> Frame:
+    cfg = CellConfig()
+    fields = {"rgb": np.zeros((6, 10, 3), np.uint8),
+              "depth_m": np.full((6, 10), 0.4, np.float32) if depth is None else depth,
+              "intrinsics": cfg.intrinsics(), "camera_to_world": cfg.scan_tcp_pose()}
+    return Frame(**{**fields, **kw})
+
+
+def test_a_whole_frame_has_no_defect() -> None:
+    assert frame().defect() is None
+
+
+def test_a_depth_stream_that_delivered_nothing_is_a_defect() -> None:
+    assert "depth readings at 0%" in frame(np.zeros((6, 10), np.float32)).defect()
+    assert "depth readings at 0%" in frame(np.full((6, 10), np.nan, np.float32)).defect()
+
+
+def test_holes_in_the_depth_are_no_defect_above_the_minimum_coverage() -> None:
+    depth = np.full((6, 10), 0.4, np.float32)
+    depth.reshape(-1)[: int(depth.size * (1 - MIN_DEPTH_COVERAGE)) - 1] = 0.0
+    assert frame(depth).defect() is None
+    depth.reshape(-1)[: int(depth.size * (1 - MIN_DEPTH_COVERAGE)) + 1] = np.nan
+    assert "needed" in frame(depth).defect()
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"rgb": np.zeros((6, 10), np.uint8)}, "rgb must be (H, W, 3) uint8"),
+    ({"rgb": np.zeros((6, 10, 3), np.float32)}, "rgb must be (H, W, 3) uint8"),
+    ({"depth_m": np.full((5, 10), 0.4, np.float32)}, "depth shape (5, 10) differs"),
+    ({"intrinsics": np.eye(4)}, "3x3 intrinsics"),
+    ({"camera_to_world": np.full((4, 4), np.nan)}, "not finite"),
+])
+def test_malformed_frames_say_what_is_wrong(kw: dict, words: str) -> None:
+    assert words in frame(**kw).defect()
