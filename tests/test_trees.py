@@ -282,6 +282,17 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
     ('  <BehaviorTree ID="t">\n    <ReactiveSequence memory="true">\n      <MoveHome/>\n'
      '    </ReactiveSequence>\n  </BehaviorTree>\n</root>\n', 4,
      "py_trees' parser refuses it"),
+    # parameters out of their bounds (`PARAMETER_MINIMUMS`), not silently clamped
+    ('  <BehaviorTree ID="t">\n    <Capture frame="{frame}" retries="-3"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "parameter 'retries' of <Capture> must be at least 0"),
+    ('  <BehaviorTree ID="t">\n    <Repeat num_cycles="-5">\n      <MoveHome/>\n'
+     '    </Repeat>\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'num_cycles' of <Repeat> must be -1 (no limit) or at least 1, not '-5'"),
+    ('  <BehaviorTree ID="t">\n    <PickNearestIsolated scene="{scene}" max_attempts="0"/>'
+     '\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'max_attempts' of <PickNearestIsolated> must be -1 (no limit) or at least 1"),
+    ('  <BehaviorTree ID="t">\n    <NoneMissing picked="{picked}" looks="0"/>\n'
+     '  </BehaviorTree>\n</root>\n', 4, "parameter 'looks' of <NoneMissing> must be at least 1"),
 ])
 def test_bad_files_are_refused_with_file_line_reason(tmp_path: Path, body: str, line: int,
                                                      words: str) -> None:

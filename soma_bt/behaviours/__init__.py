@@ -7,5 +7,6 @@
 - `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing, NoneGivenUp,
   TableClear.
 - `control`: the BehaviorTree.CPP control nodes py_trees' XML parser lacks.
+- `parameters`: node parameters from XML attributes: conversion and least values.
 - `registry`: tag -> node for the parser, and node descriptions for the validator.
 """

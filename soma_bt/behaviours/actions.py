@@ -22,10 +22,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import py_trees
 from py_trees.common import Status
-from py_trees.ports import BehaviourWithPorts, PortInformation, convert_str_to_type
+from py_trees.ports import BehaviourWithPorts, PortInformation
 
 from soma_bt.behaviours import blackboard as bb
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.behaviours.parameters import Minimum, parameter
 from soma_bt.cell.base import CellFault, Motion, MotionStatus
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.safety import SafetyError
@@ -33,16 +34,6 @@ from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
 
 if TYPE_CHECKING:
     from soma_bt.vision.scene import Scene
-
-
-def parameter(value: Any, tp: type) -> Any:
-    """A constructor parameter as `tp`: from a tree file it arrives as a string (converted the
-    way the tree validator checks it), from Python as a value."""
-    if isinstance(value, str):
-        ok, converted = convert_str_to_type(value, tp)
-        if ok:
-            return converted
-    return tp(value)
 
 
 class SomaLeaf(BehaviourWithPorts):
@@ -134,7 +125,8 @@ class MotionLeaf(SomaLeaf):
 class Capture(MotionLeaf, register=False):
     """Move to the scan pose, then take one RGB-D frame; a dropped (or late) frame, or one
     vision cannot use (`Frame.defect`: e.g. no depth readings), is tried again on the next
-    tick, `retries` times (parameter, default 2; below 0 counts as 0).
+    tick, `retries` times (parameter, default 2, at least 0: a tree file is refused below; from
+    Python, below 0 counts as 0).
 
     Writes `frame` (Frame). RUNNING while moving and retrying; SUCCESS once the frame is
     written; FAILURE if the move is refused or fails, or the camera delivered nothing usable
@@ -143,6 +135,7 @@ class Capture(MotionLeaf, register=False):
 
     INPUT_PORTS: dict[str, PortInformation] = {}
     OUTPUT_PORTS = {bb.FRAME: bb.frame_port("the frame taken at the scan pose")}
+    PARAMETER_MINIMUMS = {"retries": Minimum(0)}
 
     def __init__(self, name: str, ctx: TaskContext, retries: int = 2, **kwargs: Any) -> None:
         super().__init__(name=name, ctx=ctx, **kwargs)
@@ -296,7 +289,8 @@ class PickNearestIsolated(MotionLeaf, register=False):
     be grasped, or the pick or the place fails (e.g. the gripper is empty at the place: the
     grasp slipped; the piece is then not picked). Counts one pick when placed.
 
-    Attempts (parameter `max_attempts`, default 3; -1 or below: no limit, 0 counts as 1): every
+    Attempts (parameter `max_attempts`, default 3; -1: no limit; a tree file is refused below -1
+    and at 0; from Python, any negative is no limit and 0 counts as 1): every
     pick this leaf starts is one attempt at that piece, counted per piece for the whole run in
     the task context (`pick_attempts`, shared by every picking leaf of the tree). A grasp that
     fails, a place that is refused, a motion the safety envelope refuses, and a pick that a
@@ -324,6 +318,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port()}
     OUTPUT_PORTS = {bb.PICKED: bb.picked_port()}
+    PARAMETER_MINIMUMS = {"max_attempts": Minimum(1, or_no_limit=True)}
 
     def __init__(self, name: str, ctx: TaskContext, max_attempts: int = 3,
                  **kwargs: Any) -> None:
@@ -500,6 +495,7 @@ class PlanTiltedPush(SomaLeaf, register=False):
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
     OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+    PARAMETER_MINIMUMS = {"max_pushes": Minimum(0)}
 
     def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
                  **kwargs: Any) -> None:

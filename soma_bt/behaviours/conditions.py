@@ -15,8 +15,9 @@ import py_trees
 from py_trees.common import Status
 
 from soma_bt.behaviours import blackboard as bb
-from soma_bt.behaviours.actions import SomaLeaf, parameter
+from soma_bt.behaviours.actions import SomaLeaf
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.behaviours.parameters import Minimum, parameter
 
 
 def remaining_clusters(scene: Any, picked: list[str]) -> list[list[str]]:
@@ -92,6 +93,7 @@ class NoneMissing(SomaLeaf, register=False):
 
     INPUT_PORTS = {bb.PICKED: bb.picked_port()}
     OUTPUT_PORTS: dict = {}
+    PARAMETER_MINIMUMS = {"looks": Minimum(1)}
 
     def __init__(self, name: str, ctx: TaskContext, looks: int = 2, **kwargs: Any) -> None:
         super().__init__(name=name, ctx=ctx, **kwargs)

@@ -20,6 +20,8 @@ import py_trees
 from py_trees.common import Status
 from py_trees.ports import PortInformation, PortsMixin
 
+from soma_bt.behaviours.parameters import Minimum
+
 NO_PORTS: dict[str, PortInformation] = {}
 
 
@@ -78,6 +80,7 @@ class RetryUntilSuccessful(PortsMixin, py_trees.decorators.Decorator):
 
     INPUT_PORTS = NO_PORTS
     OUTPUT_PORTS = NO_PORTS
+    PARAMETER_MINIMUMS = {"num_attempts": Minimum(1, or_no_limit=True)}
 
     def __init__(self, name: str, child: py_trees.behaviour.Behaviour, num_attempts: int = 3,
                  **kwargs: Any) -> None:
@@ -108,6 +111,7 @@ class Repeat(PortsMixin, py_trees.decorators.Decorator):
 
     INPUT_PORTS = NO_PORTS
     OUTPUT_PORTS = NO_PORTS
+    PARAMETER_MINIMUMS = {"num_cycles": Minimum(1, or_no_limit=True)}
 
     def __init__(self, name: str, child: py_trees.behaviour.Behaviour, num_cycles: int = 1,
                  **kwargs: Any) -> None:

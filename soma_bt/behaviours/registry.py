@@ -21,6 +21,7 @@ from soma_bt.behaviours.actions import ACTIONS, SomaLeaf
 from soma_bt.behaviours.conditions import CONDITIONS
 from soma_bt.behaviours.context import TaskContext
 from soma_bt.behaviours.control import CONTROL_NODES
+from soma_bt.behaviours.parameters import minimums
 
 SOMA_NODES: dict[str, type] = {**ACTIONS, **CONDITIONS}
 """The soma_bt leaves, by tag."""
@@ -121,10 +122,12 @@ def describe_nodes() -> str:
     lines = []
     for tag, entry in {**SOMA_NODES, **CONTROL_NODES}.items():
         spec = spec_of(tag, entry)
+        bounds = minimums(spec.cls)
         ports = ", ".join(
             [f"{k}: in {_type_name(v.data_type)}" for k, v in spec.inputs.items()]
             + [f"{k}: out {_type_name(v.data_type)}" for k, v in spec.outputs.items()]
-            + [f"{k}={_type_name(t)}" for k, (t, _) in spec.parameters.items()])
+            + [f"{k}={_type_name(t)}" + (f" ({bounds[k]})" if k in bounds else "")
+               for k, (t, _) in spec.parameters.items()])
         lines.append(f"{tag:24s} {spec.kind:9s} {ports}")
     return "\n".join(lines)
 

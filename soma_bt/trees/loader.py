@@ -29,6 +29,7 @@ from py_trees.ports import PortsMixin
 from py_trees.ports_utils import convert_str_to_type, strip_trailing_uuid4
 
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.behaviours.parameters import minimums, parameter
 from soma_bt.behaviours.registry import NodeSpec, node_registry, spec_of, static_registry
 
 SHIPPED_DIR = Path(__file__).resolve().parent
@@ -403,6 +404,11 @@ class _Checker:
                 elif not _convertible(value, tp):
                     self.problem(elem, f"wrong type: parameter '{attr}' of <{tag}> takes "
                                        f"{_type_name(tp)}, not '{value}'")
+                elif attr in minimums(spec.cls):
+                    bound = minimums(spec.cls)[attr]
+                    if not bound.accepts(parameter(value, tp)):
+                        self.problem(elem, f"parameter '{attr}' of <{tag}> must be {bound}, "
+                                           f"not '{value}'")
             else:
                 known = sorted(spec.ports) + sorted(spec.parameters)
                 self.problem(elem, f"unknown port '{attr}' on <{tag}> (it has: "
