@@ -131,7 +131,8 @@ def test_dashboard_and_gripper_sockets():
             deadline = time.monotonic() + 2.0
             while ask("GET OBJ") == "OBJ 0":
                 assert time.monotonic() < deadline
-            assert ask("GET POS") == "POS 255" and ask("GET OBJ") == "OBJ 3"   # no object
+            # A 2F-85's fingers end at about POS 230 fully closed, whatever beyond it is asked.
+            assert ask("GET POS") == "POS 230" and ask("GET OBJ") == "OBJ 3"   # no object
             assert f.dashboard("fake grip_object 25") == "object 25 mm"
             assert ask("SET POS 0 GTO 1") == "ack"
             while ask("GET OBJ") == "OBJ 0":

@@ -50,8 +50,54 @@ def test_robotiq_activates_moves_and_detects_an_object():
             g.command(0.0)
             held = wait_still(g)
             assert held.object_detected and held.opening_m == pytest.approx(0.030, abs=1e-3)
-            assert g.position_of(0.0) == 255 and g.position_of(0.085) == 0
-            assert g.force == round(255 * 60 / 235)
+        finally:
+            g.close()
+
+
+def test_robotiq_openings_map_onto_the_measured_travel_not_0_to_255():
+    # A 2F-85's fingers travel over about POS 3 (open) ... 230 (closed), not 0 ... 255: an
+    # opening in metres must land on that travel, or every pre-grasp opening is too narrow.
+    with FakeUr.off_standard_ports() as fake:
+        g = RobotiqGripper("127.0.0.1", fake.gripper_port, stroke_m=0.085, force_n=60.0)
+        try:
+            g.activate(timeout_s=3.0)
+            assert (g.open_position, g.closed_position) == (3, 230)
+            g.command(0.040)
+            half = wait_still(g)
+            assert half.opening_m == pytest.approx(0.040, abs=0.5e-3)
+            assert g.get("POS") == round(230 - 227 * 0.040 / 0.085)
+        finally:
+            g.close()
+
+
+def test_robotiq_grip_force_maps_20_to_235_newtons_onto_0_to_255():
+    def register(force_n: float) -> int:
+        return RobotiqGripper("127.0.0.1", 1, 0.085, force_n).force
+
+    assert register(20.0) == 0 and register(235.0) == 255
+    assert register(60.0) == round(255 * 40 / 215)
+    assert register(5.0) == 0 and register(250.0) == 255          # clamped to the device
+
+
+def test_robotiq_half_activated_gripper_is_reset_before_activation():
+    # ACT 0 immediately followed by ACT 1 is no reset: wait for STA 0 first.
+    with FakeUr.off_standard_ports() as fake:
+        assert fake.dashboard("fake grip_stuck") == "gripper stuck activating"
+        g = RobotiqGripper("127.0.0.1", fake.gripper_port, stroke_m=0.085, force_n=60.0)
+        try:
+            g.activate(timeout_s=3.0)
+            assert g.get("STA") == 3
+        finally:
+            g.close()
+
+
+def test_robotiq_calibration_fails_on_something_between_the_fingers():
+    with FakeUr.off_standard_ports() as fake:
+        fake.dashboard("fake grip_object 30")
+        g = RobotiqGripper("127.0.0.1", fake.gripper_port, stroke_m=0.085, force_n=60.0)
+        try:
+            with pytest.raises(CellFault, match="stopped on something"):
+                g.activate(timeout_s=3.0)
         finally:
             g.close()
 

@@ -44,6 +44,10 @@ STATUS_NORMAL, STATUS_PROTECTIVE, STATUS_ROBOT_ESTOP, STATUS_ESTOP = 0, 2, 6, 7
 
 READY, BUSY, DONE = 1, 0, 2
 
+GRIPPER_OPEN_POSITION, GRIPPER_CLOSED_POSITION = 3, 230   # a 2F-85's travel in POS units
+GRIPPER_STROKE_MM = 85.0
+GRIPPER_RESET_S = 0.1
+
 HOME_Q = (-math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0)
 """Default start configuration: elbow up, tool pointing down in front of the base."""
 
@@ -102,29 +106,51 @@ class PathMotion:
 
 @dataclass
 class GripperModel:
-    """A Robotiq 2F-85 behind the URCap socket: position 0 open ... 255 closed."""
+    """A Robotiq 2F-85 behind the URCap socket: requests 0 open ... 255 closed, but the fingers
+    travel only between OPEN_POSITION and CLOSED_POSITION (a real 2F-85 reads about 3 fully
+    open and 230 fully closed, ~0.4 mm per unit); a request beyond that range ends at the limit
+    with OBJ 3. `SET ACT 0` resets (STA 0) only after RESET_S; `SET ACT 1` starts the
+    activation only from the reset state (STA 0), as the gripper sees a rising rACT edge."""
 
     act: int = 0
     gto: int = 0
     sta: int = 0
     pos_request: int = 0
-    position: float = 0.0
+    position: float = 3.0
     speed: int = 255
     force: int = 150
     obj: int = 3
     object_position: int | None = None   # closing stops here (an object) when set
     activate_at_s: float | None = None
+    reset_at_s: float | None = None
+
+    def set_act(self, value: int, now_s: float) -> None:
+        """`SET ACT value` from the socket."""
+        if not value:
+            self.act, self.gto = 0, 0
+            self.activate_at_s = None
+            if self.sta != 0:
+                self.reset_at_s = now_s + GRIPPER_RESET_S
+            return
+        self.act = 1
+        if self.sta == 0 and self.reset_at_s is None:
+            self.sta = 1
+            self.activate_at_s = now_s + 0.2
 
     def step(self, now_s: float, dt_s: float) -> None:
-        """Advance activation and finger motion."""
+        """Advance reset, activation and finger motion."""
+        if self.reset_at_s is not None and now_s >= self.reset_at_s:
+            self.sta, self.reset_at_s = 0, None
         if self.act and self.sta == 1 and self.activate_at_s is not None \
                 and now_s >= self.activate_at_s:
             self.sta = 3
         if self.sta != 3 or not self.gto:
             return
-        target = float(self.pos_request)
+        target = float(min(max(self.pos_request, GRIPPER_OPEN_POSITION), GRIPPER_CLOSED_POSITION))
         closing = target > self.position
-        if closing and self.object_position is not None and target > self.object_position:
+        stopped_by_object = (closing and self.object_position is not None
+                             and target > self.object_position)
+        if stopped_by_object:
             target = float(self.object_position)
         rate = 100.0 + 600.0 * self.speed / 255.0           # position units per second
         delta = target - self.position
@@ -132,7 +158,7 @@ class GripperModel:
         self.position += step
         if abs(target - self.position) > 1e-6:
             self.obj = 0
-        elif target < self.pos_request and closing:
+        elif stopped_by_object:
             self.obj = 2
         else:
             self.obj = 3

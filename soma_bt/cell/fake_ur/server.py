@@ -6,7 +6,8 @@ nothing listens any more, the process exits) and `silent` (connections stay open
 are accepted, but nothing is ever answered or sent again). They are scheduled with
 `--inject KIND@T` (seconds after start; `silent` alone = from the start) or triggered at once by
 the dashboard extension command `fake inject KIND` (not a UR command). `fake grip_object MM`
-makes the gripper stop on an object MM wide when it closes (`fake grip_object none` clears it).
+makes the gripper stop on an object MM wide when it closes (`fake grip_object none` clears
+it); `fake grip_stuck` leaves the gripper half-activated (it needs a reset).
 """
 
 from __future__ import annotations
@@ -22,13 +23,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from soma_bt.cell.fake_ur import rtde
-from soma_bt.cell.fake_ur.robot import RUNTIME_PLAYING, FakeRobot
+from soma_bt.cell.fake_ur.robot import (
+    GRIPPER_CLOSED_POSITION,
+    GRIPPER_OPEN_POSITION,
+    GRIPPER_STROKE_MM,
+    RUNTIME_PLAYING,
+    FakeRobot,
+)
 
 LOOPBACK = "127.0.0.1"
 CONTROLLER_VERSION = (3, 15, 7, 106331)       # a CB3 UR5 on PolyScope 3.15
 POLYSCOPE_LINE = "URSoftware 3.15.7.106331 (Dec 01 2022)"
 FAULT_KINDS = ("protective_stop", "estop", "drop", "silent")
-DEFAULT_FREE_GRIPPER_MM = 85.0
 
 
 @dataclass
@@ -334,8 +340,16 @@ class FakeController:
                 width_mm = float(words[1])
             except ValueError:
                 return f"could not understand: '{command}'"
-            g.object_position = int(round(255 * (1 - width_mm / DEFAULT_FREE_GRIPPER_MM)))
+            travel = GRIPPER_CLOSED_POSITION - GRIPPER_OPEN_POSITION
+            g.object_position = int(round(GRIPPER_CLOSED_POSITION
+                                          - travel * width_mm / GRIPPER_STROKE_MM))
             return f"object {width_mm:g} mm"
+        if words == ["grip_stuck"]:
+            # A gripper left half-activated (rACT 1, STA 1): only a reset (ACT 0, wait for
+            # STA 0) and a new rising rACT edge activate it.
+            g = self.robot.gripper
+            g.act, g.sta, g.activate_at_s, g.gto = 1, 1, None, 0
+            return "gripper stuck activating"
         if words == ["state"]:
             tcp = ",".join(f"{v:.5f}" for v in self.robot.tcp_pose())
             q = ",".join(f"{v:.5f}" for v in self.robot.q)
@@ -402,11 +416,7 @@ class FakeController:
                 except ValueError:
                     return "?"
                 if name == "ACT":
-                    g.act = v
-                    g.sta = 1 if v else 0
-                    g.activate_at_s = self.robot.time_s + 0.2 if v else None
-                    if not v:
-                        g.gto = 0
+                    g.set_act(v, self.robot.time_s)
                 elif name == "GTO":
                     g.gto = v
                 elif name == "POS":

@@ -1,10 +1,14 @@
 """The real cell's gripper behind one small interface, two implementations.
 
 - `RobotiqGripper`: a Robotiq 2F-85 through the Robotiq URCap's socket server on the robot
-  (port 63352): `SET ACT 1` activates, `SET POS n SPE s FOR f GTO 1` moves (n: 0 open ...
-  255 closed), `GET OBJ` tells moving (0) / stopped on an object (1 opening, 2 closing) / at
-  the requested position (3), `GET POS` the position, `GET PRE` the echo of the request.
-  The socket is plain Python with timeouts: it cannot hang the executive.
+  (port 63352): `SET ACT 0` resets (wait for `STA 0`), `SET ACT 1` activates (wait for
+  `STA 3`), `SET POS n SPE s FOR f GTO 1` moves (n: 0 open ... 255 closed), `GET OBJ` tells
+  moving (0) / stopped on an object (1 opening, 2 closing) / at the requested position (3),
+  `GET POS` the position, `GET PRE` the echo of the request. The fingers do not travel over
+  the whole 0 ... 255 (a 2F-85 reads about 3 fully open and 230 fully closed), so activation
+  measures the travel once (fully open, fully closed on nothing, open again) and openings in
+  metres map linearly onto it. The socket is plain Python with timeouts: it cannot hang the
+  executive.
 - `ToolIoGripper`: a gripper switched by one tool digital output (through ur_rtde's
   RTDEIOInterface in the link process): no feedback but the output bit itself, a fixed
   actuation time, no object detection.
@@ -22,7 +26,8 @@ from typing import Protocol
 
 from soma_bt.cell.base import CellFault
 
-ROBOTIQ_MAX_FORCE_N = 235.0      # 2F-85: 20 ... 235 N over FOR 0 ... 255
+ROBOTIQ_MIN_FORCE_N, ROBOTIQ_MAX_FORCE_N = 20.0, 235.0   # 2F-85: 20 ... 235 N over FOR 0 ... 255
+ROBOTIQ_MIN_TRAVEL = 100         # calibrated open ... closed span below this: not a 2F-85
 TOOL_IO_ACTUATION_S = 0.6        # a pneumatic / electric gripper switched by a tool output
 TOOL_OUTPUT_BIT = 16             # actual_digital_output_bits: tool outputs from bit 16
 
@@ -69,7 +74,8 @@ class RobotiqGripper:
         self.host, self.port, self.stroke_m = host, port, stroke_m
         self.timeout_s = timeout_s
         self.speed = max(0, min(255, speed))
-        self.force = max(0, min(255, round(255 * force_n / ROBOTIQ_MAX_FORCE_N)))
+        self.force = force_register(force_n)
+        self.open_position, self.closed_position = 0, 255    # until `activate` measures them
         self._sock: socket.socket | None = None
         self._requested: int | None = None
         self._commanded_at = 0.0
@@ -117,22 +123,62 @@ class RobotiqGripper:
             raise CellFault(f"gripper: 'GET {name}' answered {answer!r}") from exc
 
     def activate(self, timeout_s: float) -> None:
-        """Reset and activate unless already active (STA 3)."""
+        """Reset and activate unless already active (STA 3), then measure the travel.
+
+        The reset waits for STA 0 before `SET ACT 1`: the gripper activates on a rising rACT
+        edge, and an ACT 0 overwritten by ACT 1 before the URCap wrote it never resets it."""
+        if self.get("STA") != 3:
+            self._set(ACT=0)
+            self._wait_sta(0, timeout_s, "SET ACT 0")
+            self._set(ACT=1)
+            self._wait_sta(3, timeout_s, "SET ACT 1")
+        self.calibrate(timeout_s)
+
+    def _wait_sta(self, wanted: int, timeout_s: float, after: str) -> None:
         deadline = time.monotonic() + timeout_s
-        if self.get("STA") == 3:
-            return
-        self._set(ACT=0)
-        self._set(ACT=1)
-        while self.get("STA") != 3:
+        while (sta := self.get("STA")) != wanted:
             if time.monotonic() > deadline:
-                raise CellFault(f"gripper: not active {timeout_s:g} s after SET ACT 1 "
-                                f"(STA {self.get('STA')}, FLT {self.get('FLT')})")
+                raise CellFault(f"gripper: STA {sta}, not {wanted}, {timeout_s:g} s after "
+                                f"{after} (FLT {self.get('FLT')})")
             time.sleep(0.02)
 
+    def _move_and_wait(self, position: int, timeout_s: float, what: str) -> tuple[int, int]:
+        """Move to a raw position and wait until it stops: (POS, OBJ)."""
+        self._set(POS=position, SPE=self.speed, FOR=self.force, GTO=1)
+        deadline = time.monotonic() + timeout_s
+        while self.get("PRE") != position or (obj := self.get("OBJ")) == 0:
+            if time.monotonic() > deadline:
+                raise CellFault(f"gripper: still moving {timeout_s:g} s into {what}")
+            time.sleep(0.02)
+        return self.get("POS"), obj
+
+    def calibrate(self, timeout_s: float) -> None:
+        """Measure the fingers' travel: fully open, fully closed on nothing, open again.
+        Raises CellFault when something is between the fingers or the span is implausible."""
+        _, obj = self._move_and_wait(0, timeout_s, "the calibration (opening)")
+        closed, obj_closed = self._move_and_wait(255, timeout_s, "the calibration (closing)")
+        opened, obj_open = self._move_and_wait(0, timeout_s, "the calibration (opening)")
+        if (obj, obj_closed, obj_open) != (3, 3, 3):
+            raise CellFault("gripper: calibration: the fingers stopped on something (OBJ "
+                            f"{obj}/{obj_closed}/{obj_open}); clear the gripper and restart")
+        if closed - opened < ROBOTIQ_MIN_TRAVEL:
+            raise CellFault(f"gripper: calibration: travel {opened} ... {closed} is too short "
+                            "for a 2F-85")
+        self.open_position, self.closed_position = opened, closed
+        self._requested = 0
+
     def position_of(self, opening_m: float) -> int:
-        """Device position (0 open ... 255 closed) of an opening."""
+        """Device position (open_position at the stroke ... closed_position at 0) of an
+        opening."""
         fraction = min(max(opening_m / self.stroke_m, 0.0), 1.0)
-        return round(255 * (1.0 - fraction))
+        span = self.closed_position - self.open_position
+        return round(self.closed_position - span * fraction)
+
+    def opening_of(self, position: int) -> float:
+        """Opening (m) of a device position, within [0, stroke]."""
+        span = self.closed_position - self.open_position
+        fraction = (self.closed_position - position) / span
+        return self.stroke_m * min(max(fraction, 0.0), 1.0)
 
     def command(self, opening_m: float) -> None:
         """Move to the opening at the configured speed and force."""
@@ -147,7 +193,7 @@ class RobotiqGripper:
         pos = self.get("POS")
         acknowledged = self._requested is None or pre == self._requested
         return GripperReading(moving=obj == 0 or not acknowledged,
-                              opening_m=self.stroke_m * (1.0 - pos / 255.0),
+                              opening_m=self.opening_of(pos),
                               object_detected=obj in (1, 2))
 
     def close(self) -> None:
@@ -157,6 +203,12 @@ class RobotiqGripper:
                 self._sock.close()
             finally:
                 self._sock = None
+
+
+def force_register(force_n: float) -> int:
+    """FOR register (0 ... 255) of a 2F-85 grip force (20 ... 235 N; clamped)."""
+    fraction = (force_n - ROBOTIQ_MIN_FORCE_N) / (ROBOTIQ_MAX_FORCE_N - ROBOTIQ_MIN_FORCE_N)
+    return round(255 * min(max(fraction, 0.0), 1.0))
 
 
 class ToolIoGripper:
