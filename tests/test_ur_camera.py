@@ -108,7 +108,7 @@ def test_frames_are_aligned_scaled_and_carry_the_device_intrinsics():
     cam, rs = camera([_FrameSet(1), _FrameSet(2), _FrameSet(3)])
     pipe = rs.the_pipeline
     assert pipe.config.device == "123456"
-    assert ("depth", W, H, "z16", 30) in pipe.config.streams
+    assert ("depth", 640, 480, "z16", 30) in pipe.config.streams      # the SR305's depth mode
     assert ("color", W, H, "rgb8", 30) in pipe.config.streams
     assert pipe.waits == 2                                     # warm-up frames skipped
     pose = np.eye(4)
@@ -122,6 +122,39 @@ def test_frames_are_aligned_scaled_and_carry_the_device_intrinsics():
     assert np.allclose(frame.camera_to_world, pose) and frame.time_s == 12.5
     cam.close()
     assert pipe.stopped
+
+
+def test_depth_stays_at_the_sr305_depth_mode_whatever_the_colour_size():
+    # An SR305 has no 1280x720 depth mode: asking depth at the colour size is refused at
+    # start; depth at 640x480 aligned to a 1280x720 colour stream is what works.
+    rs = fake_rs([])
+    RealSenseCamera(RealCameraConfig(warmup_frames=0), CameraConfig(width_px=1280, height_px=720,
+                                                                    cx_px=639.5, cy_px=359.5),
+                    rs=rs)
+    streams = rs.the_pipeline.config.streams
+    assert ("depth", 640, 480, "z16", 30) in streams and ("color", 1280, 720, "rgb8", 30) in streams
+
+
+def test_a_refused_stream_mode_is_a_clear_fault_at_start():
+    rs = fake_rs([])
+
+    def refuse(config):
+        raise RuntimeError("Couldn't resolve requests")
+
+    rs.the_pipeline.start = refuse
+    with pytest.raises(CellFault, match=r"colour 64x48 rgb8 and depth 640x480 z16 @ 30 Hz.*"
+                                        r"Couldn't resolve requests"):
+        RealSenseCamera(RealCameraConfig(), CameraConfig(width_px=W, height_px=H), rs=rs)
+
+
+def test_a_frame_of_the_wrong_size_is_retried_not_a_crash():
+    small = _FrameSet(3)
+    small.depth = _Frame(np.zeros((H // 2, W // 2), np.uint16), 3)      # not aligned
+    cam, _ = camera([_FrameSet(1), _FrameSet(2), small, _FrameSet(4)])
+    assert cam.capture(np.eye(4), 0.0).depth_m.shape == (H, W)
+    cam, _ = camera([_FrameSet(1), _FrameSet(2), small, None, None])
+    with pytest.raises(CellFault, match="depth 24x32"):
+        cam.capture(np.eye(4), 0.0)
 
 
 def test_dropped_and_repeated_frames_are_retried_then_fail_clearly():

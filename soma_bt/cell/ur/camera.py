@@ -6,8 +6,11 @@ uint8, planar depth float32 in metres (0 = no reading), the 3x3 intrinsics, that
 
 - `RealSenseCamera`: an Intel RealSense (the paper's SR305) through `pyrealsense2`, an optional
   extra (`pip install soma-bt[realsense]`; SR305 support ends after librealsense 2.54, hence
-  the pin 2.54.2.5684). Colour and depth streams at the [camera] size, depth aligned to colour,
-  the colour stream's intrinsics read from the device, the device's depth scale applied. The
+  the pin 2.54.2.5684). The colour stream at the [camera] size, the depth stream at the SR305's
+  depth mode (640x480: its coded-light depth sensor has no other full-frame mode, whatever the
+  colour size), depth aligned to colour (so the frame has the colour size), the colour
+  stream's intrinsics read from the device, the device's depth scale applied (SR305: 1/8 mm
+  per unit, not the D400's 1 mm). The
   hand-eye transform is the one of the colour optical frame (x right, y down, z forward).
   Frames queued during the motion are drained first; a dropped or late frame (none within
   `frame_timeout_s`, a missing stream, a repeated frame number) is retried `retries` times,
@@ -30,6 +33,7 @@ from soma_bt.cell.frame import Frame
 
 INSTALL_HINT = "pip install soma-bt[realsense]  (pins pyrealsense2==2.54.2.5684 for the SR305)"
 FPS = 30
+DEPTH_SIZE_PX = (640, 480)       # SR305 depth modes: 640x480 (and 640x240) only
 
 
 class Camera(Protocol):
@@ -67,7 +71,7 @@ class RealSenseCamera:
         config = rs.config()
         if real.serial:
             config.enable_device(real.serial)
-        config.enable_stream(rs.stream.depth, camera.width_px, camera.height_px, rs.format.z16,
+        config.enable_stream(rs.stream.depth, DEPTH_SIZE_PX[0], DEPTH_SIZE_PX[1], rs.format.z16,
                              FPS)
         config.enable_stream(rs.stream.color, camera.width_px, camera.height_px,
                              rs.format.rgb8, FPS)
@@ -75,8 +79,11 @@ class RealSenseCamera:
             profile = self.pipeline.start(config)
         except RuntimeError as exc:
             which = f"serial {real.serial}" if real.serial else "any device"
-            raise CellFault(f"camera: cannot start the RealSense ({which}, "
-                            f"{camera.width_px}x{camera.height_px} @ {FPS} Hz): {exc}") from exc
+            raise CellFault(f"camera: cannot start the RealSense ({which}, colour "
+                            f"{camera.width_px}x{camera.height_px} rgb8 and depth "
+                            f"{DEPTH_SIZE_PX[0]}x{DEPTH_SIZE_PX[1]} z16 @ {FPS} Hz; "
+                            "rs-enumerate-devices lists the modes the device has): "
+                            f"{exc}") from exc
         self.depth_scale_m = float(profile.get_device().first_depth_sensor().get_depth_scale())
         intr = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
         self.intrinsics = np.array([[intr.fx, 0.0, intr.ppx], [0.0, intr.fy, intr.ppy],
@@ -119,9 +126,14 @@ class RealSenseCamera:
             if time.monotonic() - t0 > self.real.frame_timeout_s:
                 problems.append("frame late")
                 continue
+            rgb, raw = np.asanyarray(color.get_data()), np.asanyarray(depth.get_data())
+            w, h = self.size_px
+            if rgb.shape != (h, w, 3) or raw.shape != (h, w):
+                problems.append(f"frame sizes colour {'x'.join(map(str, rgb.shape[:2]))}, depth "
+                                f"{'x'.join(map(str, raw.shape[:2]))}, not {h}x{w} (rows x "
+                                "columns; depth not aligned to colour?)")
+                continue
             self._last_frame_number = number
-            rgb = np.asanyarray(color.get_data()).reshape(self.size_px[1], self.size_px[0], 3)
-            raw = np.asanyarray(depth.get_data()).reshape(self.size_px[1], self.size_px[0])
             depth_m = raw.astype(np.float32) * np.float32(self.depth_scale_m)
             return Frame(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), depth_m=depth_m,
                          intrinsics=self.intrinsics.copy(),
