@@ -229,7 +229,10 @@ def test_cancel_stops_the_arm_on_the_way(rig, cell):
         m.poll()
     m.cancel()
     assert m.status is MotionStatus.FAILED and m.error == "cancelled"
-    assert fake_state(fake)["last"].split(",")[-1] == "33"          # stopL
+    state = fake_state(fake)
+    assert state["last"].split(",")[-1] == "33"                        # stopL
+    # braking at least as hard as a strike's own planned stop (the strike acceleration cap)
+    assert float(state["stop_accel"]) >= cell.envelope.max_strike_accel_mps2
     far = cell.tcp_position()
     assert np.linalg.norm(far[:2] - [0.1, 0.4]) > 0.02
 

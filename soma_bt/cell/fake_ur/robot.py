@@ -199,6 +199,7 @@ class FakeRobot:
         self.watchdog_min_hz = 0.0
         self.last_command_input_s = 0.0
         self.commands: list[int] = []
+        self.last_stop_accel: float | None = None     # the a of the last stopL / stopJ
         self.gripper = GripperModel()
         self._tcp = self._fk(self.q)
         self._tcp_prev = self._tcp.copy()
@@ -403,6 +404,7 @@ class FakeRobot:
             accel = self._d(0) or 10.0
             if cmd == STOPJ:
                 accel = self._joint_to_path_accel(accel)
+            self.last_stop_accel = accel
             self._stop_motion(accel)
             return asynchronous or cmd in (SPEED_STOP, SERVO_STOP)
         if cmd == SET_TCP:

@@ -355,7 +355,7 @@ class FakeController:
             q = ",".join(f"{v:.5f}" for v in self.robot.q)
             return (f"q={q} tcp={tcp} safety={self.robot.safety_mode} "
                     f"runtime={self.robot.runtime_state} do={self.robot.digital_out} "
-                    f"commands={len(self.robot.commands)} "
+                    f"commands={len(self.robot.commands)} stop_accel={self.robot.last_stop_accel} "
                     f"last={','.join(str(c) for c in self.robot.commands[-5:])}")
         return f"could not understand: 'fake {command}'"
 

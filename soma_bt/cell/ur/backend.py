@@ -81,7 +81,8 @@ from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
-STOP_ACCEL_MPS2 = 3.0            # stopL deceleration of cancel() / stop()
+STOP_ACCEL_MPS2 = 10.0           # stopL deceleration of cancel() / stop() (ur_rtde's default),
+                                 # raised to the strike acceleration cap (`stop_accel_mps2`)
 POSITION_TOL_M = 1e-3
 ANGLE_TOL_RAD = 5e-3
 JOINT_TOL_RAD = 2e-3
@@ -373,13 +374,19 @@ class UrCell:
         self._dashboard_stopped = False
         self._stopper: threading.Thread | None = None
         self.period_s = 1.0 / u.rtde_frequency_hz
+        # A stop must not run further than the motion's own planned stop: a strike at the
+        # speed cap brakes within its follow-through at the strike acceleration cap, so a
+        # cancel / watchdog stop decelerates at least that hard (3 m/s^2 from 1.5 m/s would
+        # run 0.375 m past the contact point, out of the envelope).
+        self.stop_accel_mps2 = max(STOP_ACCEL_MPS2, self.envelope.max_strike_accel_mps2)
         self.camera: Camera = camera if camera is not None else RealSenseCamera(
             config.realsense, config.camera)
         self.link = UrLink(LinkOptions(
             host=u.robot_host, frequency_hz=u.rtde_frequency_hz,
             connect_timeout_s=u.connect_timeout_s, command_timeout_s=u.command_timeout_s,
             watchdog_s=u.watchdog_s, tcp_offset_pose=ur_pose(self.tcp_offset),
-            tool_io=u.gripper == "tool_io" and gripper is None))
+            tool_io=u.gripper == "tool_io" and gripper is None,
+            stop_accel_mps2=self.stop_accel_mps2))
         try:
             self.link.open()
             self._snap = self._checked_state()
@@ -481,7 +488,7 @@ class UrCell:
         """stopL when the link works, else the dashboard stop."""
         if self.link.alive:
             with contextlib.suppress(CellFault):
-                self.link.call("stopL", STOP_ACCEL_MPS2, True,
+                self.link.call("stopL", self.stop_accel_mps2, True,
                                timeout_s=self._command_timeout_s())
                 return
         self._dashboard_stop()

@@ -45,7 +45,6 @@ SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY",
                 8: "VIOLATION", 9: "FAULT", 10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE",
                 12: "AUTOMATIC_MODE_SAFEGUARD_STOP", 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 RUNTIME_PLAYING = 2
-WATCHDOG_STOP_ACCEL_MPS2 = 3.0
 
 
 @dataclass
@@ -59,6 +58,8 @@ class LinkOptions:
     watchdog_s: float = 0.5
     tcp_offset_pose: list[float] | None = None
     tool_io: bool = False
+    stop_accel_mps2: float = 10.0
+    """stopL deceleration of the watchdog and of the shutdown (the cell's stop deceleration)."""
 
 
 @dataclass
@@ -162,7 +163,7 @@ class _Child:
             self.ctrl.kickWatchdog()
         if now - self.executive.last_heard_s > self.executive.limit_s and \
                 self.executive.check(now, self.snapshot().moving):
-            self.ctrl.stopL(WATCHDOG_STOP_ACCEL_MPS2, True)
+            self.ctrl.stopL(self.opts.stop_accel_mps2, True)
 
     # --- requests ---------------------------------------------------------------------------
     def command(self, name: str, args: tuple) -> Any:
@@ -223,7 +224,7 @@ class _Child:
         """Stop the arm and the control script; leave without the slow destructors."""
         try:
             if self.connected() and int(self.recv.getRuntimeState()) == RUNTIME_PLAYING:
-                self.ctrl.stopL(WATCHDOG_STOP_ACCEL_MPS2, True)
+                self.ctrl.stopL(self.opts.stop_accel_mps2, True)
                 self.ctrl.stopScript()
         finally:
             os._exit(0)
