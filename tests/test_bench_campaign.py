@@ -332,3 +332,19 @@ def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) 
         assert abs(est.friction_piece_table[k] - t) / t < 0.1, k
     stamp = path.stat().st_mtime_ns
     assert campaign.calibrate(tmp_path, 0, 0.2) == path and path.stat().st_mtime_ns == stamp
+
+
+def test_a_torn_last_line_is_dropped_so_the_resumed_row_is_kept(tmp_path: Path) -> None:
+    """A campaign killed while writing a row leaves a line without its newline; the next row
+    appended must not be glued to it (and lost from the table)."""
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(2)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    settings = Settings(tmp_path, runner="test_bench_campaign:quick_run")
+    run_campaign(jobs[:1], settings, 1)
+    results = tmp_path / "results.jsonl"
+    whole = results.read_text()
+    results.write_text(whole + whole[:40])   # the second row cut off mid-write
+    outcome = run_campaign(jobs, settings, 1)
+    assert outcome.skipped == 1 and len(outcome.new_rows) == 1
+    assert sorted(load_rows(results)) == sorted(j.key for j in jobs)
+    assert results.read_text().endswith("\n") and len(results.read_text().splitlines()) == 2

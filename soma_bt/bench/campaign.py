@@ -229,6 +229,21 @@ def load_rows(path: Path) -> dict[str, dict]:
     return rows
 
 
+def drop_torn_tail(path: Path) -> str | None:
+    """Cut a last line left unfinished by a campaign killed mid-write (no final newline), so
+    the next row appended starts a line of its own instead of being glued to the fragment
+    and lost; returns the fragment cut (None when the file ends cleanly)."""
+    if not path.is_file():
+        return None
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return None
+    keep = data.rfind(b"\n") + 1
+    with path.open("r+b") as fh:
+        fh.truncate(keep)
+    return data[keep:].decode("utf-8", "replace")
+
+
 def append_row(path: Path, row: dict) -> None:
     """Append one row to the results file, flushed to disk."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -557,6 +572,10 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
     t_start = time.monotonic()
     results = settings.out_dir / RESULTS_FILE
     settings.out_dir.mkdir(parents=True, exist_ok=True)
+    torn = drop_torn_tail(results)
+    if torn is not None:
+        stream.write(f"bench: dropped an unfinished last line of {results} ({len(torn)} "
+                     "characters, a run cut off while it was written: it runs again)\n")
     done = load_rows(results)
     todo = [j for j in jobs if j.key not in done
             or (retry_errors and done[j.key].get("status") in CRASH_STATUSES)]
