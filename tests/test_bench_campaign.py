@@ -158,11 +158,23 @@ def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:
     ["--jobs", "0"],
     ["--pieces", "5"],  # no formation of 5 pieces shipped and no --random
     ["--report-only"],  # nothing to report yet
+    ["--gap", "0,0.2,0.20"],  # the same runs twice
 ])
 def test_bad_input_exits_2(tmp_path: Path, argv: list[str], capsys) -> None:
     assert bench([*argv, "--out", str(tmp_path / "x")]) == 2
     assert capsys.readouterr().err.strip()
     assert not (tmp_path / "x" / "results.jsonl").exists()
+
+
+@pytest.mark.parametrize("under", ["", "sub"])
+def test_an_out_dir_that_is_a_file_exits_2_before_anything_runs(tmp_path: Path, under: str,
+                                                                capsys) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("not a directory\n")
+    out = afile / under if under else afile
+    assert bench(["--trees", "scatter_once", "--formations", "three-a", "--out", str(out)]) == 2
+    assert f"{afile} is a file, not a directory" in capsys.readouterr().err
+    assert afile.read_text() == "not a directory\n"
 
 
 def test_unparsable_numbers_exit_2(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -103,7 +104,24 @@ def _problems(args: argparse.Namespace) -> list[str]:
         out.append(f"--max-ticks {args.max_ticks}: must be at least 1")
     if not args.timeout > 0:
         out.append(f"--timeout {args.timeout}: must be positive")
-    return out + check_trees(args.trees)
+    for flag, values in (("--gap", [f"{g:g}" for g in args.gap]),
+                         ("--pieces", [str(n) for n in args.pieces])):
+        twice = sorted({v for v in values if values.count(v) > 1})
+        if twice:   # else the same runs would be planned twice
+            out.append(f"{flag} {','.join(values)}: {', '.join(twice)} given twice")
+    return out + _out_problems(args.out) + check_trees(args.trees)
+
+
+def _out_problems(out_dir: Path) -> list[str]:
+    """Whether DIR can be the campaign directory (an existing one resumes)."""
+    here = out_dir
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    if not here.is_dir():
+        return [f"--out {out_dir}: {here} is a file, not a directory"]
+    if not os.access(here, os.W_OK | os.X_OK):
+        return [f"--out {out_dir}: {here} is not writable"]
+    return []
 
 
 def bench_command(args: argparse.Namespace) -> int:
