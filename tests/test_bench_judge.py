@@ -129,3 +129,13 @@ def test_scatter_once_outside_the_workspace_or_missing_fails() -> None:
     assert not v.success and v.reasons == ["missing after the strike: T"]
     v = judge(summary(tree="scatter_once", order=()))
     assert not v.success and "after_scatter is absent" in v.reasons[0]
+
+
+def test_tree_success_with_a_picked_piece_still_on_the_table_fails() -> None:
+    """Every grasp safe and the tree said SUCCESS, but the true final state still has a piece
+    on the table (it never reached the bin): no success."""
+    s = summary()
+    s["final"] = {"blocks": [copy.deepcopy(APART[2])]}
+    v = judge(s)
+    assert not v.success and v.unsafe_picks == [] and s["status"] == "SUCCESS"
+    assert v.reasons == ["on the table at the end though picked: T"]

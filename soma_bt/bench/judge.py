@@ -4,8 +4,10 @@ status alone.
 Picking trees (`hybrid`, `pure_push`, any user tree): the run succeeds when the tree returned
 SUCCESS, no piece was lost, and every piece of the initial state was picked safely: at grasp
 time (`picks[i].table`) the picked piece is at least the clearance from every other piece on
-the table. `scatter_once`: the run succeeds when, in `after_scatter`, every piece is isolated
-and its centre of mass lies inside the workspace rectangle (the sim's own "lost" test).
+the table, and it is not on the table in the `final` state (a pick that did not take the
+piece away is no pick). `scatter_once`: the run succeeds when, in `after_scatter`, every
+piece is isolated and its centre of mass lies inside the workspace rectangle (the sim's own
+"lost" test).
 """
 
 from __future__ import annotations
@@ -145,6 +147,10 @@ def judge_picking(summary: dict[str, Any]) -> Verdict:
     twice = sorted({k for k in picked if picked.count(k) > 1})
     if twice:
         reasons.append(f"picked twice: {','.join(twice)}")
+    left = sorted({b["piece"] for b in summary.get("final", {}).get("blocks", [])}
+                  & set(picked) - set(lost))   # e.g. placed beside the bin, not in it
+    if left:
+        reasons.append(f"on the table at the end though picked: {','.join(left)}")
     if not expected:
         reasons.append("no initial state")
     groups = after_scatter_groups(summary)
