@@ -360,3 +360,21 @@ def test_a_torn_last_line_is_dropped_so_the_resumed_row_is_kept(tmp_path: Path) 
     assert outcome.skipped == 1 and len(outcome.new_rows) == 1
     assert sorted(load_rows(results)) == sorted(j.key for j in jobs)
     assert results.read_text().endswith("\n") and len(results.read_text().splitlines()) == 2
+
+
+def test_progress_line_on_a_narrow_terminal_never_wraps() -> None:
+    """A rewritten line longer than the terminal wraps, and \\r then only rewrites its last
+    row: every update would leave a line behind."""
+    import io
+
+    from soma_bt.bench.campaign import ProgressBar
+
+    tty = io.StringIO()
+    bar = ProgressBar(12, tty, tty=True, columns=70)
+    bar.update(0, 0, 2, force=True)
+    bar.note("ERROR: hybrid|seven-a|0|0: boom")
+    bar.update(3, 2, 2, force=True)
+    bar.close()
+    rows = [seg for line in tty.getvalue().split("\n") for seg in line.split("\r")]
+    assert rows and max(len(r) for r in rows) <= 70
+    assert any(r.startswith("[") and "3/12" in r and "ETA" in r for r in rows)

@@ -461,14 +461,17 @@ def worker_main(wid: int, conn: Connection, settings: Settings) -> None:
 
 
 class ProgressBar:
-    """One progress line with an ETA on stderr: rewritten with \\r on a TTY, else printed every
+    """One progress line with an ETA on stderr: rewritten with \\r on a TTY (cut to the
+    terminal's width: a line that wrapped could not be rewritten), else printed every
     `interval_s` seconds."""
 
     def __init__(self, total: int, stream: TextIO, tty: bool | None = None,
-                 interval_s: float = 30.0, width: int = 28) -> None:
+                 interval_s: float = 30.0, width: int = 28, columns: int | None = None
+                 ) -> None:
         self.total = total
         self.stream = stream
         self.tty = stream.isatty() if tty is None else tty
+        self.columns = columns if columns is not None else _terminal_columns(stream) - 1
         self.interval_s = interval_s
         self.width = width
         self.t0 = time.monotonic()
@@ -480,11 +483,14 @@ class ProgressBar:
         """The progress text for `done` of `total` runs finished (`ok` of them successes)."""
         elapsed = time.monotonic() - self.t0
         frac = done / self.total if self.total else 1.0
-        filled = int(round(frac * self.width))
-        bar = "#" * filled + "." * (self.width - filled)
         eta = (_hms(elapsed / done * (self.total - done)) if done else "--")
-        return (f"[{bar}] {done}/{self.total} {frac:4.0%}  ok {ok}  fail {done - ok}  "
-                f"running {running}  elapsed {_hms(elapsed)}  ETA {eta}")
+        figures = (f"{done}/{self.total} {frac:4.0%}  ok {ok}  fail {done - ok}  "
+                   f"running {running}  elapsed {_hms(elapsed)}  ETA {eta}")
+        width = min(self.width, self.columns - len(figures) - 3) if self.tty else self.width
+        if width < 5:   # a narrow terminal: the figures, without the bar
+            return figures
+        filled = int(round(frac * width))
+        return f"[{'#' * filled}{'.' * (width - filled)}] {figures}"
 
     def update(self, done: int, ok: int, running: int, force: bool = False) -> None:
         """Show the progress (throttled unless `force`)."""
@@ -492,7 +498,7 @@ class ProgressBar:
         text = self.line(done, ok, running)
         if self.tty:
             if force or now - self._last >= 0.5:
-                self.stream.write("\r" + text.ljust(110)[:110])
+                self.stream.write("\r" + text.ljust(self.columns)[:self.columns])
                 self.stream.flush()
                 self._last, self._shown = now, True
         elif (force and text != self._text) or now - self._last >= self.interval_s:
@@ -503,7 +509,7 @@ class ProgressBar:
     def note(self, text: str) -> None:
         """Print a line of its own without garbling the progress line."""
         if self.tty and self._shown:
-            self.stream.write("\r" + " " * 110 + "\r")
+            self.stream.write("\r" + " " * self.columns + "\r")
         self.stream.write(text + "\n")
         self.stream.flush()
         self._last = -math.inf
@@ -513,6 +519,14 @@ class ProgressBar:
         if self.tty and self._shown:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def _terminal_columns(stream: TextIO, fallback: int = 111) -> int:
+    """The width of the terminal `stream` writes to (`fallback` when it is none)."""
+    try:
+        return max(os.get_terminal_size(stream.fileno()).columns, 20)
+    except (AttributeError, ValueError, OSError):
+        return fallback
 
 
 def _hms(seconds: float) -> str:
