@@ -57,13 +57,13 @@ JOB = Job("scatter_once", "scatter_once", FormationSpec("three-a", "three-a", 3,
 
 def test_tiny_campaign_writes_everything_and_resumes(tmp_path: Path, capsys) -> None:
     out = tmp_path / "campaign"
-    argv = ["--trees", "scatter_once", "--formations", "three-a", "--seeds", "2", "--gap", "0",
-            "--jobs", "2", "--out", str(out)]
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "three-b", "--seeds", "2",
+            "--gap", "0", "--jobs", "2", "--out", str(out)]
     assert bench(argv) == 0
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert len(rows) == 2
+    assert len(rows) == 2   # at gap 0 a second seed would only repeat the run
     assert sorted(r["key"] for r in rows) == ["scatter_once|three-a|0|0",
-                                              "scatter_once|three-a|1|0"]
+                                              "scatter_once|three-b|0|0"]
     for r in rows:
         assert r["status"] not in ("ERROR", "TIMEOUT"), r["error"]
         assert r["counts"]["scatters"] == 1 and Path(r["summary"]).is_file()
@@ -115,7 +115,7 @@ def test_run_over_its_timeout_becomes_a_timeout_row(tmp_path: Path) -> None:
 
 def test_crashing_runs_in_workers_never_stop_the_campaign(tmp_path: Path) -> None:
     forms = [FormationSpec("three-a", "three-a", 3, "shipped")]
-    jobs = plan_jobs(["scatter_once"], forms, 2, [0.0])
+    jobs = plan_jobs(["scatter_once"], forms, 2, [0.2])   # seeds 0 and 1
     boom = Settings(tmp_path, runner="test_bench_campaign:exploding_run")
     outcome = run_campaign(jobs, boom, 2)
     assert [r["status"] for r in outcome.new_rows] == ["ERROR", "ERROR"]
@@ -146,7 +146,8 @@ def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:
     shipped = plan_formations([3], None, 0, tmp_path)
     assert {s.label for s in shipped} == {"three-a", "three-b", "three-c"}
     jobs = plan_jobs(["hybrid", "pure_push"], shipped, 2, [0.0, 0.2])
-    assert len(jobs) == 3 * 2 * 2 * 2 and len({j.key for j in jobs}) == len(jobs)
+    assert len(jobs) == 3 * 2 * (1 + 2) and len({j.key for j in jobs}) == len(jobs)
+    assert {(j.seed, j.gap) for j in jobs} == {(0, 0.0), (0, 0.2), (1, 0.2)}
 
 
 @pytest.mark.parametrize("argv", [
@@ -300,7 +301,7 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
     run_campaign(jobs, settings, 2)
     assert sorted(calibrated) == [(0, 0.2), (1, 0.2)]  # once per reality, none at gap 0
     rows = load_rows(tmp_path / "results.jsonl")
-    assert len(rows) == 8
+    assert len(rows) == 6   # seeds 0 and 1 at gap 0.2, seed 0 alone at gap 0
     for r in rows.values():
         expected = (str(campaign.params_path(tmp_path, r["seed"], 0.2)) if r["gap"] > 0
                     else None)

@@ -204,10 +204,14 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
 
 def plan_jobs(trees: Sequence[str], formations: Sequence[FormationSpec], seeds: int,
               gaps: Sequence[float]) -> list[Job]:
-    """Every tree x formation x seed x gap; the trees of one formation, seed and gap are
-    neighbours so a partial campaign still pairs them."""
+    """Every tree x formation x gap, at reality seeds 0..seeds-1 when the gap is above 0 and
+    at seed 0 alone at gap 0 (a seed draws the reality's physical parameters; at gap 0 they
+    are the nominal ones whatever the seed, and a run replays exactly, so another seed would
+    only repeat the run). The trees of one formation, seed and gap are neighbours so a
+    partial campaign still pairs them."""
     return [Job(tree_label(t), t, f, seed, float(gap))
-            for seed in range(seeds) for f in formations for gap in gaps for t in trees]
+            for seed in range(seeds) for f in formations for gap in gaps for t in trees
+            if seed == 0 or float(gap) > 0]
 
 
 # --------------------------------------------------------------------------------------------

@@ -62,7 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="add N seeded random formations per piece count, alternately flat "
                         "and mixed rest poses (default 0)")
     p.add_argument("--seeds", type=int, default=1, metavar="K",
-                   help="reality seeds 0..K-1 per formation (default 1)")
+                   help="reality seeds 0..K-1 per formation at each gap above 0, each "
+                        "drawing the reality's physical parameters (default 1); gap 0 runs "
+                        "seed 0 only: its reality is the nominal one whatever the seed")
     p.add_argument("--gap", type=_list_of(float), default=[0.0, 0.2],
                    help="comma list of reality gaps (default 0,0.2)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
@@ -150,8 +152,14 @@ def bench_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
                         recordings=args.recordings, calibrate=args.calibrate)
+    shifted = sum(g > 0 for g in args.gap)
+    realities = (f"{args.seeds} seeds x {shifted} gaps" if shifted == len(args.gap) else
+                 f"(1 + {args.seeds} seeds x {shifted}) gaps" if shifted else "gap 0")
     print(f"bench: {len(jobs)} runs ({len(args.trees)} trees x {len(formations)} formations x "
-          f"{args.seeds} seeds x {len(args.gap)} gaps) in {out_dir}", file=sys.stderr)
+          f"{realities}) in {out_dir}", file=sys.stderr)
+    if args.seeds > 1 and shifted < len(args.gap):
+        print("bench: at gap 0, seed 0 only (the reality is the nominal one whatever the seed)",
+              file=sys.stderr)
     outcome = run_campaign(jobs, settings, args.jobs, retry_errors=args.retry_errors)
     rows = list(load_rows(out_dir / RESULTS_FILE).values())
     _print_outcome(outcome)
