@@ -379,3 +379,37 @@ def test_progress_line_on_a_narrow_terminal_never_wraps() -> None:
     rows = [seg for line in tty.getvalue().split("\n") for seg in line.split("\r")]
     assert rows and max(len(r) for r in rows) <= 70
     assert any(r.startswith("[") and "3/12" in r and "ETA" in r for r in rows)
+
+
+def test_resuming_with_another_tick_budget_is_refused_before_anything_runs(
+        tmp_path: Path, capsys) -> None:
+    from soma_bt.bench.campaign import append_row, make_row
+
+    append_row(tmp_path / "results.jsonl", make_row(JOB, wall_s=1.0, status="ERROR",
+                                                    error="x", max_ticks=500))
+    before = (tmp_path / "results.jsonl").read_text()
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "three-b", "--gap", "0",
+            "--out", str(tmp_path)]
+    assert bench(argv) == 2
+    err = capsys.readouterr().err
+    assert "its runs had --max-ticks 500, this campaign 20000" in err and "--out" in err
+    assert (tmp_path / "results.jsonl").read_text() == before
+
+
+def test_resume_conflicts_allow_extending_a_campaign_and_name_what_differs(
+        tmp_path: Path) -> None:
+    from soma_bt.bench.campaign import make_row, resume_conflicts
+
+    three_a = FormationSpec("three-a", "three-a", 3, "shipped")
+    done = plan_jobs(["scatter_once"], [three_a], 1, [0.0, 0.2])
+    rows = {j.key: make_row(j, wall_s=1.0, status="SUCCESS", max_ticks=20000,
+                            params=tmp_path / "p.toml" if j.gap else None) for j in done}
+    calibrated = Settings(tmp_path, calibrate=True)
+    more = plan_jobs(["scatter_once", "hybrid"], [three_a, FormationSpec(
+        "three-b", "three-b", 3, "shipped")], 2, [0.0, 0.2])
+    assert resume_conflicts(more, calibrated, rows) == []   # more trees, formations, seeds
+    (line,) = resume_conflicts(more, Settings(tmp_path, calibrate=False), rows)
+    assert "1 of its runs at gap > 0 planned with parameters estimated" in line
+    mine = FormationSpec("three-a", str(tmp_path / "three-a.toml"), 3, "file")
+    (line,) = resume_conflicts(plan_jobs(["hybrid"], [mine], 1, [0.0]), calibrated, rows)
+    assert "formation three-a: it ran shipped three-a, this campaign file" in line

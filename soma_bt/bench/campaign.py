@@ -260,7 +260,8 @@ def append_row(path: Path, row: dict) -> None:
 def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | None = None,
              summary_path: Path | None = None, planning_s: float | None = None,
              perception_s: float | None = None, status: str | None = None,
-             error: str | None = None, params: Path | None = None) -> dict:
+             error: str | None = None, params: Path | None = None,
+             max_ticks: int | None = None) -> dict:
     """The row of one run: key figures, the judged success and the summary path.
 
     `status` overrides the tree status (ERROR, TIMEOUT); such a row never succeeds.
@@ -294,6 +295,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "decisions": decisions, "planning_per_decision_s": _r(per_decision),
         "concurrency": concurrency,
         "params": str(params) if params is not None else "nominal",
+        "max_ticks": max_ticks,
         "picked": verdict.picked if verdict else [],
         "unsafe_picks": verdict.unsafe_picks if verdict else [],
         "failed_grasps": verdict.failed_grasps if verdict else 0,
@@ -309,6 +311,42 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
 
 def _r(x: float | None) -> float | None:
     return None if x is None else round(float(x), 4)
+
+
+def resume_conflicts(jobs: Sequence[Job], settings: Settings,
+                     rows: dict[str, dict]) -> list[str]:
+    """Why the rows already in a campaign directory were made differently from how `settings`
+    would make these jobs (one line each; empty when they may share its tables). Adding
+    trees, formations, seeds or gaps to a directory extends its campaign; a different tick
+    budget, calibration, or another formation under a name the directory already ran would
+    mix runs that are not comparable (or skip a run as done when it is not)."""
+    problems: list[str] = []
+    ticks = sorted({int(r["max_ticks"]) for r in rows.values()
+                    if r.get("max_ticks") is not None} - {settings.max_ticks})
+    if ticks:
+        problems.append(f"its runs had --max-ticks {', '.join(map(str, ticks))}, this campaign "
+                        f"{settings.max_ticks}")
+    shifted = [r for r in rows.values() if float(r["gap"]) > 0
+               and r.get("status") not in CRASH_STATUSES]
+    other = [r for r in shifted
+             if (r.get("params", "nominal") != "nominal") != settings.calibrate]
+    if other:
+        problems.append(
+            f"{len(other)} of its runs at gap > 0 planned with "
+            + ("the nominal parameters (--no-calibrate), this campaign calibrates"
+               if settings.calibrate else
+               "parameters estimated in their reality, this campaign has --no-calibrate"))
+    ran: dict[str, tuple[str, str]] = {}
+    for r in rows.values():
+        ran.setdefault(r["formation"], (r.get("formation_kind", ""),
+                                        r.get("formation_source", "")))
+    for f in sorted({j.formation for j in jobs}, key=lambda f: f.label):
+        kind, source = ran.get(f.label, (f.kind, f.source))
+        if kind != f.kind or (kind == "file" and source != f.source):
+            problems.append(f"formation {f.label}: it ran {kind} {source}, this campaign "
+                            f"{f.kind} {f.source} (rename one)")
+    return [f"{settings.out_dir}: {p}; use the same settings or another --out"
+            for p in problems]
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,6 +443,7 @@ def execute_job(job: Job, settings: Settings,
                          sigint_stops=False)   # the worker ignores Ctrl-C: the parent decides
     summary_path.unlink(missing_ok=True)
     base = {"concurrency": settings.concurrency, "summary_path": summary_path,
+            "max_ticks": settings.max_ticks,
             "params": options.params}
     try:
         run = runner or resolve_runner(settings.runner)
@@ -675,6 +714,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                             w.process.join(5)
                             code = w.process.exitcode
                             row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                           max_ticks=settings.max_ticks,
                                            status="ERROR", error=f"worker died (exit code {code})")
                             retire(w)
                             if pending:
@@ -684,6 +724,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                         record(row)
                     elif elapsed > settings.timeout_s + settings.kill_grace_s:
                         row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                       max_ticks=settings.max_ticks,
                                        status="TIMEOUT",
                                        error=f"worker killed after {elapsed:.0f} s")
                         retire(w)

@@ -21,6 +21,7 @@ from soma_bt.bench.campaign import (
     load_rows,
     plan_formations,
     plan_jobs,
+    resume_conflicts,
     run_campaign,
 )
 from soma_bt.bench.report import paired_ratio, write_report
@@ -152,6 +153,10 @@ def bench_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
                         recordings=args.recordings, calibrate=args.calibrate)
+    conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
+    if conflicts:
+        print("\n".join(conflicts), file=sys.stderr)
+        return EXIT_BAD_INPUT
     shifted = sum(g > 0 for g in args.gap)
     realities = (f"{args.seeds} seeds x {shifted} gaps" if shifted == len(args.gap) else
                  f"(1 + {args.seeds} seeds x {shifted}) gaps" if shifted else "gap 0")
