@@ -57,13 +57,13 @@ JOB = Job("scatter_once", "scatter_once", FormationSpec("three-a", "three-a", 3,
 
 def test_tiny_campaign_writes_everything_and_resumes(tmp_path: Path, capsys) -> None:
     out = tmp_path / "campaign"
-    argv = ["--trees", "scatter_once", "--formations", "three-a", "--seeds", "2", "--gap", "0",
-            "--jobs", "2", "--out", str(out)]
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "three-b", "--seeds", "2",
+            "--gap", "0", "--jobs", "2", "--out", str(out)]
     assert bench(argv) == 0
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert len(rows) == 2
+    assert len(rows) == 2   # at gap 0 a second seed would only repeat the run
     assert sorted(r["key"] for r in rows) == ["scatter_once|three-a|0|0",
-                                              "scatter_once|three-a|1|0"]
+                                              "scatter_once|three-b|0|0"]
     for r in rows:
         assert r["status"] not in ("ERROR", "TIMEOUT"), r["error"]
         assert r["counts"]["scatters"] == 1 and Path(r["summary"]).is_file()
@@ -115,7 +115,7 @@ def test_run_over_its_timeout_becomes_a_timeout_row(tmp_path: Path) -> None:
 
 def test_crashing_runs_in_workers_never_stop_the_campaign(tmp_path: Path) -> None:
     forms = [FormationSpec("three-a", "three-a", 3, "shipped")]
-    jobs = plan_jobs(["scatter_once"], forms, 2, [0.0])
+    jobs = plan_jobs(["scatter_once"], forms, 2, [0.2])   # seeds 0 and 1
     boom = Settings(tmp_path, runner="test_bench_campaign:exploding_run")
     outcome = run_campaign(jobs, boom, 2)
     assert [r["status"] for r in outcome.new_rows] == ["ERROR", "ERROR"]
@@ -146,7 +146,8 @@ def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:
     shipped = plan_formations([3], None, 0, tmp_path)
     assert {s.label for s in shipped} == {"three-a", "three-b", "three-c"}
     jobs = plan_jobs(["hybrid", "pure_push"], shipped, 2, [0.0, 0.2])
-    assert len(jobs) == 3 * 2 * 2 * 2 and len({j.key for j in jobs}) == len(jobs)
+    assert len(jobs) == 3 * 2 * (1 + 2) and len({j.key for j in jobs}) == len(jobs)
+    assert {(j.seed, j.gap) for j in jobs} == {(0, 0.0), (0, 0.2), (1, 0.2)}
 
 
 @pytest.mark.parametrize("argv", [
@@ -158,11 +159,23 @@ def test_random_formations_are_seeded_flat_and_mixed(tmp_path: Path) -> None:
     ["--jobs", "0"],
     ["--pieces", "5"],  # no formation of 5 pieces shipped and no --random
     ["--report-only"],  # nothing to report yet
+    ["--gap", "0,0.2,0.20"],  # the same runs twice
 ])
 def test_bad_input_exits_2(tmp_path: Path, argv: list[str], capsys) -> None:
     assert bench([*argv, "--out", str(tmp_path / "x")]) == 2
     assert capsys.readouterr().err.strip()
     assert not (tmp_path / "x" / "results.jsonl").exists()
+
+
+@pytest.mark.parametrize("under", ["", "sub"])
+def test_an_out_dir_that_is_a_file_exits_2_before_anything_runs(tmp_path: Path, under: str,
+                                                                capsys) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("not a directory\n")
+    out = afile / under if under else afile
+    assert bench(["--trees", "scatter_once", "--formations", "three-a", "--out", str(out)]) == 2
+    assert f"{afile} is a file, not a directory" in capsys.readouterr().err
+    assert afile.read_text() == "not a directory\n"
 
 
 def test_unparsable_numbers_exit_2(tmp_path: Path) -> None:
@@ -288,7 +301,7 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
     run_campaign(jobs, settings, 2)
     assert sorted(calibrated) == [(0, 0.2), (1, 0.2)]  # once per reality, none at gap 0
     rows = load_rows(tmp_path / "results.jsonl")
-    assert len(rows) == 8
+    assert len(rows) == 6   # seeds 0 and 1 at gap 0.2, seed 0 alone at gap 0
     for r in rows.values():
         expected = (str(campaign.params_path(tmp_path, r["seed"], 0.2)) if r["gap"] > 0
                     else None)
@@ -332,3 +345,71 @@ def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) 
         assert abs(est.friction_piece_table[k] - t) / t < 0.1, k
     stamp = path.stat().st_mtime_ns
     assert campaign.calibrate(tmp_path, 0, 0.2) == path and path.stat().st_mtime_ns == stamp
+
+
+def test_a_torn_last_line_is_dropped_so_the_resumed_row_is_kept(tmp_path: Path) -> None:
+    """A campaign killed while writing a row leaves a line without its newline; the next row
+    appended must not be glued to it (and lost from the table)."""
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(2)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    settings = Settings(tmp_path, runner="test_bench_campaign:quick_run")
+    run_campaign(jobs[:1], settings, 1)
+    results = tmp_path / "results.jsonl"
+    whole = results.read_text()
+    results.write_text(whole + whole[:40])   # the second row cut off mid-write
+    outcome = run_campaign(jobs, settings, 1)
+    assert outcome.skipped == 1 and len(outcome.new_rows) == 1
+    assert sorted(load_rows(results)) == sorted(j.key for j in jobs)
+    assert results.read_text().endswith("\n") and len(results.read_text().splitlines()) == 2
+
+
+def test_progress_line_on_a_narrow_terminal_never_wraps() -> None:
+    """A rewritten line longer than the terminal wraps, and \\r then only rewrites its last
+    row: every update would leave a line behind."""
+    import io
+
+    from soma_bt.bench.campaign import ProgressBar
+
+    tty = io.StringIO()
+    bar = ProgressBar(12, tty, tty=True, columns=70)
+    bar.update(0, 0, 2, force=True)
+    bar.note("ERROR: hybrid|seven-a|0|0: boom")
+    bar.update(3, 2, 2, force=True)
+    bar.close()
+    rows = [seg for line in tty.getvalue().split("\n") for seg in line.split("\r")]
+    assert rows and max(len(r) for r in rows) <= 70
+    assert any(r.startswith("[") and "3/12" in r and "ETA" in r for r in rows)
+
+
+def test_resuming_with_another_tick_budget_is_refused_before_anything_runs(
+        tmp_path: Path, capsys) -> None:
+    from soma_bt.bench.campaign import append_row, make_row
+
+    append_row(tmp_path / "results.jsonl", make_row(JOB, wall_s=1.0, status="ERROR",
+                                                    error="x", max_ticks=500))
+    before = (tmp_path / "results.jsonl").read_text()
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "three-b", "--gap", "0",
+            "--out", str(tmp_path)]
+    assert bench(argv) == 2
+    err = capsys.readouterr().err
+    assert "its runs had --max-ticks 500, this campaign 20000" in err and "--out" in err
+    assert (tmp_path / "results.jsonl").read_text() == before
+
+
+def test_resume_conflicts_allow_extending_a_campaign_and_name_what_differs(
+        tmp_path: Path) -> None:
+    from soma_bt.bench.campaign import make_row, resume_conflicts
+
+    three_a = FormationSpec("three-a", "three-a", 3, "shipped")
+    done = plan_jobs(["scatter_once"], [three_a], 1, [0.0, 0.2])
+    rows = {j.key: make_row(j, wall_s=1.0, status="SUCCESS", max_ticks=20000,
+                            params=tmp_path / "p.toml" if j.gap else None) for j in done}
+    calibrated = Settings(tmp_path, calibrate=True)
+    more = plan_jobs(["scatter_once", "hybrid"], [three_a, FormationSpec(
+        "three-b", "three-b", 3, "shipped")], 2, [0.0, 0.2])
+    assert resume_conflicts(more, calibrated, rows) == []   # more trees, formations, seeds
+    (line,) = resume_conflicts(more, Settings(tmp_path, calibrate=False), rows)
+    assert "1 of its runs at gap > 0 planned with parameters estimated" in line
+    mine = FormationSpec("three-a", str(tmp_path / "three-a.toml"), 3, "file")
+    (line,) = resume_conflicts(plan_jobs(["hybrid"], [mine], 1, [0.0]), calibrated, rows)
+    assert "formation three-a: it ran shipped three-a, this campaign file" in line

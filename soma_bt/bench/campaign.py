@@ -204,10 +204,14 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
 
 def plan_jobs(trees: Sequence[str], formations: Sequence[FormationSpec], seeds: int,
               gaps: Sequence[float]) -> list[Job]:
-    """Every tree x formation x seed x gap; the trees of one formation, seed and gap are
-    neighbours so a partial campaign still pairs them."""
+    """Every tree x formation x gap, at reality seeds 0..seeds-1 when the gap is above 0 and
+    at seed 0 alone at gap 0 (a seed draws the reality's physical parameters; at gap 0 they
+    are the nominal ones whatever the seed, and a run replays exactly, so another seed would
+    only repeat the run). The trees of one formation, seed and gap are neighbours so a
+    partial campaign still pairs them."""
     return [Job(tree_label(t), t, f, seed, float(gap))
-            for seed in range(seeds) for f in formations for gap in gaps for t in trees]
+            for seed in range(seeds) for f in formations for gap in gaps for t in trees
+            if seed == 0 or float(gap) > 0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,6 +233,21 @@ def load_rows(path: Path) -> dict[str, dict]:
     return rows
 
 
+def drop_torn_tail(path: Path) -> str | None:
+    """Cut a last line left unfinished by a campaign killed mid-write (no final newline), so
+    the next row appended starts a line of its own instead of being glued to the fragment
+    and lost; returns the fragment cut (None when the file ends cleanly)."""
+    if not path.is_file():
+        return None
+    data = path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return None
+    keep = data.rfind(b"\n") + 1
+    with path.open("r+b") as fh:
+        fh.truncate(keep)
+    return data[keep:].decode("utf-8", "replace")
+
+
 def append_row(path: Path, row: dict) -> None:
     """Append one row to the results file, flushed to disk."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -241,7 +260,8 @@ def append_row(path: Path, row: dict) -> None:
 def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | None = None,
              summary_path: Path | None = None, planning_s: float | None = None,
              perception_s: float | None = None, status: str | None = None,
-             error: str | None = None, params: Path | None = None) -> dict:
+             error: str | None = None, params: Path | None = None,
+             max_ticks: int | None = None) -> dict:
     """The row of one run: key figures, the judged success and the summary path.
 
     `status` overrides the tree status (ERROR, TIMEOUT); such a row never succeeds.
@@ -275,6 +295,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "decisions": decisions, "planning_per_decision_s": _r(per_decision),
         "concurrency": concurrency,
         "params": str(params) if params is not None else "nominal",
+        "max_ticks": max_ticks,
         "picked": verdict.picked if verdict else [],
         "unsafe_picks": verdict.unsafe_picks if verdict else [],
         "failed_grasps": verdict.failed_grasps if verdict else 0,
@@ -290,6 +311,42 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
 
 def _r(x: float | None) -> float | None:
     return None if x is None else round(float(x), 4)
+
+
+def resume_conflicts(jobs: Sequence[Job], settings: Settings,
+                     rows: dict[str, dict]) -> list[str]:
+    """Why the rows already in a campaign directory were made differently from how `settings`
+    would make these jobs (one line each; empty when they may share its tables). Adding
+    trees, formations, seeds or gaps to a directory extends its campaign; a different tick
+    budget, calibration, or another formation under a name the directory already ran would
+    mix runs that are not comparable (or skip a run as done when it is not)."""
+    problems: list[str] = []
+    ticks = sorted({int(r["max_ticks"]) for r in rows.values()
+                    if r.get("max_ticks") is not None} - {settings.max_ticks})
+    if ticks:
+        problems.append(f"its runs had --max-ticks {', '.join(map(str, ticks))}, this campaign "
+                        f"{settings.max_ticks}")
+    shifted = [r for r in rows.values() if float(r["gap"]) > 0
+               and r.get("status") not in CRASH_STATUSES]
+    other = [r for r in shifted
+             if (r.get("params", "nominal") != "nominal") != settings.calibrate]
+    if other:
+        problems.append(
+            f"{len(other)} of its runs at gap > 0 planned with "
+            + ("the nominal parameters (--no-calibrate), this campaign calibrates"
+               if settings.calibrate else
+               "parameters estimated in their reality, this campaign has --no-calibrate"))
+    ran: dict[str, tuple[str, str]] = {}
+    for r in rows.values():
+        ran.setdefault(r["formation"], (r.get("formation_kind", ""),
+                                        r.get("formation_source", "")))
+    for f in sorted({j.formation for j in jobs}, key=lambda f: f.label):
+        kind, source = ran.get(f.label, (f.kind, f.source))
+        if kind != f.kind or (kind == "file" and source != f.source):
+            problems.append(f"formation {f.label}: it ran {kind} {source}, this campaign "
+                            f"{f.kind} {f.source} (rename one)")
+    return [f"{settings.out_dir}: {p}; use the same settings or another --out"
+            for p in problems]
 
 
 # --------------------------------------------------------------------------------------------
@@ -386,6 +443,7 @@ def execute_job(job: Job, settings: Settings,
                          sigint_stops=False)   # the worker ignores Ctrl-C: the parent decides
     summary_path.unlink(missing_ok=True)
     base = {"concurrency": settings.concurrency, "summary_path": summary_path,
+            "max_ticks": settings.max_ticks,
             "params": options.params}
     try:
         run = runner or resolve_runner(settings.runner)
@@ -446,14 +504,17 @@ def worker_main(wid: int, conn: Connection, settings: Settings) -> None:
 
 
 class ProgressBar:
-    """One progress line with an ETA on stderr: rewritten with \\r on a TTY, else printed every
+    """One progress line with an ETA on stderr: rewritten with \\r on a TTY (cut to the
+    terminal's width: a line that wrapped could not be rewritten), else printed every
     `interval_s` seconds."""
 
     def __init__(self, total: int, stream: TextIO, tty: bool | None = None,
-                 interval_s: float = 30.0, width: int = 28) -> None:
+                 interval_s: float = 30.0, width: int = 28, columns: int | None = None
+                 ) -> None:
         self.total = total
         self.stream = stream
         self.tty = stream.isatty() if tty is None else tty
+        self.columns = columns if columns is not None else _terminal_columns(stream) - 1
         self.interval_s = interval_s
         self.width = width
         self.t0 = time.monotonic()
@@ -465,11 +526,14 @@ class ProgressBar:
         """The progress text for `done` of `total` runs finished (`ok` of them successes)."""
         elapsed = time.monotonic() - self.t0
         frac = done / self.total if self.total else 1.0
-        filled = int(round(frac * self.width))
-        bar = "#" * filled + "." * (self.width - filled)
         eta = (_hms(elapsed / done * (self.total - done)) if done else "--")
-        return (f"[{bar}] {done}/{self.total} {frac:4.0%}  ok {ok}  fail {done - ok}  "
-                f"running {running}  elapsed {_hms(elapsed)}  ETA {eta}")
+        figures = (f"{done}/{self.total} {frac:4.0%}  ok {ok}  fail {done - ok}  "
+                   f"running {running}  elapsed {_hms(elapsed)}  ETA {eta}")
+        width = min(self.width, self.columns - len(figures) - 3) if self.tty else self.width
+        if width < 5:   # a narrow terminal: the figures, without the bar
+            return figures
+        filled = int(round(frac * width))
+        return f"[{'#' * filled}{'.' * (width - filled)}] {figures}"
 
     def update(self, done: int, ok: int, running: int, force: bool = False) -> None:
         """Show the progress (throttled unless `force`)."""
@@ -477,7 +541,7 @@ class ProgressBar:
         text = self.line(done, ok, running)
         if self.tty:
             if force or now - self._last >= 0.5:
-                self.stream.write("\r" + text.ljust(110)[:110])
+                self.stream.write("\r" + text.ljust(self.columns)[:self.columns])
                 self.stream.flush()
                 self._last, self._shown = now, True
         elif (force and text != self._text) or now - self._last >= self.interval_s:
@@ -488,7 +552,7 @@ class ProgressBar:
     def note(self, text: str) -> None:
         """Print a line of its own without garbling the progress line."""
         if self.tty and self._shown:
-            self.stream.write("\r" + " " * 110 + "\r")
+            self.stream.write("\r" + " " * self.columns + "\r")
         self.stream.write(text + "\n")
         self.stream.flush()
         self._last = -math.inf
@@ -498,6 +562,14 @@ class ProgressBar:
         if self.tty and self._shown:
             self.stream.write("\n")
             self.stream.flush()
+
+
+def _terminal_columns(stream: TextIO, fallback: int = 111) -> int:
+    """The width of the terminal `stream` writes to (`fallback` when it is none)."""
+    try:
+        return max(os.get_terminal_size(stream.fileno()).columns, 20)
+    except (AttributeError, ValueError, OSError):
+        return fallback
 
 
 def _hms(seconds: float) -> str:
@@ -557,6 +629,10 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
     t_start = time.monotonic()
     results = settings.out_dir / RESULTS_FILE
     settings.out_dir.mkdir(parents=True, exist_ok=True)
+    torn = drop_torn_tail(results)
+    if torn is not None:
+        stream.write(f"bench: dropped an unfinished last line of {results} ({len(torn)} "
+                     "characters, a run cut off while it was written: it runs again)\n")
     done = load_rows(results)
     todo = [j for j in jobs if j.key not in done
             or (retry_errors and done[j.key].get("status") in CRASH_STATUSES)]
@@ -638,6 +714,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                             w.process.join(5)
                             code = w.process.exitcode
                             row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                           max_ticks=settings.max_ticks,
                                            status="ERROR", error=f"worker died (exit code {code})")
                             retire(w)
                             if pending:
@@ -647,6 +724,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                         record(row)
                     elif elapsed > settings.timeout_s + settings.kill_grace_s:
                         row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
+                                       max_ticks=settings.max_ticks,
                                        status="TIMEOUT",
                                        error=f"worker killed after {elapsed:.0f} s")
                         retire(w)

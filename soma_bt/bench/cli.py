@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -20,6 +21,7 @@ from soma_bt.bench.campaign import (
     load_rows,
     plan_formations,
     plan_jobs,
+    resume_conflicts,
     run_campaign,
 )
 from soma_bt.bench.report import paired_ratio, write_report
@@ -61,7 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="add N seeded random formations per piece count, alternately flat "
                         "and mixed rest poses (default 0)")
     p.add_argument("--seeds", type=int, default=1, metavar="K",
-                   help="reality seeds 0..K-1 per formation (default 1)")
+                   help="reality seeds 0..K-1 per formation at each gap above 0, each "
+                        "drawing the reality's physical parameters (default 1); gap 0 runs "
+                        "seed 0 only: its reality is the nominal one whatever the seed")
     p.add_argument("--gap", type=_list_of(float), default=[0.0, 0.2],
                    help="comma list of reality gaps (default 0,0.2)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
@@ -103,7 +107,24 @@ def _problems(args: argparse.Namespace) -> list[str]:
         out.append(f"--max-ticks {args.max_ticks}: must be at least 1")
     if not args.timeout > 0:
         out.append(f"--timeout {args.timeout}: must be positive")
-    return out + check_trees(args.trees)
+    for flag, values in (("--gap", [f"{g:g}" for g in args.gap]),
+                         ("--pieces", [str(n) for n in args.pieces])):
+        twice = sorted({v for v in values if values.count(v) > 1})
+        if twice:   # else the same runs would be planned twice
+            out.append(f"{flag} {','.join(values)}: {', '.join(twice)} given twice")
+    return out + _out_problems(args.out) + check_trees(args.trees)
+
+
+def _out_problems(out_dir: Path) -> list[str]:
+    """Whether DIR can be the campaign directory (an existing one resumes)."""
+    here = out_dir
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    if not here.is_dir():
+        return [f"--out {out_dir}: {here} is a file, not a directory"]
+    if not os.access(here, os.W_OK | os.X_OK):
+        return [f"--out {out_dir}: {here} is not writable"]
+    return []
 
 
 def bench_command(args: argparse.Namespace) -> int:
@@ -132,8 +153,18 @@ def bench_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
                         recordings=args.recordings, calibrate=args.calibrate)
+    conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
+    if conflicts:
+        print("\n".join(conflicts), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    shifted = sum(g > 0 for g in args.gap)
+    realities = (f"{args.seeds} seeds x {shifted} gaps" if shifted == len(args.gap) else
+                 f"(1 + {args.seeds} seeds x {shifted}) gaps" if shifted else "gap 0")
     print(f"bench: {len(jobs)} runs ({len(args.trees)} trees x {len(formations)} formations x "
-          f"{args.seeds} seeds x {len(args.gap)} gaps) in {out_dir}", file=sys.stderr)
+          f"{realities}) in {out_dir}", file=sys.stderr)
+    if args.seeds > 1 and shifted < len(args.gap):
+        print("bench: at gap 0, seed 0 only (the reality is the nominal one whatever the seed)",
+              file=sys.stderr)
     outcome = run_campaign(jobs, settings, args.jobs, retry_errors=args.retry_errors)
     rows = list(load_rows(out_dir / RESULTS_FILE).values())
     _print_outcome(outcome)
