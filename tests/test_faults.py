@@ -9,7 +9,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -305,6 +304,11 @@ def fake_ur() -> Iterator[object]:
         yield fake
 
 
+def fake_state(reply: str) -> dict[str, str]:
+    """The fake controller's `fake state` reply, key by key (q, tcp, commands, last, ...)."""
+    return dict(item.split("=", 1) for item in reply.split() if "=" in item)
+
+
 def joints(fake) -> list[float]:
     state = fake.dashboard("fake state")
     return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
@@ -414,9 +418,9 @@ def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_pa
     assert proc.returncode == code, output[-3000:]
     assert "Traceback" not in output
     after = fake_ur.dashboard("fake state")
-    count = int(re.search(r"commands=(\d+)", at_signal)[1])
-    sent = re.search(r"commands=(\d+) last=(\S+)", after)
-    new = [int(c) for c in sent[2].split(",")][-(int(sent[1]) - count):]
+    count = int(fake_state(at_signal)["commands"])
+    state = fake_state(after)
+    new = [int(c) for c in state["last"].split(",")][-(int(state["commands"]) - count):]
     assert 33 in new and new[-1] == 255, (at_signal, after)   # stopL, then stopScript
     assert json.loads((tmp_path / "s.json").read_text())["error"] == words
     assert f"run: {words}" in log_texts(tmp_path / "r.rrd")
