@@ -314,13 +314,15 @@ def joints(fake) -> list[float]:
     return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
 
 
+# Each stopping signal, the exit code it gives and the summary's error. (SIGINT failed in the
+# test below whenever the suite ran as a background job, which starts with SIGINT ignored,
+# until the run took SIGINT over: tests/test_run.py covers that case on its own.)
+STOP_SIGNALS = [(signal.SIGINT, 130, "interrupted (SIGINT)"),
+                (signal.SIGTERM, 143, "terminated (SIGTERM)")]
+
+
 @pytest.mark.realtime
-@pytest.mark.parametrize("signum, code, words", [
-    # (SIGINT failed here whenever the suite ran as a background job, which starts with SIGINT
-    # ignored, until the run took SIGINT over: tests/test_run.py covers that case on its own)
-    (signal.SIGINT, 130, "interrupted (SIGINT)"),
-    (signal.SIGTERM, 143, "terminated (SIGTERM)"),
-])
+@pytest.mark.parametrize("signum, code, words", STOP_SIGNALS)
 def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path, fake_ur,
                                                                         signum, code, words):
     from soma_bt.cell.ur.backend import UrCell
@@ -386,10 +388,7 @@ sys.exit(result.exit_code)
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("signum, code, words", [
-    (signal.SIGINT, 130, "interrupted (SIGINT)"),
-    (signal.SIGTERM, 143, "terminated (SIGTERM)"),
-])
+@pytest.mark.parametrize("signum, code, words", STOP_SIGNALS)
 def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_path, fake_ur,
                                                                            signum, code, words):
     # A terminal's Ctrl-C (and a supervisor's stop) reaches every process of the run, the
