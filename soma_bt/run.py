@@ -50,7 +50,6 @@ from soma_bt.soma.formation import (
     placement_problems,
 )
 from soma_bt.soma.generate import random_formation
-from soma_bt.telemetry.recording import Recorder, TreeLogger, perceived_blocks
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
 from soma_bt.trees.loader import (
     TreeError,
@@ -61,8 +60,9 @@ from soma_bt.trees.loader import (
     tree_path,
 )
 
-if TYPE_CHECKING:   # these load pybullet: imported where a run needs them
+if TYPE_CHECKING:   # these load pybullet and rerun: imported where a run needs them
     from soma_bt.cell.sim.faults import FaultPlan
+    from soma_bt.telemetry.recording import Recorder, TreeLogger
 
 BACKENDS = ("sim", "dry-run", "ur")
 DEFAULT_MAX_TICKS = 20000
@@ -245,6 +245,8 @@ class StateTracker:
         """Record initial / after-scatter / per-pick states (a pick seen undone is marked
         failed)."""
         if event.kind == "scene":
+            from soma_bt.telemetry.recording import perceived_blocks
+
             self.last_perceived = perceived_blocks(event.data["scene"])
             if self.truth is None and not self.record.initial:
                 self.record.initial = list(self.last_perceived)
@@ -457,6 +459,8 @@ def run(options: RunOptions, out: TextIO | None = None,
 
     `cell_factory` replaces the backend's cell (tests use it to inject a cell).
     """
+    from soma_bt.telemetry.recording import Recorder, TreeLogger
+
     out = out if out is not None else sys.stdout
     inputs = prepare(options)
     recording_path, summary_path = _paths(options, inputs)

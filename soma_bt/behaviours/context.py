@@ -21,7 +21,6 @@ from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import MAX_PUSH_LENGTH_M
 from soma_bt.physics.params import PhysicalParams, nominal_params
-from soma_bt.vision.scene import resting_on_unseen
 
 LOGGER = logging.getLogger("soma_bt.behaviours")
 HIDING_REACH_M = MAX_PUSH_LENGTH_M  # how far from its last seen spot a pushed piece may hide
@@ -212,6 +211,8 @@ class TaskContext:
         now = np.vstack(list(seen_now.values()))
         if np.any((across(now) < 0.6 * size) & (now[None, :, 2] > last[:, None, 2] + 0.5 * size)):
             return True
+        from soma_bt.vision.scene import resting_on_unseen  # vision loads only when a tree runs
+
         return any(np.any(across(seen_now[k]) < HIDING_REACH_M)
                    for k in resting_on_unseen(seen_now, size))
 

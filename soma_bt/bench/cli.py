@@ -24,7 +24,6 @@ from soma_bt.bench.campaign import (
     resume_conflicts,
     run_campaign,
 )
-from soma_bt.bench.report import paired_ratio, write_report
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 DEFAULT_OUT = Path("logs/bench")
@@ -186,6 +185,8 @@ def _print_outcome(outcome: CampaignOutcome) -> None:
 
 
 def _report(out_dir: Path, rows: list[dict]) -> None:
+    from soma_bt.bench.report import paired_ratio, write_report  # matplotlib: only to report
+
     paths = write_report(out_dir, rows)
     for pieces, what in ((7, "7 pieces"), (None, "all piece counts")):
         for gap in sorted({float(r["gap"]) for r in rows}):
