@@ -172,6 +172,18 @@ def test_reactive_sequence_reticks_from_the_first_child() -> None:
     assert memory_first.ticks == 1
 
 
+def test_sequence_with_memory_resumes_at_the_failed_child() -> None:
+    # BT.CPP: after a FAILURE (or a halt) the next tick resumes at that child; the children
+    # that succeeded are not ticked again until every child has succeeded.
+    first, second = Script(S, S), Script(F, R, S, S)
+    node = control.SequenceWithMemory("sm", children=[first, second])
+    assert run(node, 2) == [F, R]
+    assert (first.ticks, second.ticks) == (1, 2)
+    node.stop(Status.INVALID)                     # halted while the second child runs
+    assert run(node, 2) == [S, S]
+    assert (first.ticks, second.ticks) == (2, 4)  # resumed at the second, then from the first
+
+
 def test_none_missing_fails_for_a_vanished_piece_but_not_for_a_covered_one(ctx):
     s = ctx.cfg.task.cube_size_m
     v = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2], [0.0, 0.45 + s, s / 2]])

@@ -4,7 +4,7 @@ composites and decorators with (empty) ports, so the parser finds them in the no
 | tag | BT.CPP meaning |
 |---|---|
 | ReactiveSequence / ReactiveFallback | sequence / fallback that re-ticks from the first child |
-| SequenceWithMemory | sequence that resumes at the running child |
+| SequenceWithMemory | sequence that resumes at the running or failed child |
 | KeepRunningUntilFailure | child SUCCESS -> RUNNING (child restarts), FAILURE -> FAILURE |
 | RetryUntilSuccessful num_attempts | child FAILURE -> retry, up to N attempts (-1: forever) |
 | Repeat num_cycles | child SUCCESS -> run again, N times in all (-1: forever) |
@@ -14,6 +14,7 @@ composites and decorators with (empty) ports, so the parser finds them in the no
 
 from __future__ import annotations
 
+import typing
 from typing import Any
 
 import py_trees
@@ -37,7 +38,13 @@ class ReactiveSequence(PortsMixin, py_trees.composites.Sequence):
 
 
 class SequenceWithMemory(PortsMixin, py_trees.composites.Sequence):
-    """BT.CPP SequenceWithMemory: a py_trees Sequence with memory."""
+    """BT.CPP SequenceWithMemory: a sequence that never ticks again a child that succeeded.
+
+    Like `<Sequence>` it resumes at the RUNNING child; unlike it, after a child's FAILURE (or a
+    halt) the next tick resumes at that child, not at the first (BT.CPP keeps its index then
+    too). It starts again from the first child only once every child has succeeded. Returns
+    the status of the child it stopped at, SUCCESS when all succeeded.
+    """
 
     INPUT_PORTS = NO_PORTS
     OUTPUT_PORTS = NO_PORTS
@@ -45,6 +52,44 @@ class SequenceWithMemory(PortsMixin, py_trees.composites.Sequence):
     def __init__(self, name: str, children: list[py_trees.behaviour.Behaviour] | None = None,
                  **kwargs: Any) -> None:
         super().__init__(name=name, memory=True, children=children, **kwargs)
+        self.resume_at: py_trees.behaviour.Behaviour | None = None
+
+    def tick(self) -> typing.Iterator[py_trees.behaviour.Behaviour]:
+        """Tick the children from the one the last tick stopped at."""
+        if self.status != Status.RUNNING:
+            start = self.resume_at if self.resume_at in self.children else None
+            self.current_child = start or (self.children[0] if self.children else None)
+            for child in self.children:
+                if child.status != Status.INVALID:
+                    child.stop(Status.INVALID)
+            self.initialise()
+        if self.current_child is None:
+            self.resume_at = None
+            self.stop(Status.SUCCESS)
+            yield self
+            return
+        index = self.children.index(self.current_child)
+        for child in self.children[index:]:
+            self.current_child = child
+            yield from child.tick()
+            if child.status == Status.RUNNING:
+                self.status = Status.RUNNING
+                yield self
+                return
+            if child.status != Status.SUCCESS:
+                self.resume_at = child
+                self.stop(child.status)
+                yield self
+                return
+        self.resume_at = None
+        self.stop(Status.SUCCESS)
+        yield self
+
+    def stop(self, new_status: Status = Status.INVALID) -> None:
+        """As a Sequence's stop; a halt (INVALID) keeps the child to resume at."""
+        if new_status == Status.INVALID and self.status == Status.RUNNING:
+            self.resume_at = self.current_child
+        super().stop(new_status)
 
 
 class ReactiveFallback(PortsMixin, py_trees.composites.Selector):
