@@ -29,6 +29,7 @@ from soma_bt.behaviours.actions import (
     PlanTiltedPush,
 )
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.cell.base import MotionStatus
 from soma_bt.planning.plans import PushPlan, ScatterPlan
 
 
@@ -440,3 +441,20 @@ def test_no_tilted_push_for_a_piece_with_room(monkeypatch: pytest.MonkeyPatch) -
     node.tick_once()
     assert node.status == Status.FAILURE
     assert ctx.tilted_pushes == {} and ctx.left_tilted == set() and ctx.errors == []
+
+
+def test_pick_place_robot_time_is_booked_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A finished pick leaf is stopped again when its sequence starts over (after a push, say):
+    # the robot time since then is not pick-and-place time.
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=2, fail={"pick": "the fingers closed on nothing"})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    node = wired(PickNearestIsolated, ctx, scene="scene", picked="picked")
+    assert tick_until_done(node) == Status.FAILURE
+    assert ctx.stats.pick_place_robot_s == pytest.approx(0.2)
+    push = cell.push(np.array([0.2, 0.3, 0.01]), np.array([0.25, 0.3, 0.01]), 0.1)
+    while push.poll() is MotionStatus.RUNNING:
+        pass
+    node.stop(Status.INVALID)
+    assert ctx.stats.pick_place_robot_s == pytest.approx(0.2)

@@ -328,7 +328,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
         self.plan: PickPlan | None = None
         self.stage = "pick"
         self._attempt: str | None = None
-        self._robot_t0 = 0.0
+        self._robot_t0: float | None = None   # robot time its motions started at
 
     def start(self) -> Motion | None:
         """Give up on a piece with no attempt left; else choose and plan the pick, start it."""
@@ -445,11 +445,12 @@ class PickNearestIsolated(MotionLeaf, register=False):
         return picked
 
     def terminate(self, new_status: Status) -> None:
-        """Cancel on preemption; book the robot time spent picking and placing."""
+        """Cancel on preemption; book the robot time spent picking and placing, once (a
+        finished leaf is stopped again when its parent starts over: that books nothing)."""
         super().terminate(new_status)
-        if self.motion is not None:
+        if self.motion is not None and self._robot_t0 is not None:
             self.ctx.stats.pick_place_robot_s += self.ctx.cell.robot_time_s - self._robot_t0
-            self._robot_t0 = self.ctx.cell.robot_time_s
+        self._robot_t0 = None
 
 
 class PlanPush(SomaLeaf, register=False):
