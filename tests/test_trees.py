@@ -404,3 +404,41 @@ def test_preempting_the_tree_cancels_the_motion(monkeypatch: pytest.MonkeyPatch)
     assert root.status == Status.RUNNING
     root.stop(Status.INVALID)
     assert cell.cancelled == ["scan"]
+
+
+class PutBack(py_trees.behaviour.Behaviour):
+    """A user's leaf: lays the picked pieces out on the table again, as they first stood."""
+
+    def __init__(self, cell: FakeCell) -> None:
+        super().__init__("PutBack")
+        self.cell = cell
+
+    def update(self) -> Status:
+        self.cell.positions = {k: np.array([x, y, 0.0125]) for k, (x, y)
+                               in THREE_CLUSTERED.items()}
+        return Status.SUCCESS
+
+
+def test_a_tree_ticked_again_after_it_finished_starts_a_new_run(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # A user's outer Repeat: each run singulates the pieces put back by the last. A new run
+    # reads no scene and no picks of the last, and its pick attempts start again (they used
+    # to add up until the fourth run gave every piece up).
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    singulate = load_tree("pure_push", cell, context=ctx)
+    once = py_trees.composites.Sequence("singulate, put back", memory=True,
+                                        children=[singulate, PutBack(cell)])
+    tick_until_done(once)
+    assert once.status == Status.SUCCESS
+    once.tick_once()                                          # the second run starts
+    assert singulate.status == Status.RUNNING
+    assert not py_trees.blackboard.Blackboard.exists("/scene")
+    assert py_trees.blackboard.Blackboard.get("/picked") == []
+    for _ in range(3):
+        tick_until_done(once)
+        assert once.status == Status.SUCCESS
+    assert sorted(cell.picked) == sorted(4 * ["L", "T", "V"])
+    assert ctx.pick_attempts == {"L": 1, "T": 1, "V": 1} and ctx.given_up == {}
+    assert ctx.errors == [] and ctx.stats.picks == 12         # counters add up over runs

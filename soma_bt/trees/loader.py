@@ -18,7 +18,7 @@ import difflib
 import re
 import typing
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
 from xml.parsers import expat
@@ -628,9 +628,53 @@ def build_tree(path: str | Path, ctx: TaskContext | None,
         raise TreeError(problems)
     registry = node_registry(ctx, extra_nodes)
     try:
-        return _parse(path, main, registry)
+        root = _parse(path, main, registry)
     except Exception as exc:  # noqa: BLE001 - whatever the parser raises, refuse the file
         raise TreeError([TreeProblem(str(path), None, f"{type(exc).__name__}: {exc}")]) from exc
+    if ctx is not None:
+        _RunStart(root, ctx)
+    return root
+
+
+# --------------------------------------------------------------------------------------------
+# Runs
+
+
+_ACROSS_RUNS = ("stats", "sinks", "errors")   # TaskContext records kept over the tree's runs
+
+
+class _RunStart:
+    """Makes a tree ticked again after it finished (SUCCESS or FAILURE: a user's outer Repeat
+    or Retry) start a new run: the task context forgets what the last run learned (its looks,
+    pick attempts, given-up and tilted pieces: every field with a default but `stats`, `sinks`
+    and `errors`, which add up over runs) and every output port of the tree is emptied
+    (`picked` is none again), so no scene, frame or plan of the last run is read as fresh.
+    A tree halted while running (INVALID) resumes the same run: the pieces it picked stay
+    picked. Hooks the root's `initialise` and `terminate`."""
+
+    def __init__(self, root: py_trees.behaviour.Behaviour, ctx: TaskContext) -> None:
+        self.root, self.ctx, self.finished = root, ctx, False
+        self._initialise, self._terminate = root.initialise, root.terminate
+        root.initialise = self.initialise          # type: ignore[method-assign]
+        root.terminate = self.terminate            # type: ignore[method-assign]
+
+    def initialise(self) -> None:
+        """Start a new run if the last one finished, then the root's own initialise."""
+        if self.finished:
+            self.finished = False
+            for f in fields(self.ctx):
+                if f.default_factory is not MISSING and f.name not in _ACROSS_RUNS:
+                    setattr(self.ctx, f.name, f.default_factory())
+            for node in self.root.iterate():
+                if isinstance(node, PortsMixin) and node._blackboard_client is not None:
+                    node.reset_all_output_ports()
+        self._initialise()
+
+    def terminate(self, new_status: py_trees.common.Status) -> None:
+        """Note a finished run, then the root's own terminate."""
+        if new_status in (py_trees.common.Status.SUCCESS, py_trees.common.Status.FAILURE):
+            self.finished = True
+        self._terminate(new_status)
 
 
 # --------------------------------------------------------------------------------------------
