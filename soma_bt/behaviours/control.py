@@ -10,6 +10,11 @@ composites and decorators with (empty) ports, so the parser finds them in the no
 | Repeat num_cycles | child SUCCESS -> run again, N times in all (-1: forever) |
 | ForceSuccess / ForceFailure | finished child -> SUCCESS / FAILURE |
 | AlwaysSuccess / AlwaysFailure | leaves returning SUCCESS / FAILURE |
+
+RetryUntilSuccessful and Repeat run one attempt or cycle per tick, returning RUNNING between
+them, where BT.CPP loops a child that finishes at once within the same tick: the statuses
+are BT.CPP's, the tick count is not. Both count again from zero when they start anew (after
+they finished, or were halted).
 """
 
 from __future__ import annotations

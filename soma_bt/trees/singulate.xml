@@ -2,9 +2,10 @@
 <root BTCPP_format="4">
   <Include file="perceive.xml"/>
 
-  <!-- Pick every isolated piece, nearest the gripper first, from the current scene. A pick
-       that fails is tried again after the next look, up to max_attempts times per piece;
-       FAILURE once a piece has used them all up (it is given up: the task cannot succeed). -->
+  <!-- Pick the isolated pieces, nearest the gripper first, from the current scene, until none
+       is left or a pick fails. A pick that fails is tried again after the next look, up to
+       max_attempts times per piece; FAILURE once a piece has used them all up (it is given
+       up: the task cannot succeed). -->
   <BehaviorTree ID="PickAllIsolated" scene="{scene}" picked="{picked}">
     <Sequence name="PickAllIsolated">
       <ForceSuccess name="PickWhileAnyIsolated">
