@@ -505,6 +505,8 @@ def run(options: RunOptions, out: TextIO | None = None,
                 tree_logger = TreeLogger(recorder, root)
                 tree.visitors.append(tree_logger.visitor)
             for _ in range(options.max_ticks):
+                if recorder is not None:    # what the leaves report lands on the tick they ran
+                    recorder.set_time(ctx.stats.ticks + 1, _clock(cell))
                 tree.tick()
                 ctx.stats.ticks += 1
                 if recorder is not None and tree_logger is not None:
