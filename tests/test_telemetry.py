@@ -41,8 +41,9 @@ def test_run_recording_has_every_tick_and_the_entities(monkeypatch: pytest.Monke
     rows = rows_per_entity(rrd)
     ticks = result.summary["counts"]["ticks"]
     assert rows["/tree"] == ticks and rows["/tree/running"] == ticks
-    for entity in ("/blackboard", "/camera/rgb", "/camera/depth", "/camera/segmentation",
-                   "/camera/rgb/contours", "/camera/rgb/clusters", "/world/camera",
+    for entity in ("/blackboard", "/world/camera/rgb", "/world/camera/depth",
+                   "/world/camera/segmentation", "/world/camera/rgb/contours",
+                   "/world/camera/rgb/clusters", "/world/camera",
                    "/world/pieces/perceived", "/world/scatter/strike", "/world/scatter/predicted",
                    "/world/pick/grasp", "/world/tcp", "/world/tcp/path", "/stats/counts/picks",
                    "/stats/times/robot_s", "/log", "/world/table", "/world/workspace"):
@@ -139,3 +140,146 @@ def test_two_runs_writing_one_summary_path_at_once_each_leave_a_whole_file(tmp_p
         t.join()
     assert errors == [] and json.loads(path.read_text())["i"] == 199
     assert [p.name for p in tmp_path.iterdir()] == ["s.json"]       # no temporary left
+
+
+# --- what an engineer debugging a run reads back --------------------------------------------
+
+def _rows(rrd: Path) -> list[tuple[str, int | None, set[str], dict[str, list]]]:
+    """(entity, tick or None, timelines, {component column: values}) of every row."""
+    import warnings
+
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in rrc.RrdReader(rrd).stream():
+            batch = chunk.to_record_batch()
+            names = [n for n in batch.schema.names if ":" in n]
+            cols = {n: batch.column(n).to_pylist() for n in names}
+            ticks = (batch.column("tick").to_pylist() if "tick" in batch.schema.names
+                     else [None] * chunk.num_rows)
+            for i in range(chunk.num_rows):
+                out.append((str(chunk.entity_path), ticks[i], set(chunk.timeline_names),
+                            {n: v[i] for n, v in cols.items() if v[i] is not None}))
+    return out
+
+
+@pytest.fixture
+def fake_run_rrd(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    rrd = tmp_path / "run.rrd"
+    result = run(RunOptions(tree="hybrid", formation="three-a", recording=rrd, progress=False),
+                 cell_factory=lambda inputs: cell)
+    assert result.status == "SUCCESS"
+    return rrd
+
+
+def test_what_a_leaf_reports_is_logged_on_the_tick_it_ran(fake_run_rrd: Path) -> None:
+    # Events used to land on the previous tick (the time was set only after each tick): a
+    # frame showed one tick before the tree that captured it and the blackboard that got it.
+    rows = _rows(fake_run_rrd)
+    frames = [t for e, t, _, c in rows if e == "/world/camera" and "Pinhole:resolution" in c]
+    board = [t for e, t, _, c in rows if e == "/blackboard"
+             and c["TextLog:text"][0].startswith("/frame =")]
+    assert frames and frames == board
+
+
+def test_images_and_overlays_sit_in_the_camera_pinholes_pixel_space(fake_run_rrd: Path) -> None:
+    rows = _rows(fake_run_rrd)
+    pinholes = {e for e, _, _, c in rows if "Pinhole:image_from_camera" in c}
+    assert len(pinholes) == 1
+    camera = pinholes.pop()
+    pixel_space = {e for e, _, _, c in rows
+                   if any(n.split(":")[0] in ("Image", "DepthImage", "SegmentationImage",
+                                              "LineStrips2D", "Arrows2D") for n in c)}
+    assert {e.rsplit("/", 1)[-1] for e in pixel_space} >= {"rgb", "depth", "segmentation",
+                                                            "contours", "clusters"}
+    for entity in pixel_space:      # under the pinhole: they overlay and connect to 3-D
+        assert entity.startswith(camera + "/"), entity
+    overlays = {e for e in pixel_space if e.startswith(camera + "/rgb/")}
+    assert {e.rsplit("/", 1)[-1] for e in overlays} >= {"contours", "clusters"}
+    for e, _, timelines, c in rows:     # the class colours are static, the rest is timed
+        if (e in pixel_space or e == camera) and "AnnotationContext:context" not in c:
+            assert {"tick", "sim_time"} <= timelines, e
+
+
+def _views(node: object) -> list:
+    contents = getattr(node, "contents", None)
+    if hasattr(node, "origin"):
+        return [node]
+    return [v for child in contents or [] for v in _views(child)]
+
+
+def test_every_blueprint_view_shows_entities_the_recording_logs(fake_run_rrd: Path) -> None:
+    from soma_bt.telemetry.blueprint import default_blueprint
+
+    rows = _rows(fake_run_rrd)
+    logged = {e for e, *_ in rows}
+    documents = {e for e, _, _, c in rows if "TextDocument:text" in c}
+    views = _views(default_blueprint().root_container)
+    assert len(views) >= 8
+    for view in views:
+        origin = "/" + str(view.origin).strip("/")
+        queries = view.contents if isinstance(view.contents, list) else [view.contents]
+        shown = set()
+        for query in queries:
+            path = "/" + str(query).replace("$origin", origin).strip("/")
+            if path.endswith("/**"):
+                base = path[:-3]
+                shown |= {e for e in logged if e == base or e.startswith(base + "/")}
+            else:
+                shown |= {path} & logged
+        assert shown, f"view {view.name!r} shows nothing the recording logs"
+        if type(view).__name__ == "TextDocumentView":   # it can show one document only
+            assert len(shown & documents) == 1, (view.name, shown & documents)
+
+
+def test_a_scene_without_pieces_clears_the_last_perceived_pieces(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    rec.set_time(1, 0.5)
+    rec.log_scene(perceive_positions({"T": np.array([0.0, 0.4, 0.0125])}))
+    rec.set_time(2, 1.0)
+    rec.log_scene(perceive_positions({}))       # every piece picked: vision sees none
+    rec.close()
+    perceived = [c for e, _, _, c in sorted(
+        ((e, t, tl, c) for e, t, tl, c in _rows(tmp_path / "r.rrd")
+         if e == "/world/pieces/perceived"), key=lambda r: r[1])]
+    assert "Boxes3D:centers" in perceived[0] and "Clear:is_recursive" in perceived[-1]
+
+
+def test_an_errors_text_log_names_its_leaf_and_a_fault_is_a_warning(tmp_path: Path) -> None:
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    rec.set_time(3, 1.5)
+    rec.on_event(Event("error", "hybrid.Round.PickNearestIsolated_c8704fb6-2b0b-4ab5-b1a1-"
+                       "b30e41e65c84", "pick attempt 1 of 3 at V failed"))
+    rec.on_event(Event("action", "inject", "slip@1: V slips", {"phase": "fault"}))
+    rec.close()
+    logs = [(t, c["TextLog:level"][0], c["TextLog:text"][0])
+            for e, t, _, c in _rows(tmp_path / "r.rrd") if e == "/log"]
+    assert logs == [(3, "ERROR", "PickNearestIsolated: pick attempt 1 of 3 at V failed"),
+                    (3, "WARN", "inject: slip@1: V slips")]
+
+
+def test_the_tree_document_says_why_a_node_failed(tmp_path: Path) -> None:
+    import py_trees
+
+    from soma_bt.telemetry.recording import TreeLogger
+
+    class Refuses(py_trees.behaviour.Behaviour):
+        def update(self) -> py_trees.common.Status:
+            self.feedback_message = "the gripper is empty (the grasp slipped)"
+            return py_trees.common.Status.FAILURE
+
+    root = py_trees.composites.Sequence("Root", memory=False,
+                                        children=[py_trees.behaviours.Success("Fine"),
+                                                  Refuses("Pick")])
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    logger = TreeLogger(rec, root)
+    tree = py_trees.trees.BehaviourTree(root)
+    tree.visitors.append(logger.visitor)
+    tree.tick()
+    logger.after_tick(1, 0.1)
+    rec.close()
+    doc = next(c["TextDocument:text"][0] for e, _, _, c in _rows(tmp_path / "r.rrd")
+               if e == "/tree")
+    assert "> ✘   Pick  — the gripper is empty (the grasp slipped)" in doc

@@ -4,9 +4,11 @@ Timelines: `tick` (sequence) and `sim_time` (duration, the cell's clock). Entiti
 
 - `tree` (every tick): the tree as markdown with every node's status; `tree/running` the
   running leaves; `blackboard` the variables that changed (text log).
-- `camera/rgb`, `camera/depth`, `camera/segmentation` (each capture / perception): the frame
-  and the piece labels; `camera/rgb/contours`, `camera/rgb/clusters`,
-  `camera/rgb/push_arrows` the 2-D overlays; `world/camera` the camera pose and pinhole.
+- `world/camera` (each capture): the camera pose and pinhole; under it, in its pixel space,
+  `world/camera/rgb`, `world/camera/depth`, `world/camera/segmentation` (each capture /
+  perception): the frame and the piece labels, and `world/camera/rgb/contours`,
+  `world/camera/rgb/clusters`, `world/camera/rgb/push_arrows` the 2-D overlays (so the images
+  and overlays also show in the camera's frustum in 3-D).
 - `world/pieces/perceived`, `world/pieces/true`: piece cubes as 3-D boxes.
 - `world/push_arrows` (each perception): push arrows in 3-D.
 - `world/scatter/strike`, `world/scatter/candidates`, `world/scatter/predicted` (each scatter
@@ -34,10 +36,11 @@ from soma_bt.behaviours.context import Event, RunStats
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import LETTERS, PIECES
-from soma_bt.telemetry.blueprint import default_blueprint
 from soma_bt.trees.loader import clean_name, display_name
 
 CLASS_IDS = {letter: i + 1 for i, letter in enumerate(LETTERS)}
+CAMERA = "world/camera"     # the camera's pose and pinhole: the images below are in its pixels
+RGB, DEPTH, SEGMENTATION = f"{CAMERA}/rgb", f"{CAMERA}/depth", f"{CAMERA}/segmentation"
 _STATUS_MARK = {Status.SUCCESS: "✔", Status.FAILURE: "✘", Status.RUNNING: "…",
                 Status.INVALID: "·"}
 
@@ -73,6 +76,8 @@ class Recorder:
                                       recording_id=recording_id or str(uuid.uuid4()))
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            from soma_bt.telemetry.blueprint import default_blueprint  # it names our paths
+
             self.rec.save(str(self.path), default_blueprint=default_blueprint())
         self.tick = 0
         self.sim_time_s = 0.0
@@ -115,7 +120,7 @@ class Recorder:
                                              half_sizes=[[b.size_m[0] / 2, b.size_m[1] / 2,
                                                           b.wall_height_m / 2]],
                                              colors=[[60, 60, 70, 255]]), static=True)
-        self.rec.log("camera", rr.AnnotationContext(
+        self.rec.log(CAMERA, rr.AnnotationContext(
             [(CLASS_IDS[k], k, tuple(PIECES[k].colour_rgb)) for k in LETTERS]), static=True)
 
     # --- state ----------------------------------------------------------------------------
@@ -181,12 +186,15 @@ class Recorder:
                 colors=[_colour(plan.piece)], labels=[f"grasp {plan.piece}"]))
         source = clean_name(event.source).split(".")[-1]
         if kind == "error":
-            self.text(f"{event.source}: {event.message}", "ERROR")
+            self.text(f"{source}: {event.message}", "ERROR")
         elif kind == "note":            # a leaf's decision worth a look (not an error)
             self.text(f"{source}: {event.message}", "WARN")
         elif kind == "step":            # the leg of a motion's route the arm has entered
             self.text(f"{source}: {event.message}", "DEBUG")
-        elif kind in ("action", "picked", "scatter_plan", "push_plan", "scatter_done"):
+        elif kind == "action" and data.get("phase") == "fault":     # an injected fault
+            self.text(f"{source}: {event.message}", "WARN")
+        elif kind in ("action", "picked", "unpicked", "scene", "scatter_plan", "push_plan",
+                      "scatter_done"):
             self.text(f"{source}: {event.message}")
             if kind == "action" and data.get("phase") == "start":
                 self.log_tcp_path()
@@ -198,15 +206,15 @@ class Recorder:
     def log_frame(self, frame: Frame) -> None:
         """Camera pose and pinhole in 3-D; RGB and depth images (unless images are off)."""
         t = frame.camera_to_world
-        self.rec.log("world/camera", rr.Transform3D(translation=t[:3, 3], mat3x3=t[:3, :3]))
+        self.rec.log(CAMERA, rr.Transform3D(translation=t[:3, 3], mat3x3=t[:3, :3]))
         w, h = frame.size
-        self.rec.log("world/camera", rr.Pinhole(image_from_camera=frame.intrinsics,
+        self.rec.log(CAMERA, rr.Pinhole(image_from_camera=frame.intrinsics,
                                                 resolution=[w, h],
                                                 camera_xyz=rr.ViewCoordinates.RDF,
                                                 image_plane_distance=0.05))
         if self.images:
-            self.rec.log("camera/rgb", rr.Image(frame.rgb))
-            self.rec.log("camera/depth", rr.DepthImage(frame.depth_m, meter=1.0))
+            self.rec.log(RGB, rr.Image(frame.rgb))
+            self.rec.log(DEPTH, rr.DepthImage(frame.depth_m, meter=1.0))
 
     def log_scene(self, scene: Any) -> None:
         """Segmentation, contours, clusters and push arrows of a perceived scene; the
@@ -217,14 +225,16 @@ class Recorder:
             labels = np.zeros(frame.depth_m.shape, np.uint8)
             for p in pieces:
                 labels[np.asarray(p.mask, bool)] = CLASS_IDS.get(p.letter, 0)
-            self.rec.log("camera/segmentation", rr.SegmentationImage(labels))
+            self.rec.log(SEGMENTATION, rr.SegmentationImage(labels))
+        elif self.images:       # nothing perceived: the last scene's labels must not linger
+            self.rec.log(SEGMENTATION, rr.Clear(recursive=False))
         strips, colours, names = [], [], []
         for p in pieces:
             for contour in piece_contours(p):
                 strips.append(_closed(contour))
                 colours.append(_colour(p.letter))
                 names.append(p.letter)
-        self.rec.log("camera/rgb/contours", rr.LineStrips2D(strips, colors=colours, labels=names,
+        self.rec.log(f"{RGB}/contours", rr.LineStrips2D(strips, colors=colours, labels=names,
                                                             radii=1.0))
         hulls, hull_names = [], []
         by_letter = {p.letter: p for p in pieces}
@@ -235,9 +245,9 @@ class Recorder:
             if pts:
                 hulls.append(_closed(_hull(np.concatenate(pts))))
                 hull_names.append("".join(cluster))
-        self.rec.log("camera/rgb/clusters", rr.LineStrips2D(hulls, labels=hull_names, radii=2.0,
-                                                            colors=[[255, 255, 255, 255]]
-                                                            * len(hulls)))
+        self.rec.log(f"{RGB}/clusters", rr.LineStrips2D(hulls, labels=hull_names, radii=2.0,
+                                                         colors=[[255, 255, 255, 255]]
+                                                         * len(hulls)))
         arrows = scene_arrows(scene)
         if arrows:
             s_px = np.array([a.start_px for a in arrows], float)
@@ -245,16 +255,18 @@ class Recorder:
             s_m = np.array([a.start_m for a in arrows], float)
             e_m = np.array([a.end_m for a in arrows], float)
             labels = ["".join(a.pair) for a in arrows]
-            self.rec.log("camera/rgb/push_arrows", rr.Arrows2D(origins=s_px, vectors=e_px - s_px,
-                                                                labels=labels, radii=1.5))
+            self.rec.log(f"{RGB}/push_arrows", rr.Arrows2D(origins=s_px, vectors=e_px - s_px,
+                                                            labels=labels, radii=1.5))
             self.rec.log("world/push_arrows", rr.Arrows3D(origins=s_m, vectors=e_m - s_m,
                                                           labels=labels, radii=0.002))
         else:
-            self.rec.log("camera/rgb/push_arrows", rr.Clear(recursive=False))
+            self.rec.log(f"{RGB}/push_arrows", rr.Clear(recursive=False))
             self.rec.log("world/push_arrows", rr.Clear(recursive=False))
         blocks = perceived_blocks(scene)
         if blocks:
             self.log_blocks("perceived", blocks)
+        else:                   # nothing perceived: the last scene's pieces must not linger
+            self.rec.log("world/pieces/perceived", rr.Clear(recursive=False))
         for letter in scene.tilted:
             piece = by_letter[letter]
             fit = getattr(piece, "tilted_pose", None)
@@ -411,12 +423,15 @@ class TreeLogger:
                                 if n.status != Status.INVALID}
 
     def tree_markdown(self) -> str:
-        """The tree with statuses; nodes ticked this tick are marked with `>`."""
+        """The tree with statuses; nodes ticked this tick are marked with `>` and followed by
+        their feedback message, if any (what a leaf is doing, or why it failed)."""
         visited = self.visitor.visited
         lines = []
         for node, label in self._rows:
             mark = ">" if node.id in visited else " "
-            lines.append(f"{mark} {_STATUS_MARK[node.status]} {label}")
+            why = node.feedback_message if node.id in visited and node.feedback_message else ""
+            lines.append(f"{mark} {_STATUS_MARK[node.status]} {label}"
+                         + (f"  — {why}" if why else ""))
         return "```\n" + "\n".join(lines) + "\n```"
 
     def running_leaves(self) -> list[str]:
