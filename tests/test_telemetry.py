@@ -283,3 +283,17 @@ def test_the_tree_document_says_why_a_node_failed(tmp_path: Path) -> None:
     doc = next(c["TextDocument:text"][0] for e, _, _, c in _rows(tmp_path / "r.rrd")
                if e == "/tree")
     assert "> ✘   Pick  — the gripper is empty (the grasp slipped)" in doc
+
+
+def test_the_tcp_path_grows_at_each_leg_of_a_motion(tmp_path: Path) -> None:
+    # The path was logged only when a motion started: during a pick it lagged a whole motion.
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    for tick, z in enumerate([0.40, 0.30, 0.20], start=1):
+        rec.set_time(tick, 0.1 * tick)
+        rec.log_tcp(np.array([0.0, 0.45, z]))
+    rec.on_event(Event("step", "hybrid.PickNearestIsolated", "pick V: descend"))
+    rec.set_time(9, 0.9)
+    rec.close()
+    paths = sorted((t, c["LineStrips3D:strips"][0]) for e, t, _, c in _rows(tmp_path / "r.rrd")
+                   if e == "/world/tcp/path")
+    assert paths[0][0] == 3 and np.allclose(np.asarray(paths[0][1])[:, 2], [0.40, 0.30, 0.20])

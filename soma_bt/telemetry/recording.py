@@ -191,6 +191,7 @@ class Recorder:
             self.text(f"{source}: {event.message}", "WARN")
         elif kind == "step":            # the leg of a motion's route the arm has entered
             self.text(f"{source}: {event.message}", "DEBUG")
+            self.log_tcp_path()         # the path so far, leg by leg (not only per motion)
         elif kind == "action" and data.get("phase") == "fault":     # an injected fault
             self.text(f"{source}: {event.message}", "WARN")
         elif kind in ("action", "picked", "unpicked", "scene", "scatter_plan", "push_plan",
