@@ -12,7 +12,7 @@ import logging
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, Protocol
 
 import numpy as np
@@ -80,6 +80,9 @@ class EventSink(Protocol):
         ...
 
 
+_ACROSS_RUNS = ("stats", "sinks", "errors")   # TaskContext records kept over the tree's runs
+
+
 @dataclass
 class TaskContext:
     """What the soma_bt leaves share: see the module docstring.
@@ -134,6 +137,15 @@ class TaskContext:
     def cfg(self) -> CellConfig:
         """The cell's configuration."""
         return self.cell.config
+
+    def new_run(self) -> None:
+        """Forget what the last run of the tree learned, for a tree started again after it
+        finished: every record above with a default (looks, pick attempts, given-up and tilted
+        pieces) starts empty; `stats`, `sinks` and `errors` add up over the runs, and the
+        task's settings (cell, params, hsv, expected) stay."""
+        for f in fields(self):
+            if f.default_factory is not MISSING and f.name not in _ACROSS_RUNS:
+                setattr(self, f.name, f.default_factory())
 
     def emit(self, kind: str, source: str, message: str = "", **data: Any) -> None:
         """Tell every sink about an event. A failing sink is logged, never fatal: telemetry

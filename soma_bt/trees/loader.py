@@ -18,7 +18,7 @@ import difflib
 import re
 import typing
 import xml.etree.ElementTree as ET
-from dataclasses import MISSING, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from xml.parsers import expat
@@ -640,14 +640,10 @@ def build_tree(path: str | Path, ctx: TaskContext | None,
 # Runs
 
 
-_ACROSS_RUNS = ("stats", "sinks", "errors")   # TaskContext records kept over the tree's runs
-
-
 class _RunStart:
     """Makes a tree ticked again after it finished (SUCCESS or FAILURE: a user's outer Repeat
-    or Retry) start a new run: the task context forgets what the last run learned (its looks,
-    pick attempts, given-up and tilted pieces: every field with a default but `stats`, `sinks`
-    and `errors`, which add up over runs) and every output port of the tree is emptied
+    or Retry) start a new run: the task context forgets what the last run learned
+    (`TaskContext.new_run`) and every output port of the tree is emptied
     (`picked` is none again), so no scene, frame or plan of the last run is read as fresh.
     A tree halted while running (INVALID) resumes the same run: the pieces it picked stay
     picked. Hooks the root's `initialise` and `terminate`."""
@@ -662,9 +658,7 @@ class _RunStart:
         """Start a new run if the last one finished, then the root's own initialise."""
         if self.finished:
             self.finished = False
-            for f in fields(self.ctx):
-                if f.default_factory is not MISSING and f.name not in _ACROSS_RUNS:
-                    setattr(self.ctx, f.name, f.default_factory())
+            self.ctx.new_run()
             for node in self.root.iterate():
                 if isinstance(node, PortsMixin) and node._blackboard_client is not None:
                     node.reset_all_output_ports()
