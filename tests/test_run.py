@@ -78,6 +78,14 @@ def test_failure_exits_1_with_the_error(monkeypatch, tmp_path) -> None:
     assert "protective stop" in summary_of(result)["error"]
 
 
+def test_the_summary_error_names_the_node_by_its_tree_path(monkeypatch, tmp_path) -> None:
+    # py_trees' parser gives every node a uuid suffix: the error names the node without it
+    cell = FakeCell(THREE_CLUSTERED, fail={"pick": "fingers closed on nothing"})
+    error = summary_of(fake_run(monkeypatch, tmp_path, cell))["error"]
+    assert error.startswith("hybrid.") and ".PickNearestIsolated: giving up on " in error
+    assert not re.search(r"[0-9a-f]{8}-[0-9a-f]{4}-", error), error
+
+
 def test_max_ticks_still_writes_the_summary(monkeypatch, tmp_path) -> None:
     result = fake_run(monkeypatch, tmp_path, FakeCell(THREE_CLUSTERED), max_ticks=5)
     s = summary_of(result)

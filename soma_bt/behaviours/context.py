@@ -9,6 +9,7 @@ the counters accumulate in exactly one place.
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
@@ -16,6 +17,7 @@ from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, Protocol
 
 import numpy as np
+from py_trees.ports_utils import strip_trailing_uuid4
 
 from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
@@ -78,6 +80,15 @@ class EventSink(Protocol):
     def on_event(self, event: Event) -> None:
         """Handle one event; must not raise."""
         ...
+
+
+_UUID = re.compile(r"_[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
+
+
+def clean_name(name: str) -> str:
+    """A dotted node name without the uuid suffixes py_trees' XML parser gives its nodes."""
+    return ".".join(p for p in (_UUID.sub("", strip_trailing_uuid4(part))
+                                for part in name.split(".")) if p)
 
 
 _ACROSS_RUNS = ("stats", "sinks", "errors")   # TaskContext records kept over the tree's runs
@@ -158,8 +169,9 @@ class TaskContext:
                 LOGGER.exception("event sink %r failed on %s", sink, kind)
 
     def error(self, source: str, message: str) -> None:
-        """Record an error (it goes to the summary and to the sinks as an "error" event)."""
-        self.errors.append(f"{source}: {message}")
+        """Record an error (it goes to the summary and to the sinks as an "error" event);
+        `source`, a node's name, is recorded without the parser's uuids."""
+        self.errors.append(f"{clean_name(source)}: {message}")
         self.emit("error", source, message)
 
     def required_letters(self) -> set[str]:

@@ -22,6 +22,7 @@ from pathlib import Path
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
+from soma_bt.behaviours.context import clean_name
 from soma_bt.bench.judge import reason_kind
 
 TREE_ORDER = ("hybrid", "pure_push", "scatter_once")
@@ -350,14 +351,11 @@ def _row_mean(rows: Sequence[dict], part: str, name: str) -> float:
     return statistics.fmean(float(r[part][name]) for r in rows)
 
 
-_UUID = re.compile(r"_[0-9a-f]{8}-[0-9a-f-]{27,}")
-
-
 def short_error(error: str) -> str:
     """An error without its tree path, node UUIDs and bracketed details."""
     node, sep, message = error.partition(": ")
     if sep and "." in node and " " not in node:
-        error = f"{_UUID.sub('', node.split('.')[-1])}: {message}"
+        error = f"{clean_name(node).split('.')[-1]}: {message}"
     return re.sub(r"\[[^\]]*\]", "[…]", error)[:120]
 
 

@@ -26,9 +26,9 @@ from xml.parsers import expat
 import py_trees
 from py_trees.parsers import behaviour_tree_xml as bt_xml
 from py_trees.ports import PortsMixin
-from py_trees.ports_utils import convert_str_to_type, strip_trailing_uuid4
+from py_trees.ports_utils import convert_str_to_type
 
-from soma_bt.behaviours.context import TaskContext
+from soma_bt.behaviours.context import TaskContext, clean_name
 from soma_bt.behaviours.parameters import minimums, parameter
 from soma_bt.behaviours.registry import NodeSpec, node_registry, spec_of, static_registry
 
@@ -675,9 +675,6 @@ class _RunStart:
 # Display
 
 
-_UUID = re.compile(r"_[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}")
-
-
 def display_name(node: py_trees.behaviour.Behaviour, relative: bool = True) -> str:
     """A node's name without the parser's uuid suffixes; relative to its parent's name (so a
     subtree instance shows as `Instance.RootName`) unless `relative` is False."""
@@ -688,12 +685,6 @@ def display_name(node: py_trees.behaviour.Behaviour, relative: bool = True) -> s
     elif relative and parent is not None:
         name = name.split(".")[-1]
     return clean_name(name) or type(node).__name__
-
-
-def clean_name(name: str) -> str:
-    """A dotted node name without the parser's uuid suffixes."""
-    return ".".join(p for p in (_UUID.sub("", strip_trailing_uuid4(part))
-                                for part in name.split(".")) if p)
 
 
 def port_keys(node: py_trees.behaviour.Behaviour) -> dict[str, str]:
