@@ -54,6 +54,10 @@ def test_render_shows_nodes_and_wiring() -> None:
     text = render_tree(build_tree(tree_path("hybrid"), None))
     assert "PlanScatter  scene=/scene scatter_plan=/scatter_plan" in text
     assert "PickNearestIsolated" in text and "KeepRunningUntilFailure" in text
+    # and the parameters each soma_bt node was built with, as a tree file writes them
+    assert "PickNearestIsolated  scene=/scene picked=/picked max_attempts=3" in text
+    assert "NoneLost (NoneMissing)  picked=/picked looks=2" in text
+    assert "AllPicked  scene=/scene picked=/picked report=true" in text
 
 
 @pytest.mark.parametrize("name", ["hybrid", "pure_push"])
@@ -282,6 +286,10 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
     ('  <BehaviorTree ID="t">\n    <ReactiveSequence memory="true">\n      <MoveHome/>\n'
      '    </ReactiveSequence>\n  </BehaviorTree>\n</root>\n', 4,
      "py_trees' parser refuses it"),
+    # a soma_bt / BT.CPP node written in another case would reach py_trees' own node
+    ('  <BehaviorTree ID="t">\n    <repeat num_cycles="2">\n      <MoveHome/>\n'
+     '    </repeat>\n  </BehaviorTree>\n</root>\n', 4,
+     "<repeat>: node tags are case-sensitive, write <Repeat>"),
     # parameters out of their bounds (`PARAMETER_MINIMUMS`), not silently clamped
     ('  <BehaviorTree ID="t">\n    <Capture frame="{frame}" retries="-3"/>\n'
      '  </BehaviorTree>\n</root>\n', 4, "parameter 'retries' of <Capture> must be at least 0"),

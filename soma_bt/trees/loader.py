@@ -30,7 +30,13 @@ from py_trees.ports_utils import convert_str_to_type
 
 from soma_bt.behaviours.context import TaskContext, clean_name
 from soma_bt.behaviours.parameters import minimums, parameter
-from soma_bt.behaviours.registry import NodeSpec, node_registry, spec_of, static_registry
+from soma_bt.behaviours.registry import (
+    NodeSpec,
+    constructor_parameters,
+    node_registry,
+    spec_of,
+    static_registry,
+)
 
 SHIPPED_DIR = Path(__file__).resolve().parent
 _KEY = re.compile(r"^\{([A-Za-z_][A-Za-z0-9_./-]*)\}$")
@@ -321,6 +327,14 @@ class _Checker:
         tag = elem.tag
         if tag.lower() in _SUBTREE_TAGS:
             self._check_subtree(elem)
+            return
+        twin = next((k for k in self.registry if k != tag and k.lower() == tag.lower()), None)
+        if twin is not None:
+            # py_trees' parser matches its own composites and decorators in any case, soma_bt's
+            # nodes only as written: <repeat> would be py_trees' Repeat, not BT.CPP's
+            self.problem(elem, f"<{tag}>: node tags are case-sensitive, write <{twin}>")
+            for kid in elem:
+                self.check_node(kid)
             return
         spec = self.spec(tag)
         if spec is None:
@@ -711,6 +725,23 @@ def _symbol(node: py_trees.behaviour.Behaviour) -> str:
     return "-->"
 
 
+def node_parameters(node: py_trees.behaviour.Behaviour) -> dict[str, Any]:
+    """The parameters a soma_bt node was built with (`max_attempts`, `retries`, ...: name ->
+    value), read back from the node; {} for py_trees' own nodes."""
+    cls = type(node)
+    if not cls.__module__.startswith("soma_bt."):
+        return {}
+    ports = set(port_keys(node))
+    return {k: getattr(node, k) for k in constructor_parameters(cls)
+            if k not in ports and hasattr(node, k)}
+
+
+def _shown(value: Any) -> str:
+    if value is None:
+        return "-1"                      # a limit of None: none (-1 in a tree file)
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def render_tree(root: py_trees.behaviour.Behaviour,
                 statuses: dict[Any, py_trees.common.Status] | None = None) -> str:
     """The tree as indented text: symbol, name, class, port wiring (and status if given)."""
@@ -721,7 +752,9 @@ def render_tree(root: py_trees.behaviour.Behaviour,
         cls = type(node).__name__
         label = name if name == cls else f"{name} ({cls})"
         ports = port_keys(node)
-        wiring = ("  " + " ".join(f"{k}={v}" for k, v in ports.items())) if ports else ""
+        shown = [f"{k}={v}" for k, v in ports.items()]
+        shown += [f"{k}={_shown(v)}" for k, v in node_parameters(node).items()]
+        wiring = ("  " + " ".join(shown)) if shown else ""
         status = ""
         if statuses is not None:
             st = statuses.get(node.id)
