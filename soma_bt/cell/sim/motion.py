@@ -68,6 +68,11 @@ Body = Generator[None, None, None]
 
 
 
+RUNAWAY_TOL_RAD = 0.05
+"""A failed motion's reference farther than this from the arm's joints is dropped (the motors
+hold the arm where it is)."""
+
+
 class MotionFailed(Exception):
     """Raised inside a motion body to end it FAILED with this message."""
 
@@ -243,10 +248,26 @@ class SimMotion:
 
     def _finish(self, error: str | None) -> None:
         error = self._pending_error if self._pending_error is not None else error
+        if error is not None:
+            self._hold_where_the_arm_is()
         self.error = error
         self.status = MotionStatus.FAILED if error is not None else MotionStatus.SUCCEEDED
         self.step = None
         self.result["robot_time_s"] = self.robot_time_s
+
+    def _hold_where_the_arm_is(self) -> None:
+        """A failed motion leaves the motors holding the arm where it is. A reference that
+        ran away from the arm (a Newton step through a singularity, then a joint limit, even
+        while stopping) would otherwise stay the motors' target: the arm would drive there
+        after the motion ended (below the table, out of the safety box) and the next motion
+        would start from it."""
+        ref = getattr(self, "ref", None)
+        q = self.robot.joint_positions()
+        if ref is None or not np.all(np.isfinite(q)) or \
+                float(np.max(np.abs(q - ref.q))) <= RUNAWAY_TOL_RAD:
+            return
+        ref.q = np.asarray(q, float).copy()
+        ref.hold()
 
     def _stop_body(self) -> Body:
         self._stopping = True
