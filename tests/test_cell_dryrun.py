@@ -39,7 +39,7 @@ def test_dry_run_cell_moves_nothing_and_estimates_durations() -> None:
         cell.move_to_scan().cancel()
         assert cell.robot_time_s == t and np.allclose(cell.tcp_position(), tcp)
         # a push repeating the previous one (no pick in between) ends the dry run
-        cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
+        cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1).poll()
         with pytest.raises(CellFault, match="repeats the previous one"):
             cell.push(np.array([0.0, 0.4, 0.01]), np.array([0.05, 0.4, 0.01]), 0.1)
     finally:
@@ -142,3 +142,51 @@ def test_dry_run_times_the_fingers_as_the_real_cell_moves_them() -> None:
     finally:
         closed.close()
         opened.close()
+
+
+@pytest.mark.parametrize("motion, limit", [
+    # a strike line of no length (no horizontal direction): was timed as a strike
+    (lambda c: c.strike(np.array([0.0, 0.42, 0.03]), np.zeros(3), 0.5), "strike_direction"),
+    (lambda c: c.strike(np.array([0.0, 0.42, 0.03]), np.array([0.0, 0.0, 1.0]), 0.5),
+     "strike_direction"),
+    # a push of no length, a pick opening the fingers past their stroke or not at all
+    (lambda c: c.push(np.array([0.0, 0.45, 0.018]), np.array([0.0, 0.45, 0.018]), 0.05),
+     "push_length"),
+    (lambda c: c.pick("V", np.array([0.0, 0.45, 0.03]), 0.0, 0.5), "gripper_opening"),
+    (lambda c: c.pick("V", np.array([0.0, 0.45, 0.03]), 0.0, -0.01), "gripper_opening"),
+])
+def test_dry_run_refuses_a_motion_that_makes_no_sense(motion, limit) -> None:
+    """The simulated arm refused these (its primitives); the dry run timed them as if fine."""
+    cell = DryRunCell(CellConfig())
+    try:
+        with pytest.raises(SafetyError) as err:
+            motion(cell)
+        assert err.value.limit == limit
+        assert cell.robot_time_s == 0.0 and not any("would" in line for line in cell.log)
+    finally:
+        cell.close()
+
+
+def test_dry_run_checks_a_push_where_it_runs_not_at_the_planned_height() -> None:
+    """The push line runs at push height (TCP 18 mm up) whatever z the plan gives: with the
+    box floor above that, a plan at z 5 cm passed the envelope and ran below the box."""
+    cfg = CellConfig()
+    cfg.safety.tcp_min_m = [-0.45, 0.05, 0.03]
+    cell = DryRunCell(cfg)
+    try:
+        with pytest.raises(SafetyError, match=r"tcp_box: push \(push: down\).* on z"):
+            cell.push(np.array([0.0, 0.45, 0.05]), np.array([0.05, 0.45, 0.05]), 0.05)
+    finally:
+        cell.close()
+
+
+def test_dry_run_takes_one_motion_at_a_time() -> None:
+    cell = DryRunCell(CellConfig())
+    try:
+        first = cell.push(np.array([0.0, 0.4, 0.018]), np.array([0.05, 0.4, 0.018]), 0.05)
+        with pytest.raises(SafetyError, match="one_motion"):
+            cell.move_to_scan()
+        assert first.poll() is MotionStatus.SUCCEEDED
+        assert cell.move_to_scan().poll() is MotionStatus.SUCCEEDED
+    finally:
+        cell.close()

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.cell.paths import check_joint_move
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
+from soma_bt.robot import ur5
 
 ENV = SafetyEnvelope.from_config(CellConfig())
 INSIDE = [np.array([0.0, 0.4, 0.1]), np.array([0.1, 0.5, 0.05])]
@@ -31,3 +33,20 @@ def test_out_of_envelope_is_refused(call, limit):
         call()
     assert err.value.limit == limit
     assert limit in str(err.value)
+
+
+def test_a_joint_move_is_checked_along_its_path_not_only_at_its_end():
+    """A joint move is no straight TCP line: swinging the base half a turn, the TCP arcs
+    round it though both ends lie in a box (convex) that holds the chord between them."""
+    cfg = CellConfig()
+    base, tool = cfg.robot_base_pose(), cfg.gripper_geometry().tcp_transform()
+    q0 = np.array([-1.2, -1.4, 1.2, -1.3, -1.57, 0.0])
+    q1 = q0 + np.array([2.4, 0.0, 0.0, 0.0, 0.0, 0.0])
+    ends = [(base @ ur5.fk(q, tool_offset=tool))[:3, 3] for q in (q0, q1)]
+    lo, hi = np.minimum(*ends) - 0.01, np.maximum(*ends) + 0.01
+    tight = SafetyEnvelope(lo, hi, 0.5, 3.0, 1.5, 12.0)
+    tight.check_points(ends, "ends")                         # both ends inside
+    with pytest.raises(SafetyError, match=r"tcp_box: home \(joint move\)"):
+        check_joint_move(tight, q0, q1, base, tool, "home")
+    roomy = SafetyEnvelope(lo - 1.0, hi + 1.0, 0.5, 3.0, 1.5, 12.0)
+    check_joint_move(roomy, q0, q1, base, tool, "home")      # the whole arc inside

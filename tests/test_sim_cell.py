@@ -104,3 +104,47 @@ def test_struck_piece_slides_as_coulomb_friction_predicts():
         assert abs(travelled - predicted) / predicted < 0.3
     finally:
         c.close()
+
+
+def test_transits_are_held_to_the_ordinary_speed_cap():
+    """A push (0.08 m/s) and a strike (strike caps) were checked at their own line's speed
+    only; their transits and lifts run at 0.5 m/s, over a cell file's lower ordinary cap."""
+    cfg = CellConfig()
+    cfg.safety.max_speed_mps = 0.3
+    slow = SimCell(cfg)
+    try:
+        q = slow.robot.joint_positions()
+        with pytest.raises(SafetyError, match=r"max_speed_mps: push \(push: across\)"):
+            slow.push(np.array([0.0, 0.40, 0.018]), np.array([0.05, 0.40, 0.018]), 0.08)
+        with pytest.raises(SafetyError, match=r"max_speed_mps: strike \(strike: across\)"):
+            slow.strike(np.array([0.0, 0.42, 0.03]), np.array([1.0, 0.0, 0.0]), 0.5)
+        assert np.allclose(slow.robot.joint_positions(), q)
+    finally:
+        slow.close()
+
+
+def test_a_motion_started_while_another_runs_is_refused(cell):
+    first = cell.move_to_scan()
+    with pytest.raises(SafetyError, match="one_motion"):
+        cell.push(np.array([0.0, 0.40, 0.018]), np.array([0.05, 0.40, 0.018]), 0.08)
+    assert first.run() is MotionStatus.SUCCEEDED
+
+
+def test_a_push_failing_on_the_way_leaves_the_arm_where_it_stopped():
+    """Far in the box corner the reference runs through a singularity into a joint limit and
+    the push fails on the way: the motors kept that runaway reference as their target, the arm
+    then drove 23 cm below the table (out of the box) and the next move to scan dragged it
+    there. Now the arm holds where it stopped and the next motion starts from there."""
+    sim = SimCell(CellConfig())
+    try:
+        far = sim.push(np.array([0.45, 0.72, 0.01]), np.array([0.52, 0.72, 0.01]), 0.08)
+        assert far.run() is MotionStatus.FAILED
+        stopped = sim.tcp_position()
+        sim.world.step(240)
+        assert np.linalg.norm(sim.tcp_position() - stopped) < 0.005
+        n = len(sim.tcp_path)
+        assert sim.move_to_scan().run() is MotionStatus.SUCCEEDED
+        assert min(p[2] for p in sim.tcp_path[n:]) > 0.3
+        assert np.allclose(sim.tcp_position(), sim.config.scan.tcp_position_m, atol=0.005)
+    finally:
+        sim.close()

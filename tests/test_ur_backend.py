@@ -13,7 +13,7 @@ import pytest
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
-from soma_bt.cell.safety import SafetyError
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.ur.backend import UrCell, ur_config_problems
 from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.gripper import GripperReading
@@ -217,6 +217,31 @@ def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
     assert far.poll() is MotionStatus.FAILED
     assert re.search(r"push: pose .* \(push: .*\) is unreachable", far.error), far.error
     assert fake_state(fake)["commands"] == sent
+
+
+def test_motions_that_make_no_sense_are_refused_before_anything_is_sent(rig, cell):
+    """A strike with no horizontal direction (its line of no length was sent as moveLs), a
+    push whose real line (at push height) is below the box floor though the plan's points
+    are above it, a motion started while another is still running: SafetyError naming the
+    limit, and the fake controller receives nothing."""
+    fake, _ = rig
+    assert cell.move_to_scan().run(30) is MotionStatus.SUCCEEDED
+    sent = fake_state(fake)["commands"]
+    with pytest.raises(SafetyError, match="strike_direction"):
+        cell.strike(np.array([0.0, 0.42, 0.03]), np.zeros(3), 0.5)
+    saved = cell.envelope
+    try:
+        cell.envelope = SafetyEnvelope(np.array([-0.45, 0.05, 0.03]), saved.tcp_max_m, 0.5,
+                                       3.0, 1.5, 12.0)
+        with pytest.raises(SafetyError, match=r"tcp_box: push \(push: down\).* on z"):
+            cell.push(np.array([0.0, 0.45, 0.05]), np.array([0.05, 0.45, 0.05]), 0.05)
+    finally:
+        cell.envelope = saved
+    first = cell.move_home()
+    with pytest.raises(SafetyError, match="one_motion"):
+        cell.push(np.array([0.0, 0.45, 0.018]), np.array([0.06, 0.45, 0.018]), 0.05)
+    assert fake_state(fake)["commands"] == sent
+    assert first.run(30) is MotionStatus.SUCCEEDED
 
 
 def test_cancel_stops_the_arm_on_the_way(rig, cell):

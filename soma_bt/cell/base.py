@@ -14,7 +14,7 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
-from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 
 
 class MotionStatus(Enum):
@@ -46,6 +46,20 @@ class Motion(Protocol):
     def cancel(self) -> None:
         """Stop the motion safely (decelerate and hold); the motion then reports FAILED."""
         ...
+
+
+class _Tracked(Protocol):
+    status: MotionStatus
+
+
+def check_idle(running: _Tracked | None, kind: str) -> None:
+    """Refuse to start a `kind` motion while the backend's last motion is still RUNNING (not
+    yet polled to its end, nor cancelled): the arm takes one motion at a time, and a second
+    one would be planned from where the arm is no longer. Every backend calls this before it
+    hands out a motion; raises SafetyError "one_motion"."""
+    if running is not None and running.status is MotionStatus.RUNNING:
+        raise SafetyError("one_motion", f"{kind}: refused while the previous motion is still "
+                                        "running (poll it to its end or cancel it first)")
 
 
 @runtime_checkable

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.base import CellFault, MotionStatus, check_idle
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
@@ -35,20 +35,15 @@ from soma_bt.cell.paths import (
     JOINT_SPEED_RAD_S,
     Leg,
     Trapezoid,
-    checked_pick,
-    checked_place,
-    checked_push,
-    checked_strike,
+    check_joint_move,
     follow_ik,
     into_the_table,
     linear_profile,
-    pick_legs,
-    place_legs,
-    push_legs,
-    push_tcp_points,
-    rotation_along,
+    pick_route,
+    place_route,
+    push_route,
     strike_kinematics_problem,
-    strike_legs,
+    strike_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
@@ -169,6 +164,7 @@ class DryRunCell:
         self._scan_q = self._q = q_scan
         self._pose = scan
         self._held: str | None = None
+        self._running: DryRunMotion | None = None  # the last motion handed out
         self._opening_m = 0.0          # the fingers start closed, as the simulated arm's
         self._last_push: tuple[np.ndarray, np.ndarray] | None = None
         self._tcp_to_camera = np.linalg.inv(self._tcp_offset) @ config.camera_in_flange()
@@ -207,12 +203,13 @@ class DryRunCell:
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> DryRunMotion:
         """Would strike through the contact point (checked against the strike caps)."""
-        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        check_idle(self._running, "strike")
+        path, rot, legs = strike_route(self.envelope, self._pose, contact_point_m, direction,
+                                       speed_mps, self._geometry.stroke_m)
         contact, d = path.contact_m, path.direction
-        rot = rotation_along(d, self._pose)
         low = into_the_table("strike", float(contact[2]), self._geometry) or \
             strike_kinematics_problem(path, rot, self._base_inv, self._tcp_offset, self._q)
-        t = self._moves().follow(strike_legs(self._pose, path, rot))
+        t = self._moves().follow(legs)
         return self._motion("strike", f"strike {np.round(contact, 3).tolist()} towards "
                                       f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t,
                             refused=low)
@@ -220,8 +217,9 @@ class DryRunCell:
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
         """Would push along start -> end (a push repeating the previous one, with no pick in
         between, raises CellFault: nothing moved, so the plan cannot progress)."""
-        points = checked_push(self.envelope, start_m, end_m, speed_mps)
-        start, end = points[1], points[2]
+        check_idle(self._running, "push")
+        start, end, legs = push_route(self.envelope, self._pose, start_m, end_m, speed_mps,
+                                      self._geometry)
         last = self._last_push
         if last is not None and (np.linalg.norm(start - last[0]) < 1e-3
                                  and np.linalg.norm(end - last[1]) < 1e-3):
@@ -230,19 +228,20 @@ class DryRunCell:
                             "in a dry run, so the plan cannot progress); every distinct motion "
                             "has been planned and logged")
         self._last_push = (start.copy(), end.copy())
-        a, b = push_tcp_points(start, end, self._geometry)
-        t = self._moves().follow(push_legs(self._pose, a, b, speed_mps))
+        t = self._moves().follow(legs)
         return self._motion("push", f"push {np.round(start, 3).tolist()} -> "
                                     f"{np.round(end, 3).tolist()} at {speed_mps:.2f} m/s", t)
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> DryRunMotion:
         """Would grasp the piece (it stays where it is: nothing moves)."""
+        check_idle(self._running, "pick")
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
-        _, grasp = checked_pick(self.envelope, grasp_m)
+        grasp, legs = pick_route(self.envelope, self._pose, piece, grasp_m, yaw_rad, opening_m,
+                                 self._geometry)
         low = into_the_table("pick", float(grasp[2]), self._geometry)
-        t = self._moves().follow(pick_legs(self._pose, piece, grasp, yaw_rad, opening_m))
+        t = self._moves().follow(legs)
         self._held = piece
         return self._motion("pick", f"pick {piece} at {np.round(grasp, 3).tolist()}, yaw "
                                     f"{math.degrees(yaw_rad):.0f} deg, opening "
@@ -250,11 +249,12 @@ class DryRunCell:
 
     def place(self) -> DryRunMotion:
         """Would carry the held piece to the bin and release it."""
+        check_idle(self._running, "place")
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        _, target = checked_place(self.envelope, self.config)
-        t = self._moves().follow(place_legs(self._pose, self._held, target,
-                                            self._geometry.stroke_m))
+        _, legs = place_route(self.envelope, self._pose, self._held, self.config,
+                              self._geometry)
+        t = self._moves().follow(legs)
         piece, self._held = self._held, None
         self._last_push = None
         if piece in self.world.pieces:        # off the rendered table, as if in the bin
@@ -275,8 +275,11 @@ class DryRunCell:
         return MoveTime(self._pose, self._opening_m)
 
     def _joint_move_to_scan(self, kind: str, what: str) -> DryRunMotion:
+        check_idle(self._running, kind)
         scan = self.config.scan_tcp_pose()
         self.envelope.check_points([scan[:3, 3]], kind)
+        check_joint_move(self.envelope, self._q, self._scan_q, self.config.robot_base_pose(),
+                         self._tcp_offset, kind)
         span = float(np.max(np.abs(self._scan_q - self._q)))
         t = MoveTime(scan, self._opening_m)
         t.wait(Trapezoid(span, JOINT_SPEED_RAD_S, JOINT_ACCEL_RAD_S2).duration)
@@ -292,9 +295,10 @@ class DryRunCell:
         if out_of_reach is not None:
             pose = t.legs[out_of_reach]
             refused = f"{kind}: pose {np.round(pose[:3, 3], 4).tolist()} is unreachable"
-        return DryRunMotion(self, kind, description, float(t.duration_s), t.pose, piece,
-                            end_q if end_q is not None else q, t.opening_m, t.legs,
-                            error=refused)
+        self._running = DryRunMotion(self, kind, description, float(t.duration_s), t.pose,
+                                     piece, end_q if end_q is not None else q, t.opening_m,
+                                     t.legs, error=refused)
+        return self._running
 
     def _finished(self, motion: DryRunMotion) -> None:
         self._robot_time_s += motion.duration_s

@@ -12,12 +12,13 @@ them.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 
@@ -207,6 +208,7 @@ class Leg:
     opening_m: float | None = None
     grasp: bool = False
     wait: bool = True
+    strike: bool = False      # the strike line: checked against the strike caps
 
     @property
     def fingers(self) -> bool:
@@ -257,7 +259,7 @@ def strike_legs(here_world: np.ndarray, path: StrikePath, rotation: np.ndarray,
     return [Leg("close the fingers", opening_m=0.0, wait=False),
             *transit_legs(here_world, pose_of(w[0], rotation), "strike", transit),
             Leg("strike: fingers closed"),
-            Leg("strike line", line_end, path.speed_mps, path.accel_mps2),
+            Leg("strike line", line_end, path.speed_mps, path.accel_mps2, strike=True),
             _lift("strike: retract", line_end, path.retract_m, transit)]
 
 
@@ -398,7 +400,14 @@ def strike_kinematics_problem(path: StrikePath, rotation: np.ndarray, base_inv: 
 def checked_strike(envelope: SafetyEnvelope, contact_m: np.ndarray, direction: np.ndarray,
                    speed_mps: float) -> StrikePath:
     """The strike at the envelope's strike acceleration cap; raises SafetyError when any of it
-    is out of the envelope."""
+    is out of the envelope, or when `direction` is not a finite horizontal vector (a strike
+    line of no length, or a slanted one, is no strike)."""
+    d = np.asarray(direction, float).reshape(-1)
+    horizontal = float(np.linalg.norm(d[:2])) if d.shape in ((2,), (3,)) else 0.0
+    if (not np.all(np.isfinite(d)) or horizontal < 1e-9
+            or (d.shape == (3,) and abs(d[2]) > 1e-6 * float(np.linalg.norm(d)))):
+        raise SafetyError("strike_direction", f"strike: direction {d.tolist()} must be a "
+                                              "finite horizontal vector")
     path = strike_path(contact_m, direction, speed_mps, envelope.max_strike_accel_mps2)
     envelope.check_strike(path.waypoints, speed_mps, path.accel_mps2)
     return path
@@ -435,3 +444,98 @@ def checked_place(envelope: SafetyEnvelope, cfg: CellConfig) -> list[np.ndarray]
     points = [np.array([target[0], target[1], max(TRANSIT_Z_M, target[2])]), target]
     envelope.check_move(points, TRANSIT_SPEED_MPS, TRANSIT_ACCEL_MPS2, "place")
     return points
+
+
+def check_route(envelope: SafetyEnvelope, legs: Sequence[Leg], what: str,
+                stroke_m: float) -> None:
+    """Refuse a motion's whole route (`*_legs`, from where the TCP is) before any of it runs:
+    every arm leg must end at a finite pose inside the TCP box (the box is convex and each
+    leg a straight line, so the leg stays inside) and keep to its caps (the strike line to
+    the strike caps, transits, lifts, descents and push lines to the ordinary ones), every
+    finger move must stay within [0, `stroke_m`]. Raises SafetyError naming the limit."""
+    for leg in legs:
+        if leg.opening_m is not None and not 0.0 <= leg.opening_m <= stroke_m + 1e-9:
+            raise SafetyError("gripper_opening", f"{what} ({leg.label}): opening "
+                                                 f"{leg.opening_m} m outside [0, {stroke_m:.3f}] m")
+        if leg.pose is None:
+            continue
+        if not np.all(np.isfinite(leg.pose)):
+            raise SafetyError("tcp_box", f"{what} ({leg.label}): the pose is not finite")
+        if leg.strike:
+            envelope.check_strike([leg.pose[:3, 3]], leg.speed_mps, leg.accel_mps2)
+        else:
+            envelope.check_move([leg.pose[:3, 3]], leg.speed_mps, leg.accel_mps2,
+                                f"{what} ({leg.label})")
+
+
+def strike_route(envelope: SafetyEnvelope, here_world: np.ndarray, contact_m: np.ndarray,
+                 direction: np.ndarray, speed_mps: float, stroke_m: float
+                 ) -> tuple[StrikePath, np.ndarray, list[Leg]]:
+    """A strike every backend makes from the TCP pose `here_world`: its line, the tool
+    rotation along it and its legs, all checked (`checked_strike`, `check_route`); raises
+    SafetyError when refused."""
+    path = checked_strike(envelope, contact_m, direction, speed_mps)
+    rot = rotation_along(path.direction, here_world)
+    legs = strike_legs(here_world, path, rot)
+    check_route(envelope, legs, "strike", stroke_m)
+    return path, rot, legs
+
+
+def push_route(envelope: SafetyEnvelope, here_world: np.ndarray, start_m: np.ndarray,
+               end_m: np.ndarray, speed_mps: float, geometry: GripperGeometry
+               ) -> tuple[np.ndarray, np.ndarray, list[Leg]]:
+    """A push every backend makes from `here_world`: the checked start and end (the points
+    given, `checked_push`), and its legs, checked where they really run (the TCP at push
+    height, `push_tcp_points`; `check_route`); a push of no length is refused too. Raises
+    SafetyError when refused."""
+    _, start, end, _ = checked_push(envelope, start_m, end_m, speed_mps)
+    a, b = push_tcp_points(start, end, geometry)
+    if np.linalg.norm(b - a) < 1e-6:
+        raise SafetyError("push_length", "push: start and end coincide")
+    legs = push_legs(here_world, a, b, speed_mps)
+    check_route(envelope, legs, "push", geometry.stroke_m)
+    return start, end, legs
+
+
+def pick_route(envelope: SafetyEnvelope, here_world: np.ndarray, piece: str,
+               grasp_m: np.ndarray, yaw_rad: float, opening_m: float,
+               geometry: GripperGeometry) -> tuple[np.ndarray, list[Leg]]:
+    """A pick every backend makes from `here_world`: the checked grasp point (`checked_pick`)
+    and its legs (`check_route`); the fingers must open, to at most their stroke, at a finite
+    yaw. Raises SafetyError when refused."""
+    _, grasp = checked_pick(envelope, grasp_m)
+    if not (math.isfinite(opening_m) and 0.0 < opening_m <= geometry.stroke_m):
+        raise SafetyError("gripper_opening", f"pick {piece}: opening {opening_m} m outside "
+                                             f"(0, {geometry.stroke_m:.3f}] m")
+    if not math.isfinite(yaw_rad):
+        raise SafetyError("tcp_box", f"pick {piece}: yaw {yaw_rad} is not finite")
+    legs = pick_legs(here_world, piece, grasp, yaw_rad, opening_m)
+    check_route(envelope, legs, f"pick {piece}", geometry.stroke_m)
+    return grasp, legs
+
+
+def place_route(envelope: SafetyEnvelope, here_world: np.ndarray, piece: str,
+                cfg: CellConfig, geometry: GripperGeometry) -> tuple[np.ndarray, list[Leg]]:
+    """A place every backend makes from `here_world`: the release point over the bin
+    (`checked_place`) and its legs (`check_route`). Raises SafetyError when refused."""
+    _, target = checked_place(envelope, cfg)
+    legs = place_legs(here_world, piece, target, geometry.stroke_m)
+    check_route(envelope, legs, f"place {piece}", geometry.stroke_m)
+    return target, legs
+
+
+def check_joint_move(envelope: SafetyEnvelope, q_from: np.ndarray, q_to: np.ndarray,
+                     base_pose: np.ndarray, tool_offset: np.ndarray, what: str,
+                     step_rad: float = 0.01) -> None:
+    """Refuse a joint move whose TCP would leave the box on the way: a joint move is no
+    straight TCP line, so its path (the joints interpolated linearly, as the controller and
+    the simulated arm move them) is sampled every `step_rad` of the largest joint's travel.
+    Raises SafetyError when refused."""
+    q0, q1 = np.asarray(q_from, float), np.asarray(q_to, float)
+    if q0.shape != (6,) or q1.shape != (6,) or not (np.all(np.isfinite(q0))
+                                                    and np.all(np.isfinite(q1))):
+        raise SafetyError("tcp_box", f"{what}: joint positions are not finite")
+    n = max(1, math.ceil(float(np.max(np.abs(q1 - q0))) / step_rad))
+    points = [(base_pose @ ur5.fk(q0 + (q1 - q0) * (k / n), tool_offset=tool_offset))[:3, 3]
+              for k in range(n + 1)]
+    envelope.check_points(points, f"{what} (joint move)")

@@ -75,7 +75,7 @@ class SafetyEnvelope:
     def _check_rate(value: float, cap: float, limit: str, what: str, name: str,
                     unit: str) -> None:
         if not np.isfinite(value) or value <= 0.0:
-            raise SafetyError(limit, f"{what}: {name} {value} {unit} must be positive")
+            raise SafetyError(limit, f"{what}: {name} {value} {unit} must be finite and positive")
         if value > cap + 1e-12:
             raise SafetyError(limit, f"{what}: {name} {value:.3f} {unit} exceeds the cap "
                                      f"{cap:.3f} {unit}")

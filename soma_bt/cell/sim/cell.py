@@ -28,17 +28,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.base import CellFault, MotionStatus, check_idle
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
     STRIKE_RETRACT_M,
-    checked_pick,
-    checked_place,
-    checked_push,
-    checked_strike,
+    check_joint_move,
+    pick_route,
+    place_route,
+    push_route,
+    strike_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
@@ -174,6 +175,7 @@ class SimCell:
         self.picks_log: list[dict] = []
         self._lost: set[str] = set()
         self._held: _Held | None = None
+        self._running: SimCellMotion | None = None   # the last motion handed out
         self._picked: list[str] = []
         self.injector = FaultInjector(self.faults) if self.faults and self.faults.faults \
             else None
@@ -228,14 +230,19 @@ class SimCell:
         return self._joint_move(self.home_q, "home")
 
     def _joint_move(self, q: np.ndarray, kind: str) -> SimCellMotion:
+        check_idle(self._running, kind)
         self.envelope.check_points([self.config.scan_tcp_pose()[:3, 3]], kind)
+        check_joint_move(self.envelope, self.robot.commanded_q, q, self.robot.base_pose,
+                         self.robot.tcp_offset, kind)
         return self._start(primitives.move_joints(self.world, self.robot, q,
                                                   label=f"{kind}: joint move"), kind)
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> SimCellMotion:
         """Scatter strike through the contact point at the commanded speed (envelope-checked)."""
-        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        check_idle(self._running, "strike")
+        path, _, _ = strike_route(self.envelope, self._here(), contact_point_m, direction,
+                                  speed_mps, self.robot.gripper.stroke_m)
         return self._start(primitives.strike(self.world, self.robot, path.contact_m,
                                              path.direction, speed_mps, path.accel_mps2,
                                              path.approach_m, path.stop_m, STRIKE_RETRACT_M),
@@ -243,16 +250,20 @@ class SimCell:
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> SimCellMotion:
         """Closed-gripper push along start -> end at fingertip height PUSH_HEIGHT_M."""
-        _, start, end, _ = checked_push(self.envelope, start_m, end_m, speed_mps)
+        check_idle(self._running, "push")
+        start, end, _ = push_route(self.envelope, self._here(), start_m, end_m, speed_mps,
+                                   self.robot.gripper)
         return self._start(primitives.push(self.world, self.robot, start, end, speed_mps,
                                            PUSH_ACCEL_MPS2, PUSH_HEIGHT_M), "push")
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> SimCellMotion:
         """Grasp `piece` at grasp_m with the closing axis at yaw_rad (envelope-checked)."""
+        check_idle(self._running, "pick")
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held.piece}")
-        _, grasp = checked_pick(self.envelope, grasp_m)
+        grasp, _ = pick_route(self.envelope, self._here(), piece, grasp_m, yaw_rad, opening_m,
+                              self.robot.gripper)
         # The table is recorded the moment the fingers close (the summary's picks[i].table).
         motion = self._start(primitives.pick(self.world, self.robot, grasp, yaw_rad, opening_m,
                                              on_grasp=lambda *_: self._on_grasp(piece),
@@ -263,13 +274,15 @@ class SimCell:
 
     def place(self) -> SimCellMotion:
         """Carry the held piece over the bin and release it."""
+        check_idle(self._running, "place")
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
         if self.robot.held_piece != self._held.piece:   # the gripper's object detection
             letter, self._held = self._held.piece, None
             self._mark_failed(letter, "slipped: the gripper was empty at the place")
             raise CellFault(f"place {letter}: the gripper is empty (the grasp slipped)")
-        _, target = checked_place(self.envelope, self.config)
+        target, _ = place_route(self.envelope, self._here(), self._held.piece, self.config,
+                                self.robot.gripper)
         return self._start(primitives.place(self.world, self.robot, target), "place",
                            self._held.piece)
 
@@ -306,13 +319,19 @@ class SimCell:
         self.world.close()
 
     # --- internals --------------------------------------------------------------------------
+    def _here(self) -> np.ndarray:
+        """The TCP pose (4x4, world) a motion started now leaves from: the arm's reference,
+        where the primitive plans its route from (`paths.*_route` checks that route)."""
+        return self.robot.fk_tcp_world(self.robot.commanded_q)
+
     def _start(self, motion: primitives.SimMotion, kind: str,
                piece: str | None = None) -> SimCellMotion:
         if self.fault is not None:
             raise CellFault(self.fault)
         if self.injector is not None:
             self.injector.on_motion(self, kind)
-        return SimCellMotion(self, motion, kind, piece)
+        self._running = SimCellMotion(self, motion, kind, piece)
+        return self._running
 
     def _on_grasp(self, piece: str) -> None:
         self._log_grasp(piece)

@@ -46,27 +46,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from soma_bt.cell.base import CellFault, MotionStatus
+from soma_bt.cell.base import CellFault, MotionStatus, check_idle
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
     Leg,
-    checked_pick,
-    checked_place,
-    checked_push,
-    checked_strike,
+    check_joint_move,
     follow_ik,
     into_the_table,
-    pick_legs,
-    place_legs,
+    pick_route,
+    place_route,
     pose_of,
-    push_legs,
-    push_tcp_points,
-    rotation_along,
+    push_route,
     strike_kinematics_problem,
-    strike_legs,
+    strike_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
@@ -371,6 +366,7 @@ class UrCell:
         self._tcp_path: list[np.ndarray] = []
         self._held: str | None = None
         self._snap: RobotSnapshot | None = None
+        self._running: UrMotion | None = None      # the last motion handed out
         self._dashboard_stopped = False
         self._stopper: threading.Thread | None = None
         self.period_s = 1.0 / u.rtde_frequency_hz
@@ -539,10 +535,10 @@ class UrCell:
                 for leg in legs]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:
-        """Refusal reason when a linear target is outside the envelope box or unreachable."""
+        """Refusal reason when a linear target is unreachable (the envelope checked the route
+        already: `paths.check_route`)."""
         snap = self._snap or self._checked_state()
         moves = [s for s in steps if isinstance(s, _Move) and s.kind == "linear"]
-        self.envelope.check_points([s.target[:3, 3] for s in moves], kind)
         _, out_of_reach = follow_ik([s.target for s in moves], self._base_inv, self.tcp_offset,
                                     np.asarray(snap.q, float))
         if out_of_reach is None:
@@ -553,7 +549,7 @@ class UrCell:
     def _motion(self, kind: str, steps: list[_Move | _Grip], piece: str | None = None,
                 result: dict | None = None) -> UrMotion:
         refused = self._reachable(steps, kind)
-        return UrMotion(self, _Plan(kind, steps, piece, refused, result or {}))
+        return self._new(_Plan(kind, steps, piece, refused, result or {}))
 
     # --- Cell interface ---------------------------------------------------------------------
     @property
@@ -595,73 +591,70 @@ class UrCell:
         return self._joint_move_to_scan("home")
 
     def _joint_move_to_scan(self, kind: str) -> UrMotion:
+        check_idle(self._running, kind)
         scan = self.config.scan_tcp_pose()
         self.envelope.check_points([scan[:3, 3]], kind)
         snap = self._checked_state()
         q = ur5.ik(self._base_inv @ scan, np.asarray(snap.q), tool_offset=self.tcp_offset)
         if q is None:
-            return UrMotion(self, _Plan(kind, [], refused=f"{kind}: the scan pose "
+            return self._new(_Plan(kind, [], refused=f"{kind}: the scan pose "
                                         f"{self.config.scan.tcp_position_m} is out of reach"))
+        check_joint_move(self.envelope, np.asarray(snap.q, float), q, self.base_pose,
+                         self.tcp_offset, kind)
         move = _Move("joint", q, JOINT_SPEED_RAD_S, JOINT_ACCEL_RAD_S2, f"{kind}: joint move")
-        return UrMotion(self, _Plan(kind, [move]))
+        return self._new(_Plan(kind, [move]))
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> UrMotion:
         """Scatter strike: one straight moveL through the contact point at speed_mps."""
-        path = checked_strike(self.envelope, contact_point_m, direction, speed_mps)
+        check_idle(self._running, "strike")
         snap = self._checked_state()
+        path, rot, legs = strike_route(self.envelope, self._world_tcp(), contact_point_m,
+                                       direction, speed_mps, self.geometry.stroke_m)
         low = into_the_table("strike", float(path.contact_m[2]), self.geometry)
         if low is not None:
             return self._refused("strike", low)
-        rot = rotation_along(path.direction, self._world_tcp())
         # The controller would stop a strike its joints cannot follow (or slow it down, and
         # the strike would not be the planned one): refuse it before anything is sent.
         problem = strike_kinematics_problem(path, rot, self._base_inv, self.tcp_offset,
                                             np.asarray(snap.q, float))
         if problem is not None:
             return self._refused("strike", problem)
-        steps = self._steps(strike_legs(self._world_tcp(), path, rot))
+        steps = self._steps(legs)
         return self._motion("strike", steps, result={
             "commanded_speed_mps": speed_mps, "contact_point_m": path.contact_m.tolist()})
 
     def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> UrMotion:
         """Closed-gripper push along start -> end, fingertips PUSH_HEIGHT_M above the table."""
-        _, start, end, _ = checked_push(self.envelope, start_m, end_m, speed_mps)
+        check_idle(self._running, "push")
         self._checked_state()
-        a, b = push_tcp_points(start, end, self.geometry)
-        if np.linalg.norm(b - a) < 1e-6:
-            return self._refused("push", "push: start and end coincide")
-        return self._motion("push", self._steps(push_legs(self._world_tcp(), a, b, speed_mps)))
+        _, _, legs = push_route(self.envelope, self._world_tcp(), start_m, end_m, speed_mps,
+                                self.geometry)
+        return self._motion("push", self._steps(legs))
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> UrMotion:
         """Open, approach above, descend, close on the piece (object detected), lift."""
+        check_idle(self._running, "pick")
         if self._held is not None:
             raise CellFault(f"pick {piece}: already holding {self._held}")
-        _, grasp = checked_pick(self.envelope, grasp_m)
         self._checked_state()
-        motion = self._pick_motion(piece, grasp, yaw_rad, opening_m)
+        grasp, legs = pick_route(self.envelope, self._world_tcp(), piece, grasp_m, yaw_rad,
+                                 opening_m, self.geometry)
+        low = into_the_table("pick", float(grasp[2]), self.geometry)
+        motion = self._refused("pick", low, piece) if low is not None \
+            else self._motion("pick", self._steps(legs), piece)
         self._held = piece               # until the motion ends (cleared unless it succeeds)
         return motion
 
-    def _pick_motion(self, piece: str, grasp: np.ndarray, yaw_rad: float,
-                     opening_m: float) -> UrMotion:
-        low = into_the_table("pick", float(grasp[2]), self.geometry)
-        if low is not None:
-            return self._refused("pick", low, piece)
-        if not 0.0 < opening_m <= self.geometry.stroke_m:
-            return self._refused("pick", f"pick: opening {opening_m:.4f} m outside (0, "
-                                 f"{self.geometry.stroke_m:.3f}] m", piece)
-        legs = pick_legs(self._world_tcp(), piece, grasp, yaw_rad, opening_m)
-        return self._motion("pick", self._steps(legs), piece)
-
     def place(self) -> UrMotion:
         """Carry the held piece over the bin, lower, open, lift."""
+        check_idle(self._running, "place")
         if self._held is None:
             raise CellFault("place: the gripper holds nothing")
-        _, target = checked_place(self.envelope, self.config)
         self._checked_state()
-        legs = place_legs(self._world_tcp(), self._held, target, self.geometry.stroke_m)
+        _, legs = place_route(self.envelope, self._world_tcp(), self._held, self.config,
+                              self.geometry)
         return self._motion("place", self._steps(legs), self._held)
 
     def stop(self) -> None:
@@ -678,5 +671,10 @@ class UrCell:
             finally:
                 self.link.close()
 
+    def _new(self, plan: _Plan) -> UrMotion:
+        """The motion of `plan`, remembered as the one running (`check_idle`)."""
+        self._running = UrMotion(self, plan)
+        return self._running
+
     def _refused(self, kind: str, message: str, piece: str | None = None) -> UrMotion:
-        return UrMotion(self, _Plan(kind, [], piece, refused=message))
+        return self._new(_Plan(kind, [], piece, refused=message))
