@@ -20,7 +20,7 @@ from test_recording_helpers import log_texts, rows_per_entity
 
 from soma_bt.behaviours.context import Event, RunStats
 from soma_bt.cell.config import CellConfig
-from soma_bt.run import RunOptions, run
+from soma_bt.run import RunOptions, RunResult, run
 from soma_bt.telemetry.recording import Recorder
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
 
@@ -30,14 +30,21 @@ def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("RERUN", raising=False)
 
 
-def test_run_recording_has_every_tick_and_the_entities(monkeypatch: pytest.MonkeyPatch,
-                                                       tmp_path: Path) -> None:
+def recorded_fake_run(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> RunResult:
+    """A hybrid run of three-a on the fake cell, recorded to tmp_path/run.rrd."""
     cell = FakeCell(THREE_CLUSTERED)
     install_fakes(monkeypatch, cell)
-    rrd = tmp_path / "run.rrd"
-    result = run(RunOptions(tree="hybrid", formation="three-a", recording=rrd, progress=False),
-                 cell_factory=lambda inputs: cell)
+    result = run(RunOptions(tree="hybrid", formation="three-a", recording=tmp_path / "run.rrd",
+                            progress=False), cell_factory=lambda inputs: cell)
     assert result.status == "SUCCESS"
+    return result
+
+
+def test_run_recording_has_every_tick_and_the_entities(monkeypatch: pytest.MonkeyPatch,
+                                                       tmp_path: Path) -> None:
+    result = recorded_fake_run(monkeypatch, tmp_path)
+    rrd = result.recording_path
+    assert rrd is not None
     rows = rows_per_entity(rrd)
     ticks = result.summary["counts"]["ticks"]
     assert rows["/tree"] == ticks and rows["/tree/running"] == ticks
@@ -165,12 +172,8 @@ def _rows(rrd: Path) -> list[tuple[str, int | None, set[str], dict[str, list]]]:
 
 @pytest.fixture
 def fake_run_rrd(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
-    cell = FakeCell(THREE_CLUSTERED)
-    install_fakes(monkeypatch, cell)
-    rrd = tmp_path / "run.rrd"
-    result = run(RunOptions(tree="hybrid", formation="three-a", recording=rrd, progress=False),
-                 cell_factory=lambda inputs: cell)
-    assert result.status == "SUCCESS"
+    rrd = recorded_fake_run(monkeypatch, tmp_path).recording_path
+    assert rrd is not None
     return rrd
 
 
