@@ -57,6 +57,7 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
     ({"workspace": {"min_m": [0.3, 0.3], "max_m": [0.2, 0.6]}}, "workspace.max_m", "larger"),
     ({"physics": {"mass_ratios": {"Q": 1.0}}}, "physics.mass_ratios", "unknown piece"),
     ({"safety": {"max_strike_speed_mps": 0.1}}, "safety.max_strike_speed_mps", "at least"),
+    ({"safety": {"max_strike_accel_mps2": 1.0}}, "safety.max_strike_accel_mps2", "at least"),
     ({"task": {"cube_size": 0.025}}, "task.cube_size", "unknown key (did you mean cube_size_m?)"),
     # what a run would find out only when the motion or the look is refused
     ({"bin": {"centre_m": [0.6, 0.3]}}, "bin.centre_m", "bin must lie on the table"),

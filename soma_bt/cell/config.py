@@ -414,6 +414,10 @@ def _cross_checks(cfg: CellConfig) -> list[ConfigProblem]:
     if cfg.safety.max_strike_speed_mps < cfg.safety.max_speed_mps:
         out.append(ConfigProblem(src, "safety.max_strike_speed_mps",
                                  "must be at least safety.max_speed_mps"))
+    if cfg.safety.max_strike_accel_mps2 < cfg.safety.max_accel_mps2:
+        # the strike's approach and stop would be held below what every transit may do
+        out.append(ConfigProblem(src, "safety.max_strike_accel_mps2",
+                                 "must be at least safety.max_accel_mps2"))
     if cfg.camera.near_m >= cfg.camera.far_m:
         out.append(ConfigProblem(src, "camera.far_m", "must be larger than camera.near_m"))
     if cfg.camera.cx_px >= cfg.camera.width_px or cfg.camera.cy_px >= cfg.camera.height_px:
