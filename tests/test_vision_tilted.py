@@ -66,3 +66,21 @@ def test_no_fit_is_kept_that_explains_less_than_the_face_lying_pose():
     # a face-lying pose that already explained everything leaves nothing for the fit to add
     assert fit_tilted_pose(frame, seg, "P", replace(pose, explained=1.0)) is None
     assert fit_tilted_pose(frame, seg, "V", pose) is None      # no V in the frame
+
+
+def test_depth_holes_over_most_of_the_piece_leave_the_fit_its_scale():
+    # A structured-light camera reads nothing (0) on many of a piece's pixels: the fit's
+    # pixel scale comes from the readings, not from a median the holes drag to 0.
+    cell = on_edges_cell(CFG, "P", ON_EDGES_QUAT["P-hub"], (0.02, 0.44))
+    try:
+        frame = cell.capture()
+        scene = perceived(cell)
+    finally:
+        cell.close()
+    seg = segment(frame.rgb)
+    rows, cols = np.nonzero(seg.pieces["P"].mask)
+    holes = (rows + cols) % 3 != 0                     # two pixels in three read nothing
+    depth = frame.depth_m.copy()
+    depth[rows[holes], cols[holes]] = 0.0
+    fit = fit_tilted_pose(replace(frame, depth_m=depth), seg, "P", scene.piece("P").pose)
+    assert fit is not None and fit.explained > 0.9

@@ -135,7 +135,9 @@ def fit_tilted_pose(frame: Frame, seg: Segmentation, letter: str, rest_pose: Pie
     if piece is None:
         return None
     cube = rest_pose.cube_size_m
-    cam_z = float(np.median(frame.depth_m[piece.mask])) if piece.mask.any() else 0.0
+    depth = frame.depth_m[piece.mask]
+    depth = depth[np.isfinite(depth) & (depth > 0)]    # 0 = no reading: a hole, not a depth
+    cam_z = float(np.median(depth)) if depth.size else 0.0
     if cam_z <= 0.0:
         return None
     cube_px = int(math.ceil(frame.intrinsics[0, 0] * cube / cam_z))
