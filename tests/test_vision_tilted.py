@@ -52,13 +52,20 @@ def test_a_piece_lying_on_a_face_gets_no_free_fit():
     assert "tilted_fit" not in scene.to_json()["pieces"][0]
 
 
-def test_no_fit_is_kept_that_explains_less_than_the_face_lying_pose():
+@pytest.fixture(scope="module")
+def p_on_edges():
+    """A frame of P standing on two edges, alone on the table, and the scene vision makes."""
     cell = on_edges_cell(CFG, "P", ON_EDGES_QUAT["P-hub"], (0.02, 0.44))
     try:
         frame = cell.capture()
         scene = perceived(cell)
     finally:
         cell.close()
+    return frame, scene
+
+
+def test_no_fit_is_kept_that_explains_less_than_the_face_lying_pose(p_on_edges):
+    frame, scene = p_on_edges
     seg = segment(frame.rgb)
     pose = scene.piece("P").pose
     fit = fit_tilted_pose(frame, seg, "P", pose)
@@ -68,15 +75,10 @@ def test_no_fit_is_kept_that_explains_less_than_the_face_lying_pose():
     assert fit_tilted_pose(frame, seg, "V", pose) is None      # no V in the frame
 
 
-def test_depth_holes_over_most_of_the_piece_leave_the_fit_its_scale():
+def test_depth_holes_over_most_of_the_piece_leave_the_fit_its_scale(p_on_edges):
     # A structured-light camera reads nothing (0) on many of a piece's pixels: the fit's
     # pixel scale comes from the readings, not from a median the holes drag to 0.
-    cell = on_edges_cell(CFG, "P", ON_EDGES_QUAT["P-hub"], (0.02, 0.44))
-    try:
-        frame = cell.capture()
-        scene = perceived(cell)
-    finally:
-        cell.close()
+    frame, scene = p_on_edges
     seg = segment(frame.rgb)
     rows, cols = np.nonzero(seg.pieces["P"].mask)
     holes = (rows + cols) % 3 != 0                     # two pixels in three read nothing
