@@ -703,7 +703,6 @@ def _show_command(args: argparse.Namespace) -> int:
 def _nodes_command(args: argparse.Namespace) -> int:
     from soma_bt.behaviours.registry import describe_nodes
 
-    print("tag                      kind      ports (in/out, blackboard type) and parameters=type")
     print(describe_nodes())
     print("and py_trees' Sequence, Selector/Fallback, Parallel, SubTree, SubTreePlus and "
           "decorators by class name")

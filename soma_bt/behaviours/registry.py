@@ -118,8 +118,9 @@ def node_registry(ctx: TaskContext | None, extra: dict[str, Any] | None = None) 
 
 
 def describe_nodes() -> str:
-    """A table of the soma_bt and control nodes with their ports (`soma-bt tree nodes`)."""
-    lines = []
+    """A table of the soma_bt and control nodes with their ports (`soma-bt tree nodes`),
+    under a header line."""
+    lines = [f"{'tag':24s} {'kind':9s} ports (in/out, blackboard type) and parameters=type"]
     for tag, entry in {**SOMA_NODES, **CONTROL_NODES}.items():
         spec = spec_of(tag, entry)
         bounds = minimums(spec.cls)

@@ -251,10 +251,14 @@ class CellConfig:
         """4x4 world pose of the robot base."""
         return pose_matrix(self.robot.base_position_m, [0.0, 0.0, self.robot.base_yaw_deg])
 
+    def tcp_to_camera(self) -> np.ndarray:
+        """4x4 pose of the camera's optical frame in the TCP frame (the flange's TCP offset
+        undone, then the hand-eye transform)."""
+        return np.linalg.inv(self.gripper_geometry().tcp_transform()) @ self.camera_in_flange()
+
     def scan_camera_pose(self) -> np.ndarray:
         """4x4 world pose of the camera's optical frame with the TCP at the scan pose."""
-        return (self.scan_tcp_pose() @ np.linalg.inv(self.gripper_geometry().tcp_transform())
-                @ self.camera_in_flange())
+        return self.scan_tcp_pose() @ self.tcp_to_camera()
 
 
 def rpy_matrix(rpy_deg: list[float] | np.ndarray) -> np.ndarray:

@@ -167,7 +167,7 @@ class DryRunCell:
         self._running: DryRunMotion | None = None  # the last motion handed out
         self._opening_m = 0.0          # the fingers start closed, as the simulated arm's
         self._last_push: tuple[np.ndarray, np.ndarray] | None = None
-        self._tcp_to_camera = np.linalg.inv(self._tcp_offset) @ config.camera_in_flange()
+        self._tcp_to_camera = config.tcp_to_camera()
 
     # --- Cell interface ---------------------------------------------------------------------
     @property

@@ -418,11 +418,10 @@ class _Checker:
                 elif not _convertible(value, tp):
                     self.problem(elem, f"wrong type: parameter '{attr}' of <{tag}> takes "
                                        f"{_type_name(tp)}, not '{value}'")
-                elif attr in minimums(spec.cls):
-                    bound = minimums(spec.cls)[attr]
-                    if not bound.accepts(parameter(value, tp)):
-                        self.problem(elem, f"parameter '{attr}' of <{tag}> must be {bound}, "
-                                           f"not '{value}'")
+                elif ((bound := minimums(spec.cls).get(attr)) is not None
+                      and not bound.accepts(parameter(value, tp))):
+                    self.problem(elem, f"parameter '{attr}' of <{tag}> must be {bound}, "
+                                       f"not '{value}'")
             else:
                 known = sorted(spec.ports) + sorted(spec.parameters)
                 self.problem(elem, f"unknown port '{attr}' on <{tag}> (it has: "

@@ -360,7 +360,7 @@ class UrCell:
         self.tcp_offset = self.geometry.tcp_transform()
         self.base_pose = config.robot_base_pose()
         self._base_inv = np.linalg.inv(self.base_pose)
-        self._tcp_to_camera = np.linalg.inv(self.tcp_offset) @ config.camera_in_flange()
+        self._tcp_to_camera = config.tcp_to_camera()
         self.fault: str | None = None
         self._robot_time_s = 0.0
         self._tcp_path: list[np.ndarray] = []
