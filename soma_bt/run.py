@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import py_trees
 from py_trees.common import Status
 
-from soma_bt.behaviours.context import Event, RunStats, TaskContext
+from soma_bt.behaviours.context import Event, RunStats, TaskContext, clean_name
 from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.physics.params import ParamsError, PhysicalParams, load_params, nominal_params
@@ -50,12 +50,16 @@ from soma_bt.soma.formation import (
     placement_problems,
 )
 from soma_bt.soma.generate import random_formation
-from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
+from soma_bt.telemetry.summary import (
+    RunRecord,
+    blocked_directory,
+    build_summary,
+    write_summary,
+)
 from soma_bt.trees.loader import (
     TreeError,
     build_tree,
     check_tree_file,
-    clean_name,
     render_tree,
     tree_path,
 )
@@ -421,13 +425,10 @@ def output_problems(recording: Path | None, summary: Path) -> list[str]:
         if path.is_dir():
             problems.append(f"{what} {path}: is a directory")
             continue
-        parent = path.parent
-        while not parent.exists() and parent != parent.parent:
-            parent = parent.parent
-        if not parent.is_dir():
-            problems.append(f"{what} {path}: {parent} is not a directory")
-        elif not os.access(parent, os.W_OK | os.X_OK) or (
-                path.exists() and not os.access(path, os.W_OK)):
+        blocked = blocked_directory(path.parent)
+        if blocked is not None and blocked[1] == "file":
+            problems.append(f"{what} {path}: {blocked[0]} is not a directory")
+        elif blocked is not None or (path.exists() and not os.access(path, os.W_OK)):
             problems.append(f"{what} {path}: not writable")
     return problems
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +23,7 @@ from soma_bt.bench.campaign import (
     resume_conflicts,
     run_campaign,
 )
+from soma_bt.telemetry.summary import blocked_directory
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 DEFAULT_OUT = Path("logs/bench")
@@ -116,14 +116,12 @@ def _problems(args: argparse.Namespace) -> list[str]:
 
 def _out_problems(out_dir: Path) -> list[str]:
     """Whether DIR can be the campaign directory (an existing one resumes)."""
-    here = out_dir
-    while not here.exists() and here != here.parent:
-        here = here.parent
-    if not here.is_dir():
-        return [f"--out {out_dir}: {here} is a file, not a directory"]
-    if not os.access(here, os.W_OK | os.X_OK):
-        return [f"--out {out_dir}: {here} is not writable"]
-    return []
+    blocked = blocked_directory(out_dir)
+    if blocked is None:
+        return []
+    here, why = blocked
+    return [f"--out {out_dir}: {here} is a file, not a directory" if why == "file"
+            else f"--out {out_dir}: {here} is not writable"]
 
 
 def bench_command(args: argparse.Namespace) -> int:

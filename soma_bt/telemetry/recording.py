@@ -32,11 +32,11 @@ import py_trees
 import rerun as rr
 from py_trees.common import Status
 
-from soma_bt.behaviours.context import Event, RunStats
+from soma_bt.behaviours.context import Event, RunStats, clean_name
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import LETTERS, PIECES
-from soma_bt.trees.loader import clean_name, display_name
+from soma_bt.trees.loader import display_name
 
 CLASS_IDS = {letter: i + 1 for i, letter in enumerate(LETTERS)}
 CAMERA = "world/camera"     # the camera's pose and pinhole: the images below are in its pixels

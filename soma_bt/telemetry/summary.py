@@ -85,6 +85,20 @@ def write_summary(path: str | Path, summary: dict[str, Any]) -> Path:
     return path
 
 
+def blocked_directory(directory: str | Path) -> tuple[Path, str] | None:
+    """What would stop files being written in `directory`, made with its parents when missing
+    (as `write_summary` and the recorder make them): its nearest existing ancestor and why,
+    "file" (it is no directory) or "unwritable"; None when nothing would."""
+    here = Path(directory)
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    if not here.is_dir():
+        return here, "file"
+    if not os.access(here, os.W_OK | os.X_OK):
+        return here, "unwritable"
+    return None
+
+
 def _jsonable(value: Any) -> Any:
     """numpy scalars and arrays as plain JSON values."""
     if hasattr(value, "tolist"):

@@ -67,6 +67,7 @@ from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.ur.camera import Camera, RealSenseCamera
 from soma_bt.cell.ur.connection import (
     RUNTIME_PLAYING,
+    STOP_ACCEL_MPS2,
     LinkOptions,
     RobotSnapshot,
     UrLink,
@@ -76,8 +77,6 @@ from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
-STOP_ACCEL_MPS2 = 10.0           # stopL deceleration of cancel() / stop() (ur_rtde's default),
-                                 # raised to the strike acceleration cap (`stop_accel_mps2`)
 POSITION_TOL_M = 1e-3
 ANGLE_TOL_RAD = 5e-3
 JOINT_TOL_RAD = 2e-3

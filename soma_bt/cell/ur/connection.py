@@ -45,6 +45,8 @@ SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY",
                 8: "VIOLATION", 9: "FAULT", 10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE",
                 12: "AUTOMATIC_MODE_SAFEGUARD_STOP", 13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
 RUNTIME_PLAYING = 2
+STOP_ACCEL_MPS2 = 10.0   # stopL deceleration, ur_rtde's default (the cell raises it to its
+                         # strike acceleration cap: UrCell.stop_accel_mps2)
 
 
 @dataclass
@@ -58,7 +60,7 @@ class LinkOptions:
     watchdog_s: float = 0.5
     tcp_offset_pose: list[float] | None = None
     tool_io: bool = False
-    stop_accel_mps2: float = 10.0
+    stop_accel_mps2: float = STOP_ACCEL_MPS2
     """stopL deceleration of the watchdog and of the shutdown (the cell's stop deceleration)."""
 
 
