@@ -25,6 +25,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     install_fakes,
 )
 from test_recording_helpers import log_texts
+from test_run import soma_bt_command
 from test_ur_helpers import ur_cell_file
 
 from soma_bt.bench.judge import judge_picking
@@ -208,9 +209,7 @@ def test_scatter_once_fails_when_a_piece_is_missing_after_the_strike(monkeypatch
 def soma_bt_run(tmp_path: Path, tree: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "RERUN"}
     env["PYTHONUNBUFFERED"] = "1"
-    script = Path(sys.executable).with_name("soma-bt")
-    command = [str(script)] if script.exists() else [sys.executable, "-m", "soma_bt.cli"]
-    return subprocess.Popen([*command, "run", "--tree", tree, "--formation", "three-a",
+    return subprocess.Popen([*soma_bt_command(), "run", "--tree", tree, "--formation", "three-a",
                              "--gap", "0", "--no-images", "--summary", str(tmp_path / "s.json"),
                              "--recording", str(tmp_path / "r.rrd")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
@@ -239,8 +238,7 @@ def test_signal_to_a_soma_bt_run_process_writes_summary_and_recording(tmp_path, 
     except subprocess.TimeoutExpired:
         proc.kill()
         raise
-    code, words = {signal.SIGINT: (130, "interrupted (SIGINT)"),
-                   signal.SIGTERM: (143, "terminated (SIGTERM)")}[signum]
+    code, words = next((c, w) for sig, c, w in STOP_SIGNALS if sig == signum)
     assert proc.returncode == code, "".join(seen) + rest
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["status"] != "SUCCESS" and s["error"] == words
