@@ -26,7 +26,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 from test_recording_helpers import log_texts
 from test_run import soma_bt_command
-from test_ur_helpers import ur_cell_file
+from test_ur_helpers import parse_fake_state, ur_cell_file
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -302,11 +302,6 @@ def fake_ur() -> Iterator[object]:
         yield fake
 
 
-def fake_state(reply: str) -> dict[str, str]:
-    """The fake controller's `fake state` reply, key by key (q, tcp, commands, last, ...)."""
-    return dict(item.split("=", 1) for item in reply.split() if "=" in item)
-
-
 def joints(fake) -> list[float]:
     state = fake.dashboard("fake state")
     return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
@@ -415,8 +410,8 @@ def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_pa
     assert proc.returncode == code, output[-3000:]
     assert "Traceback" not in output
     after = fake_ur.dashboard("fake state")
-    count = int(fake_state(at_signal)["commands"])
-    state = fake_state(after)
+    count = int(parse_fake_state(at_signal)["commands"])
+    state = parse_fake_state(after)
     new = [int(c) for c in state["last"].split(",")][-(int(state["commands"]) - count):]
     assert 33 in new and new[-1] == 255, (at_signal, after)   # stopL, then stopScript
     assert json.loads((tmp_path / "s.json").read_text())["error"] == words

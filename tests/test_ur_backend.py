@@ -9,6 +9,7 @@ import re
 
 import numpy as np
 import pytest
+from test_ur_helpers import parse_fake_state
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
@@ -43,7 +44,7 @@ def start_fake(**kwargs: object) -> FakeUr:
 
 
 def fake_state(fake: FakeUr) -> dict[str, str]:
-    return dict(re.findall(r"(\w+)=(\S+)", fake.dashboard("fake state")))
+    return parse_fake_state(fake.dashboard("fake state"))
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,6 @@
 """Shared set-up for the tests of the ur backend against the loopback fake controller."""
 
+import re
 from pathlib import Path
 
 
@@ -14,3 +15,8 @@ def ur_cell_file(tmp_path: Path) -> Path:
     path = tmp_path / "cell.toml"
     path.write_text(config_to_toml(cfg), encoding="utf-8")
     return path
+
+
+def parse_fake_state(reply: str) -> dict[str, str]:
+    """The fake controller's `fake state` reply, key by key (q, tcp, commands, last, ...)."""
+    return dict(re.findall(r"(\w+)=(\S+)", reply))
