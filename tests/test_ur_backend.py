@@ -47,6 +47,37 @@ def fake_state(fake: FakeUr) -> dict[str, str]:
     return parse_fake_state(fake.dashboard("fake state"))
 
 
+def test_the_scan_move_goes_to_the_one_scan_configuration_from_a_wound_wrist() -> None:
+    # (First in the module: it needs the standard ports before `rig` holds them.)
+    # Over the bin with the wrist wound a turn (as picks at turned yaws leave it), inverse
+    # kinematics seeded from the arm's joints found another arm configuration for the scan
+    # pose, and the joint move swept the arm round out of the TCP box (a refusal).
+    from soma_bt.cell.paths import TRANSIT_Z_M, down_rotation, place_target, pose_of, scan_joints
+    from soma_bt.robot import ur5
+
+    cfg = ur_config()
+    base_inv = np.linalg.inv(cfg.robot_base_pose())
+    tool = cfg.gripper_geometry().tcp_transform()
+    target = place_target(cfg)
+    above = base_inv @ pose_of(np.array([target[0], target[1], TRANSIT_Z_M]),
+                               down_rotation(math.pi))
+    seed = np.array(ur5.elbow_up(above, tool_offset=tool), float)
+    seed[5] -= 2 * math.pi
+    wound = ur5.ik(above, seed, tool_offset=tool)
+    assert wound is not None and wound[5] < -math.pi
+    fake = start_fake(initial_q=[float(v) for v in wound])
+    cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+    try:
+        m = cell.move_to_scan()
+        assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+        q = np.array([float(v) for v in fake_state(fake)["q"].split(",")])
+        assert np.allclose(q, scan_joints(cfg), atol=2e-3)
+        assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
+    finally:
+        cell.close()
+        fake.stop()
+
+
 @pytest.fixture(scope="module")
 def rig():
     fake = start_fake()

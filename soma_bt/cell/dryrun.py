@@ -42,6 +42,7 @@ from soma_bt.cell.paths import (
     pick_route,
     place_route,
     push_route,
+    scan_joints,
     strike_kinematics_problem,
     strike_route,
 )
@@ -49,7 +50,6 @@ from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, nominal_params
-from soma_bt.robot import ur5
 from soma_bt.soma.formation import Formation
 
 LOGGER = logging.getLogger("soma_bt.dryrun")
@@ -155,9 +155,7 @@ class DryRunCell:
         self._geometry = config.gripper_geometry()
         self._tcp_offset = self._geometry.tcp_transform()
         scan = config.scan_tcp_pose()
-        seed = ur5.elbow_up(self._base_inv @ scan, tool_offset=self._tcp_offset)
-        q_scan = None if seed is None else ur5.ik(self._base_inv @ scan, seed,
-                                                  tool_offset=self._tcp_offset)
+        q_scan = scan_joints(config)
         if q_scan is None:
             raise CellFault(f"{config.source}: scan pose {config.scan.tcp_position_m} is out "
                             "of reach")

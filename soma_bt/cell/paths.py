@@ -524,6 +524,18 @@ def place_route(envelope: SafetyEnvelope, here_world: np.ndarray, piece: str,
     return target, legs
 
 
+def scan_joints(cfg: CellConfig) -> np.ndarray | None:
+    """The joints of the scan pose the arm moves to (also home): its elbow-up solution, the
+    same every time. An inverse kinematics seeded from wherever the arm is can land on another
+    arm configuration when the wrist has wound a turn, and the joint move would sweep the arm
+    round to it (out of the TCP box: `check_joint_move`). None when the pose is out of
+    reach."""
+    target = np.linalg.inv(cfg.robot_base_pose()) @ cfg.scan_tcp_pose()
+    tool = cfg.gripper_geometry().tcp_transform()
+    seed = ur5.elbow_up(target, tool_offset=tool)
+    return None if seed is None else ur5.ik(target, seed, tool_offset=tool)
+
+
 def check_joint_move(envelope: SafetyEnvelope, q_from: np.ndarray, q_to: np.ndarray,
                      base_pose: np.ndarray, tool_offset: np.ndarray, what: str,
                      step_rad: float = 0.01) -> None:

@@ -60,6 +60,7 @@ from soma_bt.cell.paths import (
     place_route,
     pose_of,
     push_route,
+    scan_joints,
     strike_kinematics_problem,
     strike_route,
 )
@@ -360,6 +361,7 @@ class UrCell:
         self.base_pose = config.robot_base_pose()
         self._base_inv = np.linalg.inv(self.base_pose)
         self._tcp_to_camera = config.tcp_to_camera()
+        self._scan_q = scan_joints(config)      # the one scan configuration
         self.fault: str | None = None
         self._robot_time_s = 0.0
         self._tcp_path: list[np.ndarray] = []
@@ -594,7 +596,7 @@ class UrCell:
         scan = self.config.scan_tcp_pose()
         self.envelope.check_points([scan[:3, 3]], kind)
         snap = self._checked_state()
-        q = ur5.ik(self._base_inv @ scan, np.asarray(snap.q), tool_offset=self.tcp_offset)
+        q = self._scan_q
         if q is None:
             return self._new(_Plan(kind, [], refused=f"{kind}: the scan pose "
                                         f"{self.config.scan.tcp_position_m} is out of reach"))
