@@ -11,7 +11,11 @@ clearance; pose error median <= 3 mm and <= 3 deg; rest orientation right >= 98 
 a factor 2; segmentation + contacts + arrows <= 15 ms per frame (median); poses <= 50 ms per
 7-piece scene (median).
 
-    .venv/bin/python benchmarks/vision.py [--scenes 216] [--seed 0] [--no-noise] [--json F]
+    .venv/bin/python benchmarks/vision.py [--scenes 216] [--seed 0] [--no-noise] [--sensor] [--json F]
+
+`--sensor` adds one row per degradation of `soma_bt.vision.degrade.SENSOR_CONDITIONS`: depth
+noise, colour/depth misregistration, flying pixels, edge holes, blur, colour noise and casts,
+and two SR305-like chains of them.
 """
 
 from __future__ import annotations
@@ -24,9 +28,9 @@ import time
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.vision.degrade import SENSOR_CONDITIONS, add_noise
 from soma_bt.vision.evaluate import (
     SceneResult,
-    add_noise,
     build_scene,
     compare,
     scene_specs,
@@ -44,6 +48,8 @@ def _row(label: str, results: list[SceneResult], clearance_m: float) -> dict:
     t = s.timings_median_ms
     seven = [r.timings_s["poses_s"] for r in results if r.n_pieces == 7 and "poses_s" in
              r.timings_s]
+    stages = ("segmentation_s", "footprints_s", "poses_s", "contacts_s", "arrows_s")
+    frame_s = [sum(r.timings_s.get(k, 0.0) for k in stages) for r in results]
     return {
         "group": label, "scenes": s.n_scenes, "visible": s.n_visible, "missed": s.n_missed,
         "false": s.n_false, "wrong_id": s.n_wrong_identity, "iou_med": s.mask_iou_median,
@@ -54,20 +60,21 @@ def _row(label: str, results: list[SceneResult], clearance_m: float) -> dict:
         "rot_p90_deg": s.rotation_p90_deg, "rest_%": 100 * s.rest_correct,
         "sca_ms": t.get("seg_contacts_arrows_s", float("nan")),
         "pose7_ms": float(np.median(seven)) * 1000 if seven else float("nan"),
+        "frame_p90_ms": float(np.percentile(frame_s, 90)) * 1000 if frame_s else float("nan"),
     }
 
 
-_COLUMNS = [("group", "{:<22}"), ("scenes", "{:>6}"), ("visible", "{:>7}"), ("missed", "{:>6}"),
+_COLUMNS = [("group", "{:<28}"), ("scenes", "{:>6}"), ("visible", "{:>7}"), ("missed", "{:>6}"),
             ("false", "{:>5}"), ("wrong_id", "{:>8}"), ("iou_med", "{:>7.3f}"),
             ("pairs", "{:>6}"),
             ("agree_%", "{:>8.2f}"), ("disagree", "{:>8}"), ("dis_out_3mm", "{:>11}"),
             ("pos_med_mm", "{:>10.2f}"), ("pos_p90_mm", "{:>10.2f}"),
             ("rot_med_deg", "{:>11.2f}"), ("rot_p90_deg", "{:>11.2f}"), ("rest_%", "{:>7.1f}"),
-            ("sca_ms", "{:>7.2f}"), ("pose7_ms", "{:>8.2f}")]
+            ("sca_ms", "{:>7.2f}"), ("pose7_ms", "{:>8.2f}"), ("frame_p90_ms", "{:>12.1f}")]
 
 
 def _print_table(rows: list[dict]) -> None:
-    print("  ".join(f"{name:>{len(fmt.format(rows[0][name]))}}" if i else f"{name:<22}"
+    print("  ".join(f"{name:>{len(fmt.format(rows[0][name]))}}" if i else f"{name:<28}"
                     for i, (name, fmt) in enumerate(_COLUMNS)))
     for row in rows:
         print("  ".join(fmt.format(row[name]) for name, fmt in _COLUMNS))
@@ -79,12 +86,17 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=216, help="number of scenes (>= 200)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-noise", action="store_true", help="clean frames only")
+    ap.add_argument("--sensor", action="store_true",
+                    help="also perceive every scene under each of vision.degrade's "
+                         "SENSOR_CONDITIONS (what a real RGB-D camera does to a frame)")
     ap.add_argument("--json", metavar="FILE", help="also write rows and disagreements here")
     args = ap.parse_args()
     cfg = CellConfig()
     clearance = cfg.task.clearance_m
     clean: list[SceneResult] = []
     noisy: list[SceneResult] = []
+    sensor: dict[str, list[SceneResult]] = {name: [] for name in SENSOR_CONDITIONS} \
+        if args.sensor else {}
     t0 = time.perf_counter()
     for i, (kind, kwargs) in enumerate(scene_specs(args.scenes, args.seed)):
         es = build_scene(cfg, kind, kwargs)
@@ -93,6 +105,12 @@ def main() -> None:
             rng = np.random.default_rng([args.seed, i, 99])
             frame = add_noise(es.frame, rng, brightness=0.7 if i % 2 == 0 else 1.3)
             noisy.append(compare(es, perceive(frame, cfg, params=RAW), cfg))
+        for k, (name, degrade) in enumerate(SENSOR_CONDITIONS.items() if args.sensor else ()):
+            frame = degrade(es.frame, np.random.default_rng([args.seed, i, 1000 + k]))
+            t1 = time.perf_counter()
+            scene = perceive(frame, cfg, params=RAW)
+            scene.timings_s["perceive_s"] = time.perf_counter() - t1
+            sensor[name].append(compare(es, scene, cfg))
     wall = time.perf_counter() - t0
     rows = []
     for label, results in (("clean", clean), ("noisy", noisy)):
@@ -108,10 +126,13 @@ def main() -> None:
         for flat in (True, False):
             rows.append(_row(f"{label} {'flat' if flat else 'mixed'}",
                              [r for r in results if r.flat == flat], clearance))
+    for name, results in sensor.items():
+        rows.append(_row(name, results, clearance))
     print(f"{len(clean)} scenes, {wall:.0f} s wall (sca_ms = segmentation + contacts + arrows "
-          "per frame, pose7_ms = poses per 7-piece scene; medians)")
+          "per frame, pose7_ms = poses per 7-piece scene; medians; frame_p90_ms = a whole "
+          "perception, 90th percentile)")
     _print_table(rows)
-    for label, results in (("clean", clean), ("noisy", noisy)):
+    for label, results in (("clean", clean), ("noisy", noisy), *sensor.items()):
         for r in results:
             for p in r.pairs:
                 if not p.agrees:
@@ -123,7 +144,7 @@ def main() -> None:
                       f"wrong {r.wrong_identity}")
     if args.json:
         details = {label: [dataclasses.asdict(r) for r in res]
-                   for label, res in (("clean", clean), ("noisy", noisy))}
+                   for label, res in (("clean", clean), ("noisy", noisy), *sensor.items())}
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump({"rows": rows, "scenes": details}, fh, indent=1, default=float)
 

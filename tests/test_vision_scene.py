@@ -12,6 +12,7 @@ from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
 from soma_bt.vision import evaluate as ev
+from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import SCENE_SCHEMA, perceive, resting_on_unseen
 
 CFG = CellConfig()
@@ -74,7 +75,7 @@ def test_noisy_frames_stay_within_twice_the_targets(scenes):
     rng = np.random.default_rng(4)
     poses, pairs = [], []
     for i, es in enumerate(scenes):
-        frame = ev.add_noise(es.frame, rng, brightness=0.7 if i % 2 else 1.3)
+        frame = add_noise(es.frame, rng, brightness=0.7 if i % 2 else 1.3)
         r = ev.compare(es, perceive(frame, CFG), CFG)
         assert r.missed == [] and r.false_detections == [], r.name
         poses += r.poses

@@ -13,7 +13,8 @@ from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.pieces import LETTERS, rest_poses
 from soma_bt.vision import cli as vision_cli
-from soma_bt.vision.evaluate import add_noise, resting_origin, scan_camera
+from soma_bt.vision.degrade import add_noise
+from soma_bt.vision.evaluate import resting_origin, scan_camera
 from soma_bt.vision.segmentation import (
     HsvFileError,
     HsvRange,

@@ -28,6 +28,7 @@ from soma_bt.soma.distance import PieceGeometry, pairwise_distances, piece_dista
 from soma_bt.soma.formation import load_formation, piece_poses_world, shipped_formation_names
 from soma_bt.soma.generate import random_formation
 from soma_bt.soma.pieces import LETTERS, PIECES, ROTATIONS, normalised, rest_pose_of, rest_poses
+from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import Scene, VisionParams, perceive
 
 SCAN_CAMERA_XYZ_M = (0.0, 0.45, 0.5)  # straight down over the workspace centre
@@ -246,18 +247,6 @@ def iter_scenes(cfg: CellConfig, n_scenes: int, seed: int = 0) -> Iterator[EvalS
     """Build and render the scenes of `scene_specs` one by one."""
     for kind, kwargs in scene_specs(n_scenes, seed):
         yield build_scene(cfg, kind, kwargs)
-
-
-def add_noise(frame: Frame, rng: np.random.Generator, rgb_sigma: float = 5.0,
-              depth_sigma_m: float = 0.001, brightness: float = 1.0) -> Frame:
-    """A copy of the frame with brightness scaled, Gaussian RGB noise (sigma in 0-255 units)
-    and Gaussian depth noise on valid readings."""
-    rgb = frame.rgb.astype(np.float32) * brightness + rng.normal(0, rgb_sigma, frame.rgb.shape)
-    depth = frame.depth_m.astype(np.float32)
-    noisy = depth + rng.normal(0, depth_sigma_m, depth.shape).astype(np.float32)
-    depth = np.where(depth > 0, np.maximum(noisy, 1e-3), 0.0).astype(np.float32)
-    return Frame(np.clip(rgb, 0, 255).astype(np.uint8), depth, frame.intrinsics.copy(),
-                 frame.camera_to_world.copy(), frame.time_s)
 
 
 # --- comparison -------------------------------------------------------------------------------
