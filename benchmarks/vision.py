@@ -11,7 +11,8 @@ clearance; pose error median <= 3 mm and <= 3 deg; rest orientation right >= 98 
 a factor 2; segmentation + contacts + arrows <= 15 ms per frame (median); poses <= 50 ms per
 7-piece scene (median).
 
-    .venv/bin/python benchmarks/vision.py [--scenes 216] [--seed 0] [--no-noise] [--sensor] [--json F]
+    .venv/bin/python benchmarks/vision.py [--scenes 216] [--seed 0] [--no-noise] [--sensor]
+                                             [--json F]
 
 `--sensor` adds one row per degradation of `soma_bt.vision.degrade.SENSOR_CONDITIONS`: depth
 noise, colour/depth misregistration, flying pixels, edge holes, blur, colour noise and casts,

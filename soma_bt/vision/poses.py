@@ -44,6 +44,7 @@ from soma_bt.soma.pieces import (
     rest_pose_of,
     rest_poses,
 )
+from soma_bt.vision.depth import noise_tolerance_m
 from soma_bt.vision.segmentation import PieceMask, Segmentation
 
 TILTED_EXPLAINED = 0.7
@@ -462,10 +463,12 @@ def render_pixels(frame: Frame, piece: PieceMask, labels: np.ndarray, pad_px: in
 
 def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
                   table_z_m: float = 0.0, params: PoseParams | None = None,
-                  points_xy: np.ndarray | None = None) -> PiecePose | None:
+                  points_xy: np.ndarray | None = None,
+                  depth_noise_m: float = 0.0) -> PiecePose | None:
     """Pose of one segmented piece (see the module docstring), or None when it has no
     pixels with depth or no orientation fits. `points_xy` (N, 2): the piece's deprojected
-    pixels in world xy (computed from the mask when omitted)."""
+    pixels in world xy (computed from the mask when omitted); `depth_noise_m`: the frame's
+    depth noise (`vision.depth`), which widens the tolerance of `explained`."""
     params = PoseParams() if params is None else params
     piece = seg.pieces.get(letter)
     if piece is None:
@@ -543,9 +546,9 @@ def estimate_pose(frame: Frame, seg: Segmentation, letter: str, cube_m: float,
         margin = min(1.0, max(0.0, gap / (px_per_sample * per_column)))
     origin, rotation, centres = realise(chosen)
     uv_mask, d_mask, _, _ = render_pixels(frame, piece, seg.labels, 0)
+    tolerance = noise_tolerance_m(params.top_depth_fraction * cube_m / 2, depth_noise_m)
     explained = float(np.mean(np.abs(render_depth(frame, uv_mask, centres, rot_yaw, cube_m)
-                                     - d_mask) < params.top_depth_fraction * cube_m / 2)) \
-        if len(d_mask) else 0.0
+                                     - d_mask) < tolerance)) if len(d_mask) else 0.0
     agree_share = max(0.0, chosen.agree / max(chosen.known, 1.0))
     confidence = agree_share * (0.5 + 0.5 * margin) * (0.5 if piece.touches_border else 1.0)
     confidence *= 0.5 + 0.5 * support

@@ -31,6 +31,7 @@ from soma_bt.vision.contacts import (
     find_contacts,
     raster_pitch_for,
 )
+from soma_bt.vision.depth import DepthParams, depth_noise_m, drop_stray_depth
 from soma_bt.vision.overlay import draw_overlays
 from soma_bt.vision.poses import TILTED_EXPLAINED, PiecePose, PoseParams, estimate_pose
 from soma_bt.vision.raster import Footprint, TableGrid, build_footprints, complete_footprint
@@ -62,7 +63,8 @@ class VisionParams:
     `clearance_m`), so a piece judged isolated is safe to pick despite the perception error
     at the threshold (a campaign without it picked pieces 19.7-19.9 mm from a neighbour; set
     0 to measure the raw agreement with the true distances); `tilted`: the free fit of a
-    piece standing on its edges (`vision.tilted`), None to fit none.
+    piece standing on its edges (`vision.tilted`), None to fit none; `depth`: the depth noise
+    estimate and the removal of readings from behind a piece (`vision.depth`).
     """
 
     raster_pitch_m: float = 0.0005
@@ -74,6 +76,7 @@ class VisionParams:
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     poses: PoseParams = field(default_factory=PoseParams)
     tilted: TiltedFitParams | None = field(default_factory=TiltedFitParams)
+    depth: DepthParams = field(default_factory=DepthParams)
 
 
 @dataclass
@@ -149,6 +152,8 @@ class Scene:
     radius_cells: float
     clearance_m: float
     timings_s: dict[str, float] = field(default_factory=dict)
+    depth_noise_m: float = 0.0
+    stray_depth_readings: int = 0
 
     def piece(self, letter: str) -> ScenePiece | None:
         """The perceived piece of a letter, or None."""
@@ -214,7 +219,9 @@ class Scene:
         return {"schema": SCENE_SCHEMA, "time_s": self.frame.time_s,
                 "clearance": self.clearance_m, "pieces": pieces, "clusters": self.clusters,
                 "isolated": self.isolated, "tilted": self.tilted, "contacts": contacts,
-                "missing": self.missing}
+                "missing": self.missing,
+                "depth": {"noise_m": round(self.depth_noise_m, 6),
+                          "stray_readings": self.stray_depth_readings}}
 
     def overlays(self) -> dict[str, np.ndarray]:
         """BGR uint8 debug images: `masks`, `thick_contours`, `overlaps`, `arrows` over the
@@ -321,8 +328,13 @@ def perceive(frame: Frame, cfg: CellConfig,
     t0 = time.perf_counter()
     seg = segment(frame.rgb, ranges, params.segmentation)
     t1 = time.perf_counter()
+    # Depth as a real camera gives it: noisy, and off by a pixel or two at silhouettes. The
+    # geometry below works on `seen`, the frame without the readings from behind a piece;
+    # on a rendered frame `seen` is `frame` itself.
+    noise = depth_noise_m(frame, seg, table_z, params.depth)
+    seen, strays = drop_stray_depth(frame, seg, cube, table_z, noise, params.depth)
     pitch = raster_pitch_for(clearance, params.raster_pitch_m)
-    grid, footprints = build_footprints(frame, seg, pitch, clearance + 4 * pitch, table_z)
+    grid, footprints = build_footprints(seen, seg, pitch, clearance + 4 * pitch, table_z)
     t2 = time.perf_counter()
 
     pieces: dict[str, ScenePiece] = {}
@@ -331,8 +343,8 @@ def perceive(frame: Frame, cfg: CellConfig,
             continue
         mask: PieceMask = seg.pieces[letter]
         fp = footprints[letter]
-        pose = estimate_pose(frame, seg, letter, cube, table_z, params.poses,
-                             points_xy=fp.points_m[:, :2])
+        pose = estimate_pose(seen, seg, letter, cube, table_z, params.poses,
+                             points_xy=fp.points_m[:, :2], depth_noise_m=noise)
         if pose is None:
             continue
         if pose.confidence >= params.completion_min_confidence or pose.alternative_cubes_m:
@@ -340,7 +352,7 @@ def perceive(frame: Frame, cfg: CellConfig,
             fp = complete_footprint(fp, grid, cubes, pose.rotation, cube,
                                     params.completion_shrink_m)
             footprints[letter] = fp
-        tilted = fit_tilted_pose(frame, seg, letter, pose, table_z, params.tilted) \
+        tilted = fit_tilted_pose(seen, seg, letter, pose, table_z, params.tilted, noise) \
             if params.tilted is not None and pose.explained < TILTED_EXPLAINED else None
         pieces[letter] = ScenePiece(letter, mask.mask, mask.contours, fp.points_m.mean(axis=0),
                                     pose, pose.confidence, fp, mask.touches_border, tilted)
@@ -353,9 +365,9 @@ def perceive(frame: Frame, cfg: CellConfig,
     robot_xy = np.asarray(cfg.robot.base_position_m, float)[:2]
     contacts = []
     for region in result.overlaps:
-        arrow = push_arrow(region, grid, frame, ee, params.min_overlap_area_m2, robot_xy)
+        arrow = push_arrow(region, grid, seen, ee, params.min_overlap_area_m2, robot_xy)
         if arrow is None:
-            arrow = _fallback_arrow(region, grid, frame, pieces, ee)
+            arrow = _fallback_arrow(region, grid, seen, pieces, ee)
         row, col = region.centre_cell()
         centre = grid.centres_world_m(np.array([row]), np.array([col]))[0]
         contacts.append(Contact(region.pair, region, centre, arrow))
@@ -370,4 +382,4 @@ def perceive(frame: Frame, cfg: CellConfig,
     return Scene(frame, ordered, contacts, [g for g in groups if len(g) > 1],
                  singletons(groups),
                  [k for k in LETTERS if k not in pieces], grid, result.radius_cells, clearance,
-                 timings)
+                 timings, noise, strays)

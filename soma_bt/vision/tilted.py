@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import PIECES, ROTATIONS
+from soma_bt.vision.depth import noise_tolerance_m
 from soma_bt.vision.poses import (
     TILTED_EXPLAINED,
     PiecePose,
@@ -85,9 +86,10 @@ class _Problem:
 
     def __init__(self, frame: Frame, uv_in: np.ndarray, d_in: np.ndarray, uv_out: np.ndarray,
                  d_out: np.ndarray, letter: str, cube_m: float, table_z_m: float,
-                 params: TiltedFitParams) -> None:
+                 params: TiltedFitParams, depth_noise_m: float = 0.0) -> None:
         self.frame, self.uv_in, self.d_in, self.uv_out, self.d_out = \
             frame, uv_in, d_in, uv_out, d_out
+        self.explained_m = noise_tolerance_m(params.explained_fraction * cube_m, depth_noise_m)
         self.offsets_m = PIECES[letter].cells * cube_m
         self.cube_m, self.table_z_m, self.params = cube_m, table_z_m, params
         self.clip_m = params.clip_fraction * cube_m
@@ -113,11 +115,10 @@ class _Problem:
 
     def explained(self, origin_m: np.ndarray, rotation: np.ndarray) -> float:
         """Share of the mask's pixels whose depth the pose renders within
-        `explained_fraction` of a cube."""
+        `explained_fraction` of a cube (wider under depth noise)."""
         centres = self.centres(origin_m, rotation)
         pred = render_depth(self.frame, self.uv_in, centres, rotation, self.cube_m)
-        return float(np.mean(np.abs(pred - self.d_in)
-                             < self.params.explained_fraction * self.cube_m))
+        return float(np.mean(np.abs(pred - self.d_in) < self.explained_m))
 
     def cost(self, origin_m: np.ndarray, rotation: np.ndarray) -> float:
         """Robust cost of a pose (the refinement's loss)."""
@@ -127,9 +128,11 @@ class _Problem:
 
 def fit_tilted_pose(frame: Frame, seg: Segmentation, letter: str, rest_pose: PiecePose,
                     table_z_m: float = 0.0,
-                    params: TiltedFitParams | None = None) -> PiecePose | None:
+                    params: TiltedFitParams | None = None,
+                    depth_noise_m: float = 0.0) -> PiecePose | None:
     """A free 3-D pose of a piece standing on its edges (see the module doc), or None when no
-    fit explains at least `min_explained` of its pixels' depth and more than `rest_pose`."""
+    fit explains at least `min_explained` of its pixels' depth and more than `rest_pose`.
+    `depth_noise_m` (`vision.depth`) widens the tolerance of `explained`."""
     params = TiltedFitParams() if params is None else params
     piece = seg.pieces.get(letter)
     if piece is None:
@@ -145,7 +148,8 @@ def fit_tilted_pose(frame: Frame, seg: Segmentation, letter: str, rest_pose: Pie
                                                params.pixel_step)
     if len(d_in) < 10:
         return None
-    problem = _Problem(frame, uv_in, d_in, uv_out, d_out, letter, cube, table_z_m, params)
+    problem = _Problem(frame, uv_in, d_in, uv_out, d_out, letter, cube, table_z_m, params,
+                       depth_noise_m)
     points = frame.deproject(uv_in, d_in)
     centre_xy = points[:, :2].mean(axis=0)
     spread = np.cov((points[:, :2] - centre_xy).T)

@@ -1,0 +1,136 @@
+"""Depth readings a real camera gets wrong: the noise level, and readings from behind a piece.
+
+A rendered frame's depth is exact and registered to colour to the pixel. A real RGB-D camera
+(the paper's SR305) is neither: its depth is noisy, it is registered to colour only to a pixel
+or two, and across a silhouette it mixes the near and the far surface ("flying pixels"). So a
+pixel coloured as a piece can carry the depth of the table behind it. Deprojected, that reading
+lands on the table up to a cube's height x tan(view angle) outside the piece (14 mm at the
+image border), widens its footprint and shrinks its gaps to its neighbours.
+
+- `depth_noise_m`: the depth noise, measured on the table around the pieces (robust standard
+  deviation of neighbouring readings' differences). The tolerances that say whether a pose
+  explains a piece's depth widen with it (`vision.poses`, `vision.tilted`).
+- `stray_readings`: which of a piece's points are readings from behind it. A point the camera
+  saw low on a piece (below half a cube above the table) is the foot of a wall, and the wall
+  rises above it at the same place; a reading from behind the silhouette lies on the table with
+  nothing of the piece above it. Flying pixels that land higher are left alone: they lie
+  within half a cube's height x tan(view angle) of the piece.
+- `drop_stray_depth`: the frame with those readings removed (depth 0, no reading), which the
+  rest of vision already treats as a hole.
+
+On rendered frames both are no-ops: the noise is far below every tolerance and no reading lies
+behind a piece (checked over the vision benchmark's scenes and the campaign's runs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from soma_bt.cell.frame import Frame
+from soma_bt.vision.raster import mask_points
+from soma_bt.vision.segmentation import Segmentation
+
+MAD_TO_SIGMA = 1.4826  # standard deviation of a normal distribution per median absolute deviation
+EXPLAINED_SIGMAS = 2.5  # a depth tolerance spans at least this many noise sigmas (98.8 % inside)
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """`window_pad_px`: the table is sampled this far around the pieces' bounding box;
+    `table_band_m`: readings within this of the table's median height count as table;
+    `min_pairs`: fewer neighbouring table readings than this give no noise estimate (0);
+    `low_fraction`: a piece's point lower than this x cube above the table needs support;
+    `support_radius_m`, `support_rise_m`: support is a point of the same piece at least the rise
+    higher within the radius (top-down); both widen to `support_sigmas` x the depth noise."""
+
+    window_pad_px: int = 40
+    table_band_m: float = 0.010
+    min_pairs: int = 200
+    low_fraction: float = 0.5
+    support_radius_m: float = 0.002
+    support_rise_m: float = 0.002
+    support_sigmas: float = 3.0
+
+
+def depth_noise_m(frame: Frame, seg: Segmentation, table_z_m: float = 0.0,
+                  params: DepthParams | None = None) -> float:
+    """Robust standard deviation (m) of the depth readings on the table around the pieces, from
+    the differences of horizontally neighbouring readings; 0.0 when too few are seen."""
+    params = DepthParams() if params is None else params
+    if not seg.pieces:
+        return 0.0
+    boxes = np.array([p.bbox for p in seg.pieces.values()])
+    h, w = frame.depth_m.shape
+    pad = params.window_pad_px
+    x0, y0 = max(int(boxes[:, 0].min()) - pad, 0), max(int(boxes[:, 1].min()) - pad, 0)
+    x1 = min(int((boxes[:, 0] + boxes[:, 2]).max()) + pad, w)
+    y1 = min(int((boxes[:, 1] + boxes[:, 3]).max()) + pad, h)
+    depth = frame.depth_m[y0:y1, x0:x1].astype(float)
+    free = (seg.labels[y0:y1, x0:x1] < 0) & (depth > 0)
+    vs, us = np.nonzero(free)
+    if len(vs) < params.min_pairs:
+        return 0.0
+    height = frame.deproject(np.stack([us + x0, vs + y0], axis=1), depth[vs, us])[:, 2]
+    table = np.zeros_like(free)
+    table[vs, us] = np.abs(height - np.median(height)) < params.table_band_m
+    pairs = table[:, :-1] & table[:, 1:]
+    if int(pairs.sum()) < params.min_pairs:
+        return 0.0
+    diff = (depth[:, 1:] - depth[:, :-1])[pairs]
+    mad = float(np.median(np.abs(diff - np.median(diff))))
+    return MAD_TO_SIGMA * mad / math.sqrt(2.0)
+
+
+def noise_tolerance_m(tolerance_m: float, noise_m: float) -> float:
+    """A depth tolerance widened to `EXPLAINED_SIGMAS` x the depth noise where that is wider:
+    at 4 mm of noise a 3.75 mm tolerance leaves a third of a flat piece's readings unexplained,
+    and every piece looks tilted."""
+    return max(tolerance_m, EXPLAINED_SIGMAS * noise_m)
+
+
+def stray_readings(points_m: np.ndarray, cube_m: float, table_z_m: float = 0.0,
+                   noise_m: float = 0.0, params: DepthParams | None = None) -> np.ndarray:
+    """(N,) bool over one piece's world points (N, 3): True for a point lower than
+    `low_fraction` of a cube above the table with no point of the piece at least the support
+    rise higher within the support radius (see the module docstring)."""
+    params = DepthParams() if params is None else params
+    out = np.zeros(len(points_m), bool)
+    low = np.flatnonzero(points_m[:, 2] < table_z_m + params.low_fraction * cube_m)
+    if not len(low):
+        return out
+    radius = max(params.support_radius_m, params.support_sigmas * noise_m)
+    rise = max(params.support_rise_m, params.support_sigmas * noise_m)
+    pairs = cKDTree(points_m[low, :2]).sparse_distance_matrix(
+        cKDTree(points_m[:, :2]), radius, output_type="ndarray")
+    best = np.full(len(low), -np.inf)
+    np.maximum.at(best, pairs["i"], points_m[pairs["j"], 2])
+    out[low] = best < points_m[low, 2] + rise
+    return out
+
+
+def drop_stray_depth(frame: Frame, seg: Segmentation, cube_m: float, table_z_m: float = 0.0,
+                     noise_m: float = 0.0,
+                     params: DepthParams | None = None) -> tuple[Frame, int]:
+    """The frame without the pieces' stray readings (depth 0 there) and how many were dropped;
+    the same Frame object when none is."""
+    drop_u: list[np.ndarray] = []
+    drop_v: list[np.ndarray] = []
+    for piece in seg.pieces.values():
+        uv, points = mask_points(frame, piece)
+        if not len(points):
+            continue
+        stray = stray_readings(points, cube_m, table_z_m, noise_m, params)
+        if stray.any():
+            drop_u.append(uv[stray, 0])
+            drop_v.append(uv[stray, 1])
+    if not drop_u:
+        return frame, 0
+    depth = frame.depth_m.copy()
+    us, vs = np.concatenate(drop_u), np.concatenate(drop_v)
+    depth[vs, us] = 0.0
+    return Frame(frame.rgb, depth, frame.intrinsics, frame.camera_to_world, frame.time_s), \
+        int(len(us))

@@ -1,0 +1,89 @@
+"""vision.depth: the depth noise estimate and readings from behind a piece, on rendered frames
+degraded as a real camera would (vision.degrade)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from soma_bt.cell.config import CellConfig
+from soma_bt.vision import evaluate as ev
+from soma_bt.vision.degrade import depth_noise, misregister
+from soma_bt.vision.depth import (
+    DepthParams,
+    depth_noise_m,
+    drop_stray_depth,
+    noise_tolerance_m,
+    stray_readings,
+)
+from soma_bt.vision.scene import VisionParams, perceive
+from soma_bt.vision.segmentation import segment
+
+CFG = CellConfig()
+CUBE = CFG.task.cube_size_m
+NO_STRAY_CHECK = VisionParams(depth=DepthParams(low_fraction=-1.0))  # no point counts as low
+
+
+@pytest.fixture(scope="module")
+def scattered():
+    """Seven flat pieces scattered over the table, rendered."""
+    return ev.build_scene(CFG, "scattered", {"seed": 7, "n_pieces": 7, "flat": True})
+
+
+def _areas(scene) -> dict[str, int]:
+    return {p.letter: p.footprint.n_cells for p in scene.pieces}
+
+
+def test_a_rendered_frame_is_left_as_it_is(scattered):
+    seg = segment(scattered.frame.rgb)
+    assert depth_noise_m(scattered.frame, seg) == pytest.approx(0.0, abs=1e-5)
+    frame, dropped = drop_stray_depth(scattered.frame, seg, CUBE)
+    assert frame is scattered.frame and dropped == 0
+    scene = perceive(scattered.frame, CFG)
+    assert scene.to_json()["depth"] == {"noise_m": 0.0, "stray_readings": 0}
+
+
+@pytest.mark.parametrize("sigma_m", [0.001, 0.004])
+def test_the_noise_estimate_reads_the_noise_added(scattered, sigma_m):
+    frame = depth_noise(scattered.frame, np.random.default_rng(1), sigma_m)
+    assert depth_noise_m(frame, segment(frame.rgb)) == pytest.approx(sigma_m, rel=0.1)
+
+
+def test_depth_noise_does_not_make_flat_pieces_tilted(scattered):
+    # At 4 mm of noise a fixed 3.75 mm tolerance left about a third of every piece's readings
+    # unexplained, and every piece was taken for one standing on its edges.
+    frame = depth_noise(scattered.frame, np.random.default_rng(2), 0.004)
+    scene = perceive(frame, CFG)
+    assert scene.depth_noise_m > 0.003
+    assert len(scene.pieces) == 7 and scene.tilted == []
+    assert noise_tolerance_m(0.00375, scene.depth_noise_m) > 0.00375
+
+
+def test_misregistered_depth_does_not_widen_footprints(scattered):
+    clean = _areas(perceive(scattered.frame, CFG))
+    total = sum(clean.values())
+    frame = misregister(scattered.frame, None, 2, 0)
+    checked = perceive(frame, CFG)
+    unchecked = perceive(frame, CFG, params=NO_STRAY_CHECK)
+    growth = sum(_areas(checked).values()) - total
+    unchecked_growth = sum(_areas(unchecked).values()) - total
+    assert checked.stray_depth_readings > 100 and unchecked.stray_depth_readings == 0
+    assert unchecked_growth > 0.03 * total          # readings of the table outside each piece
+    assert abs(growth) < 0.3 * unchecked_growth
+
+
+def test_stray_readings_are_low_points_with_nothing_of_the_piece_above():
+    wall = np.array([[0.0, y, z] for y in np.linspace(0, 0.02, 21)
+                     for z in np.linspace(0.0, CUBE, 26)])
+    top = np.array([[x, y, CUBE] for x in np.linspace(-0.02, 0.0, 21)
+                    for y in np.linspace(0, 0.02, 21)])
+    behind = np.array([[0.012, y, 0.0005] for y in np.linspace(0, 0.02, 11)])
+    high_flyer = np.array([[0.004, 0.01, 0.8 * CUBE]])
+    points = np.concatenate([wall, top, behind, high_flyer])
+    stray = stray_readings(points, CUBE)
+    n = len(wall) + len(top)
+    assert not stray[:n].any()                      # the wall's foot has the wall above it
+    assert stray[n:n + len(behind)].all()           # on the table, nothing above
+    assert not stray[-1]                            # higher than half a cube: left alone
+    # Under depth noise the support search widens: 3 sigma of radius and rise.
+    assert stray_readings(points, CUBE, noise_m=0.005)[n:n + len(behind)].sum() == 0
