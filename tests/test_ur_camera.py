@@ -39,24 +39,102 @@ class _FrameSet:
         self.aligned = False
 
 
+# The SR300-family colour sensor's options (min, max, step): exposure in 100 us units.
+RANGES = {"exposure": (39.0, 10000.0, 1.0), "gain": (0.0, 128.0, 1.0),
+          "white_balance": (2800.0, 6500.0, 10.0), "enable_auto_exposure": (0.0, 1.0, 1.0),
+          "enable_auto_white_balance": (0.0, 1.0, 1.0)}
+AUTO_OF = {"exposure": "enable_auto_exposure", "gain": "enable_auto_exposure",
+           "white_balance": "enable_auto_white_balance"}
+STALE = {"exposure": 156.0, "gain": 64.0, "white_balance": 4600.0}     # the last manual values
+SETTLED = {"exposure": 312.0, "gain": 80.0, "white_balance": 3900.0}   # what the auto controls
+                                                                       # settle on
+
+
+class _ColourSensor:
+    """A colour sensor's options as librealsense shows them: while an auto control runs, the
+    value it drives moves towards what it settles on (one step per frame) but reads back as
+    the last manual value; switched off, the sensor keeps the value the auto control left,
+    and that is what reads back. Setting a driven value while its auto control runs, or a
+    value out of range, fails as the device does."""
+
+    def __init__(self, pipeline: _Pipeline, missing: tuple[str, ...] = ()) -> None:
+        self.pipeline = pipeline
+        self.ranges = {k: v for k, v in RANGES.items() if k not in missing}
+        self.manual = dict(STALE)
+        self.effect = dict(STALE)                 # what the image is taken with
+        self.auto = {"enable_auto_exposure": 1.0, "enable_auto_white_balance": 1.0}
+        self.sets: list[tuple[str, float, int]] = []      # (option, value, frames waited)
+        pipeline.on_frame.append(self.frame)
+
+    def frame(self) -> None:
+        for option, auto in AUTO_OF.items():
+            if self.auto[auto]:
+                self.effect[option] += (SETTLED[option] - self.effect[option]) / 2
+
+    def supports(self, option: str) -> bool:
+        return option in self.ranges
+
+    def get_option_range(self, option: str) -> SimpleNamespace:
+        lo, hi, step = self.ranges[option]
+        return SimpleNamespace(min=lo, max=hi, step=step, default=lo)
+
+    def get_option(self, option: str) -> float:
+        if option not in self.ranges:
+            raise RuntimeError(f"object doesn't support option #{option}")
+        return self.auto[option] if option in self.auto else self.manual[option]
+
+    def set_option(self, option: str, value: float) -> None:
+        lo, hi, _ = self.ranges[option]
+        if not lo <= value <= hi:
+            raise RuntimeError(f"out of range value for argument \"value\" ({value})")
+        if option in self.auto:
+            if self.auto[option] and not value:              # off: keep what auto left
+                for driven, auto in AUTO_OF.items():
+                    if auto == option:
+                        self.manual[driven] = self.effect[driven] = float(
+                            round(self.effect[driven]))
+            self.auto[option] = float(value)
+        elif self.auto[AUTO_OF[option]]:
+            raise RuntimeError(f"{option} is driven by its auto control")
+        else:
+            self.manual[option] = self.effect[option] = float(value)
+        self.sets.append((option, float(value), self.pipeline.waits))
+
+
 class _Pipeline:
-    def __init__(self, script: list) -> None:
+    def __init__(self, script: list, missing: tuple[str, ...] = (),
+                 first_color_sensor: bool = True) -> None:
         self.script = script            # per try_wait call: a _FrameSet, or None (dropped)
         self.config = None
         self.stopped = False
         self.waits = 0
+        self.on_frame: list = []
+        self.colour = _ColourSensor(self, missing)
+        self.first_color_sensor = first_color_sensor
 
     def start(self, config):
         self.config = config
         intr = SimpleNamespace(fx=380.0, fy=381.0, ppx=31.5, ppy=23.2, width=W, height=H)
         stream = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(
             get_intrinsics=lambda: intr))
-        sensor = SimpleNamespace(get_depth_scale=lambda: DEPTH_SCALE)
+        depth = SimpleNamespace(get_depth_scale=lambda: DEPTH_SCALE,
+                                get_stream_profiles=lambda: [SimpleNamespace(
+                                    stream_type=lambda: "depth")])
+        self.colour.get_stream_profiles = lambda: [SimpleNamespace(stream_type=lambda: "color")]
+
+        def first_color_sensor():
+            if not self.first_color_sensor:
+                raise RuntimeError("Could not find requested sensor type!")
+            return self.colour
+
         return SimpleNamespace(get_device=lambda: SimpleNamespace(
-            first_depth_sensor=lambda: sensor), get_stream=lambda which: stream)
+            first_depth_sensor=lambda: depth, first_color_sensor=first_color_sensor,
+            query_sensors=lambda: [depth, self.colour]), get_stream=lambda which: stream)
 
     def try_wait_for_frames(self, timeout_ms: int):
         self.waits += 1
+        for tell in self.on_frame:
+            tell()
         item = self.script.pop(0) if self.script else None
         return (item is not None), item
 
@@ -88,16 +166,20 @@ class _Align:
                                get_color_frame=lambda: frames.color)
 
 
-def fake_rs(script: list) -> SimpleNamespace:
-    pipeline = _Pipeline(script)
+def fake_rs(script: list, missing: tuple[str, ...] = (),
+            first_color_sensor: bool = True) -> SimpleNamespace:
+    """A stand-in for pyrealsense2; `missing`: colour sensor options the device has not."""
+    pipeline = _Pipeline(script, missing, first_color_sensor)
     return SimpleNamespace(
         stream=SimpleNamespace(depth="depth", color="color"),
         format=SimpleNamespace(z16="z16", rgb8="rgb8"),
+        option=SimpleNamespace(**{name: name for name in RANGES}),
         pipeline=lambda: pipeline, config=_Config, align=_Align, the_pipeline=pipeline)
 
 
-def camera(script: list, **real: object) -> tuple[RealSenseCamera, SimpleNamespace]:
-    rs = fake_rs(script)
+def camera(script: list, missing: tuple[str, ...] = (),
+           **real: object) -> tuple[RealSenseCamera, SimpleNamespace]:
+    rs = fake_rs(script, missing)
     cfg = RealCameraConfig(serial="123456", frame_timeout_s=0.5, retries=2, warmup_frames=2)
     for key, value in real.items():
         setattr(cfg, key, value)
@@ -176,3 +258,98 @@ def test_missing_pyrealsense2_says_how_to_install(monkeypatch):
         import_realsense()
     with pytest.raises(CellFault, match="pyrealsense2 is not installed"):
         RealSenseCamera(RealCameraConfig(), CameraConfig())
+
+
+def test_by_default_the_auto_controls_settle_over_the_warm_up_then_are_frozen():
+    cam, rs = camera([], warmup_frames=20)
+    sensor = rs.the_pipeline.colour
+    # both auto controls switched off after the 20 warm-up frames, and nothing else set: the
+    # values they left are kept, not overwritten by what read back while they ran (STALE)
+    assert sensor.sets == [("enable_auto_exposure", 0.0, 20),
+                           ("enable_auto_white_balance", 0.0, 20)]
+    assert cam.colour_lock == {"exposure_us": SETTLED["exposure"] * 100,
+                               "gain": SETTLED["gain"],
+                               "white_balance_k": SETTLED["white_balance"]}
+    assert sensor.effect == SETTLED and sensor.auto == {"enable_auto_exposure": 0.0,
+                                                        "enable_auto_white_balance": 0.0}
+    for _ in range(5):                       # locked: later frames change nothing
+        rs.the_pipeline.try_wait_for_frames(100)
+    assert sensor.effect == SETTLED
+    [note] = cam.notes
+    assert ("camera: colour locked: exposure_us = 31200 (frozen), gain = 80 (frozen), "
+            "white_balance_k = 3900 (frozen)") in note and "20 warm-up frames" in note
+
+
+def test_values_in_the_cell_file_are_set_with_the_auto_controls_off_before_the_warm_up():
+    cam, rs = camera([], exposure_us=20000.0, gain=32.0, white_balance_k=5000.0)
+    sensor = rs.the_pipeline.colour
+    assert sensor.sets == [("enable_auto_exposure", 0.0, 0), ("exposure", 200.0, 0),
+                           ("gain", 32.0, 0), ("enable_auto_white_balance", 0.0, 0),
+                           ("white_balance", 5000.0, 0)]
+    assert cam.colour_lock == {"exposure_us": 20000.0, "gain": 32.0, "white_balance_k": 5000.0}
+    assert "exposure_us = 20000 (set), gain = 32 (set), white_balance_k = 5000 (set)" in \
+        cam.notes[0]
+    # a value between the device's steps is set on the nearest step (white balance: 10 K)
+    cam, rs = camera([], white_balance_k=5004.0)
+    assert ("white_balance", 5000.0, 0) in rs.the_pipeline.colour.sets
+
+
+def test_one_value_given_leaves_the_others_to_settle_and_freeze():
+    # white balance given: auto white balance off at once; auto-exposure still settles over
+    # the warm-up (a gain given alone does not cut it short either)
+    cam, rs = camera([], warmup_frames=20, white_balance_k=5000.0, gain=10.0)
+    sensor = rs.the_pipeline.colour
+    assert sensor.sets == [("enable_auto_white_balance", 0.0, 0), ("white_balance", 5000.0, 0),
+                           ("enable_auto_exposure", 0.0, 20), ("gain", 10.0, 20)]
+    assert cam.colour_lock == {"exposure_us": SETTLED["exposure"] * 100, "gain": 10.0,
+                               "white_balance_k": 5000.0}
+    assert "exposure_us = 31200 (frozen), gain = 10 (set)" in cam.notes[0]
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("exposure_us", 1000.0, "realsense.exposure_us = 1000: outside this RealSense's range "
+                            "3900..1000000 in steps of 100"),
+    ("gain", 200.0, "realsense.gain = 200: outside this RealSense's range 0..128 in steps of 1"),
+    ("white_balance_k", 9000.0, "realsense.white_balance_k = 9000: outside this RealSense's "
+                                "range 2800..6500 in steps of 10"),
+])
+def test_a_value_outside_the_device_range_is_refused_at_start_naming_the_key(key, value,
+                                                                           words):
+    rs = fake_rs([])
+    cfg = RealCameraConfig(warmup_frames=2)
+    setattr(cfg, key, value)
+    with pytest.raises(CellFault) as err:
+        RealSenseCamera(cfg, CameraConfig(width_px=W, height_px=H), rs=rs)
+    assert words in str(err.value)
+    assert rs.the_pipeline.colour.sets == [] and rs.the_pipeline.waits == 0   # nothing touched
+    assert rs.the_pipeline.stopped
+
+
+def test_every_bad_value_is_named_in_one_fault():
+    rs = fake_rs([], missing=("gain",))
+    cfg = RealCameraConfig(exposure_us=1000.0, gain=10.0)
+    with pytest.raises(CellFault) as err:
+        RealSenseCamera(cfg, CameraConfig(width_px=W, height_px=H), rs=rs)
+    message = str(err.value)
+    assert "realsense.exposure_us = 1000: outside" in message
+    assert "realsense.gain = 10: this RealSense's colour sensor has no gain control (set gain = " \
+           "-1 to leave it as it is)" in message
+
+
+def test_a_control_the_device_has_not_is_refused_when_given_and_skipped_when_frozen():
+    rs = fake_rs([], missing=("white_balance", "enable_auto_white_balance"))
+    with pytest.raises(CellFault, match="realsense.white_balance_k = 5000: this RealSense's "
+                                        "colour sensor has no white_balance control"):
+        RealSenseCamera(RealCameraConfig(white_balance_k=5000.0),
+                        CameraConfig(width_px=W, height_px=H), rs=rs)
+    cam, rs = camera([], missing=("white_balance", "enable_auto_white_balance"))
+    assert set(cam.colour_lock) == {"exposure_us", "gain"}
+    assert "white_balance_k: no such control" in cam.notes[0]
+    assert [option for option, _, _ in rs.the_pipeline.colour.sets] == ["enable_auto_exposure"]
+
+
+def test_the_colour_sensor_is_found_among_the_sensors_without_first_color_sensor():
+    rs = fake_rs([], first_color_sensor=False)
+    cam = RealSenseCamera(RealCameraConfig(warmup_frames=1, exposure_us=10000.0),
+                          CameraConfig(width_px=W, height_px=H), rs=rs)
+    assert cam.colour_lock["exposure_us"] == 10000.0

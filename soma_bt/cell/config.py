@@ -196,8 +196,19 @@ class RealCameraConfig:
                                   hi=10.0)
     retries: int = _key(3, "dropped or late frames retried before the capture fails", lo=0,
                         hi=20)
-    warmup_frames: int = _key(10, "frames skipped after start while auto-exposure settles",
-                              lo=0, hi=300)
+    warmup_frames: int = _key(30, "frames skipped after start (1 s at 30 Hz) while the "
+                                  "colour auto controls settle", lo=0, hi=300)
+    # A calibrated HSV file holds only under the exposure, gain and white balance it was
+    # calibrated under: the colour sensor's are locked for the whole run, each either given
+    # here or left to the camera's auto control over the warm-up frames, then frozen.
+    exposure_us: float = _key(0.0, "colour exposure time, microseconds (the device sets it in "
+                                   "steps of 100 us); 0 = auto-exposure over the warm-up "
+                                   "frames, then frozen", lo=0.0, hi=1e6)
+    gain: float = _key(-1.0, "colour gain, the device's units; -1 = the gain in effect when "
+                             "auto-exposure is switched off", lo=-1.0, hi=1e4)
+    white_balance_k: float = _key(0.0, "colour white balance, kelvin; 0 = auto white balance "
+                                       "over the warm-up frames, then frozen", lo=0.0,
+                                  hi=15000.0)
 
 
 @dataclass

@@ -378,6 +378,8 @@ class UrCell:
         self.stop_accel_mps2 = max(STOP_ACCEL_MPS2, self.envelope.max_strike_accel_mps2)
         self.camera: Camera = camera if camera is not None else RealSenseCamera(
             config.realsense, config.camera)
+        # What the set-up settled that a run's log must show (the real camera's colour lock).
+        self.notes: list[str] = list(getattr(self.camera, "notes", []))
         self.link = UrLink(LinkOptions(
             host=u.robot_host, frequency_hz=u.rtde_frequency_hz,
             connect_timeout_s=u.connect_timeout_s, command_timeout_s=u.command_timeout_s,

@@ -15,6 +15,19 @@ uint8, planar depth float32 in metres (0 = no reading), the 3x3 intrinsics, that
   Frames queued during the motion are drained first; a dropped or late frame (none within
   `frame_timeout_s`, a missing stream, a repeated frame number) is retried `retries` times,
   then the capture fails with a CellFault.
+  The colour sensor's exposure, gain and white balance are locked for the run (vision's HSV
+  ranges hold only under the ones they were calibrated under, and auto-exposure / auto white
+  balance drifting between frames turns one piece's colour into another's): a value given in
+  [realsense] (`exposure_us`, `gain`, `white_balance_k`) is set, with its auto control off,
+  before the warm-up frames; one left at its default is left to the auto control over the
+  warm-up frames, then frozen by switching the auto control off. A frozen value is not read
+  and written back: while an auto control runs, librealsense reports the last manual value,
+  not the one the auto control chose (librealsense issues #1624, #2549, #9437), and writing
+  that back would undo the settling; what is read once the auto control is off is what is in
+  effect. The values in effect are read back and kept in `colour_lock` (cell-file units) and
+  `notes` (the run logs them). An explicit value the device has no control for, or outside the
+  device's range, is a CellFault naming the key, the value and the range, raised at start
+  (before the robot connects).
 - `SimulatedCamera`: renders a pybullet world of a formation (nominal physics, settled once)
   with the simulated camera: for tests of the `ur` backend against the fake controller.
 """
@@ -22,6 +35,7 @@ uint8, planar depth float32 in metres (0 = no reading), the 3x3 intrinsics, that
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, Protocol
 
@@ -34,10 +48,41 @@ from soma_bt.cell.frame import Frame
 INSTALL_HINT = "pip install soma-bt[realsense]  (pins pyrealsense2==2.54.2.5684 for the SR305)"
 FPS = 30
 DEPTH_SIZE_PX = (640, 480)       # SR305 depth modes: 640x480 (and 640x240) only
+EXPOSURE_UNIT_US = 100.0         # a colour sensor's exposure option counts 100 us (UVC's unit)
+
+
+@dataclass(frozen=True)
+class ColourControl:
+    """One locked control of the colour sensor: its [realsense] key, the `rs.option` it sets,
+    the auto control that drives it, the key's units per device unit and the key's value that
+    means "freeze what the auto control left"."""
+
+    key: str
+    option: str
+    auto: str
+    per_unit: float
+    freeze: float
+
+
+COLOUR_CONTROLS = (
+    ColourControl("exposure_us", "exposure", "enable_auto_exposure", EXPOSURE_UNIT_US, 0.0),
+    ColourControl("gain", "gain", "enable_auto_exposure", 1.0, -1.0),
+    ColourControl("white_balance_k", "white_balance", "enable_auto_white_balance", 1.0, 0.0),
+)
+# An auto control is switched off before the warm-up frames when the value it settles is given
+# (exposure, white balance), else after them: a given gain alone does not cut the settling short.
+AUTO_SETTLES = {"enable_auto_exposure": "exposure_us",
+                "enable_auto_white_balance": "white_balance_k"}
+
+
+def _num(value: float) -> str:
+    """A value as a cell file would hold it (no exponent below 10^7)."""
+    return f"{value:.7g}"
 
 
 class Camera(Protocol):
-    """What `UrCell` needs of a camera."""
+    """What `UrCell` needs of a camera (and, optionally, `notes`: lines about its set-up the
+    run logs, as `RealSenseCamera`'s colour lock)."""
 
     def capture(self, camera_to_world: np.ndarray, time_s: float) -> Frame:
         """One RGB-D frame taken now, with the given extrinsics (raises CellFault)."""
@@ -90,8 +135,111 @@ class RealSenseCamera:
                                     [0.0, 0.0, 1.0]])
         self.size_px = (int(intr.width), int(intr.height))
         self.align = rs.align(rs.stream.color)
-        for _ in range(real.warmup_frames):
+        self.colour_lock: dict[str, float] = {}     # key -> value in effect (cell-file units)
+        self.notes: list[str] = []                  # facts of the set-up, for the run's log
+        try:
+            self._lock_colour(profile.get_device())
+        except BaseException:
+            self.close()
+            raise
+
+    # --- the colour lock --------------------------------------------------------------------
+    def _given(self, control: ColourControl) -> float | None:
+        value = float(getattr(self.real, control.key))
+        return None if value == control.freeze else value
+
+    def _colour_sensor(self, device: Any) -> Any:
+        """The device's colour sensor (`first_color_sensor`, else the sensor that streams the
+        colour stream)."""
+        try:
+            return device.first_color_sensor()
+        except RuntimeError:
+            pass
+        for sensor in device.query_sensors():
+            if any(p.stream_type() == self.rs.stream.color
+                   for p in sensor.get_stream_profiles()):
+                return sensor
+        raise CellFault("camera: the RealSense has no colour sensor")
+
+    def _device_value(self, sensor: Any, control: ColourControl, value: float) -> float:
+        """A given value in device units, on the device's steps; CellFault naming the key when
+        the device has no such control or the value is outside its range."""
+        option = getattr(self.rs.option, control.option)
+        shown = f"realsense.{control.key} = {_num(value)}"
+        if not sensor.supports(option):
+            raise CellFault(f"camera: {shown}: this RealSense's colour sensor has no "
+                            f"{control.option} control (set {control.key} = "
+                            f"{_num(control.freeze)} to leave it as it is)")
+        r = sensor.get_option_range(option)
+        device = value / control.per_unit
+        if not r.min <= device <= r.max:
+            step = f" in steps of {_num(r.step * control.per_unit)}" if r.step > 0 else ""
+            raise CellFault(f"camera: {shown}: outside this RealSense's range "
+                            f"{_num(r.min * control.per_unit)}..{_num(r.max * control.per_unit)}"
+                            f"{step}")
+        if r.step > 0:
+            device = min(r.min + round((device - r.min) / r.step) * r.step, r.max)
+        return device
+
+    def _set(self, sensor: Any, option_name: str, value: float, key: str) -> None:
+        try:
+            sensor.set_option(getattr(self.rs.option, option_name), value)
+        except RuntimeError as exc:
+            raise CellFault(f"camera: setting the colour sensor's {option_name} to {_num(value)} "
+                            f"(realsense.{key}) failed: {exc}") from exc
+
+    def _switch_off(self, sensor: Any, auto: str, values: dict[str, float]) -> None:
+        """Switch an auto control off (if the sensor has it) and set the given values it
+        drives."""
+        if sensor.supports(getattr(self.rs.option, auto)):
+            self._set(sensor, auto, 0.0, AUTO_SETTLES[auto])
+        for control in COLOUR_CONTROLS:
+            if control.auto == auto and control.key in values:
+                self._set(sensor, control.option, values[control.key], control.key)
+
+    def _lock_colour(self, device: Any) -> None:
+        """Lock exposure, gain and white balance (see the module docstring); runs the warm-up
+        frames."""
+        sensor = self._colour_sensor(device)
+        values: dict[str, float] = {}
+        problems: list[str] = []
+        for control in COLOUR_CONTROLS:        # every given value checked before any is set
+            given = self._given(control)
+            if given is None:
+                continue
+            try:
+                values[control.key] = self._device_value(sensor, control, given)
+            except CellFault as exc:
+                problems.append(str(exc).removeprefix("camera: "))
+        if problems:
+            raise CellFault("camera: " + "; ".join(problems))
+        early = [auto for auto, key in AUTO_SETTLES.items() if key in values]
+        for auto in early:
+            self._switch_off(sensor, auto, values)
+        for _ in range(self.real.warmup_frames):
             self._wait()
+        for auto in AUTO_SETTLES:
+            if auto not in early:
+                self._switch_off(sensor, auto, values)
+        told: list[str] = []
+        for control in COLOUR_CONTROLS:
+            option = getattr(self.rs.option, control.option)
+            if not sensor.supports(option):
+                told.append(f"{control.key}: no such control")
+                continue
+            try:
+                value = float(sensor.get_option(option)) * control.per_unit
+            except RuntimeError as exc:
+                raise CellFault(f"camera: reading the colour sensor's {control.option} "
+                                f"failed: {exc}") from exc
+            self.colour_lock[control.key] = value
+            how = "set" if control.key in values else "frozen"
+            told.append(f"{control.key} = {_num(value)} ({how})")
+        self.notes.append(f"camera: colour locked: {', '.join(told)}; frozen = left by its "
+                          "auto control, switched off after the "
+                          f"{self.real.warmup_frames} warm-up frames (at start when "
+                          f"{' / '.join(AUTO_SETTLES.values())} is given); to keep a value from "
+                          "run to run, put it in [realsense]")
 
     def _wait(self) -> Any | None:
         ok, frames = self.pipeline.try_wait_for_frames(self.timeout_ms)
