@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_bt.demo import load_inputs, strike_from_formation
+from soma_bt.run import BUILTIN_HSV, hsv_argument
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,7 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--formation", required=True, help="shipped name or TOML file")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
-    p.add_argument("--hsv", type=Path, help="HSV ranges file (from `soma-bt vision calibrate`)")
+    p.add_argument("--hsv", type=hsv_argument, metavar="FILE|builtin",
+                   help="HSV ranges file (from `soma-bt vision calibrate`); `builtin` (the "
+                        "default): the built-in ranges")
     p.add_argument("--scatter", type=float, metavar="SPEED",
                    help="strike the formation at SPEED m/s first (from its near side)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -61,7 +64,7 @@ def run_perceive(args: argparse.Namespace) -> int:
         frame = cell.capture()
         t0 = time.perf_counter()
         try:
-            scene = perceive(frame, cfg, hsv=args.hsv)
+            scene = perceive(frame, cfg, hsv=None if args.hsv == BUILTIN_HSV else args.hsv)
         except ValueError as err:
             print(err)
             return 2

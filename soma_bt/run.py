@@ -69,6 +69,12 @@ if TYPE_CHECKING:   # these load pybullet and rerun: imported where a run needs 
     from soma_bt.telemetry.recording import Recorder, TreeLogger
 
 BACKENDS = ("sim", "dry-run", "ur")
+BUILTIN_HSV = "builtin"     # --hsv builtin: vision's built-in colour ranges, chosen explicitly
+REAL_CAMERA_HSV = (
+    "--backend ur: the real camera needs calibrated colours: the built-in HSV ranges are the "
+    "simulator's; run `soma-bt vision calibrate --image FRAME.png -o hsv.toml` on a frame of "
+    "this camera and pass --hsv hsv.toml, or pass --hsv builtin to use the built-in ranges "
+    "anyway")
 DEFAULT_MAX_TICKS = 20000
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143
@@ -94,7 +100,8 @@ class RunOptions:
     backend: str = "sim"
     cell: Path | None = None
     params: Path | None = None
-    hsv: Path | None = None
+    hsv: Path | str | None = None    # a ranges file, BUILTIN_HSV, or None (the built-in ones;
+                                     # refused on the ur backend with the real camera)
     summary: Path | None = None
     recording: Path | None = None
     record: bool = True
@@ -132,8 +139,16 @@ class Inputs:
     hsv: dict | None = None          # vision's colour ranges by letter (None: the built-in ones)
 
 
-def prepare(options: RunOptions) -> Inputs:
-    """Validate every input; raises InputError listing each problem on its own line."""
+def hsv_argument(text: str) -> Path | str:
+    """The value of an `--hsv` option: BUILTIN_HSV for `builtin`, else a file's path (a file
+    called builtin is `./builtin`)."""
+    return BUILTIN_HSV if text == BUILTIN_HSV else Path(text)
+
+
+def prepare(options: RunOptions, own_cell: bool = False) -> Inputs:
+    """Validate every input; raises InputError listing each problem on its own line.
+    `own_cell`: the caller builds the cell (`run`'s cell_factory), so what only the backend's
+    own devices need is not asked for (the ur backend's RealSense wants calibrated colours)."""
     problems: list[str] = []
     cfg: CellConfig | None = None
     try:
@@ -198,7 +213,9 @@ def prepare(options: RunOptions) -> Inputs:
             except ParamsError as exc:
                 problems += exc.problems
     hsv: dict | None = None
-    if options.hsv is not None:
+    if options.hsv is None and options.backend == "ur" and not own_cell:
+        problems.append(REAL_CAMERA_HSV)
+    if options.hsv is not None and options.hsv != BUILTIN_HSV:
         from soma_bt.vision.segmentation import HsvFileError, load_hsv
 
         try:
@@ -463,7 +480,7 @@ def run(options: RunOptions, out: TextIO | None = None,
     from soma_bt.telemetry.recording import Recorder, TreeLogger
 
     out = out if out is not None else sys.stdout
-    inputs = prepare(options)
+    inputs = prepare(options, own_cell=cell_factory is not None)
     recording_path, summary_path = _paths(options, inputs)
     problems = output_problems(recording_path, summary_path)
     if problems:
@@ -494,7 +511,6 @@ def run(options: RunOptions, out: TextIO | None = None,
             record.backend = cell.backend
             ctx = TaskContext(cell, params=inputs.params, hsv=inputs.hsv,
                               expected=inputs.formation.letters)
-            injector = _notify_to(ctx, cell)
             tracker = StateTracker(record, cell)
             ctx.sinks.append(tracker)
             if recorder is not None:
@@ -503,6 +519,7 @@ def run(options: RunOptions, out: TextIO | None = None,
                 ctx.sinks.append(recorder)
             if options.progress:
                 ctx.sinks.append(Progress(ctx, out))
+            injector = _notify_to(ctx, cell)      # once the sinks hear: it tells the set-up
             py_trees.blackboard.Blackboard.clear()
             root = build_tree(inputs.tree_file, ctx)
             tree = py_trees.trees.BehaviourTree(root)
@@ -568,7 +585,10 @@ def run(options: RunOptions, out: TextIO | None = None,
 
 
 def _notify_to(ctx: TaskContext, cell: Cell) -> Any:
-    """Route the cell's own notes into the run's events; returns the cell's fault injector."""
+    """Route the cell's own notes into the run's events, those of its set-up (`notes`: the
+    real camera's colour lock) at once; returns the cell's fault injector."""
+    for note in getattr(cell, "notes", ()):
+        ctx.emit("action", cell.backend, note, phase="note")
     injector = getattr(cell, "injector", None)
     if injector is not None:     # injected faults show in the progress lines and the recording
         injector.notify = lambda message: ctx.emit("action", "inject", message, phase="fault")
@@ -644,8 +664,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=BACKENDS, default="sim")
     p.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
     p.add_argument("--params", type=Path, help="estimated physical parameters (TOML)")
-    p.add_argument("--hsv", type=Path, help="the pieces' colour ranges (TOML, from `soma-bt "
-                   "vision calibrate`; default: the built-in ranges)")
+    p.add_argument("--hsv", type=hsv_argument, metavar="FILE|builtin",
+                   help="the pieces' colour ranges (TOML, from `soma-bt vision calibrate`); "
+                        "`builtin`: the built-in ranges (the simulator's; the default, except "
+                        "on --backend ur, which needs a file or `builtin` said explicitly)")
     p.add_argument("--summary", type=Path, help="summary JSON (default: beside the .rrd)")
     p.add_argument("--recording", type=Path, help="the .rrd to write (default: logs/<run>.rrd)")
     p.add_argument("--no-recording", action="store_true", help="write no .rrd")

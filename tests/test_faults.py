@@ -454,7 +454,8 @@ def test_ur_run_with_bad_input_exits_2_without_connecting(tmp_path, capsys, rtde
              "inject": ["--inject", "slip@1"]}[what]
     t0 = time.monotonic()
     code = main(["run", "--backend", "ur", "--cell", str(ur_cell_file(tmp_path)), "--quiet",
-                 "--no-recording", "--summary", str(tmp_path / "s.json"), *extra])
+                 "--no-recording", "--summary", str(tmp_path / "s.json"), "--hsv", "builtin",
+                 *extra])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and words in err[0]
     assert time.monotonic() - t0 < 5.0 and not (tmp_path / "s.json").exists()

@@ -23,3 +23,10 @@ def test_perceive_after_a_strike_and_bad_input(tmp_path, capsys):
                  "--out", str(tmp_path / "x")]) == 2
     assert "max_strike_speed_mps" in capsys.readouterr().out
     assert main(["perceive", "--formation", "no-such", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_perceive_hsv_builtin_is_the_built_in_ranges(tmp_path, capsys):
+    out = tmp_path / "p"
+    assert main(["perceive", "--formation", "three-a", "--hsv", "builtin", "--out", str(out)]) == 0
+    scene = json.loads((out / "scene.json").read_text())
+    assert sorted(p["piece"] for p in scene["pieces"]) == ["L", "T", "V"]

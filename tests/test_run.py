@@ -253,6 +253,57 @@ def test_hsv_file_reaches_vision(tmp_path, capsys) -> None:
     assert not summary.exists()
 
 
+def test_the_real_camera_needs_calibrated_colours_or_builtin_said_explicitly(tmp_path,
+                                                                          capsys) -> None:
+    """On the ur backend with the RealSense, no --hsv is refused before anything connects (the
+    built-in ranges are the simulator's); `--hsv builtin` opts in; a cell built by the caller
+    (the tests' simulated camera) is not the RealSense and needs neither."""
+    from test_ur_helpers import ur_cell_file
+
+    cell_file = ur_cell_file(tmp_path)
+    summary = tmp_path / "s.json"
+    argv = ["run", "--backend", "ur", "--cell", str(cell_file), "--quiet", "--no-recording",
+            "--summary", str(summary)]
+    assert cli(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [run_module.REAL_CAMERA_HSV] and not summary.exists()
+    assert "soma-bt vision calibrate" in err[0] and "--hsv builtin" in err[0]
+    # opted in: validation passes and the run goes on to set up the camera (no pyrealsense2
+    # or no RealSense here: the cell cannot be set up, exit 1, still before the robot connects)
+    assert cli([*argv, "--hsv", "builtin"]) == 1
+    assert capsys.readouterr().err.startswith("camera: ")
+    options = RunOptions(backend="ur", cell=cell_file)
+    assert run_module.prepare(options, own_cell=True).hsv is None
+    options.hsv = run_module.BUILTIN_HSV
+    assert run_module.prepare(options).hsv is None
+    # a file called builtin is ./builtin
+    assert cli([*argv, "--hsv", "./builtin"]) == 2
+    assert capsys.readouterr().err.strip() == "builtin: cannot read: No such file or directory"
+
+
+def test_hsv_builtin_is_the_built_in_ranges(tmp_path) -> None:
+    result = run(RunOptions(tree="perceive", formation="three-a", hsv=run_module.BUILTIN_HSV,
+                            log_dir=tmp_path, progress=False, images=False))
+    assert result.context is not None and result.context.seen == {"V", "L", "T"}
+
+
+def test_the_cells_set_up_notes_reach_the_progress_lines_and_the_recording(
+        monkeypatch, tmp_path) -> None:
+    """What a cell's set-up settled (the RealSense's colour lock) is on the run's record."""
+    cell = FakeCell(THREE_CLUSTERED)
+    note = "camera: colour locked: exposure_us = 31200 (frozen), gain = 80 (frozen)"
+    cell.notes = [note]                                      # type: ignore[attr-defined]
+    install_fakes(monkeypatch, cell)
+    out = io.StringIO()
+    result = run(RunOptions(formation="three-a", log_dir=tmp_path), out=out,
+                 cell_factory=lambda inputs: cell)
+    assert result.status == "SUCCESS"
+    lines = out.getvalue().splitlines()
+    assert lines[0] == f"[tick     1 | robot    0.0 s] fake: {note}"
+    assert result.recording_path is not None
+    assert f"fake: {note}" in log_texts(result.recording_path)
+
+
 @pytest.mark.parametrize(("where", "words"), [
     ("summary under a file", "afile is not a directory"),
     ("summary is a directory", "is a directory"),

@@ -76,7 +76,7 @@ def test_run_refuses_a_bad_cell_file_before_connecting(tmp_path, capsys, body, k
         listener = None                              # busy: the exit code still tells
     t0 = time.monotonic()
     code = main(["run", "--backend", "ur", "--cell", str(path), "--no-recording", "--quiet",
-                 "--summary", str(tmp_path / "s.json")])
+                 "--summary", str(tmp_path / "s.json"), "--hsv", "builtin"])
     elapsed = time.monotonic() - t0
     err = capsys.readouterr().err
     assert code == 2 and f"{path}: {key}" in err
