@@ -78,6 +78,27 @@ def test_the_scan_move_goes_to_the_one_scan_configuration_from_a_wound_wrist() -
         fake.stop()
 
 
+def test_the_cell_keeps_the_real_cameras_colour_lock_for_the_run() -> None:
+    # (Before `rig`: it needs the standard ports.) The RealSense (on a stand-in for
+    # pyrealsense2) locks its colours when the cell is built; the cell's notes carry it to the
+    # run's log.
+    from test_ur_camera import fake_rs
+
+    from soma_bt.cell.ur.camera import RealSenseCamera
+
+    cfg = ur_config()
+    cfg.realsense.warmup_frames = 2
+    camera = RealSenseCamera(cfg.realsense, cfg.camera, rs=fake_rs([]))
+    fake = start_fake()
+    cell = UrCell(cfg, camera=camera)
+    try:
+        assert len(cell.notes) == 1 and cell.notes == camera.notes
+        assert cell.notes[0].startswith("camera: colour locked: exposure_us = ")
+    finally:
+        cell.close()
+        fake.stop()
+
+
 @pytest.fixture(scope="module")
 def rig():
     fake = start_fake()
