@@ -7,8 +7,12 @@ Running on the real cell:
 2. On the robot: remote control enabled (PolyScope 5.6+), no other program using the RTDE
    input registers, the Robotiq URCap installed (or `gripper = "tool_io"`), the RealSense on
    USB 3 (`pip install soma-bt[realsense]`).
-3. `soma-bt run --backend ur --cell cell.toml --tree hybrid`. The file is validated before
-   anything connects (exit 2 with one line per problem).
+3. Lock the RealSense's colours (`[realsense] exposure_us`, `gain`, `white_balance_k`; by
+   default the auto controls settle over the warm-up frames and are frozen) and calibrate
+   them under that lock (`soma-bt vision calibrate`).
+4. `soma-bt run --backend ur --cell cell.toml --tree hybrid --hsv hsv.toml` (`--hsv builtin`:
+   the simulator's ranges, said explicitly; no `--hsv` is refused). The inputs are validated
+   before anything connects (exit 2 with one line per problem).
 
 Safety limits ([safety]; every motion is checked before anything is sent): `tcp_min_m` /
 `tcp_max_m` the box every TCP waypoint must lie in; `max_speed_mps` / `max_accel_mps2` the
