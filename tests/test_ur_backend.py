@@ -82,7 +82,7 @@ def test_the_cell_keeps_the_real_cameras_colour_lock_for_the_run() -> None:
     # (Before `rig`: it needs the standard ports.) The RealSense (on a stand-in for
     # pyrealsense2) locks its colours when the cell is built; the cell's notes carry it to the
     # run's log.
-    from test_ur_camera import fake_rs
+    from test_realsense_fakes import fake_rs
 
     from soma_bt.cell.ur.camera import RealSenseCamera
 

@@ -8,173 +8,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from test_realsense_fakes import DEPTH_SCALE, SETTLED, FakeFrame, FakeFrameSet, H, W, fake_rs
 
 from soma_bt.cell.base import CellFault
 from soma_bt.cell.config import CameraConfig, RealCameraConfig
 from soma_bt.cell.ur.camera import RealSenseCamera, import_realsense
-
-W, H = 64, 48
-DEPTH_SCALE = 0.000125          # SR305: 1/8 mm per unit
-
-
-class _Frame:
-    def __init__(self, data: np.ndarray, number: int) -> None:
-        self.data, self.number = data, number
-
-    def get_data(self) -> np.ndarray:
-        return self.data
-
-    def get_frame_number(self) -> int:
-        return self.number
-
-
-class _FrameSet:
-    def __init__(self, number: int, depth: bool = True) -> None:
-        raw = np.full((H, W), 4000, np.uint16)
-        raw[0, 0] = 0                                    # no reading
-        rgb = np.zeros((H, W, 3), np.uint8)
-        rgb[..., 0] = 200
-        self.depth = _Frame(raw, number) if depth else None
-        self.color = _Frame(rgb, number)
-        self.aligned = False
-
-
-# The SR300-family colour sensor's options (min, max, step): exposure in 100 us units.
-RANGES = {"exposure": (39.0, 10000.0, 1.0), "gain": (0.0, 128.0, 1.0),
-          "white_balance": (2800.0, 6500.0, 10.0), "enable_auto_exposure": (0.0, 1.0, 1.0),
-          "enable_auto_white_balance": (0.0, 1.0, 1.0)}
-AUTO_OF = {"exposure": "enable_auto_exposure", "gain": "enable_auto_exposure",
-           "white_balance": "enable_auto_white_balance"}
-STALE = {"exposure": 156.0, "gain": 64.0, "white_balance": 4600.0}     # the last manual values
-SETTLED = {"exposure": 312.0, "gain": 80.0, "white_balance": 3900.0}   # what the auto controls
-                                                                       # settle on
-
-
-class _ColourSensor:
-    """A colour sensor's options as librealsense shows them: while an auto control runs, the
-    value it drives moves towards what it settles on (one step per frame) but reads back as
-    the last manual value; switched off, the sensor keeps the value the auto control left,
-    and that is what reads back. Setting a driven value while its auto control runs, or a
-    value out of range, fails as the device does."""
-
-    def __init__(self, pipeline: _Pipeline, missing: tuple[str, ...] = ()) -> None:
-        self.pipeline = pipeline
-        self.ranges = {k: v for k, v in RANGES.items() if k not in missing}
-        self.manual = dict(STALE)
-        self.effect = dict(STALE)                 # what the image is taken with
-        self.auto = {"enable_auto_exposure": 1.0, "enable_auto_white_balance": 1.0}
-        self.sets: list[tuple[str, float, int]] = []      # (option, value, frames waited)
-        pipeline.on_frame.append(self.frame)
-
-    def frame(self) -> None:
-        for option, auto in AUTO_OF.items():
-            if self.auto[auto]:
-                self.effect[option] += (SETTLED[option] - self.effect[option]) / 2
-
-    def supports(self, option: str) -> bool:
-        return option in self.ranges
-
-    def get_option_range(self, option: str) -> SimpleNamespace:
-        lo, hi, step = self.ranges[option]
-        return SimpleNamespace(min=lo, max=hi, step=step, default=lo)
-
-    def get_option(self, option: str) -> float:
-        if option not in self.ranges:
-            raise RuntimeError(f"object doesn't support option #{option}")
-        return self.auto[option] if option in self.auto else self.manual[option]
-
-    def set_option(self, option: str, value: float) -> None:
-        lo, hi, _ = self.ranges[option]
-        if not lo <= value <= hi:
-            raise RuntimeError(f"out of range value for argument \"value\" ({value})")
-        if option in self.auto:
-            if self.auto[option] and not value:              # off: keep what auto left
-                for driven, auto in AUTO_OF.items():
-                    if auto == option:
-                        self.manual[driven] = self.effect[driven] = float(
-                            round(self.effect[driven]))
-            self.auto[option] = float(value)
-        elif self.auto[AUTO_OF[option]]:
-            raise RuntimeError(f"{option} is driven by its auto control")
-        else:
-            self.manual[option] = self.effect[option] = float(value)
-        self.sets.append((option, float(value), self.pipeline.waits))
-
-
-class _Pipeline:
-    def __init__(self, script: list, missing: tuple[str, ...] = (),
-                 first_color_sensor: bool = True) -> None:
-        self.script = script            # per try_wait call: a _FrameSet, or None (dropped)
-        self.config = None
-        self.stopped = False
-        self.waits = 0
-        self.on_frame: list = []
-        self.colour = _ColourSensor(self, missing)
-        self.first_color_sensor = first_color_sensor
-
-    def start(self, config):
-        self.config = config
-        intr = SimpleNamespace(fx=380.0, fy=381.0, ppx=31.5, ppy=23.2, width=W, height=H)
-        stream = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(
-            get_intrinsics=lambda: intr))
-        depth = SimpleNamespace(get_depth_scale=lambda: DEPTH_SCALE,
-                                get_stream_profiles=lambda: [SimpleNamespace(
-                                    stream_type=lambda: "depth")])
-        self.colour.get_stream_profiles = lambda: [SimpleNamespace(stream_type=lambda: "color")]
-
-        def first_color_sensor():
-            if not self.first_color_sensor:
-                raise RuntimeError("Could not find requested sensor type!")
-            return self.colour
-
-        return SimpleNamespace(get_device=lambda: SimpleNamespace(
-            first_depth_sensor=lambda: depth, first_color_sensor=first_color_sensor,
-            query_sensors=lambda: [depth, self.colour]), get_stream=lambda which: stream)
-
-    def try_wait_for_frames(self, timeout_ms: int):
-        self.waits += 1
-        for tell in self.on_frame:
-            tell()
-        item = self.script.pop(0) if self.script else None
-        return (item is not None), item
-
-    def poll_for_frames(self):
-        return None
-
-    def stop(self) -> None:
-        self.stopped = True
-
-
-class _Config:
-    def __init__(self) -> None:
-        self.device, self.streams = None, []
-
-    def enable_device(self, serial: str) -> None:
-        self.device = serial
-
-    def enable_stream(self, *args) -> None:
-        self.streams.append(args)
-
-
-class _Align:
-    def __init__(self, to) -> None:
-        self.to = to
-
-    def process(self, frames: _FrameSet):
-        frames.aligned = True
-        return SimpleNamespace(get_depth_frame=lambda: frames.depth,
-                               get_color_frame=lambda: frames.color)
-
-
-def fake_rs(script: list, missing: tuple[str, ...] = (),
-            first_color_sensor: bool = True) -> SimpleNamespace:
-    """A stand-in for pyrealsense2; `missing`: colour sensor options the device has not."""
-    pipeline = _Pipeline(script, missing, first_color_sensor)
-    return SimpleNamespace(
-        stream=SimpleNamespace(depth="depth", color="color"),
-        format=SimpleNamespace(z16="z16", rgb8="rgb8"),
-        option=SimpleNamespace(**{name: name for name in RANGES}),
-        pipeline=lambda: pipeline, config=_Config, align=_Align, the_pipeline=pipeline)
 
 
 def camera(script: list, missing: tuple[str, ...] = (),
@@ -187,7 +25,7 @@ def camera(script: list, missing: tuple[str, ...] = (),
 
 
 def test_frames_are_aligned_scaled_and_carry_the_device_intrinsics():
-    cam, rs = camera([_FrameSet(1), _FrameSet(2), _FrameSet(3)])
+    cam, rs = camera([FakeFrameSet(1), FakeFrameSet(2), FakeFrameSet(3)])
     pipe = rs.the_pipeline
     assert pipe.config.device == "123456"
     assert ("depth", 640, 480, "z16", 30) in pipe.config.streams      # the SR305's depth mode
@@ -230,20 +68,21 @@ def test_a_refused_stream_mode_is_a_clear_fault_at_start():
 
 
 def test_a_frame_of_the_wrong_size_is_retried_not_a_crash():
-    small = _FrameSet(3)
-    small.depth = _Frame(np.zeros((H // 2, W // 2), np.uint16), 3)      # not aligned
-    cam, _ = camera([_FrameSet(1), _FrameSet(2), small, _FrameSet(4)])
+    small = FakeFrameSet(3)
+    small.depth = FakeFrame(np.zeros((H // 2, W // 2), np.uint16), 3)      # not aligned
+    cam, _ = camera([FakeFrameSet(1), FakeFrameSet(2), small, FakeFrameSet(4)])
     assert cam.capture(np.eye(4), 0.0).depth_m.shape == (H, W)
-    cam, _ = camera([_FrameSet(1), _FrameSet(2), small, None, None])
+    cam, _ = camera([FakeFrameSet(1), FakeFrameSet(2), small, None, None])
     with pytest.raises(CellFault, match="depth 24x32"):
         cam.capture(np.eye(4), 0.0)
 
 
 def test_dropped_and_repeated_frames_are_retried_then_fail_clearly():
-    warm = [_FrameSet(1), _FrameSet(2)]
-    cam, _ = camera(warm + [None, _FrameSet(3, depth=False), _FrameSet(4)])
+    warm = [FakeFrameSet(1), FakeFrameSet(2)]
+    cam, _ = camera(warm + [None, FakeFrameSet(3, depth=False), FakeFrameSet(4)])
     assert cam.capture(np.eye(4), 0.0).depth_m.shape == (H, W)   # third attempt succeeds
-    cam, _ = camera([_FrameSet(1), _FrameSet(2), _FrameSet(7), _FrameSet(7), None, None])
+    cam, _ = camera([FakeFrameSet(1), FakeFrameSet(2), FakeFrameSet(7), FakeFrameSet(7), None,
+                     None])
     cam.capture(np.eye(4), 0.0)
     with pytest.raises(CellFault) as err:
         cam.capture(np.eye(4), 0.0)
