@@ -45,6 +45,7 @@ def run_perceive(args: argparse.Namespace) -> int:
     cfg, formation = inputs
     import cv2
 
+    from soma_bt.cell.frame import write_frame_pngs
     from soma_bt.cell.safety import SafetyError
     from soma_bt.cell.sim.cell import SimCell
     from soma_bt.vision.scene import perceive
@@ -73,9 +74,7 @@ def run_perceive(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         (out / "scene.json").write_text(json.dumps(scene.to_json(), indent=1))
         (out / "truth.json").write_text(json.dumps({"blocks": cell.true_blocks()}, indent=1))
-        cv2.imwrite(str(out / "rgb.png"), frame.rgb[:, :, ::-1])
-        cv2.imwrite(str(out / "depth.png"),
-                    np.clip(frame.depth_m * 1000, 0, 65535).astype(np.uint16))
+        write_frame_pngs(frame, out / "rgb.png", out / "depth.png")
         for name, image in scene.overlays().items():
             cv2.imwrite(str(out / f"{name}.png"), image)
         print(f"{len(scene.pieces)} pieces seen in {elapsed_ms:.0f} ms; clusters: "

@@ -1,10 +1,11 @@
-"""`Frame.defect`: what makes a camera frame unusable for vision."""
+"""`Frame.defect`: what makes a camera frame unusable for vision; a frame written as PNGs."""
 
+import cv2
 import numpy as np
 import pytest
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.frame import MIN_DEPTH_COVERAGE, Frame
+from soma_bt.cell.frame import MIN_DEPTH_COVERAGE, Frame, depth_to_mm, write_frame_pngs
 
 
 def frame(depth: np.ndarray | None = None, **kw) -> Frame:
@@ -41,3 +42,25 @@ def test_holes_in_the_depth_are_no_defect_above_the_minimum_coverage() -> None:
 ])
 def test_malformed_frames_say_what_is_wrong(kw: dict, words: str) -> None:
     assert words in frame(**kw).defect()
+
+
+def test_depth_in_millimetres_rounds_and_keeps_no_reading_at_zero() -> None:
+    depth = np.array([[0.4996, 0.5004, 0.0, np.nan], [-0.1, np.inf, 0.0004, 70.0]], np.float32)
+    assert depth_to_mm(depth).tolist() == [[500, 500, 0, 0], [0, 0, 0, 65535]]
+    assert depth_to_mm(depth).dtype == np.uint16
+
+
+def test_a_frame_written_as_pngs_reads_back_as_it_was(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 10, 3), dtype=np.uint8)
+    depth = rng.uniform(0.1, 3.0, (6, 10)).astype(np.float32)
+    depth[0, :3] = 0.0
+    f = frame(depth, rgb=rgb)
+    write_frame_pngs(f, tmp_path / "rgb.png", tmp_path / "depth.png")
+    back = cv2.cvtColor(cv2.imread(str(tmp_path / "rgb.png"), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(back, rgb)
+    mm = cv2.imread(str(tmp_path / "depth.png"), cv2.IMREAD_UNCHANGED)
+    assert mm.dtype == np.uint16 and np.array_equal(mm, depth_to_mm(depth))
+    assert np.all(mm[0, :3] == 0) and np.abs(mm / 1000.0 - depth)[1:].max() <= 0.0005
+    with pytest.raises(OSError):
+        write_frame_pngs(f, tmp_path / "missing" / "rgb.png")

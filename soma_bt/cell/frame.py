@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+DEPTH_PNG_MAX_MM = 65535        # a 16-bit depth PNG holds millimetres up to this
 
 # Least share of pixels with a depth reading for a frame to be used: a depth stream that
 # delivers (almost) nothing, all zeros or NaN, is a camera fault, not an empty table.
@@ -71,3 +74,31 @@ class Frame:
         y = (uv[:, 1] - k[1, 2]) / k[1, 1] * z
         cam = np.stack([x, y, z], axis=1)
         return cam @ self.camera_to_world[:3, :3].T + self.camera_to_world[:3, 3]
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Planar depth as a depth PNG holds it: uint16 millimetres, rounded to the nearest, 0 = no
+    reading (0, negative or not finite), clipped at `DEPTH_PNG_MAX_MM`."""
+    depth = np.asarray(depth_m, np.float64)
+    mm = np.where(np.isfinite(depth) & (depth > 0), np.rint(depth * 1000.0), 0.0)
+    return np.clip(mm, 0, DEPTH_PNG_MAX_MM).astype(np.uint16)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: OpenCV cannot encode a {image.shape} {image.dtype} PNG")
+    Path(path).write_bytes(data.tobytes())
+
+
+def write_frame_pngs(frame: Frame, rgb_path: str | Path,
+                     depth_path: str | Path | None = None) -> None:
+    """Write a frame's colour image as an 8-bit RGB PNG (what `soma-bt vision calibrate
+    --image` reads) and, with `depth_path`, its depth as a 16-bit PNG in millimetres
+    (`depth_to_mm`). The files are PNG whatever their names; raises OSError when one cannot be
+    written."""
+    _write_png(Path(rgb_path), np.ascontiguousarray(np.asarray(frame.rgb)[:, :, ::-1]))
+    if depth_path is not None:
+        _write_png(Path(depth_path), depth_to_mm(frame.depth_m))
