@@ -1,17 +1,20 @@
 """Vision segmentation: HSV ranges, masks against the renderer's truth, calibration, HSV files,
-and the `vision calibrate` command."""
+and the `vision calibrate` and `vision capture` commands."""
 
 import argparse
+import sys
+import tomllib
 
 import cv2
 import numpy as np
 import pytest
+from test_realsense_fakes import SETTLED, FakeFrameSet, H, W, fake_rs
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
-from soma_bt.soma.pieces import LETTERS, rest_poses
+from soma_bt.soma.pieces import LETTERS, PIECES, rest_poses
 from soma_bt.vision import cli as vision_cli
 from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.evaluate import resting_origin, scan_camera
@@ -121,10 +124,14 @@ def test_hsv_file_round_trip_and_errors(tmp_path):
         load_hsv(tmp_path / "missing.toml")
 
 
-def _run(argv: list[str]) -> int:
+def _parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
     vision_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def _run(argv: list[str]) -> int:
+    args = _parse(argv)
     return args.func(args)
 
 
@@ -154,3 +161,134 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
         assert message in err and err.count("\n") == 1
     assert _run(["vision", "calibrate", "--image", str(grey), "-o",
                  str(tmp_path / "no" / "o.toml")]) == 2
+
+
+# --- vision capture, on the stand-in for pyrealsense2 (a W x H colour stream) ---------------
+CAPTURE_CELL = f"""[camera]
+width_px = {W}
+height_px = {H}
+fx_px = {474.4 * W / 640}
+fy_px = {471.1 * H / 480}
+cx_px = {(W - 1) / 2}
+cy_px = {(H - 1) / 2}
+
+[realsense]
+warmup_frames = 20
+frame_timeout_s = 0.5
+retries = 1
+"""
+
+
+def _pieces_image() -> np.ndarray:
+    """The seven piece colours as patches on the grey table, under a warm colour cast (a white
+    balance the built-in ranges were not made for: P's patch is outside its range)."""
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[:] = CFG.table.colour_rgb
+    for i, letter in enumerate(LETTERS):
+        rgb[16:32, 1 + 9 * i:9 + 9 * i] = PIECES[letter].colour_rgb
+    cast = np.array([1.3, 1.0, 0.7])
+    return np.clip(rgb * cast, 0, 255).astype(np.uint8)
+
+
+def _patch_hsv(image: np.ndarray, i: int) -> np.ndarray:
+    patch = np.ascontiguousarray(image[16:32, 1 + 9 * i:9 + 9 * i])
+    return cv2.cvtColor(patch, cv2.COLOR_RGB2HSV).reshape(-1, 3)
+
+
+def _capture(argv: list[str], rs) -> int:
+    return vision_cli.run_capture(_parse(["vision", "capture", *argv]), rs=rs)
+
+
+def test_capture_writes_the_frame_calibrate_learns_from(tmp_path, capsys):
+    cell = tmp_path / "cell.toml"
+    cell.write_text(CAPTURE_CELL)
+    image = _pieces_image()
+    rs = fake_rs([None] * 20 + [FakeFrameSet(21, rgb=image)])       # the warm-up, one frame
+    frame, depth = tmp_path / "frame.png", tmp_path / "depth.png"
+    assert _capture(["--cell", str(cell), "-o", str(frame), "--depth", str(depth)], rs) == 0
+    pipe = rs.the_pipeline
+    assert ("color", W, H, "rgb8", 30) in pipe.config.streams and pipe.stopped
+    back = cv2.imread(str(frame), cv2.IMREAD_COLOR)
+    assert np.array_equal(cv2.cvtColor(back, cv2.COLOR_BGR2RGB), image)
+    mm = cv2.imread(str(depth), cv2.IMREAD_UNCHANGED)
+    assert mm.dtype == np.uint16 and mm.shape == (H, W)
+    assert mm[0, 0] == 0 and np.all(mm.reshape(-1)[1:] == 500)     # 4000 x 1/8 mm, no reading
+    out = capsys.readouterr().out
+    assert "camera: colour locked: exposure_us = 31200 (frozen)" in out
+    assert f"wrote {frame} ({W}x{H} RGB)" in out and f"then: soma-bt vision calibrate --image " \
+        f"{frame}" in out
+    # The frozen values, printed as [realsense] lines: put into the cell file, the camera sets
+    # them at start (no auto control left to drift) and says the file gives them.
+    block = out[out.rindex("[realsense]\n"):out.index("then:")]
+    keep = tomllib.loads(block)["realsense"]
+    assert keep == {"exposure_us": SETTLED["exposure"] * 100, "gain": SETTLED["gain"],
+                    "white_balance_k": SETTLED["white_balance"]}
+    cell.write_text(CAPTURE_CELL + "".join(f"{k} = {v}\n" for k, v in keep.items()))
+    rs = fake_rs([None] * 20 + [FakeFrameSet(21, rgb=image)])
+    assert _capture(["--cell", str(cell), "-o", str(frame)], rs) == 0
+    assert all(waited == 0 for _, _, waited in rs.the_pipeline.colour.sets)
+    assert "exposure_us = 31200 (set), gain = 80 (set), white_balance_k = 3900 (set)" in \
+        capsys.readouterr().out
+    # The frame is what `vision calibrate` learns from: under the cast, each patch in its range
+    # (P's is not in the built-in one).
+    assert not default_hsv_ranges()["P"].contains(_patch_hsv(image, LETTERS.index("P"))).any()
+    hsv = tmp_path / "hsv.toml"
+    assert _run(["vision", "calibrate", "--image", str(frame), "-o", str(hsv)]) == 0
+    learned = load_hsv(hsv)
+    for i, letter in enumerate(LETTERS):
+        assert learned[letter].contains(_patch_hsv(image, i)).all(), letter
+
+
+def test_capture_bad_input_exits_2_before_the_camera_opens(tmp_path, capsys):
+    cell = tmp_path / "cell.toml"
+    cell.write_text(CAPTURE_CELL)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[realsense]\nretries = 99\nwarmup = 3\n")
+    frame = str(tmp_path / "frame.png")
+    cases = [(["--cell", str(tmp_path / "none.toml"), "-o", frame], "cannot read"),
+             (["--cell", str(bad), "-o", frame], "realsense.retries: must be <= 20, got 99 (and "
+                                                 "1 more: `soma-bt cell check"),
+             (["--cell", str(cell), "-o", str(tmp_path / "no" / "f.png")],
+              "output folder " + str(tmp_path / "no") + " does not exist"),
+             (["--cell", str(cell), "-o", str(tmp_path)], "is a directory"),
+             (["--cell", str(cell), "-o", str(tmp_path / "f.jpg")], "name it .png"),
+             (["--cell", str(cell), "-o", frame, "--depth", str(tmp_path / "no" / "d.png")],
+              "--depth"),
+             (["--cell", str(cell), "-o", frame, "--depth", frame], "the same file as -o")]
+    for argv, words in cases:
+        rs = fake_rs([])
+        assert _capture(argv, rs) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("soma-bt vision capture: error: ") and words in err, err
+        assert err.count("\n") == 1
+        assert rs.the_pipeline.config is None                    # the camera was not opened
+    assert not (tmp_path / "frame.png").exists()
+
+
+def test_capture_without_pyrealsense2_exits_1_saying_how_to_install(tmp_path, capsys,
+                                                                    monkeypatch):
+    cell = tmp_path / "cell.toml"
+    cell.write_text(CAPTURE_CELL)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)
+    assert _capture(["--cell", str(cell), "-o", str(tmp_path / "f.png")], None) == 1
+    err = capsys.readouterr().err
+    assert "pyrealsense2 is not installed: pip install soma-bt[realsense]" in err
+    assert err.count("\n") == 1 and not (tmp_path / "f.png").exists()
+
+
+def test_a_camera_fault_exits_1_and_the_camera_is_closed(tmp_path, capsys):
+    cell = tmp_path / "cell.toml"
+    cell.write_text(CAPTURE_CELL)
+    out = str(tmp_path / "f.png")
+    rs = fake_rs([])                                    # no frame ever arrives
+    assert _capture(["--cell", str(cell), "-o", out], rs) == 1
+    captured = capsys.readouterr()
+    assert "camera: colour locked:" in captured.out
+    assert "soma-bt vision capture: error: camera: no usable frame after 2 attempts" in \
+        captured.err
+    assert rs.the_pipeline.stopped and not (tmp_path / "f.png").exists()
+    cell.write_text(CAPTURE_CELL + "gain = 200\n")      # the lock refused at start
+    rs = fake_rs([])
+    assert _capture(["--cell", str(cell), "-o", out], rs) == 1
+    assert "realsense.gain = 200: outside this RealSense's range" in capsys.readouterr().err
+    assert rs.the_pipeline.stopped

@@ -1,27 +1,49 @@
-"""The `vision` command: learn HSV colour ranges from an image of known pieces."""
+"""The `vision` command: take a frame with the real cell's camera (`capture`) and learn HSV
+colour ranges from an image of known pieces (`calibrate`)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import cv2
+import numpy as np
 
 from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.segmentation import calibrate_hsv, default_hsv_ranges, save_hsv
 
 EXIT_OK = 0
+EXIT_CAMERA = 1          # the camera could not be opened, locked or deliver a frame
 EXIT_BAD_INPUT = 2
 
 
 def register(subparsers: Any) -> None:
     """Add the `vision` command and its sub-commands to an argparse subparsers object."""
     parser = subparsers.add_parser(
-        "vision", help="vision tools (HSV calibration)",
+        "vision", help="vision tools (a real camera frame, HSV calibration)",
         description="Vision tools for the Soma-piece camera pipeline.")
     commands = parser.add_subparsers(dest="vision_command", metavar="COMMAND", required=True)
+    capture = commands.add_parser(
+        "capture", help="take one RealSense frame to calibrate from (the robot is not moved)",
+        description="Open the real cell's RealSense exactly as `soma-bt run --backend ur` "
+                    "does ([realsense] and [camera] of the cell file: the same stream modes "
+                    "and the same colour lock of exposure, gain and white balance), take one "
+                    "frame and write its colour image (and, with --depth, its depth). The "
+                    "robot is not connected to or moved: jog the arm to the scan pose first "
+                    "(the TCP pose [scan] in the cell file), with the pieces under the camera. "
+                    "Prints the colour lock in effect; put those values into [realsense] so "
+                    "that a run locks the same ones, then calibrate with `soma-bt vision "
+                    "calibrate --image FRAME.png`.")
+    capture.add_argument("--cell", required=True, metavar="cell.toml",
+                         help="the real cell's file, as the run takes it")
+    capture.add_argument("-o", "--output", required=True, metavar="FRAME.png",
+                         help="colour image to write (8-bit RGB PNG)")
+    capture.add_argument("--depth", metavar="DEPTH.png",
+                         help="also write the depth: 16-bit PNG, millimetres, 0 = no reading")
+    capture.set_defaults(func=run_capture)
     calib = commands.add_parser(
         "calibrate", help="learn HSV ranges from an image of known pieces",
         description="Cluster the saturated pixels of an RGB image by hue, match the clusters "
@@ -35,9 +57,84 @@ def register(subparsers: Any) -> None:
     calib.set_defaults(func=run_calibrate)
 
 
-def _fail(message: str) -> int:
-    print(f"soma-bt vision calibrate: error: {message}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+def _fail(message: str, command: str = "calibrate", code: int = EXIT_BAD_INPUT) -> int:
+    print(f"soma-bt vision {command}: error: {message}", file=sys.stderr)
+    return code
+
+
+def _png_output_problem(option: str, path: Path) -> str | None:
+    """Why a PNG cannot be written at `path` (named by its option), or None."""
+    if path.is_dir():
+        return f"{option} {path}: is a directory"
+    if not path.parent.is_dir():
+        return f"{option} {path}: output folder {path.parent} does not exist"
+    if path.suffix.lower() != ".png":
+        return f"{option} {path}: the file is written as PNG: name it .png"
+    return None
+
+
+def run_capture(args: argparse.Namespace, rs: ModuleType | Any | None = None) -> int:
+    """Take one frame with the RealSense as a run opens it (the colour lock applies) and write
+    it; returns 0, 2 on bad input, 1 when the camera cannot be opened, locked or deliver a
+    frame (one line each). The robot is not touched, so the camera-to-world pose is unknown:
+    the frame is taken with the identity, which the images do not carry. `rs`: a stand-in for
+    pyrealsense2 (tests); None imports it."""
+    from soma_bt.cell.base import CellFault
+    from soma_bt.cell.config import CellConfigError, load_cell_config
+    from soma_bt.cell.frame import write_frame_pngs
+    from soma_bt.cell.ur.camera import COLOUR_CONTROLS, RealSenseCamera, cell_number
+
+    try:
+        cfg = load_cell_config(args.cell)
+    except CellConfigError as exc:
+        more = len(exc.problems) - 1
+        return _fail(str(exc.problems[0]) + (f" (and {more} more: `soma-bt cell check "
+                                              f"{args.cell}` lists them)" if more else ""),
+                     "capture")
+    out = Path(args.output)
+    depth = None if args.depth is None else Path(args.depth)
+    for option, path in (("-o", out), ("--depth", depth)):
+        problem = None if path is None else _png_output_problem(option, path)
+        if problem:
+            return _fail(problem, "capture")
+    if depth is not None and depth.resolve() == out.resolve():
+        return _fail(f"--depth {depth}: the same file as -o", "capture")
+    try:
+        camera = RealSenseCamera(cfg.realsense, cfg.camera, rs=rs)
+    except CellFault as exc:
+        return _fail(str(exc), "capture", EXIT_CAMERA)
+    try:
+        for note in camera.notes:
+            print(note)
+        frame = camera.capture(np.eye(4), 0.0)
+    except CellFault as exc:
+        return _fail(str(exc), "capture", EXIT_CAMERA)
+    except RuntimeError as exc:          # librealsense's errors (a device gone mid-capture)
+        return _fail(f"camera: {exc}", "capture", EXIT_CAMERA)
+    finally:
+        camera.close()
+    try:
+        write_frame_pngs(frame, out, depth)
+    except OSError as exc:
+        return _fail(f"{exc.filename or out}: cannot write: {exc.strerror}", "capture")
+    width, height = frame.size
+    print(f"wrote {out} ({width}x{height} RGB)")
+    if depth is not None:
+        readings = float(np.count_nonzero(frame.depth_m > 0)) / frame.depth_m.size
+        print(f"wrote {depth} (16-bit PNG, millimetres, 0 = no reading; readings at "
+              f"{readings:.0%} of the pixels)")
+    given = {c.key for c in COLOUR_CONTROLS if getattr(cfg.realsense, c.key) != c.freeze}
+    if set(camera.colour_lock) <= given:
+        print(f"[realsense] of {args.cell} gives these values: a run locks the same ones")
+    else:
+        print(f"to keep these values (a run would freeze what its auto controls settle on "
+              f"under that run's light), put them in [realsense] of {args.cell}:")
+        print("[realsense]")
+        for key, value in camera.colour_lock.items():
+            print(f"{key} = {cell_number(value)}")
+    print(f"then: soma-bt vision calibrate --image {out} --letters LETTERS -o hsv.toml "
+          "(LETTERS: the pieces in the frame; default all seven)")
+    return EXIT_OK
 
 
 def run_calibrate(args: argparse.Namespace) -> int:

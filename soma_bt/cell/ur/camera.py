@@ -75,7 +75,7 @@ AUTO_SETTLES = {"enable_auto_exposure": "exposure_us",
                 "enable_auto_white_balance": "white_balance_k"}
 
 
-def _num(value: float) -> str:
+def cell_number(value: float) -> str:
     """A value as a cell file would hold it (no exponent below 10^7)."""
     return f"{value:.7g}"
 
@@ -165,18 +165,17 @@ class RealSenseCamera:
         """A given value in device units, on the device's steps; CellFault naming the key when
         the device has no such control or the value is outside its range."""
         option = getattr(self.rs.option, control.option)
-        shown = f"realsense.{control.key} = {_num(value)}"
+        shown = f"realsense.{control.key} = {cell_number(value)}"
         if not sensor.supports(option):
             raise CellFault(f"camera: {shown}: this RealSense's colour sensor has no "
                             f"{control.option} control (set {control.key} = "
-                            f"{_num(control.freeze)} to leave it as it is)")
+                            f"{cell_number(control.freeze)} to leave it as it is)")
         r = sensor.get_option_range(option)
         device = value / control.per_unit
         if not r.min <= device <= r.max:
-            step = f" in steps of {_num(r.step * control.per_unit)}" if r.step > 0 else ""
-            raise CellFault(f"camera: {shown}: outside this RealSense's range "
-                            f"{_num(r.min * control.per_unit)}..{_num(r.max * control.per_unit)}"
-                            f"{step}")
+            step = f" in steps of {cell_number(r.step * control.per_unit)}" if r.step > 0 else ""
+            lo, hi = (cell_number(v * control.per_unit) for v in (r.min, r.max))
+            raise CellFault(f"camera: {shown}: outside this RealSense's range {lo}..{hi}{step}")
         if r.step > 0:
             device = min(r.min + round((device - r.min) / r.step) * r.step, r.max)
         return device
@@ -185,8 +184,8 @@ class RealSenseCamera:
         try:
             sensor.set_option(getattr(self.rs.option, option_name), value)
         except RuntimeError as exc:
-            raise CellFault(f"camera: setting the colour sensor's {option_name} to {_num(value)} "
-                            f"(realsense.{key}) failed: {exc}") from exc
+            raise CellFault(f"camera: setting the colour sensor's {option_name} to "
+                            f"{cell_number(value)} (realsense.{key}) failed: {exc}") from exc
 
     def _switch_off(self, sensor: Any, auto: str, values: dict[str, float]) -> None:
         """Switch an auto control off (if the sensor has it) and set the given values it
@@ -234,7 +233,7 @@ class RealSenseCamera:
                                 f"failed: {exc}") from exc
             self.colour_lock[control.key] = value
             how = "set" if control.key in values else "frozen"
-            told.append(f"{control.key} = {_num(value)} ({how})")
+            told.append(f"{control.key} = {cell_number(value)} ({how})")
         self.notes.append(f"camera: colour locked: {', '.join(told)}; frozen = left by its "
                           "auto control, switched off after the "
                           f"{self.real.warmup_frames} warm-up frames (at start when "
