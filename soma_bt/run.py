@@ -72,8 +72,9 @@ BACKENDS = ("sim", "dry-run", "ur")
 BUILTIN_HSV = "builtin"     # --hsv builtin: vision's built-in colour ranges, chosen explicitly
 REAL_CAMERA_HSV = (
     "--backend ur: the real camera needs calibrated colours: the built-in HSV ranges are the "
-    "simulator's; run `soma-bt vision calibrate --image FRAME.png -o hsv.toml` on a frame of "
-    "this camera and pass --hsv hsv.toml, or pass --hsv builtin to use the built-in ranges "
+    "simulator's; take a frame with `soma-bt vision capture --cell CELL -o frame.png` (the "
+    "camera locked as a run locks it), run `soma-bt vision calibrate --image frame.png -o "
+    "hsv.toml` and pass --hsv hsv.toml, or pass --hsv builtin to use the built-in ranges "
     "anyway")
 DEFAULT_MAX_TICKS = 20000
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2

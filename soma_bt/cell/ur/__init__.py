@@ -9,7 +9,9 @@ Running on the real cell:
    USB 3 (`pip install soma-bt[realsense]`).
 3. Lock the RealSense's colours (`[realsense] exposure_us`, `gain`, `white_balance_k`; by
    default the auto controls settle over the warm-up frames and are frozen) and calibrate
-   them under that lock (`soma-bt vision calibrate`).
+   them under that lock: with the arm jogged to the scan pose, `soma-bt vision capture --cell
+   cell.toml -o frame.png` takes a frame locked as a run locks it (and prints the values to
+   keep in [realsense]); then `soma-bt vision calibrate --image frame.png -o hsv.toml`.
 4. `soma-bt run --backend ur --cell cell.toml --tree hybrid --hsv hsv.toml` (`--hsv builtin`:
    the simulator's ranges, said explicitly; no `--hsv` is refused). The inputs are validated
    before anything connects (exit 2 with one line per problem).
