@@ -124,7 +124,9 @@ def run_capture(args: argparse.Namespace, rs: ModuleType | Any | None = None) ->
         print(f"wrote {depth} (16-bit PNG, millimetres, 0 = no reading; readings at "
               f"{readings:.0%} of the pixels)")
     given = {c.key for c in COLOUR_CONTROLS if getattr(cfg.realsense, c.key) != c.freeze}
-    if set(camera.colour_lock) <= given:
+    if not camera.colour_lock:
+        pass                             # the sensor has none of the controls (its note says so)
+    elif set(camera.colour_lock) <= given:
         print(f"[realsense] of {args.cell} gives these values: a run locks the same ones")
     else:
         print(f"to keep these values (a run would freeze what its auto controls settle on "
