@@ -16,11 +16,13 @@ from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.pieces import LETTERS, PIECES, rest_poses
 from soma_bt.vision import cli as vision_cli
-from soma_bt.vision.degrade import add_noise
+from soma_bt.vision import evaluate as ev
+from soma_bt.vision.degrade import add_noise, blur, rgb_noise
 from soma_bt.vision.evaluate import resting_origin, scan_camera
 from soma_bt.vision.segmentation import (
     HsvFileError,
     HsvRange,
+    SegmentationParams,
     calibrate_hsv,
     default_hsv_ranges,
     load_hsv,
@@ -292,3 +294,30 @@ def test_a_camera_fault_exits_1_and_the_camera_is_closed(tmp_path, capsys):
     assert _capture(["--cell", str(cell), "-o", out], rs) == 1
     assert "realsense.gain = 200: outside this RealSense's range" in capsys.readouterr().err
     assert rs.the_pipeline.stopped
+
+
+# --- what a real camera adds: dark noise and blurred seams ------------------------------------
+
+
+def _found(frame, params: SegmentationParams | None = None) -> set[str]:
+    return set(segment(frame.rgb, None, params).pieces)
+
+
+def test_colour_noise_on_dark_greys_is_no_piece():
+    # four-a shows V, L, T, Z; noise of 15 on the robot's dark grey (chroma ~25, saturation
+    # over 120) made a P of it while grey pixels counted by saturation alone.
+    es = ev.build_scene(CFG, "formation", {"formation_name": "four-a", "seed": 0})
+    frame = rgb_noise(es.frame, np.random.default_rng([0, 0, 5]), 15.0)
+    assert _found(frame) == set(es.truth)
+    assert _found(frame, SegmentationParams(seam_max_width_px=0)) == set(es.truth)
+    no_checks = SegmentationParams(min_chroma=0, seam_max_width_px=0)
+    assert _found(frame, no_checks) - set(es.truth) == {"P"}
+
+
+def test_a_blurred_seam_between_two_pieces_is_no_third_piece():
+    # Blurred, the seam between B and Z takes A's cyan: a strip along both, not a piece.
+    es = ev.build_scene(CFG, "formation", {"formation_name": None, "seed": 1, "n_pieces": 3,
+                                           "flat": True})
+    frame = blur(es.frame, None, 1.0)
+    assert _found(frame) == set(es.truth)
+    assert _found(frame, SegmentationParams(seam_max_width_px=0)) - set(es.truth) == {"A"}
