@@ -327,6 +327,25 @@ def test_pick_attempts_without_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     assert ctx.errors[-1] == "Pick: pick attempt 5 at V failed: no grip" and not ctx.given_up
 
 
+def test_a_halted_pick_gives_its_attempt_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A guard that halts the pick three times (max_attempts 2) must not give the piece up: no
+    # grasp failed. Before, each halt used an attempt, and the third gave V up unpicked.
+    cell = FakeCell({"V": (0.0, 0.45)}, polls=3)
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    node = PickNearestIsolated(name="Pick", ctx=ctx, max_attempts=2)
+    node.setup_ports({"scene": "/scene", "picked": "/picked"})
+    for _ in range(3):
+        node.tick_once()
+        assert node.status == Status.RUNNING and ctx.pick_attempts == {"V": 1}
+        node.stop(Status.INVALID)                  # the guard halts it mid-grasp
+        assert ctx.pick_attempts == {"V": 0}
+    assert tick_until_done(node) == Status.SUCCESS
+    assert get("picked") == ["V"] and not ctx.given_up and ctx.pick_attempts == {"V": 1}
+    assert cell.calls.count("pick") == 4
+
+
 def tilted_pick_node(monkeypatch: pytest.MonkeyPatch) -> tuple[FakeCell, TaskContext,
                                                                  PickNearestIsolated]:
     """V alone, standing on its edges, and grasps that touch it on one side only."""

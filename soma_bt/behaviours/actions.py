@@ -294,7 +294,8 @@ class PickNearestIsolated(MotionLeaf, register=False):
     pick this leaf starts is one attempt at that piece, counted per piece for the whole run in
     the task context (`pick_attempts`, shared by every picking leaf of the tree). A grasp that
     fails, a place that is refused, a motion the safety envelope refuses, and a pick that a
-    later look undoes (the piece is seen on the table again after its place) each use one.
+    later look undoes (the piece is seen on the table again after its place) each use one; a
+    pick halted by the tree (a guard, a Parallel's sibling) gives its attempt back.
     Picking another piece leaves a piece's count alone, and the count is not renewed when a
     push or a new look moves the piece: pushes are not bounded themselves, so a count they
     reset could again let a grasp that never holds run until the tick budget. Attempt k at a
@@ -446,11 +447,17 @@ class PickNearestIsolated(MotionLeaf, register=False):
 
     def terminate(self, new_status: Status) -> None:
         """Cancel on preemption; book the robot time spent picking and placing, once (a
-        finished leaf is stopped again when its parent starts over: that books nothing)."""
+        finished leaf is stopped again when its parent starts over: that books nothing).
+        Halted (INVALID) while picking or placing, the leaf gives the attempt back: no grasp
+        failed, and a guard that halts the pick must not use up the piece's attempts."""
         super().terminate(new_status)
         if self.motion is not None and self._robot_t0 is not None:
             self.ctx.stats.pick_place_robot_s += self.ctx.cell.robot_time_s - self._robot_t0
         self._robot_t0 = None
+        k, self._attempt = self._attempt, None
+        if new_status == Status.INVALID and k is not None:
+            self.ctx.pick_halted(k)
+            self.ctx.emit("note", self.name, f"pick of {k} halted: that attempt does not count")
 
 
 class PlanPush(SomaLeaf, register=False):

@@ -208,6 +208,10 @@ class TaskContext:
         self.pick_attempts[letter] = self.pick_attempts.get(letter, 0) + 1
         return self.pick_attempts[letter]
 
+    def pick_halted(self, letter: str) -> None:
+        """Give back the attempt at `letter` a halted pick had booked."""
+        self.pick_attempts[letter] = max(0, self.pick_attempts.get(letter, 0) - 1)
+
     def give_up(self, letter: str, message: str) -> None:
         """Book `letter` as given up (its pick attempts ran out) with the error saying so."""
         self.given_up[letter] = message
