@@ -17,7 +17,7 @@ from soma_bt.physics.params import nominal_params
 from soma_bt.soma.pieces import LETTERS, PIECES, rest_poses
 from soma_bt.vision import cli as vision_cli
 from soma_bt.vision import evaluate as ev
-from soma_bt.vision.degrade import add_noise, blur, rgb_noise
+from soma_bt.vision.degrade import add_noise, rgb_noise
 from soma_bt.vision.evaluate import resting_origin, scan_camera
 from soma_bt.vision.segmentation import (
     HsvFileError,
@@ -296,7 +296,7 @@ def test_a_camera_fault_exits_1_and_the_camera_is_closed(tmp_path, capsys):
     assert rs.the_pipeline.stopped
 
 
-# --- what a real camera adds: dark noise and blurred seams ------------------------------------
+# --- what a real camera adds: dark noise ------------------------------------
 
 
 def _found(frame, params: SegmentationParams | None = None) -> set[str]:
@@ -309,15 +309,4 @@ def test_colour_noise_on_dark_greys_is_no_piece():
     es = ev.build_scene(CFG, "formation", {"formation_name": "four-a", "seed": 0})
     frame = rgb_noise(es.frame, np.random.default_rng([0, 0, 5]), 15.0)
     assert _found(frame) == set(es.truth)
-    assert _found(frame, SegmentationParams(seam_max_width_px=0)) == set(es.truth)
-    no_checks = SegmentationParams(min_chroma=0, seam_max_width_px=0)
-    assert _found(frame, no_checks) - set(es.truth) == {"P"}
-
-
-def test_a_blurred_seam_between_two_pieces_is_no_third_piece():
-    # Blurred, the seam between B and Z takes A's cyan: a strip along both, not a piece.
-    es = ev.build_scene(CFG, "formation", {"formation_name": None, "seed": 1, "n_pieces": 3,
-                                           "flat": True})
-    frame = blur(es.frame, None, 1.0)
-    assert _found(frame) == set(es.truth)
-    assert _found(frame, SegmentationParams(seam_max_width_px=0)) - set(es.truth) == {"A"}
+    assert _found(frame, SegmentationParams(min_chroma=0)) - set(es.truth) == {"P"}

@@ -70,9 +70,6 @@ class SegmentationParams:
     # Dark greys: their colour noise has a high saturation but little chroma (max - min of
     # R, G, B, 0-255); the pieces' darkest faces have 90 at nominal light, 45 at half of it.
     min_chroma: int = 40
-    # A part at most this wide (pixels) that lies along two other letters is the blur of the
-    # seam between them (blue and yellow blur into green), not a piece.
-    seam_max_width_px: int = 4
 
 
 @dataclass
@@ -232,7 +229,6 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
         roi = ((roi > 0) & ((owner < 0) | (owner == index)) & free).astype(np.uint8)
         n, comp, stats, _ = cv2.connectedComponentsWithStats(roi, connectivity=8)
         keep = np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= params.min_area_px) + 1
-        keep = keep[~_seams(comp, keep, owner, index, params.seam_max_width_px)]
         if keep.size == 0:
             continue
         if keep.size < n - 1:
@@ -249,33 +245,6 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
         cx, cy, cw, ch = cv2.boundingRect(roi)
         out.pieces[letter] = PieceMask(letter, mask, list(contours), int(sel.sum()),
                                        (cx + ox, cy + oy, cw, ch), raw_kept)
-    return out
-
-
-def _seams(comp: np.ndarray, ids: np.ndarray, owner: np.ndarray, index: int,
-           max_width_px: int) -> np.ndarray:
-    """(len(ids),) bool: which components (labels `ids` in `comp`) are blurred seams: no
-    wider than `max_width_px` with their holes filled (colour noise can riddle a piece with
-    another letter's pixels; its outline stays wide) and touching the raw pixels of two or
-    more other letters (`owner`: each pixel's raw letter index, -1 for none)."""
-    out = np.zeros(len(ids), bool)
-    if max_width_px <= 0 or len(ids) == 0:
-        return out
-    kernel = np.ones((max_width_px + 1,) * 2, np.uint8)
-    core = cv2.erode((comp > 0).astype(np.uint8), kernel)
-    thick = set(np.unique(comp[core > 0]).tolist())
-    ring_kernel = np.ones((5, 5), np.uint8)
-    for i, label in enumerate(ids):
-        if int(label) in thick:
-            continue
-        part = (comp == label).astype(np.uint8)
-        outline, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        filled = cv2.drawContours(np.zeros_like(part), outline, -1, 1, thickness=-1)
-        if cv2.erode(filled, kernel).any():
-            continue
-        ring = (cv2.dilate(part, ring_kernel) > 0) & (part == 0)
-        others = set(np.unique(owner[ring]).tolist()) - {-1, index}
-        out[i] = len(others) >= 2
     return out
 
 
