@@ -26,13 +26,15 @@ class FakeFrame:
 
 
 class FakeFrameSet:
-    """A frameset as the pipeline delivers it: depth 4000 units (0.5 m) but no reading at
-    pixel (0, 0), and colour `rgb` (default: red 200 everywhere); `depth=False`: the depth
-    stream is missing."""
+    """A frameset as the pipeline delivers it: depth `raw` in device units (default: 4000
+    units, 0.5 m, but no reading at pixel (0, 0)), and colour `rgb` (default: red 200
+    everywhere); `depth=False`: the depth stream is missing."""
 
-    def __init__(self, number: int, depth: bool = True, rgb: np.ndarray | None = None) -> None:
-        raw = np.full((H, W), 4000, np.uint16)
-        raw[0, 0] = 0                                    # no reading
+    def __init__(self, number: int, depth: bool = True, rgb: np.ndarray | None = None,
+                 raw: np.ndarray | None = None) -> None:
+        if raw is None:
+            raw = np.full((H, W), 4000, np.uint16)
+            raw[0, 0] = 0                                # no reading
         if rgb is None:
             rgb = np.zeros((H, W, 3), np.uint8)
             rgb[..., 0] = 200
@@ -103,10 +105,25 @@ class _ColourSensor:
         self.sets.append((option, float(value), self.pipeline.waits))
 
 
+# librealsense's rs2_distortion values, as pyrealsense2's rs.distortion names them
+DISTORTIONS = ("none", "modified_brown_conrady", "inverse_brown_conrady", "ftheta",
+               "brown_conrady", "kannala_brandt4")
+
+
+def colour_intrinsics(width: int = W, height: int = H, fx: float = 380.0, fy: float = 381.0,
+                      ppx: float = 31.5, ppy: float = 23.2, model: str = "none",
+                      coeffs: tuple[float, ...] = (0.0,) * 5) -> SimpleNamespace:
+    """The colour stream's intrinsics as pyrealsense2 gives them (`rs.intrinsics`)."""
+    return SimpleNamespace(width=width, height=height, fx=fx, fy=fy, ppx=ppx, ppy=ppy,
+                           model=model, coeffs=list(coeffs))
+
+
 class _Pipeline:
     def __init__(self, script: list, missing: tuple[str, ...] = (),
-                 first_color_sensor: bool = True) -> None:
+                 first_color_sensor: bool = True,
+                 intrinsics: SimpleNamespace | None = None) -> None:
         self.script = script            # per try_wait call: a FakeFrameSet, or None (dropped)
+        self.intrinsics = intrinsics if intrinsics is not None else colour_intrinsics()
         self.config = None
         self.stopped = False
         self.waits = 0
@@ -116,7 +133,7 @@ class _Pipeline:
 
     def start(self, config):
         self.config = config
-        intr = SimpleNamespace(fx=380.0, fy=381.0, ppx=31.5, ppy=23.2, width=W, height=H)
+        intr = self.intrinsics
         stream = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(
             get_intrinsics=lambda: intr))
         depth = SimpleNamespace(get_depth_scale=lambda: DEPTH_SCALE,
@@ -168,12 +185,14 @@ class _Align:
                                get_color_frame=lambda: frames.color)
 
 
-def fake_rs(script: list, missing: tuple[str, ...] = (),
-            first_color_sensor: bool = True) -> SimpleNamespace:
-    """A stand-in for pyrealsense2; `missing`: colour sensor options the device has not."""
-    pipeline = _Pipeline(script, missing, first_color_sensor)
+def fake_rs(script: list, missing: tuple[str, ...] = (), first_color_sensor: bool = True,
+            intrinsics: SimpleNamespace | None = None) -> SimpleNamespace:
+    """A stand-in for pyrealsense2; `missing`: colour sensor options the device has not;
+    `intrinsics`: the colour stream's (`colour_intrinsics`; default W x H, no distortion)."""
+    pipeline = _Pipeline(script, missing, first_color_sensor, intrinsics)
     return SimpleNamespace(
         stream=SimpleNamespace(depth="depth", color="color"),
         format=SimpleNamespace(z16="z16", rgb8="rgb8"),
         option=SimpleNamespace(**{name: name for name in RANGES}),
+        distortion=SimpleNamespace(**{name: name for name in DISTORTIONS}),
         pipeline=lambda: pipeline, config=_Config, align=_Align, the_pipeline=pipeline)

@@ -92,8 +92,9 @@ def test_the_cell_keeps_the_real_cameras_colour_lock_for_the_run() -> None:
     fake = start_fake()
     cell = UrCell(cfg, camera=camera)
     try:
-        assert len(cell.notes) == 1 and cell.notes == camera.notes
+        assert len(cell.notes) == 2 and cell.notes == camera.notes
         assert cell.notes[0].startswith("camera: colour locked: exposure_us = ")
+        assert cell.notes[1].startswith("camera: colour lens distortion: none reported")
     finally:
         cell.close()
         fake.stop()
