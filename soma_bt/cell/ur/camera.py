@@ -104,10 +104,10 @@ def distort_normalised(model: str, coeffs: Sequence[float], x: np.ndarray,
     f = 1 + k1 r^2 + k2 r^4 + k3 r^6 (r of the pinhole point), then the tangential terms
     2 p1 x y + p2 (r^2 + 2 x^2) and p1 (r^2 + 2 y^2) + 2 p2 x y, taken at the pinhole point for
     brown_conrady (OpenCV's model) and at the radially distorted point (x f, y f) for
-    modified_brown_conrady and inverse_brown_conrady (projected alike since librealsense 2.44,
-    whose deprojection of inverse_brown_conrady is this projection's iterative inverse; its
-    docs' older reading, coefficients that map the distorted point to the pinhole one, is no
-    longer what the library computes)."""
+    modified_brown_conrady and inverse_brown_conrady (librealsense projects the two alike, and
+    since 2021 (its pull request #8523) deprojects inverse_brown_conrady by this projection's
+    iterative inverse: its docs' older reading, coefficients that map the distorted point to
+    the pinhole one, is no longer what the library computes)."""
     k1, k2, p1, p2, k3 = (float(c) for c in coeffs)
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
