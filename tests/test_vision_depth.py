@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.cell.frame import Frame
+from soma_bt.soma.pieces import PIECES
 from soma_bt.vision import evaluate as ev
 from soma_bt.vision.degrade import depth_noise, misregister
 from soma_bt.vision.depth import (
@@ -87,3 +89,31 @@ def test_stray_readings_are_low_points_with_nothing_of_the_piece_above():
     assert not stray[-1]                            # higher than half a cube: left alone
     # Under depth noise the support search widens: 3 sigma of radius and rise.
     assert stray_readings(points, CUBE, noise_m=0.005)[n:n + len(behind)].sum() == 0
+
+
+def _synthetic(beside_tower: bool) -> tuple[Frame, int]:
+    """A top-down 120x120 frame of the table 0.5 m below with an L-coloured patch 3 mm above
+    it (low, nothing of it higher: a wall foot or a reading from behind), and optionally a
+    Z-coloured patch 75 mm high right beside it. Returns the frame and the patch's pixels."""
+    rgb = np.full((120, 120, 3), 90, np.uint8)
+    depth = np.full((120, 120), 0.5, np.float32)
+    rgb[50:70, 40:60] = PIECES["L"].colour_rgb
+    depth[50:70, 40:60] = 0.497
+    if beside_tower:
+        rgb[50:70, 60:80] = PIECES["Z"].colour_rgb
+        depth[50:70, 60:80] = 0.425
+    k = np.array([[600.0, 0.0, 60.0], [0.0, 600.0, 60.0], [0.0, 0.0, 1.0]])
+    cam = np.diag([1.0, -1.0, -1.0, 1.0])
+    cam[2, 3] = 0.5
+    return Frame(rgb, depth, k, cam), 400
+
+
+def test_a_low_patch_beside_a_taller_piece_keeps_its_readings_next_to_it():
+    alone, n = _synthetic(beside_tower=False)
+    _, dropped = drop_stray_depth(alone, segment(alone.rgb), CUBE)
+    assert dropped == n                          # nothing above it: readings from behind
+    beside, _ = _synthetic(beside_tower=True)
+    out, dropped = drop_stray_depth(beside, segment(beside.rgb), CUBE)
+    # The two columns next to the tower may be the foot of a wall it hides: kept.
+    assert dropped == n - 2 * 20
+    assert (out.depth_m[50:70, 58:60] > 0).all() and (out.depth_m[50:70, 40:58] == 0).all()

@@ -13,8 +13,9 @@ image border), widens its footprint and shrinks its gaps to its neighbours.
 - `stray_readings`: which of a piece's points are readings from behind it. A point the camera
   saw low on a piece (below half a cube above the table) is the foot of a wall, and the wall
   rises above it at the same place; a reading from behind the silhouette lies on the table with
-  nothing of the piece above it. Flying pixels that land higher are left alone: they lie
-  within half a cube's height x tan(view angle) of the piece.
+  nothing of the piece above it, unless another, nearer piece beside it in the image may hide
+  the rest of the wall (a piece next to a taller one). Flying pixels that land higher are left
+  alone: they lie within half a cube's height x tan(view angle) of the piece.
 - `drop_stray_depth`: the frame with those readings removed (depth 0, no reading), which the
   rest of vision already treats as a hole.
 
@@ -31,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from soma_bt.cell.frame import Frame
+from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.raster import mask_points
 from soma_bt.vision.segmentation import Segmentation
 
@@ -45,7 +47,9 @@ class DepthParams:
     `min_pairs`: fewer neighbouring table readings than this give no noise estimate (0);
     `low_fraction`: a piece's point lower than this x cube above the table needs support;
     `support_radius_m`, `support_rise_m`: support is a point of the same piece at least the rise
-    higher within the radius (top-down); both widen to `support_sigmas` x the depth noise."""
+    higher within the radius (top-down); both widen to `support_sigmas` x the depth noise;
+    `occluder_fraction`: another piece this many cubes nearer, within 2 px in the image, may
+    hide the wall above a low point, which is then kept (as `vision.poses` treats occluders)."""
 
     window_pad_px: int = 40
     table_band_m: float = 0.010
@@ -54,6 +58,7 @@ class DepthParams:
     support_radius_m: float = 0.002
     support_rise_m: float = 0.002
     support_sigmas: float = 3.0
+    occluder_fraction: float = 0.4
 
 
 def depth_noise_m(frame: Frame, seg: Segmentation, table_z_m: float = 0.0,
@@ -112,21 +117,44 @@ def stray_readings(points_m: np.ndarray, cube_m: float, table_z_m: float = 0.0,
     return out
 
 
+def _occluded(frame: Frame, labels: np.ndarray, index: int, uv: np.ndarray,
+              nearer_m: float, window_px: int = 2) -> np.ndarray:
+    """(N,) bool: pixels (N, 2) with a pixel of another piece at least `nearer_m` nearer
+    within `window_px`: the rest of a wall whose foot they are may be hidden behind it."""
+    h, w = labels.shape
+    out = np.zeros(len(uv), bool)
+    for i, (u, v) in enumerate(uv):
+        y0, y1 = max(v - window_px, 0), min(v + window_px + 1, h)
+        x0, x1 = max(u - window_px, 0), min(u + window_px + 1, w)
+        lab, dep = labels[y0:y1, x0:x1], frame.depth_m[y0:y1, x0:x1]
+        other = (lab >= 0) & (lab != index) & (dep > 0)
+        out[i] = bool(np.any(dep[other] < frame.depth_m[v, u] - nearer_m))
+    return out
+
+
 def drop_stray_depth(frame: Frame, seg: Segmentation, cube_m: float, table_z_m: float = 0.0,
                      noise_m: float = 0.0,
                      params: DepthParams | None = None) -> tuple[Frame, int]:
     """The frame without the pieces' stray readings (depth 0 there) and how many were dropped;
-    the same Frame object when none is."""
+    the same Frame object when none is. A low point next to a nearer piece in the image is
+    kept: that piece may hide the rest of its wall (a piece beside a taller one)."""
+    params = DepthParams() if params is None else params
     drop_u: list[np.ndarray] = []
     drop_v: list[np.ndarray] = []
-    for piece in seg.pieces.values():
+    for letter, piece in seg.pieces.items():
         uv, points = mask_points(frame, piece)
         if not len(points):
             continue
         stray = stray_readings(points, cube_m, table_z_m, noise_m, params)
-        if stray.any():
-            drop_u.append(uv[stray, 0])
-            drop_v.append(uv[stray, 1])
+        if not stray.any():
+            continue
+        which = np.flatnonzero(stray)
+        hidden = _occluded(frame, seg.labels, LETTERS.index(letter), uv[which],
+                           params.occluder_fraction * cube_m)
+        which = which[~hidden]
+        if len(which):
+            drop_u.append(uv[which, 0])
+            drop_v.append(uv[which, 1])
     if not drop_u:
         return frame, 0
     depth = frame.depth_m.copy()
