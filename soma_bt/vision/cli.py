@@ -124,11 +124,10 @@ def run_capture(args: argparse.Namespace, rs: ModuleType | Any | None = None) ->
         print(f"wrote {depth} (16-bit PNG, millimetres, 0 = no reading; readings at "
               f"{readings:.0%} of the pixels)")
     given = {c.key for c in COLOUR_CONTROLS if getattr(cfg.realsense, c.key) != c.freeze}
-    if not camera.colour_lock:
-        pass                             # the sensor has none of the controls (its note says so)
-    elif set(camera.colour_lock) <= given:
+    # (a sensor with none of the controls has nothing to keep: its note says so)
+    if camera.colour_lock and set(camera.colour_lock) <= given:
         print(f"[realsense] of {args.cell} gives these values: a run locks the same ones")
-    else:
+    elif camera.colour_lock:
         print(f"to keep these values (a run would freeze what its auto controls settle on "
               f"under that run's light), put them in [realsense] of {args.cell}:")
         print("[realsense]")
