@@ -80,13 +80,13 @@ def test_stray_readings_are_low_points_with_nothing_of_the_piece_above():
     top = np.array([[x, y, CUBE] for x in np.linspace(-0.02, 0.0, 21)
                     for y in np.linspace(0, 0.02, 21)])
     behind = np.array([[0.012, y, 0.0005] for y in np.linspace(0, 0.02, 11)])
-    high_flyer = np.array([[0.004, 0.01, 0.8 * CUBE]])
+    high_flyer = np.array([[0.004, 0.01, 0.3 * CUBE]])
     points = np.concatenate([wall, top, behind, high_flyer])
     stray = stray_readings(points, CUBE)
     n = len(wall) + len(top)
     assert not stray[:n].any()                      # the wall's foot has the wall above it
     assert stray[n:n + len(behind)].all()           # on the table, nothing above
-    assert not stray[-1]                            # higher than half a cube: left alone
+    assert not stray[-1]                        # higher than a quarter cube: left alone
     # Under depth noise the support search widens: 3 sigma of radius and rise.
     assert stray_readings(points, CUBE, noise_m=0.005)[n:n + len(behind)].sum() == 0
 

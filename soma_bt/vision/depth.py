@@ -11,11 +11,11 @@ image border), widens its footprint and shrinks its gaps to its neighbours.
   deviation of neighbouring readings' differences). The tolerances that say whether a pose
   explains a piece's depth widen with it (`vision.poses`, `vision.tilted`).
 - `stray_readings`: which of a piece's points are readings from behind it. A point the camera
-  saw low on a piece (below half a cube above the table) is the foot of a wall, and the wall
-  rises above it at the same place; a reading from behind the silhouette lies on the table with
-  nothing of the piece above it, unless another, nearer piece beside it in the image may hide
-  the rest of the wall (a piece next to a taller one). Flying pixels that land higher are left
-  alone: they lie within half a cube's height x tan(view angle) of the piece.
+  saw low on a piece (below a quarter of a cube above the table) is the foot of a wall, and
+  the wall rises above it at the same place; a reading from behind the silhouette lies on the
+  table with nothing of the piece above it, unless another, nearer piece beside it in the
+  image may hide the rest of the wall (a piece next to a taller one). Flying pixels that land
+  higher are left alone: they lie within 3/4 of a cube's height x tan(view angle) of it.
 - `drop_stray_depth`: the frame with those readings removed (depth 0, no reading), which the
   rest of vision already treats as a hole.
 
@@ -54,8 +54,8 @@ class DepthParams:
     window_pad_px: int = 40
     table_band_m: float = 0.010
     min_pairs: int = 200
-    low_fraction: float = 0.5
-    support_radius_m: float = 0.002
+    low_fraction: float = 0.25
+    support_radius_m: float = 0.003
     support_rise_m: float = 0.002
     support_sigmas: float = 3.0
     occluder_fraction: float = 0.4
