@@ -72,7 +72,7 @@ BACKENDS = ("sim", "dry-run", "ur")
 BUILTIN_HSV = "builtin"     # --hsv builtin: vision's built-in colour ranges, chosen explicitly
 REAL_CAMERA_HSV = (
     "--backend ur: the real camera needs calibrated colours: the built-in HSV ranges are the "
-    "simulator's; take a frame with `soma-bt vision capture --cell CELL -o frame.png` (the "
+    "simulator's; take a frame with `soma-bt vision capture --cell {cell} -o frame.png` (the "
     "camera locked as a run locks it), run `soma-bt vision calibrate --image frame.png -o "
     "hsv.toml` and pass --hsv hsv.toml, or pass --hsv builtin to use the built-in ranges "
     "anyway")
@@ -215,7 +215,7 @@ def prepare(options: RunOptions, own_cell: bool = False) -> Inputs:
                 problems += exc.problems
     hsv: dict | None = None
     if options.hsv is None and options.backend == "ur" and not own_cell:
-        problems.append(REAL_CAMERA_HSV)
+        problems.append(REAL_CAMERA_HSV.format(cell=options.cell or "CELL"))
     if options.hsv is not None and options.hsv != BUILTIN_HSV:
         from soma_bt.vision.segmentation import HsvFileError, load_hsv
 

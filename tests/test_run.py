@@ -266,8 +266,9 @@ def test_the_real_camera_needs_calibrated_colours_or_builtin_said_explicitly(tmp
             "--summary", str(summary)]
     assert cli(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [run_module.REAL_CAMERA_HSV] and not summary.exists()
+    assert err == [run_module.REAL_CAMERA_HSV.format(cell=cell_file)] and not summary.exists()
     assert "soma-bt vision calibrate" in err[0] and "--hsv builtin" in err[0]
+    assert f"soma-bt vision capture --cell {cell_file} " in err[0]
     # opted in: validation passes and the run goes on to set up the camera (no pyrealsense2
     # or no RealSense here: the cell cannot be set up, exit 1, still before the robot connects)
     assert cli([*argv, "--hsv", "builtin"]) == 1
