@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -42,7 +43,8 @@ EXPLAINED_SIGMAS = 2.5  # a depth tolerance spans at least this many noise sigma
 
 @dataclass(frozen=True)
 class DepthParams:
-    """`window_pad_px`: the table is sampled this far around the pieces' bounding box;
+    """`window_pad_px`, `row_step`: the table is sampled this far around the pieces' bounding
+    box, on every row_step-th row;
     `table_band_m`: readings within this of the table's median height count as table;
     `min_pairs`: fewer neighbouring table readings than this give no noise estimate (0);
     `low_fraction`: a piece's point lower than this x cube above the table needs support;
@@ -52,6 +54,7 @@ class DepthParams:
     hide the wall above a low point, which is then kept (as `vision.poses` treats occluders)."""
 
     window_pad_px: int = 40
+    row_step: int = 4
     table_band_m: float = 0.010
     min_pairs: int = 200
     low_fraction: float = 0.25
@@ -64,7 +67,8 @@ class DepthParams:
 def depth_noise_m(frame: Frame, seg: Segmentation, table_z_m: float = 0.0,
                   params: DepthParams | None = None) -> float:
     """Robust standard deviation (m) of the depth readings on the table around the pieces, from
-    the differences of horizontally neighbouring readings; 0.0 when too few are seen."""
+    the differences of horizontally neighbouring readings (on every `row_step`-th row); 0.0
+    when too few are seen."""
     params = DepthParams() if params is None else params
     if not seg.pieces:
         return 0.0
@@ -74,12 +78,13 @@ def depth_noise_m(frame: Frame, seg: Segmentation, table_z_m: float = 0.0,
     x0, y0 = max(int(boxes[:, 0].min()) - pad, 0), max(int(boxes[:, 1].min()) - pad, 0)
     x1 = min(int((boxes[:, 0] + boxes[:, 2]).max()) + pad, w)
     y1 = min(int((boxes[:, 1] + boxes[:, 3]).max()) + pad, h)
-    depth = frame.depth_m[y0:y1, x0:x1].astype(float)
-    free = (seg.labels[y0:y1, x0:x1] < 0) & (depth > 0)
+    step = params.row_step
+    depth = frame.depth_m[y0:y1:step, x0:x1].astype(float)
+    free = (seg.labels[y0:y1:step, x0:x1] < 0) & (depth > 0)
     vs, us = np.nonzero(free)
     if len(vs) < params.min_pairs:
         return 0.0
-    height = frame.deproject(np.stack([us + x0, vs + y0], axis=1), depth[vs, us])[:, 2]
+    height = frame.deproject(np.stack([us + x0, vs * step + y0], axis=1), depth[vs, us])[:, 2]
     table = np.zeros_like(free)
     table[vs, us] = np.abs(height - np.median(height)) < params.table_band_m
     pairs = table[:, :-1] & table[:, 1:]
@@ -109,11 +114,25 @@ def stray_readings(points_m: np.ndarray, cube_m: float, table_z_m: float = 0.0,
         return out
     radius = max(params.support_radius_m, params.support_sigmas * noise_m)
     rise = max(params.support_rise_m, params.support_sigmas * noise_m)
-    pairs = cKDTree(points_m[low, :2]).sparse_distance_matrix(
+    # Most low points are the foot of a wall seen right above them: a grid of the highest
+    # point per cell, its maximum over a block of cells that lies inside the radius wherever
+    # the point sits in its cell, proves their support; the exact search runs on the rest.
+    cell = radius / 6.0
+    block = max(int(radius / (cell * math.sqrt(2.0))) - 1, 0)
+    ij = np.floor((points_m[:, :2] - points_m[:, :2].min(axis=0)) / cell).astype(np.int64)
+    top = np.full(tuple(ij.max(axis=0) + 1), -np.inf)
+    np.maximum.at(top, (ij[:, 0], ij[:, 1]), points_m[:, 2])
+    near = cv2.dilate(top, np.ones((2 * block + 1, 2 * block + 1), np.uint8),
+                      borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+    proven = near[ij[low, 0], ij[low, 1]] >= points_m[low, 2] + rise
+    open_ = low[~proven]
+    if not len(open_):
+        return out
+    pairs = cKDTree(points_m[open_, :2]).sparse_distance_matrix(
         cKDTree(points_m[:, :2]), radius, output_type="ndarray")
-    best = np.full(len(low), -np.inf)
+    best = np.full(len(open_), -np.inf)
     np.maximum.at(best, pairs["i"], points_m[pairs["j"], 2])
-    out[low] = best < points_m[low, 2] + rise
+    out[open_] = best < points_m[open_, 2] + rise
     return out
 
 

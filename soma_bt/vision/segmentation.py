@@ -204,10 +204,12 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
     rx1, ry1 = min(x + w + pad, width), min(y + h + pad, height)
     hsv = hsv_full[ry0:ry1, rx0:rx1]
     masks = {k: _in_range(hsv, ranges[k]) for k in letters}
-    roi_rgb = rgb[ry0:ry1, rx0:rx1]
-    grey = (roi_rgb.max(axis=2).astype(np.int16) - roi_rgb.min(axis=2)) < params.min_chroma
-    for m in masks.values():
-        m[grey] = 0
+    if params.min_chroma > 0:
+        r, g, b = cv2.split(np.ascontiguousarray(rgb[ry0:ry1, rx0:rx1]))
+        chroma = cv2.subtract(cv2.max(cv2.max(r, g), b), cv2.min(cv2.min(r, g), b))
+        coloured_enough = cv2.inRange(chroma, params.min_chroma, 255)
+        for k in masks:
+            masks[k] = cv2.bitwise_and(masks[k], coloured_enough)
     _resolve(hsv, masks, ranges)
     raw_label = np.full(hsv.shape[:2], -1, np.int8)
     for k, m in masks.items():
