@@ -92,6 +92,20 @@ def test_recorder_warns_of_pieces_whose_pose_explains_too_little(tmp_path: Path)
         "explains 31 % of its depth; fitted on its edges, its free pose explains 97 %"]
 
 
+def test_recorder_says_what_a_real_cameras_depth_did_to_a_look(tmp_path: Path) -> None:
+    clean = perceive_positions({"T": np.array([0.0, 0.4, 0.0125])})
+    noisy = perceive_positions({"T": np.array([0.0, 0.4, 0.0125])})
+    noisy.depth_noise_m, noisy.stray_depth_readings = 0.0021, 37
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    for tick, scene in ((1, clean), (2, noisy)):
+        rec.set_time(tick, 0.5 * tick)
+        rec.log_scene(scene)
+    rec.close()
+    said = [t for t in log_texts(tmp_path / "r.rrd") if t.startswith("vision: depth")]
+    assert said == ["vision: depth noise 2.10 mm on the table; 37 readings from behind pieces "
+                    "dropped"]                       # the clean look says nothing
+
+
 def test_recorder_logs_a_leafs_note(tmp_path: Path) -> None:
     rec = Recorder(tmp_path / "r.rrd", CellConfig())
     rec.set_time(1, 0.5)

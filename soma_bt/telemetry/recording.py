@@ -276,6 +276,13 @@ class Recorder:
             self.text(f"vision: {letter} lies on no face (standing on an edge or leaning): its "
                       f"face-lying pose explains {100 * piece.pose.explained:.0f} % of its depth"
                       f"{found}", "WARN")
+        # What a real camera's depth did to this look (vision.depth); a rendered frame has
+        # neither noise nor readings from behind a piece, and logs nothing here.
+        noise_m = float(getattr(scene, "depth_noise_m", 0.0))
+        strays = int(getattr(scene, "stray_depth_readings", 0))
+        if noise_m > 0.0 or strays:
+            self.text(f"vision: depth noise {1000 * noise_m:.2f} mm on the table; {strays} "
+                      f"reading{'s' if strays != 1 else ''} from behind pieces dropped", "INFO")
 
     def log_scatter_plan(self, plan: Any) -> None:
         """The planned strike, the strikes considered and the virtual world's rest state."""
