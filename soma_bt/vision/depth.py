@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.raster import mask_points
-from soma_bt.vision.segmentation import Segmentation
+from soma_bt.vision.segmentation import PieceMask, Segmentation
 
 MAD_TO_SIGMA = 1.4826  # standard deviation of a normal distribution per median absolute deviation
 EXPLAINED_SIGMAS = 2.5  # a depth tolerance spans at least this many noise sigmas (98.8 % inside)
@@ -64,11 +64,11 @@ class DepthParams:
     occluder_fraction: float = 0.4
 
 
-def depth_noise_m(frame: Frame, seg: Segmentation, table_z_m: float = 0.0,
-                  params: DepthParams | None = None) -> float:
+def depth_noise_m(frame: Frame, seg: Segmentation, params: DepthParams | None = None) -> float:
     """Robust standard deviation (m) of the depth readings on the table around the pieces, from
-    the differences of horizontally neighbouring readings (on every `row_step`-th row); 0.0
-    when too few are seen."""
+    the differences of horizontally neighbouring readings (on every `row_step`-th row) of the
+    readings near the table's median height, so a table off z = 0 measures alike; 0.0 when
+    too few are seen."""
     params = DepthParams() if params is None else params
     if not seg.pieces:
         return 0.0
@@ -136,19 +136,22 @@ def stray_readings(points_m: np.ndarray, cube_m: float, table_z_m: float = 0.0,
     return out
 
 
-def _occluded(frame: Frame, labels: np.ndarray, index: int, uv: np.ndarray,
+def _occluded(frame: Frame, labels: np.ndarray, piece: PieceMask, index: int, uv: np.ndarray,
               nearer_m: float, window_px: int = 2) -> np.ndarray:
-    """(N,) bool: pixels (N, 2) with a pixel of another piece at least `nearer_m` nearer
-    within `window_px`: the rest of a wall whose foot they are may be hidden behind it."""
+    """(N,) bool: pixels (N, 2) of `piece` with a pixel of another piece at least `nearer_m`
+    nearer within `window_px`: the rest of a wall whose foot they are may be hidden behind
+    it. The nearest other piece's depth around each pixel is one erosion over the piece's
+    box."""
     h, w = labels.shape
-    out = np.zeros(len(uv), bool)
-    for i, (u, v) in enumerate(uv):
-        y0, y1 = max(v - window_px, 0), min(v + window_px + 1, h)
-        x0, x1 = max(u - window_px, 0), min(u + window_px + 1, w)
-        lab, dep = labels[y0:y1, x0:x1], frame.depth_m[y0:y1, x0:x1]
-        other = (lab >= 0) & (lab != index) & (dep > 0)
-        out[i] = bool(np.any(dep[other] < frame.depth_m[v, u] - nearer_m))
-    return out
+    x, y, bw, bh = piece.bbox
+    x0, y0 = max(x - window_px, 0), max(y - window_px, 0)
+    x1, y1 = min(x + bw + window_px, w), min(y + bh + window_px, h)
+    lab, dep = labels[y0:y1, x0:x1], frame.depth_m[y0:y1, x0:x1]
+    others = np.where((lab >= 0) & (lab != index) & (dep > 0), dep, np.full_like(dep, np.inf))
+    nearest = cv2.erode(others, np.ones((2 * window_px + 1,) * 2, np.uint8),
+                        borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    u, v = uv[:, 0], uv[:, 1]
+    return nearest[v - y0, u - x0] < frame.depth_m[v, u] - nearer_m
 
 
 def drop_stray_depth(frame: Frame, seg: Segmentation, cube_m: float, table_z_m: float = 0.0,
@@ -168,7 +171,7 @@ def drop_stray_depth(frame: Frame, seg: Segmentation, cube_m: float, table_z_m: 
         if not stray.any():
             continue
         which = np.flatnonzero(stray)
-        hidden = _occluded(frame, seg.labels, LETTERS.index(letter), uv[which],
+        hidden = _occluded(frame, seg.labels, piece, LETTERS.index(letter), uv[which],
                            params.occluder_fraction * cube_m)
         which = which[~hidden]
         if len(which):

@@ -331,7 +331,7 @@ def perceive(frame: Frame, cfg: CellConfig,
     # Depth as a real camera gives it: noisy, and off by a pixel or two at silhouettes. The
     # geometry below works on `seen`, the frame without the readings from behind a piece;
     # on a rendered frame `seen` is `frame` itself.
-    noise = depth_noise_m(frame, seg, table_z, params.depth)
+    noise = depth_noise_m(frame, seg, params.depth)
     seen, strays = drop_stray_depth(frame, seg, cube, table_z, noise, params.depth)
     pitch = raster_pitch_for(clearance, params.raster_pitch_m)
     grid, footprints = build_footprints(seen, seg, pitch, clearance + 4 * pitch, table_z)
