@@ -119,7 +119,10 @@ class WorldCache:
 def _worker_main(conn: Connection) -> None:
     """Worker loop: receive jobs, send results, stop on None."""
     cache = WorldCache()
-    with contextlib.suppress(EOFError, KeyboardInterrupt):   # the pool went away: just stop
+    # The pool went away (its process stopped on a signal, or closed the pipe while this
+    # worker was still rolling a job out: the result has no one to go to): just stop.
+    with contextlib.suppress(EOFError, BrokenPipeError, ConnectionResetError,
+                             KeyboardInterrupt):
         while True:
             job = conn.recv()
             if job is None:
