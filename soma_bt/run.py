@@ -22,6 +22,7 @@ commands that simulate nothing do not print pybullet's build banner on stderr.
 from __future__ import annotations
 
 import argparse
+import atexit
 import math
 import os
 import secrets
@@ -113,6 +114,8 @@ class RunOptions:
     inject: list[str] = field(default_factory=list)
     sigint_stops: bool = True  # SIGINT stops the run even where it was ignored (see run);
                                # the bench's workers say False: their parent decides
+    process_exits: bool = False  # the process ends with the run (`soma-bt run`): signals
+                                 # after it are noted until then, as while it stops
 
 
 @dataclass
@@ -125,6 +128,7 @@ class RunResult:
     summary_path: Path
     recording_path: Path | None
     context: TaskContext | None = field(default=None, repr=False)
+    summary_error: str | None = None   # why the summary could not be written (it was not)
 
 
 @dataclass
@@ -383,13 +387,18 @@ class RunSignals:
     repeated SIGTERM must not cut the stop or the summary short. SIGINT is taken over even
     where it was ignored (a process started in the background of a script, `soma-bt run ... &`
     or nohup, inherits SIGINT ignored, and a `kill -INT` would have gone unheard while the arm
-    moved). The handlers before are put back on exit.
+    moved). The handlers before are put back on exit, unless `keep`: the process ends with
+    the run (`soma-bt run`), and a signal between the last byte written and the process's end
+    must not decide its exit status either (measured: a SIGINT 0.1 s after a SIGTERM killed a
+    run that had written its summary, status -2 instead of 143).
     """
 
-    def __init__(self, sigint: bool = True) -> None:
+    def __init__(self, sigint: bool = True, keep: bool = False) -> None:
         self.signums = [signal.SIGTERM] + ([signal.SIGINT] if sigint else [])
+        self.keep = keep
         self._previous: dict[int, Any] = {}
         self._raised = False
+        self._over = False
         self._holding = False
         self._pending: int | None = None
 
@@ -398,6 +407,11 @@ class RunSignals:
         raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
 
     def _handler(self, signum: int, frame: Any) -> None:
+        if self._over:
+            sys.stderr.write(f"soma-bt: {signal.Signals(signum).name} after the run: its "
+                             "summary and recording are written, exiting\n")
+            sys.stderr.flush()
+            return
         if self._raised:
             sys.stderr.write(f"soma-bt: {signal.Signals(signum).name} while stopping: the robot "
                              "is being stopped and the summary written first\n")
@@ -422,6 +436,11 @@ class RunSignals:
                 signum, self._pending = self._pending, None
                 self._raise(signum)
 
+    @staticmethod
+    def _ignore(signums: list[int]) -> None:
+        for signum in signums:
+            signal.signal(signum, signal.SIG_IGN)
+
     def finishing(self) -> None:
         """From now on signals are noted, not raised."""
         self._raised = True
@@ -435,6 +454,13 @@ class RunSignals:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._over = True
+        if self.keep:
+            # Noted until the interpreter finalizes, which puts the default handlers back for
+            # every Python handler and then spends ~0.4 s unloading modules: a signal there
+            # killed the process (status -2). Ignored from the exit handlers on.
+            atexit.register(self._ignore, list(self._previous))
+            return
         for signum, previous in self._previous.items():
             signal.signal(signum, previous if previous is not None else signal.SIG_DFL)
 
@@ -510,7 +536,7 @@ def run(options: RunOptions, out: TextIO | None = None,
     injector = None
     # Signals are taken over before the cell is built and kept until the files are written:
     # an interrupt at any moment of the run ends in a stopped robot, a summary and a recording.
-    with RunSignals(sigint=options.sigint_stops) as signals:
+    with RunSignals(sigint=options.sigint_stops, keep=options.process_exits) as signals:
         try:
             if options.record:
                 with signals.held():
@@ -577,8 +603,8 @@ def run(options: RunOptions, out: TextIO | None = None,
             if cell is not None or record.error is not None:
                 if root is not None:
                     status = root.status
-                summary = _finish(root, cell, ctx, record, tracker,
-                                  recorder, status, inputs, summary_path)
+                summary, summary_error = _finish(root, cell, ctx, record, tracker,
+                                                 recorder, status, inputs, summary_path)
     if options.progress:
         for fault in injector.unfired() if injector is not None else []:
             from soma_bt.cell.sim.faults import EVENT_OF
@@ -587,10 +613,16 @@ def run(options: RunOptions, out: TextIO | None = None,
             out.write(f"note: --inject {fault}: not (fully) applied, the run had "
                       f"{injector.counts[event]} {event}(s)\n")
         out.write(f"{status.value}: {summary['counts']} {summary['times']}\n"
-                  f"summary: {summary_path}\n")
+                  f"summary: {summary_path}"
+                  f"{' (not written)' if summary_error is not None else ''}\n")
         if recording_path is not None:
             out.write(f"recording: {recording_path}\n  view it with: rerun {recording_path}\n")
-    return RunResult(status.value, exit_code, summary, summary_path, recording_path, ctx)
+    if summary_error is not None:
+        sys.stderr.write(f"soma-bt run: {summary_error}\n")
+        if exit_code == EXIT_SUCCESS:       # a caller that reads the summary must not find none
+            exit_code = EXIT_FAILURE
+    return RunResult(status.value, exit_code, summary, summary_path, recording_path, ctx,
+                     summary_error)
 
 
 def _notify_to(ctx: TaskContext, cell: Cell) -> Any:
@@ -616,9 +648,12 @@ def _clock(cell: Cell) -> float:
 def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell | None,
             ctx: TaskContext | None, record: RunRecord, tracker: StateTracker | None,
             recorder: Recorder | None, status: Status, inputs: Inputs,
-            summary_path: Path) -> dict:
+            summary_path: Path) -> tuple[dict, str | None]:
     """Stop the robot, write the summary and the end of the recording, release the cell
-    (`cell` None: the run was interrupted while the cell was being set up)."""
+    (`cell` None: the run was interrupted while the cell was being set up). Returns the
+    summary and, when it could not be written (its directory was removed or replaced while
+    the run went on: `output_problems` checked it before anything moved), why; the reason
+    also ends the recording's text log."""
     record.status = status.value
     try:
         if root is not None and root.status == Status.RUNNING:
@@ -635,8 +670,15 @@ def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell | None,
     stats = ctx.stats if ctx is not None else RunStats()
     robot_s = cell.robot_time_s if cell is not None else 0.0
     summary = build_summary(record, inputs.cfg, stats, robot_s)
+    summary_error = None
     try:
         write_summary(summary_path, summary)
+    except OSError as exc:
+        blocked = blocked_directory(summary_path.parent)
+        why = (f"{blocked[0]} is not a directory" if blocked and blocked[1] == "file" else
+               f"{blocked[0]} is not writable" if blocked else
+               f"{exc.filename or summary_path}: {exc.strerror or exc}")
+        summary_error = f"the summary could not be written to {summary_path}: {why}"
     finally:
         try:
             if recorder is not None:
@@ -647,12 +689,14 @@ def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell | None,
                     recorder.log_stats(stats, robot_s, force=True)
                     if record.error:
                         recorder.text(f"run: {record.error}", "ERROR")
+                    if summary_error is not None:
+                        recorder.text(f"run: {summary_error}", "ERROR")
                 finally:
                     recorder.close()
         finally:
             if cell is not None:
                 cell.close()
-    return summary
+    return summary, summary_error
 
 
 # --------------------------------------------------------------------------------------------
@@ -710,7 +754,8 @@ def _run_command(args: argparse.Namespace) -> int:
         random_pieces=args.random_pieces, seed=args.seed, gap=args.gap, backend=args.backend,
         cell=args.cell, params=args.params, hsv=args.hsv, summary=args.summary,
         recording=args.recording, record=not args.no_recording, images=not args.no_images,
-        max_ticks=args.max_ticks, progress=not args.quiet, inject=list(args.inject))
+        max_ticks=args.max_ticks, progress=not args.quiet, inject=list(args.inject),
+        process_exits=True)
     try:
         result = run(options)
     except InputError as exc:

@@ -156,6 +156,29 @@ def test_sigterm_writes_the_summary(monkeypatch, tmp_path) -> None:
     assert signal.getsignal(signal.SIGTERM) is not None
 
 
+def test_a_signal_after_a_soma_bt_run_is_noted_until_the_process_exits(monkeypatch, tmp_path,
+                                                                        capfd) -> None:
+    """`soma-bt run` (`process_exits`): a SIGINT after the SIGTERM-stopped run has written
+    its files is only noted, so the process still exits 143; a library call puts the
+    handlers back."""
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        cell = FakeCell(THREE_CLUSTERED)
+        signal_on_first_push(monkeypatch, cell, signal.SIGTERM)
+        result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push", process_exits=True)
+        assert result.exit_code == 143 and summary_of(result)["error"] == "terminated (SIGTERM)"
+        os.kill(os.getpid(), signal.SIGINT)        # no KeyboardInterrupt: only a note
+        os.kill(os.getpid(), signal.SIGTERM)
+        err = capfd.readouterr().err
+        assert err.count("after the run: its summary and recording are written") == 2, err
+    finally:
+        for s, handler in before.items():
+            signal.signal(s, handler)
+    cell = FakeCell(THREE_CLUSTERED)
+    fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
 def test_exception_in_the_cell_writes_the_summary(monkeypatch, tmp_path) -> None:
     cell = FakeCell(THREE_CLUSTERED)
 
@@ -331,6 +354,37 @@ def test_unwritable_summary_or_recording_is_refused_before_anything_moves(tmp_pa
                        summary=Path(argv[1]), recording=Path(argv[3]) if len(argv) > 2 else None),
             cell_factory=lambda inputs: built.append(inputs))
     assert built == [] and not (tmp_path / "s.json").exists()
+
+
+def test_a_summary_directory_replaced_during_the_run_is_reported_not_crashed_on(
+        monkeypatch, tmp_path, capsys) -> None:
+    """The summary's directory, checked before anything moved, becomes a file while the run
+    goes on: the run still ends, says why the summary is missing (stderr, the progress line,
+    the recording's last line) and does not exit 0, whose caller would read the summary."""
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    cell = FakeCell(THREE_CLUSTERED)
+    real_push = cell.push
+
+    def push(*args):
+        if out_dir.is_dir():
+            out_dir.rmdir()
+            out_dir.write_text("")
+        return real_push(*args)
+    monkeypatch.setattr(cell, "push", push)
+    out = io.StringIO()
+    install_fakes(monkeypatch, cell)
+    result = run(RunOptions(tree="pure_push", formation="three-a", summary=out_dir / "s.json",
+                            recording=tmp_path / "r.rrd"), out=out,
+                 cell_factory=lambda inputs: cell)
+    words = f"the summary could not be written to {out_dir / 's.json'}: {out_dir} is not a " \
+            "directory"
+    assert result.status == "SUCCESS" and result.exit_code == 1
+    assert result.summary_error == words
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"soma-bt run: {words}"
+    assert f"summary: {out_dir / 's.json'} (not written)" in out.getvalue()
+    assert log_texts(tmp_path / "r.rrd")[-1] == f"run: {words}"
+    assert "stop" in cell.calls and cell.closed
 
 
 def test_tree_show_and_check(tmp_path, capsys) -> None:
