@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Issue 5's acceptance on the simulated cell, seed 0, reality gap 0, judged from each run's true
-# state by the bench (DESIGN §6): hybrid and pure_push on every shipped formation, scatter_once
+# state by the bench (`soma_bt.bench.judge`): hybrid and pure_push on every shipped formation, scatter_once
 # on every shipped 3- and 4-piece formation. About 6 min on 2 cores. Exit status 0 only when
 # every run succeeded.
 #

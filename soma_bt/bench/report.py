@@ -384,7 +384,9 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
     parts = [f"# {title}", "",
              f"{len(rows)} runs on the simulated cell, {n_forms} formations, seeds "
              f"{','.join(map(str, seeds))}. Success is judged from each run's true state "
-             "(DESIGN §6). Times are over successful runs; counts are means over all runs; "
+             "(`soma_bt.bench.judge`: every piece picked while isolated and none lost; "
+             "scatter_once: every piece isolated after the strike). Times are over successful "
+             "runs; counts are means over all runs; "
              "planning s/decision = planning wall time / (scatters + pushes + picks); "
              "errors = runs that crashed or timed out. "
              f"Runs in flight at once: {_concurrency(rows)} (compute time is wall time, so "
