@@ -59,6 +59,10 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
     ({"safety": {"max_strike_speed_mps": 0.1}}, "safety.max_strike_speed_mps", "at least"),
     ({"safety": {"max_strike_accel_mps2": 1.0}}, "safety.max_strike_accel_mps2", "at least"),
     ({"task": {"cube_size": 0.025}}, "task.cube_size", "unknown key (did you mean cube_size_m?)"),
+    # TOML integers are unbounded: past the float range is a reason, not a crash
+    ({"camera": {"width_px": 10**400}}, "camera.width_px", "out of range (a number of 401 "
+                                                           "digits)"),
+    ({"robot": {"base_yaw_deg": -10**400}}, "robot.base_yaw_deg", "out of range"),
     # what a run would find out only when the motion or the look is refused
     ({"bin": {"centre_m": [0.6, 0.3]}}, "bin.centre_m", "bin must lie on the table"),
     ({"safety": {"tcp_min_m": [0.0, 0.05, 0.004]}}, "safety.tcp_min_m",
@@ -106,5 +110,5 @@ def test_a_file_that_is_not_text_is_refused_and_a_byte_order_mark_read_past(tmp_
 
 
 def test_missing_file_is_refused(tmp_path):
-    with pytest.raises(CellConfigError, match="cannot read"):
+    with pytest.raises(CellConfigError, match="file not found"):
         load_cell_config(tmp_path / "nope.toml")

@@ -129,6 +129,8 @@ def test_missing_name_and_layers() -> None:
         ("cube_size = 0", "'cube_size'"),
         ("centre = [1.0]", "'centre'"),
         ("description = 3", "'description'"),
+        ("yaw_deg = 1" + "0" * 400, "'yaw_deg'"),      # TOML integers are unbounded
+        ("cube_size = 1" + "0" * 400, "'cube_size'"),
     ],
 )
 def test_ill_typed_numbers_are_refused(extra: str, keyword: str) -> None:
@@ -348,13 +350,27 @@ def test_a_formation_fits_the_workspace_at_its_centre() -> None:
 
 
 @pytest.mark.parametrize("extra", ["centre = [5.0, 5.0]", "centre = [0.21, 0.45]",
-                                   "gap = 0.5", "centre = [0.19, 0.45]\nyaw_deg = 90"])
+                                   "gap = 0.0025\ncentre = [0.17, 0.45]",
+                                   "centre = [0.19, 0.45]\nyaw_deg = 90"])
 def test_pieces_outside_the_workspace_are_named(extra: str) -> None:
     f = parse_formation(DESIGN_EXAMPLE.replace("layers", f"{extra}\nlayers"), "off.toml")
     problems = placement_problems(f, 0.025, *WORKSPACE)
     assert problems and all("cubes lie outside the workspace" in p.reason for p in problems)
     assert {p.letter for p in problems} <= {"V", "L", "T"}
     assert str(problems[0]).startswith(f"off.toml: {problems[0].letter}: ")
+
+
+@pytest.mark.parametrize("gap", ["0.03", "1e308"])
+def test_a_gap_beyond_a_tenth_of_the_cube_is_refused(gap: str) -> None:
+    """The cell builds every piece on the pitch cube + gap: a 30 mm gap puts air inside each
+    piece (vision took V for a tilted piece); 1e308 overflowed the placement and crashed."""
+    f = parse_formation(DESIGN_EXAMPLE.replace("layers", f"gap = {gap}\nlayers"), "g.toml")
+    (problem,) = placement_problems(f, 0.025, *WORKSPACE)
+    assert str(problem) == (f"g.toml: 'gap' {float(gap):g} m is more than 0.1 of the cube "
+                            "size (0.0025 m): the cubes of one piece would stand that far apart "
+                            "too, with air between them")
+    assert placement_problems(parse_formation(DESIGN_EXAMPLE.replace(
+        "layers", "gap = 0.0025\nlayers"), "g.toml"), 0.025, *WORKSPACE) == []
 
 
 def test_a_cube_size_other_than_the_cells_is_refused() -> None:

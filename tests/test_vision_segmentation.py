@@ -122,8 +122,22 @@ def test_hsv_file_round_trip_and_errors(tmp_path):
         bad.write_text(text)
         with pytest.raises(HsvFileError, match=word):
             load_hsv(bad)
-    with pytest.raises(HsvFileError, match="cannot read"):
+    with pytest.raises(HsvFileError, match="file not found"):
         load_hsv(tmp_path / "missing.toml")
+    # every problem, one line each (not only the first)
+    bad.write_text("[V]\nh = [0, 200]\ns = [0, 255]\nv = [0, 255]\n[L]\nh = 'x'\n"
+                   "s = [0, 255]\nv = [0, 255]\n")
+    with pytest.raises(HsvFileError) as err:
+        load_hsv(bad)
+    assert str(err.value).splitlines() == [
+        f"{bad}: V.h: values must be in 0..179, got [0, 200]",
+        f"{bad}: L.h: expected [lo, hi] integers, got 'x'"]
+    # an editor's byte-order mark is no error; text that is not UTF-8 is named so
+    bad.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert load_hsv(bad) == ranges
+    bad.write_bytes(b"\xff\xfe[V]\n")
+    with pytest.raises(HsvFileError, match="not UTF-8 text"):
+        load_hsv(bad)
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
@@ -247,7 +261,7 @@ def test_capture_bad_input_exits_2_before_the_camera_opens(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[realsense]\nretries = 99\nwarmup = 3\n")
     frame = str(tmp_path / "frame.png")
-    cases = [(["--cell", str(tmp_path / "none.toml"), "-o", frame], "cannot read"),
+    cases = [(["--cell", str(tmp_path / "none.toml"), "-o", frame], "file not found"),
              (["--cell", str(bad), "-o", frame], "realsense.retries: must be <= 20, got 99 (and "
                                                  "1 more: `soma-bt cell check"),
              (["--cell", str(cell), "-o", str(tmp_path / "no" / "f.png")],

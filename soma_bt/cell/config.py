@@ -11,13 +11,13 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from soma_bt import tomlfiles
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.soma.pieces import LETTERS
@@ -326,8 +326,11 @@ def _check_number(value: Any, meta: dict, want_int: bool) -> str | None:
         return f"expected {'an integer' if want_int else 'a number'}, got {type(value).__name__}"
     if want_int and not isinstance(value, int):
         return f"expected an integer, got {value!r}"
-    if not math.isfinite(float(value)):
-        return "must be finite"
+    try:
+        if not math.isfinite(float(value)):
+            return "must be finite"
+    except OverflowError:       # a TOML integer past the float range
+        return f"out of range (a number of {len(str(abs(value)))} digits)"
     if meta["lo"] is not None and value < meta["lo"]:
         return f"must be >= {meta['lo']}, got {value}"
     if meta["hi"] is not None and value > meta["hi"]:
@@ -503,19 +506,9 @@ def load_cell_config(path: str | Path | None) -> CellConfig:
         return CellConfig()
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
-    except OSError as exc:
-        raise CellConfigError([ConfigProblem(str(path), "", f"cannot read: {exc.strerror}")]) \
-            from exc
-    except UnicodeDecodeError as exc:
-        raise CellConfigError([ConfigProblem(str(path), "", f"cannot read: not UTF-8 text "
-                                                            f"({exc.reason} at byte "
-                                                            f"{exc.start})")]) from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise CellConfigError([ConfigProblem(str(path), "", f"TOML syntax error: {exc}")]) \
-            from exc
+        _, data = tomlfiles.load(path)
+    except tomlfiles.TomlFileError as exc:
+        raise CellConfigError([ConfigProblem(str(path), "", str(exc))]) from exc
     return config_from_dict(data, str(path))
 
 

@@ -47,13 +47,13 @@ from __future__ import annotations
 
 import csv
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
 
+from soma_bt import tomlfiles
 from soma_bt.physics.impulse import G_MPS2
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.pieces import LETTERS
@@ -222,13 +222,9 @@ def read_events(path: str | Path) -> CalibrationEvents:
     """Read an events sidecar; raises TrackError naming the file, the line and the reason."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise TrackError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise TrackError(f"{path}: TOML syntax error: {exc}") from exc
+        text, data = tomlfiles.load(path)
+    except tomlfiles.TomlFileError as exc:
+        raise TrackError(f"{path}: {exc}") from exc
     events = CalibrationEvents()
     for key in data:
         if key not in ("total_mass_kg", "strike", "pair"):

@@ -5,12 +5,12 @@ simulated reality (the reality gap), and estimated values for the virtual world 
 from __future__ import annotations
 
 import difflib
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from soma_bt import tomlfiles
 from soma_bt.cell.config import CellConfig
 from soma_bt.soma.pieces import LETTERS, PIECES
 
@@ -100,16 +100,9 @@ def load_params(path: str | Path, defaults: PhysicalParams) -> PhysicalParams:
     of every problem."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
-    except OSError as exc:
-        raise ParamsError(f"{path}: cannot read: {exc.strerror or exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise ParamsError(f"{path}: cannot read: not UTF-8 text ({exc.reason} at byte "
-                          f"{exc.start})") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamsError(f"{path}: TOML syntax error: {exc}") from exc
+        _, data = tomlfiles.load(path)
+    except tomlfiles.TomlFileError as exc:
+        raise ParamsError(f"{path}: {exc}") from exc
     out = PhysicalParams(dict(defaults.mass_kg), dict(defaults.friction_piece_table),
                          defaults.friction_piece_piece, defaults.restitution_piece_piece,
                          defaults.restitution_piece_gripper, source=str(path))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import textwrap
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from soma_bt import tomlfiles
 from soma_bt.soma.pieces import (
     LETTERS,
     PIECES,
@@ -153,6 +153,21 @@ def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _finite(value: object) -> bool:
+    """A number a float holds (an integer past 1e308 is none: TOML integers are unbounded)."""
+    try:
+        return _is_number(value) and math.isfinite(float(value))  # type: ignore[arg-type]
+    except OverflowError:
+        return False
+
+
+def _quoted(value: object) -> str:
+    """A value as a message quotes it: an integer past the float range by its size."""
+    if _is_number(value) and not _finite(value) and isinstance(value, int):
+        return f"an integer of {len(str(abs(value)))} digits"
+    return repr(value)
+
+
 def _check_settings(data: dict[str, Any], source: str) -> tuple[list[FormationProblem], dict]:
     """Check the scalar keys; returns the problems and the cleaned settings."""
     problems: list[FormationProblem] = []
@@ -187,8 +202,8 @@ def _check_settings(data: dict[str, Any], source: str) -> tuple[list[FormationPr
             bad("'description' must be a string")
     if "cube_size" in data:
         value = data["cube_size"]
-        if not _is_number(value) or not math.isfinite(value) or value <= 0:
-            bad(f"'cube_size' must be a positive number of metres, got {value!r}")
+        if not _finite(value) or value <= 0:
+            bad(f"'cube_size' must be a positive number of metres, got {_quoted(value)}")
         else:
             settings["cube_size_m"] = float(value)
     if "centre" in data:
@@ -196,21 +211,21 @@ def _check_settings(data: dict[str, Any], source: str) -> tuple[list[FormationPr
         if (
             not isinstance(value, list)
             or len(value) != 2
-            or not all(_is_number(v) and math.isfinite(v) for v in value)
+            or not all(_finite(v) for v in value)
         ):
-            bad(f"'centre' must be [x, y] in metres, got {value!r}")
+            bad(f"'centre' must be [x, y] in metres, got {_quoted(value)}")
         else:
             settings["centre_xy_m"] = (float(value[0]), float(value[1]))
     if "yaw_deg" in data:
         value = data["yaw_deg"]
-        if not _is_number(value) or not math.isfinite(value):
-            bad(f"'yaw_deg' must be a number of degrees, got {value!r}")
+        if not _finite(value):
+            bad(f"'yaw_deg' must be a number of degrees, got {_quoted(value)}")
         else:
             settings["yaw_deg"] = float(value)
     if "gap" in data:
         value = data["gap"]
-        if not _is_number(value) or not math.isfinite(value) or value < 0:
-            bad(f"'gap' must be a non-negative number of metres, got {value!r}")
+        if not _finite(value) or value < 0:
+            bad(f"'gap' must be a non-negative number of metres, got {_quoted(value)}")
         else:
             settings["gap_m"] = float(value)
     return problems, settings
@@ -387,9 +402,9 @@ def parse_formation(text: str, source: str) -> Formation:
     """Parse and validate formation TOML; returns the Formation or raises FormationError
     listing every problem found."""
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise FormationError([FormationProblem(source, None, f"TOML syntax error: {exc}")]) from exc
+        data = tomlfiles.parse(text)
+    except tomlfiles.TomlFileError as exc:
+        raise FormationError([FormationProblem(source, None, str(exc))]) from exc
     problems, settings = _check_settings(data, source)
     if "layers" not in data:
         problems.append(FormationProblem(source, None, "missing key 'layers'"))
@@ -425,13 +440,9 @@ def parse_formation(text: str, source: str) -> Formation:
 def _read_text(path: Path, source: str) -> str:
     """Read a formation file, turning OS and encoding errors into FormationError."""
     try:
-        return path.read_text(encoding="utf-8-sig")   # an editor's byte-order mark is no error
-    except FileNotFoundError as exc:
-        raise FormationError([FormationProblem(source, None, "file not found")]) from exc
-    except IsADirectoryError as exc:
-        raise FormationError([FormationProblem(source, None, "is a directory")]) from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormationError([FormationProblem(source, None, f"cannot read: {exc}")]) from exc
+        return tomlfiles.read_text(path)
+    except tomlfiles.TomlFileError as exc:
+        raise FormationError([FormationProblem(source, None, str(exc))]) from exc
 
 
 def check_formation(path: str | Path) -> list[FormationProblem]:
@@ -528,17 +539,31 @@ def save_formation(formation: Formation, path: str | Path) -> Path:
 # --- world placement ------------------------------------------------------------------------
 
 
+MAX_GAP_FRACTION = 0.1
+"""The largest `gap` as a share of the cube size. The cell builds each piece on the pitch
+cube + gap (the play between neighbouring pieces' cubes), so its own cubes stand that far apart
+too: at 30 mm on 25 mm cubes, vision took V for a tilted piece. The shipped and random
+formations use 0.5 mm (2 %)."""
+
+
 def placement_problems(formation: Formation, cube_size_m: float,
                        workspace_min_xy_m: Sequence[float],
                        workspace_max_xy_m: Sequence[float]) -> list[FormationProblem]:
-    """Check a formation against the cell it is set up in: its cube size is the cell's, and
-    every cube, at the formation's centre (default the workspace centre) and yaw, lies inside
-    the workspace. Returns one problem per piece that does not."""
+    """Check a formation against the cell it is set up in: its cube size is the cell's, its
+    gap at most MAX_GAP_FRACTION of it, and every cube, at the formation's centre (default the
+    workspace centre) and yaw, lies inside the workspace. Returns one problem per piece that
+    does not."""
     source = formation.source
     if formation.cube_size_m is not None and abs(formation.cube_size_m - cube_size_m) > 1e-9:
         return [FormationProblem(source, None, f"cube_size {formation.cube_size_m:g} m differs "
                                                f"from the cell's task.cube_size_m "
                                                f"{cube_size_m:g} m")]
+    if formation.gap_m > MAX_GAP_FRACTION * cube_size_m:
+        return [FormationProblem(source, None, f"'gap' {formation.gap_m:g} m is more than "
+                                               f"{MAX_GAP_FRACTION:g} of the cube size "
+                                               f"({MAX_GAP_FRACTION * cube_size_m:g} m): the "
+                                               "cubes of one piece would stand that far apart "
+                                               "too, with air between them")]
     lo = np.asarray(workspace_min_xy_m, dtype=float)
     hi = np.asarray(workspace_max_xy_m, dtype=float)
     centre = formation.centre_xy_m or tuple((lo + hi) / 2.0)

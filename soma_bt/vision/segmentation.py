@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import colorsys
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from soma_bt import tomlfiles
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import LETTERS, PIECES
 
@@ -339,39 +339,49 @@ def save_hsv(ranges: Mapping[str, HsvRange], path: str | Path) -> Path:
     return target
 
 
-def _pair(path: Path, letter: str, table: dict, key: str, top: int) -> tuple[int, int]:
+def _pair(letter: str, table: dict, key: str, top: int) -> tuple[tuple[int, int] | None,
+                                                                   str | None]:
+    """One [lo, hi] of a letter's table, or why it is wrong."""
     value = table.get(key)
     if (not isinstance(value, list) or len(value) != 2
             or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
-        raise HsvFileError(f"{path}: {letter}.{key}: expected [lo, hi] integers, got {value!r}")
+        return None, f"{letter}.{key}: expected [lo, hi] integers, got {value!r}"
     lo, hi = value
     if not (0 <= lo <= top and 0 <= hi <= top):
-        raise HsvFileError(f"{path}: {letter}.{key}: values must be in 0..{top}, got {value}")
+        return None, f"{letter}.{key}: values must be in 0..{top}, got {value}"
     if key != "h" and lo > hi:
-        raise HsvFileError(f"{path}: {letter}.{key}: lo {lo} > hi {hi}")
-    return lo, hi
+        return None, f"{letter}.{key}: lo {lo} > hi {hi}"
+    return (lo, hi), None
 
 
 def load_hsv(path: str | Path) -> dict[str, HsvRange]:
-    """Read an HSV range file; letters it omits keep the defaults. Raises HsvFileError."""
+    """Read an HSV range file; letters it omits keep the defaults. Raises HsvFileError with
+    one line per problem."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise HsvFileError(f"{path}: cannot read: {exc.strerror}") from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise HsvFileError(f"{path}: TOML syntax error: {exc}") from exc
+        _, data = tomlfiles.load(path)
+    except tomlfiles.TomlFileError as exc:
+        raise HsvFileError(f"{path}: {exc}") from exc
     out = default_hsv_ranges()
+    problems: list[str] = []
     for letter, table in data.items():
         if letter not in LETTERS:
-            raise HsvFileError(f"{path}: {letter}: unknown piece letter")
+            problems.append(f"{letter}: unknown piece letter")
+            continue
         if not isinstance(table, dict):
-            raise HsvFileError(f"{path}: {letter}: expected a table with h, s, v")
+            problems.append(f"{letter}: expected a table with h, s, v")
+            continue
         extra = set(table) - {"h", "s", "v"}
         if extra:
-            raise HsvFileError(f"{path}: {letter}: unknown keys {sorted(extra)}")
-        h = _pair(path, letter, table, "h", HUE_PERIOD - 1)
-        s = _pair(path, letter, table, "s", 255)
-        v = _pair(path, letter, table, "v", 255)
-        out[letter] = HsvRange(h[0], h[1], s[0], s[1], v[0], v[1])
+            problems.append(f"{letter}: unknown keys {sorted(extra)}")
+        pairs = {}
+        for key, top in (("h", HUE_PERIOD - 1), ("s", 255), ("v", 255)):
+            pairs[key], reason = _pair(letter, table, key, top)
+            if reason is not None:
+                problems.append(reason)
+        if not extra and all(v is not None for v in pairs.values()):
+            (h0, h1), (s0, s1), (v0, v1) = pairs["h"], pairs["s"], pairs["v"]
+            out[letter] = HsvRange(h0, h1, s0, s1, v0, v1)
+    if problems:
+        raise HsvFileError("\n".join(f"{path}: {p}" for p in problems))
     return out
