@@ -301,6 +301,15 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
      "parameter 'max_attempts' of <PickNearestIsolated> must be -1 (no limit) or at least 1"),
     ('  <BehaviorTree ID="t">\n    <NoneMissing picked="{picked}" looks="0"/>\n'
      '  </BehaviorTree>\n</root>\n', 4, "parameter 'looks' of <NoneMissing> must be at least 1"),
+    # nested past what the checks, the parser and a tick can walk by recursion (at 1000 the
+    # check crashed with RecursionError); the element at depth 101 is named, on its line
+    ('  <BehaviorTree ID="t">\n' + "<Sequence>\n" * 98 + "<MoveHome/>\n"
+     + "</Sequence>\n" * 98 + "  </BehaviorTree>\n</root>\n", 102,
+     "<MoveHome> is nested more than 100 elements deep"),
+    # a value too long to quote is cut short (this one is past Python's int conversion limit)
+    ('  <BehaviorTree ID="t">\n    <Repeat num_cycles="1' + "0" * 4300 + '">\n'
+     '      <MoveHome/>\n    </Repeat>\n  </BehaviorTree>\n</root>\n', 4,
+     "parameter 'num_cycles' of <Repeat> takes int, not '1000000000"),
 ])
 def test_bad_files_are_refused_with_file_line_reason(tmp_path: Path, body: str, line: int,
                                                      words: str) -> None:

@@ -113,6 +113,27 @@ def _parse_xml(path: Path) -> tuple[ET.Element, dict[int, int]]:
     return builder.close(), lines
 
 
+MAX_DEPTH = 100
+"""The deepest nesting of elements a tree file may have (the shipped trees: 12). At 1000 the
+checks ran out of Python's recursion limit; py_trees ticks by recursion too."""
+
+
+def _too_deep(root: ET.Element) -> ET.Element | None:
+    """The first element nested deeper than MAX_DEPTH (walked without recursion), or None."""
+    stack = [(root, 1)]
+    while stack:
+        elem, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            return elem
+        stack.extend((kid, depth + 1) for kid in reversed(elem))
+    return None
+
+
+def _shown_value(value: str, limit: int = 60) -> str:
+    """An attribute's value as a message quotes it (a long one cut short)."""
+    return value if len(value) <= limit else f"{value[:limit - 3]}..."
+
+
 def _key_name(value: str) -> str | None:
     """The key of a `{key}` reference, None for a plain value; ValueError if malformed."""
     if "{" not in value and "}" not in value:
@@ -210,6 +231,12 @@ class _Checker:
         self.keep.append(root)
         for elem in root.iter():
             self.where[id(elem)] = (name, lines.get(id(elem), 0))
+        deep = _too_deep(root)
+        if deep is not None:
+            self.problem(deep, f"<{deep.tag}> is nested more than {MAX_DEPTH} elements deep "
+                               "(the checks, py_trees' parser and every tick walk the tree by "
+                               "recursion)")
+            return
         if main:
             self.main_root, self.main_path = root, resolved
         if root.tag != "root":
@@ -386,6 +413,7 @@ class _Checker:
         for attr, value in elem.attrib.items():
             if attr == "name":
                 continue
+            shown = _shown_value(value)
             key = self._check_reference(elem, attr, value)
             if attr in spec.ports:
                 port = spec.ports[attr]
@@ -396,7 +424,7 @@ class _Checker:
                                        f'e.g. {attr}="{{{attr}}}"')
                 elif not _convertible(value, port.data_type):
                     self.problem(elem, f"wrong port type: port '{attr}' of <{tag}> takes "
-                                       f"{_type_name(port.data_type)}, not '{value}'")
+                                       f"{_type_name(port.data_type)}, not '{shown}'")
             elif attr in spec.parameters:
                 tp, _ = spec.parameters[attr]
                 if key is not None:
@@ -404,24 +432,24 @@ class _Checker:
                                        f"blackboard key")
                 elif tag.lower() == "parallel" and spec.cls is py_trees.composites.Parallel:
                     if value == "success_on_selected":
-                        self.problem(elem, f"policy '{value}' of <{tag}> is not read by "
+                        self.problem(elem, f"policy '{shown}' of <{tag}> is not read by "
                                            "py_trees' parser (it cannot say which children); "
                                            f"use {' or '.join(_PARALLEL_POLICIES)}")
                     elif value not in _PARALLEL_POLICIES:
-                        self.problem(elem, f"policy '{value}' of <{tag}> must be one of "
+                        self.problem(elem, f"policy '{shown}' of <{tag}> must be one of "
                                            f"{', '.join(_PARALLEL_POLICIES)}")
                 elif (attr == "memory" and spec.cls is py_trees.composites.Sequence
                       and tag not in self.registry and value.lower() not in ("true", "false")):
                     # py_trees' parser reads any other word as false
                     self.problem(elem, f"wrong type: parameter 'memory' of <{tag}> takes true "
-                                       f"or false, not '{value}'")
+                                       f"or false, not '{shown}'")
                 elif not _convertible(value, tp):
                     self.problem(elem, f"wrong type: parameter '{attr}' of <{tag}> takes "
-                                       f"{_type_name(tp)}, not '{value}'")
+                                       f"{_type_name(tp)}, not '{shown}'")
                 elif ((bound := minimums(spec.cls).get(attr)) is not None
                       and not bound.accepts(parameter(value, tp))):
                     self.problem(elem, f"parameter '{attr}' of <{tag}> must be {bound}, "
-                                       f"not '{value}'")
+                                       f"not '{shown}'")
             else:
                 known = sorted(spec.ports) + sorted(spec.parameters)
                 self.problem(elem, f"unknown port '{attr}' on <{tag}> (it has: "
