@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from soma_bt import arguments
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.soma.formation import (
     Formation,
@@ -36,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo = subparsers.add_parser("demo", help="simulated cell demo: load, strike once, report")
     demo.add_argument("--formation", default="seven-a", help="shipped name or TOML file")
     demo.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=arguments.seed, default=0)
     demo.add_argument("--speed", type=float, default=0.4, help="strike speed, m/s")
     demo.add_argument("--out", type=Path, default=Path("logs/demo"), help="output directory")
     demo.set_defaults(func=run_demo)

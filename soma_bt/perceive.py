@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from soma_bt import arguments
 from soma_bt.demo import load_inputs, strike_from_formation
 from soma_bt.run import hsv_argument, hsv_file
 
@@ -26,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `perceive` command."""
     p = subparsers.add_parser("perceive", help="capture a simulated frame and perceive it")
     p.add_argument("--formation", required=True, help="shipped name or TOML file")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=arguments.seed, default=0)
     p.add_argument("--cell", type=Path, help="cell file (default: built-in defaults)")
     p.add_argument("--hsv", type=hsv_argument, metavar="FILE|builtin",
                    help="HSV ranges file (from `soma-bt vision calibrate`); `builtin` (the "

@@ -177,10 +177,14 @@ def prepare(options: RunOptions, own_cell: bool = False) -> Inputs:
         problems.append(f"--gap {options.gap}: the reality gap must be in [0, 0.9]")
     if options.max_ticks < 1:
         problems.append(f"--max-ticks {options.max_ticks}: must be at least 1")
+    if options.seed < 0:
+        problems.append(f"--seed {options.seed}: must be 0 or more (it seeds numpy's "
+                        "generators)")
     formation: Formation | None = None
     try:
         if options.random_pieces is not None:
-            formation = random_formation(options.random_pieces, options.seed)
+            if options.seed >= 0:                   # (a negative seed is refused above)
+                formation = random_formation(options.random_pieces, options.seed)
         elif options.formation is not None:
             formation = load_formation(options.formation)
         else:

@@ -41,6 +41,22 @@ def test_a_formation_the_cell_cannot_set_up_is_refused_before_it_is_built(tmp_pa
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("argv", [
+    ["formation", "random", "--pieces", "3", "-o", "f.toml"],
+    ["perceive", "--formation", "three-a", "--out", "o"],
+    ["demo", "--formation", "three-a", "--out", "o"],
+    ["estimate", "--out", "p.toml"],
+])
+def test_a_negative_seed_is_refused_naming_the_option(tmp_path, capsys, monkeypatch, argv):
+    # numpy's generators take no negative seed: these crashed with a traceback
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as done:
+        main([*argv, "--seed", "-1"])
+    assert done.value.code == 2
+    assert "argument --seed: must be 0 or more, got -1" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_console_script_entry_point_runs():
     proc = subprocess.run([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
                           capture_output=True, text=True, timeout=60)

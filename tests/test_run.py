@@ -209,6 +209,8 @@ def test_a_pick_that_never_holds_fails_the_run_naming_the_piece(monkeypatch, tmp
     (["--formation", "seven-z"], "no shipped formation"),
     (["--gap", "2"], "--gap 2.0"),
     (["--random-pieces", "9"], "--random-pieces 9"),
+    (["--seed", "-1"], "--seed -1: must be 0 or more"),     # crashed on the sim backend
+    (["--random-pieces", "3", "--seed", "-1"], "--seed -1: must be 0 or more"),
 ])
 def test_bad_input_exits_2_before_anything_moves(tmp_path, capsys, argv, words) -> None:
     code = cli(["run", "--quiet", "--summary", str(tmp_path / "s.json"), *argv])

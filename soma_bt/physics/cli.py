@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from soma_bt import arguments
 from soma_bt.cell.config import CellConfigError, load_cell_config
 from soma_bt.physics.estimation import (
     Estimate,
@@ -45,7 +46,7 @@ def register(subparsers: Any) -> None:
                     "experiments in the simulated cell (default) and comparing with its "
                     "true values.")
     parser.add_argument("--cell", metavar="FILE", help="cell file (default: built-in defaults)")
-    parser.add_argument("--seed", type=int, default=0, metavar="S",
+    parser.add_argument("--seed", type=arguments.seed, default=0, metavar="S",
                         help="sim: seed of the reality's true parameters (default 0)")
     parser.add_argument("--gap", type=float, metavar="G",
                         help="sim: reality gap, overrides the cell file's reality.gap")

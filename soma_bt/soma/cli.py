@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from soma_bt import arguments
 from soma_bt.soma.formation import (
     Formation,
     FormationError,
@@ -48,7 +49,7 @@ def register(subparsers: Any) -> None:
     random.add_argument(
         "--pieces", type=int, required=True, choices=range(1, len(LETTERS) + 1), metavar="N"
     )
-    random.add_argument("--seed", type=int, required=True, metavar="S")
+    random.add_argument("--seed", type=arguments.seed, required=True, metavar="S")
     random.add_argument("--flat", action="store_true", help="flattest rest poses only")
     random.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
     random.set_defaults(func=run_random)
