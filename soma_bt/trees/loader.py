@@ -114,7 +114,7 @@ def _parse_xml(path: Path) -> tuple[ET.Element, dict[int, int]]:
 
 
 MAX_DEPTH = 100
-"""The deepest nesting of elements a tree file may have (the shipped trees: 12). At 1000 the
+"""The deepest nesting of elements a tree file may have (a shipped file: 8). At 1000 the
 checks ran out of Python's recursion limit; py_trees ticks by recursion too."""
 
 
