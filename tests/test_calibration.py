@@ -237,7 +237,7 @@ def test_cli_simulated_calibration_prints_errors(tmp_path, capsys):
     (["--events", "e.toml"], "--events needs --tracks"),
     (["--pieces", "LQ"], "unknown piece letter(s) Q"),
     (["--gap", "2"], "--gap must be in [0, 0.9]"),
-    (["--cell", "nope.toml"], "nope.toml: cannot read"),
+    (["--cell", "nope.toml"], "nope.toml: file not found"),
 ])
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, message, monkeypatch):
     monkeypatch.chdir(tmp_path)

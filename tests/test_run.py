@@ -304,7 +304,7 @@ def test_the_real_camera_needs_calibrated_colours_or_builtin_said_explicitly(tmp
     assert run_module.prepare(options).hsv is None
     # a file called builtin is ./builtin
     assert cli([*argv, "--hsv", "./builtin"]) == 2
-    assert capsys.readouterr().err.strip() == "builtin: cannot read: No such file or directory"
+    assert capsys.readouterr().err.strip() == "builtin: file not found"
 
 
 def test_hsv_builtin_is_the_built_in_ranges(tmp_path) -> None:
