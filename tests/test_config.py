@@ -64,6 +64,10 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
                                                            "digits)"),
     ({"robot": {"base_yaw_deg": -10**400}}, "robot.base_yaw_deg", "out of range"),
     # what a run would find out only when the motion or the look is refused
+    ({"safety": {"max_speed_mps": 0.3}}, "safety.max_speed_mps",
+     "0.3 m/s is below the 0.5 m/s every transit runs at: every transit would be refused"),
+    ({"safety": {"max_accel_mps2": 1.5}}, "safety.max_accel_mps2",
+     "1.5 m/s^2 is below the 2 m/s^2 every transit accelerates at"),
     ({"bin": {"centre_m": [0.6, 0.3]}}, "bin.centre_m", "bin must lie on the table"),
     ({"safety": {"tcp_min_m": [0.0, 0.05, 0.004]}}, "safety.tcp_min_m",
      "the safety box must hold the workspace"),

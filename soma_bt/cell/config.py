@@ -432,6 +432,11 @@ def _cross_checks(cfg: CellConfig) -> list[ConfigProblem]:
     s_lo, s_hi = np.asarray(cfg.safety.tcp_min_m), np.asarray(cfg.safety.tcp_max_m)
     if np.any(s_lo >= s_hi):
         out.append(ConfigProblem(src, "safety.tcp_max_m", "must be larger than safety.tcp_min_m"))
+    from soma_bt.cell.paths import ordinary_rate_problems  # paths reads this module
+
+    out += [ConfigProblem(src, f"safety.{key}", reason)
+            for key, reason in ordinary_rate_problems(cfg.safety.max_speed_mps,
+                                                      cfg.safety.max_accel_mps2)]
     if cfg.safety.max_strike_speed_mps < cfg.safety.max_speed_mps:
         out.append(ConfigProblem(src, "safety.max_strike_speed_mps",
                                  "must be at least safety.max_speed_mps"))

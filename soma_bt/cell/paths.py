@@ -153,6 +153,28 @@ def follow_ik(poses_world: list[np.ndarray], base_inv: np.ndarray, tool_offset: 
     return q, None
 
 
+def ordinary_rate_problems(max_speed_mps: float, max_accel_mps2: float
+                           ) -> list[tuple[str, str]]:
+    """Why ordinary-move caps (`[safety] max_speed_mps`, `max_accel_mps2`) below the rates
+    every backend moves at would refuse a run's motions, as (key, reason); empty when none.
+    Transits are the fastest ordinary moves (pushes run at 0.08 m/s, pick descents at 0.05);
+    they run at fixed rates, so a lower cap refused every transit mid-run, after `cell check`
+    had passed the file."""
+    out = []
+    slower = ("; to run the arm slower, lower the teach pendant's speed slider (a strike is "
+              "then refused: `--tree pure_push` runs without one)")
+    if max_speed_mps < TRANSIT_SPEED_MPS:
+        out.append(("max_speed_mps", f"{max_speed_mps:g} m/s is below the {TRANSIT_SPEED_MPS:g} "
+                                     "m/s every transit runs at: every transit would be "
+                                     f"refused{slower}"))
+    fastest = max(TRANSIT_ACCEL_MPS2, PUSH_ACCEL_MPS2)
+    if max_accel_mps2 < fastest:
+        out.append(("max_accel_mps2", f"{max_accel_mps2:g} m/s^2 is below the {fastest:g} m/s^2 "
+                                      "every transit accelerates at: every transit would be "
+                                      f"refused{slower}"))
+    return out
+
+
 def transit_route(here_world: np.ndarray, target_world: np.ndarray,
                   z_m: float = TRANSIT_Z_M) -> list[np.ndarray]:
     """The 4x4 poses a transit stops at, every backend alike: up to the transit height `z_m`
