@@ -39,9 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (0 ok, 1 task failure, 2 bad input)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        # Building the parser imports every command's module (numpy, OpenCV, ...): a Ctrl-C
+        # in that second or so is an interrupt too, not a traceback from the import.
+        args = build_parser().parse_args(argv)
         return int(args.func(args))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

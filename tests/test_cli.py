@@ -1,7 +1,9 @@
 """The top-level CLI: sub-commands are wired and bad input exits 2 with one clear line."""
 
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -61,6 +63,18 @@ def test_console_script_entry_point_runs():
     proc = subprocess.run([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "seven-a" in proc.stdout
+
+
+def test_ctrl_c_while_the_commands_load_is_an_interrupt_not_a_traceback():
+    # building the parser imports every command's module, about a second: a Ctrl-C then
+    # printed a KeyboardInterrupt traceback from inside an import and died by the signal
+    proc = subprocess.Popen([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert "Traceback" not in err, err
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "interrupted", err
 
 
 def test_output_piped_into_a_reader_that_stops_early_is_no_crash():
