@@ -167,6 +167,21 @@ def test_bad_input_exits_2(tmp_path: Path, argv: list[str], capsys) -> None:
     assert not (tmp_path / "x" / "results.jsonl").exists()
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="no /proc here")
+def test_an_out_dir_that_cannot_be_made_exits_2_before_anything_runs(capsys) -> None:
+    # /proc looks writable to the checks (to root) yet takes no new directory: a traceback
+    assert bench(["--trees", "scatter_once", "--formations", "three-a", "--gap", "0",
+                  "--out", "/proc/soma-bt-bench"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(
+        "--out /proc/soma-bt-bench: cannot be made: ")
+
+
+def test_report_only_refuses_a_results_line_that_is_not_a_row(tmp_path: Path, capsys) -> None:
+    (tmp_path / "results.jsonl").write_text('{"key": "a|b|0|0"\n{"key": "c"}\n')
+    assert bench(["--report-only", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.startswith(f"{tmp_path / 'results.jsonl'}:1: not a results row")
+
+
 @pytest.mark.parametrize("under", ["", "sub"])
 def test_an_out_dir_that_is_a_file_exits_2_before_anything_runs(tmp_path: Path, under: str,
                                                                 capsys) -> None:
@@ -274,6 +289,37 @@ def test_sigterm_stops_a_campaign_like_ctrl_c(tmp_path: Path) -> None:
     assert first.interrupted and len(first.new_rows) == 1
     assert len(load_rows(tmp_path / "results.jsonl")) == 1
     assert signal.getsignal(signal.SIGTERM) == before      # the handler is put back
+
+
+def test_kill_int_stops_a_campaign_started_with_sigint_ignored(tmp_path: Path) -> None:
+    # a bench started in the background of a script inherits SIGINT ignored: `kill -INT`
+    # went unheard and the campaign ran to its end
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(3)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    settings = Settings(tmp_path, runner="test_bench_campaign:quick_run")
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        first = run_campaign(jobs, settings, 1,
+                             on_row=lambda row: os.kill(os.getpid(), signal.SIGINT))
+        assert first.interrupted and len(first.new_rows) == 1
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN   # put back as it was
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+def test_a_results_line_that_is_not_a_row_is_refused_naming_it(tmp_path: Path) -> None:
+    # skipped before: the run vanished from the tables and a resume ran it again unasked
+    forms = [FormationSpec(f"f{i}", "three-a", 3, "shipped") for i in range(2)]
+    jobs = plan_jobs(["scatter_once"], forms, 1, [0.0])
+    run_campaign(jobs, Settings(tmp_path, runner="test_bench_campaign:quick_run"), 1)
+    results = tmp_path / "results.jsonl"
+    good = results.read_text().splitlines()
+    results.write_text(good[0][:100] + "\n" + good[1] + "\n")
+    with pytest.raises(campaign.BenchInputError,
+                       match=rf"{results}:1: not a results row \("):
+        load_rows(results)
+    results.write_text(good[0] + "\n" + good[1][:100])     # torn last line: skipped
+    assert list(load_rows(results)) == [json.loads(good[0])["key"]]
 
 
 def params_run(options: object) -> object:

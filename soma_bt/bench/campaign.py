@@ -219,17 +219,30 @@ def plan_jobs(trees: Sequence[str], formations: Sequence[FormationSpec], seeds: 
 
 
 def load_rows(path: Path) -> dict[str, dict]:
-    """Rows of a results file by key (the last row of a key wins; torn lines are skipped)."""
+    """Rows of a results file by key (the last row of a key wins). A last line without its
+    newline is a row cut off while it was written (`drop_torn_tail` removes it) and is
+    skipped; any other line that is not a row raises BenchInputError naming the file and the
+    line: skipping it dropped that run from the tables without a word, and a resume ran it
+    again."""
     rows: dict[str, dict] = {}
     if not path.is_file():
         return rows
-    for line in path.read_text(encoding="utf-8").splitlines():
+    text = path.read_text(encoding="utf-8", errors="replace")
+    lines = text.splitlines()
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
         try:
             row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and "key" in row:
-            rows[row["key"]] = row
+        except json.JSONDecodeError as exc:
+            if number == len(lines) and not text.endswith("\n"):
+                continue                                 # torn last line
+            raise BenchInputError(f"{path}:{number}: not a results row ({exc.msg}): mend or "
+                                  "delete the line (its run then runs again)") from exc
+        if not isinstance(row, dict) or "key" not in row:
+            raise BenchInputError(f"{path}:{number}: not a results row (no 'key'): mend or "
+                                  "delete the line (its run then runs again)")
+        rows[row["key"]] = row
     return rows
 
 
@@ -684,10 +697,12 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
         w.process.join(5)
         w.conn.close()
 
-    from soma_bt.run import sigterm_raises
+    from soma_bt.run import signal_raises, sigterm_raises
 
     try:
-        with sigterm_raises(KeyboardInterrupt):
+        # SIGINT too, even where it was inherited ignored (a bench started in the background
+        # of a script): `kill -INT` went unheard and the campaign ran to its end.
+        with sigterm_raises(KeyboardInterrupt), signal_raises(signal.SIGINT, KeyboardInterrupt):
             for _ in range(n_workers):
                 spawn()
             while pending or any(w.job is not None for w in workers.values()):

@@ -128,7 +128,11 @@ def bench_command(args: argparse.Namespace) -> int:
     """Run the `bench` command; returns the exit code (0 done, 2 bad input, 130 stopped)."""
     out_dir: Path = args.out
     if args.report_only:
-        rows = list(load_rows(out_dir / RESULTS_FILE).values())
+        try:
+            rows = list(load_rows(out_dir / RESULTS_FILE).values())
+        except BenchInputError as exc:
+            print(exc, file=sys.stderr)
+            return EXIT_BAD_INPUT
         if not rows:
             print(f"--report-only: no rows in {out_dir / RESULTS_FILE}", file=sys.stderr)
             return EXIT_BAD_INPUT
@@ -150,9 +154,17 @@ def bench_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
                         recordings=args.recordings, calibrate=args.calibrate)
-    conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
+    try:
+        conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
+    except BenchInputError as exc:
+        conflicts = [str(exc)]
     if conflicts:
         print("\n".join(conflicts), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:      # e.g. under /proc: writable by the checks above, yet no mkdir
+        print(f"--out {out_dir}: cannot be made: {exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     shifted = sum(g > 0 for g in args.gap)
     realities = (f"{args.seeds} seeds x {shifted} gaps" if shifted == len(args.gap) else
