@@ -8,6 +8,8 @@ import csv
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -320,6 +322,45 @@ def test_a_results_line_that_is_not_a_row_is_refused_naming_it(tmp_path: Path) -
         load_rows(results)
     results.write_text(good[0] + "\n" + good[1][:100])     # torn last line: skipped
     assert list(load_rows(results)) == [json.loads(good[0])["key"]]
+
+
+def _children(pid: int) -> list[int]:
+    """The pids whose parent is `pid` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="no /proc here")
+def test_workers_end_soon_after_a_campaign_killed_outright(tmp_path: Path) -> None:
+    # SIGKILL on the bench left its worker running its run to the end under init
+    proc = subprocess.Popen([sys.executable, "-m", "soma_bt.bench", "--trees", "scatter_once",
+                             "--formations", "three-a", "three-b", "--gap", "0", "--jobs", "1",
+                             "--no-calibrate", "--out", str(tmp_path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "logs" / "worker-0.log"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and "--- " not in (log.read_text() if log.is_file()
+                                                          else ""):
+        time.sleep(0.1)
+    workers = _children(proc.pid)
+    assert workers, "the worker did not start its first run"
+    proc.kill()
+    proc.wait(10)
+    deadline = time.monotonic() + 3       # its run alone takes longer (planning ~7 s)
+    while time.monotonic() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
+        time.sleep(0.1)
+    left = [w for w in workers if Path(f"/proc/{w}").exists()
+            and Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+    assert not left, f"workers {left} outlived the campaign"
+    assert not (tmp_path / "results.jsonl").exists() or \
+        len(load_rows(tmp_path / "results.jsonl")) <= 1
 
 
 def params_run(options: object) -> object:
