@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,7 @@ from soma_bt.bench.campaign import (
     run_campaign,
 )
 from soma_bt.bench.report import PLOTS
+from soma_bt.soma.formation import save_formation
 
 
 def exploding_run(options: object) -> None:
@@ -500,3 +502,27 @@ def test_resume_conflicts_allow_extending_a_campaign_and_name_what_differs(
     mine = FormationSpec("three-a", str(tmp_path / "three-a.toml"), 3, "file")
     (line,) = resume_conflicts(plan_jobs(["hybrid"], [mine], 1, [0.0]), calibrated, rows)
     assert "formation three-a: it ran shipped three-a, this campaign file" in line
+
+
+def test_a_formation_is_known_by_what_its_runs_set_up_not_by_its_path(tmp_path: Path) -> None:
+    # an edited file at the same path was resumed as done; a byte-identical copy elsewhere
+    # was refused
+    from soma_bt.bench.campaign import make_row, resume_conflicts
+    from soma_bt.soma.generate import random_formation
+
+    first, other = tmp_path / "a" / "myf.toml", tmp_path / "b" / "myf.toml"
+    for path, seed in ((first, 1), (other, 2)):
+        path.parent.mkdir()
+        save_formation(replace(random_formation(3, seed), name="myf"), path)
+    (spec,) = plan_formations([3], [str(first)], 0, tmp_path)
+    rows = {j.key: make_row(j, wall_s=1.0, status="SUCCESS", max_ticks=20000)
+            for j in plan_jobs(["scatter_once"], [spec], 1, [0.0])}
+    settings = Settings(tmp_path)
+    copy = tmp_path / "copy.toml"
+    copy.write_bytes(first.read_bytes())
+    (same,) = plan_formations([3], [str(copy)], 0, tmp_path)
+    assert resume_conflicts(plan_jobs(["scatter_once"], [same], 1, [0.0]), settings, rows) == []
+    first.write_bytes(other.read_bytes())               # edited in place
+    (edited,) = plan_formations([3], [str(first)], 0, tmp_path)
+    (line,) = resume_conflicts(plan_jobs(["scatter_once"], [edited], 1, [0.0]), settings, rows)
+    assert "formation myf: its runs set up another formation under this name" in line

@@ -70,6 +70,7 @@ class FormationSpec:
     source: str
     pieces: int
     kind: str  # "shipped", "file" or "random"
+    digest: str = ""  # `Formation.digest`: what its runs set up
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
         for name in shipped_formation_names():
             f = load_formation(name)
             if f.n_pieces in pieces:
-                specs.append(FormationSpec(name, name, f.n_pieces, "shipped"))
+                specs.append(FormationSpec(name, name, f.n_pieces, "shipped", f.digest()))
     else:
         for item in formations:
             try:
@@ -181,7 +182,7 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
             shipped = f.source.startswith("<shipped:")
             source = item if shipped else str(Path(item).resolve())
             specs.append(FormationSpec(f.name, source, f.n_pieces, "shipped" if shipped
-                                       else "file"))
+                                       else "file", f.digest()))
     for n in pieces:
         for i in range(n_random):
             try:
@@ -193,7 +194,7 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
             if not path.is_file():
                 path.parent.mkdir(parents=True, exist_ok=True)
                 save_formation(f, path)
-            specs.append(FormationSpec(f.name, str(path), n, "random"))
+            specs.append(FormationSpec(f.name, str(path), n, "random", f.digest()))
     labels = [s.label for s in specs]
     twice = sorted({k for k in labels if labels.count(k) > 1})
     if twice:
@@ -300,6 +301,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
     return {
         "schema": ROW_SCHEMA, "key": job.key, "tree": job.tree, "formation": job.formation.label,
         "formation_kind": job.formation.kind, "formation_source": job.formation.source,
+        "formation_digest": job.formation.digest,
         "pieces": job.formation.pieces, "seed": job.seed, "gap": job.gap,
         "status": status or (summary or {}).get("status", "ERROR"),
         "success": bool(verdict is not None and verdict.success and not crashed),
@@ -350,13 +352,21 @@ def resume_conflicts(jobs: Sequence[Job], settings: Settings,
             + ("the nominal parameters (--no-calibrate), this campaign calibrates"
                if settings.calibrate else
                "parameters estimated in their reality, this campaign has --no-calibrate"))
-    ran: dict[str, tuple[str, str]] = {}
+    ran: dict[str, tuple[str, str, str]] = {}
     for r in rows.values():
         ran.setdefault(r["formation"], (r.get("formation_kind", ""),
-                                        r.get("formation_source", "")))
+                                        r.get("formation_source", ""),
+                                        r.get("formation_digest", "")))
     for f in sorted({j.formation for j in jobs}, key=lambda f: f.label):
-        kind, source = ran.get(f.label, (f.kind, f.source))
-        if kind != f.kind or (kind == "file" and source != f.source):
+        kind, source, digest = ran.get(f.label, (f.kind, f.source, f.digest))
+        if digest and f.digest:
+            # What the runs set up decides, not where the file is: the same file edited was
+            # resumed as done, a byte-identical copy elsewhere refused.
+            if digest != f.digest:
+                problems.append(f"formation {f.label}: its runs set up another formation "
+                                f"under this name ({kind} {source}), not this campaign's "
+                                f"{f.kind} {f.source} (rename one)")
+        elif kind != f.kind or (kind == "file" and source != f.source):
             problems.append(f"formation {f.label}: it ran {kind} {source}, this campaign "
                             f"{f.kind} {f.source} (rename one)")
     return [f"{settings.out_dir}: {p}; use the same settings or another --out"

@@ -7,6 +7,8 @@ is far from the robot, +y), z = layer index.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import textwrap
 from collections.abc import Sequence
@@ -84,6 +86,16 @@ class Formation:
     def n_pieces(self) -> int:
         """The number of pieces in the formation."""
         return len(self.pieces)
+
+    def digest(self) -> str:
+        """A short hash of what a run sets up from this formation: every piece's cells, the
+        cube size, centre, yaw and gap (not the name, description or file): two files that
+        build the same table have the same digest."""
+        what = {"pieces": {k: sorted(map(list, np.asarray(v).tolist()))
+                           for k, v in sorted(self.pieces.items())},
+                "cube_size_m": self.cube_size_m, "centre_xy_m": self.centre_xy_m,
+                "yaw_deg": float(self.yaw_deg), "gap_m": float(self.gap_m)}
+        return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
 # --- layers and grid ------------------------------------------------------------------------
