@@ -186,6 +186,23 @@ def test_report_only_refuses_a_results_line_that_is_not_a_row(tmp_path: Path, ca
     assert capsys.readouterr().err.startswith(f"{tmp_path / 'results.jsonl'}:1: not a results row")
 
 
+def test_every_bad_option_is_named_at_once(tmp_path: Path, capsys) -> None:
+    # the formations' problems came only once the rest passed, as '<shipped:NAME>: ...'
+    assert bench(["--trees", "nosuch", "--formations", "three-a,three-b", "nosuch",
+                  "--jobs", "0", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == "--jobs 0: must be at least 1"
+    assert err[1].startswith("--trees nosuch: no shipped tree of that name")
+    assert err[2].startswith("--formations three-a,three-b: no shipped formation") and \
+        err[2].endswith("(--formations takes names separated by spaces)")
+    assert err[3].startswith("--formations nosuch: no shipped formation")
+    assert len(err) == 4 and not (tmp_path / "x").exists()
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert bench(["--report-only", "--out", str(afile)]) == 2
+    assert capsys.readouterr().err.strip() == f"--out {afile}: is a file, not a directory"
+
+
 @pytest.mark.parametrize("under", ["", "sub"])
 def test_an_out_dir_that_is_a_file_exits_2_before_anything_runs(tmp_path: Path, under: str,
                                                                 capsys) -> None:

@@ -134,6 +134,16 @@ def tree_label(tree: str) -> str:
     return Path(tree).stem if ("/" in tree or tree.endswith(".xml")) else tree
 
 
+def _list_hint(item: str, option: str, separator: str) -> str:
+    """A hint when a name holds the other option's separator (`--trees` takes a comma list,
+    `--formations` a space-separated one)."""
+    other = " " if separator == "," else ","
+    if other in item.strip():
+        how = "commas" if separator == "," else "spaces"
+        return f" ({option} takes names separated by {how})"
+    return ""
+
+
 def check_trees(trees: Sequence[str]) -> list[str]:
     """Problems with the tree names / files (validated like `soma-bt run` does)."""
     from soma_bt.trees.loader import TreeError, check_tree_file, tree_path
@@ -143,8 +153,9 @@ def check_trees(trees: Sequence[str]) -> list[str]:
         try:
             found, _ = check_tree_file(tree_path(tree))
             problems += [str(p) for p in found]
-        except TreeError as exc:
-            problems += [str(p) for p in exc.problems]
+        except TreeError as exc:      # no such shipped tree or file: say which option
+            problems += [f"--trees {tree}: {p.reason}" + _list_hint(tree, "--trees", ",")
+                         for p in exc.problems]
     labels = [tree_label(t) for t in trees]
     if len(set(labels)) != len(labels):
         problems.append(f"--trees {','.join(trees)}: two trees with the same name")
@@ -172,7 +183,10 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
             try:
                 f = load_formation(item)
             except FormationError as exc:
-                problems += [str(p) for p in exc.problems]
+                problems += [f"--formations {item}: {p.reason}"
+                             + _list_hint(item, "--formations", " ")
+                             if p.file.startswith("<shipped:") else str(p)
+                             for p in exc.problems]
                 continue
             misplaced = placement_problems(f, cell.task.cube_size_m, cell.workspace.min_m,
                                            cell.workspace.max_m)   # the runs' default cell

@@ -128,6 +128,9 @@ def bench_command(args: argparse.Namespace) -> int:
     """Run the `bench` command; returns the exit code (0 done, 2 bad input, 130 stopped)."""
     out_dir: Path = args.out
     if args.report_only:
+        if out_dir.exists() and not out_dir.is_dir():
+            print(f"--out {out_dir}: is a file, not a directory", file=sys.stderr)
+            return EXIT_BAD_INPUT
         try:
             rows = list(load_rows(out_dir / RESULTS_FILE).values())
         except BenchInputError as exc:
@@ -139,6 +142,13 @@ def bench_command(args: argparse.Namespace) -> int:
         _report(out_dir, rows)
         return EXIT_OK
     problems = _problems(args)
+    if problems and args.formations and not args.random:
+        # the formations' problems too, at once (with --random, planning writes the random
+        # formations into DIR: not before the rest is known good)
+        try:
+            plan_formations(args.pieces, args.formations, 0, out_dir)
+        except BenchInputError as exc:
+            problems += str(exc).splitlines()
     if problems:
         print("\n".join(problems), file=sys.stderr)
         return EXIT_BAD_INPUT
