@@ -43,6 +43,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Building the parser imports every command's module (numpy, OpenCV, ...): a Ctrl-C
         # in that second or so is an interrupt too, not a traceback from the import.
         args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:
+        # Nothing has started, so leave at once: an interrupt inside an extension module's
+        # initialisation can leave CPython's "unhandled KeyboardInterrupt" mark set, and the
+        # interpreter then killed itself with SIGINT on its way out (status -2 instead of 130,
+        # 7 of 40 tries).
+        print("interrupted", file=sys.stderr, flush=True)
+        os._exit(130)
+    try:
         return int(args.func(args))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
