@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -30,3 +33,19 @@ def main_script_hidden() -> Iterator[None]:
     finally:
         main.__dict__.pop("__spec__", None)
         main.__dict__.update(saved)
+
+
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """End this process within `poll_s` of its parent's end (a thread watches the parent pid).
+    For a child whose parent may be killed outright (SIGKILL, the OOM killer) and whose work
+    is worthless without it: a benchmark worker left running its run to the end under init,
+    where a rerun started at once could run the same run twice, in parallel. (The ur_rtde link
+    and the fake controller watch their parent in their own loops, to shut down cleanly.)"""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()

@@ -20,7 +20,6 @@ import multiprocessing
 import os
 import signal
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -31,7 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from soma_bt.bench.judge import judge
-from soma_bt.processes import main_script_hidden
+from soma_bt.processes import exit_with_parent, main_script_hidden
 from soma_bt.soma.formation import (
     FormationError,
     load_formation,
@@ -521,24 +520,10 @@ def _redirect_output(log_path: Path) -> None:
     sys.stderr = open(2, "w", buffering=1, closefd=False)
 
 
-def _exit_with_parent(poll_s: float = 0.5) -> None:
-    """End this process soon after its parent is gone. A campaign killed outright (SIGKILL,
-    or the machine's OOM killer) left its workers running their runs to the end under init:
-    a rerun started at once could run the same run twice, in parallel."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(poll_s)
-        os._exit(1)             # no one is left to take the row: the rerun redoes the run
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
 def worker_main(wid: int, conn: Connection, settings: Settings) -> None:
     """A worker process: receive jobs, run each in-process, send its row back; None ends."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what Ctrl-C means
-    _exit_with_parent()
+    exit_with_parent()
     os.environ.setdefault("MPLBACKEND", "Agg")
     _redirect_output(settings.out_dir / "logs" / f"worker-{wid}.log")
     while True:
