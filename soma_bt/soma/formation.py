@@ -91,7 +91,7 @@ class Formation:
         """A short hash of what a run sets up from this formation: every piece's cells, the
         cube size, centre, yaw and gap (not the name, description or file): two files that
         build the same table have the same digest."""
-        what = {"pieces": {k: sorted(map(list, np.asarray(v).tolist()))
+        what = {"pieces": {k: sorted(np.asarray(v).tolist())
                            for k, v in sorted(self.pieces.items())},
                 "cube_size_m": self.cube_size_m, "centre_xy_m": self.centre_xy_m,
                 "yaw_deg": float(self.yaw_deg), "gap_m": float(self.gap_m)}
