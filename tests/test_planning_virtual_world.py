@@ -73,6 +73,21 @@ def test_rollouts_are_deterministic_in_workers(three_a):
     assert [r.blocks for r in here] == [r.blocks for r in there]
 
 
+def test_a_rollout_after_others_steps_as_in_a_new_client(three_a):
+    _, vw, cands = three_a
+    strike = cands[1].strike(0.7)
+    client = vw.world.client
+    vw.rollout(cands[0].strike(0.9))      # leaves contacts, solver caches, a moved arm
+    again = vw.rollout(strike)
+    assert vw.world.client == client      # the client is reused, not connected anew
+    new = VirtualWorld(vw.spec)
+    try:
+        first = new.rollout(strike)
+    finally:
+        new.close()
+    assert again.blocks == first.blocks and again.steps == first.steps
+
+
 def test_strike_waypoints_follow_the_cell_and_the_envelope():
     s = Strike("V", np.array([0.0, 0.40, 0.02]), np.array([1.0, 0.0, 0.0]), 1.0)
     path = s.path(CFG)

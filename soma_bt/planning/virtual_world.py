@@ -456,9 +456,10 @@ class VirtualWorld:
             self._start = tuple(self.current_pieces())
             self._clean = False
 
-    def _build(self) -> None:
-        """A fresh pybullet client with the table, the arm at home and the start pieces."""
-        self.world = SimWorld(self.cfg, self.spec.params)
+    def _build(self, client: int | None = None) -> None:
+        """An empty pybullet client (a new one, or `client` emptied) with the table, the arm
+        at home and the start pieces."""
+        self.world = SimWorld(self.cfg, self.spec.params, client)
         self.robot = self._load_robot()
         self._place_pieces()
         self._clean = True
@@ -501,14 +502,14 @@ class VirtualWorld:
         self.robot.reset_joints(self.home_q, opening_m=0.0)
 
     def reset(self) -> None:
-        """Start over: a fresh client with the pieces at their start poses and the arm at
+        """Start over: the client emptied, the pieces at their start poses and the arm at
         home. Bullet keeps internal state across steps (contact and solver caches) that
         removing and re-creating bodies does not clear, so a rollout rebuilt that way would
-        depend on the ones before it; a fresh client makes every rollout reproducible."""
+        depend on the ones before it; `resetSimulation` (in `SimWorld`) makes a new dynamics
+        world, and every rollout steps as in a fresh client."""
         if self._clean:
             return
-        self.world.close()
-        self._build()
+        self._build(self.world.detach())
 
     def current_pieces(self) -> list[PerceivedPiece]:
         """The pieces' poses in the virtual world now."""

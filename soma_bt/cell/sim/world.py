@@ -77,12 +77,17 @@ def quaternion_from_matrix(rot: np.ndarray) -> np.ndarray:
 class SimWorld:
     """Table, bin and pieces in their own pybullet DIRECT client; see the module docstring."""
 
-    def __init__(self, cfg: CellConfig, params: PhysicalParams) -> None:
+    def __init__(self, cfg: CellConfig, params: PhysicalParams,
+                 client: int | None = None) -> None:
+        """A new world in a new DIRECT client, or in `client` (one `detach` handed over),
+        which `resetSimulation` empties: Bullet then deletes its dynamics world and makes a
+        new one, so the new world steps exactly as in a fresh client. Reusing a client saves
+        the connect, which takes 14-20 ms while any other client is open (2 ms otherwise)."""
         self.cfg = cfg
         self.params = params
         self.dt_s = cfg.physics.time_step_s
         self.sim_time_s = 0.0
-        self.client = p.connect(p.DIRECT)
+        self.client = p.connect(p.DIRECT) if client is None else client
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt_s, numSolverIterations=50,
@@ -233,6 +238,12 @@ class SimWorld:
         if self.client >= 0 and p.isConnected(self.client):
             p.disconnect(self.client)
         self.client = -1
+
+    def detach(self) -> int:
+        """Give up the pybullet client without disconnecting it, for a new `SimWorld` to
+        start over in; this world is closed."""
+        client, self.client = self.client, -1
+        return client
 
     # --- state ----------------------------------------------------------------------------
     @property
