@@ -1,4 +1,4 @@
-"""The bench's judge: success from the summary's true state (DESIGN §6), on hand-made
+"""The bench's judge: success from the summary's true state, on hand-made
 summaries."""
 
 from __future__ import annotations

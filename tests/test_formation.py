@@ -1,4 +1,4 @@
-"""Formation files: parsing, validation, shipped formations and world placement (DESIGN §4)."""
+"""Formation files: parsing, validation, shipped formations and world placement."""
 
 from __future__ import annotations
 

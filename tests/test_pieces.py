@@ -1,4 +1,4 @@
-"""Soma pieces: shapes, rotations, congruence, rest poses and support (DESIGN §3)."""
+"""Soma pieces: shapes, rotations, congruence, rest poses and support."""
 
 from __future__ import annotations
 

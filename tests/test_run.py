@@ -26,6 +26,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 from test_recording_helpers import log_texts, tcp_path
 
 from soma_bt import run as run_module
+from soma_bt.bench.judge import judge
 from soma_bt.run import InputError, RunOptions, run
 
 
@@ -439,43 +440,6 @@ def test_commands_that_simulate_nothing_print_no_pybullet_banner(argv: list[str]
 
 # --- end to end on the simulated cell (judged from the true state in the summary) -------------
 
-def _isolated_in(blocks: list[dict], size: float, clearance: float) -> list[str]:
-    from soma_bt.soma.distance import geometry_from_block, isolated
-
-    return isolated([geometry_from_block(b, size) for b in blocks], clearance)
-
-
-def _inside(blocks: list[dict], ws: dict) -> bool:
-    lo, hi = np.asarray(ws["min"]), np.asarray(ws["max"])
-    return all(np.all((c := np.mean(b["cubes"], axis=0)[:2]) >= lo) and np.all(c <= hi)
-               for b in blocks)
-
-
-def judge(summary: dict) -> list[str]:
-    """DESIGN §6: why a run did not succeed (empty when it did), from the true state."""
-    size, clearance = summary["cube_size"], summary["clearance"]
-    reasons = []
-    if summary["tree"] == "scatter_once":
-        after = summary.get("after_scatter", {"blocks": summary["initial"]["blocks"]})["blocks"]
-        letters = sorted(b["piece"] for b in after)
-        if _isolated_in(after, size, clearance) != letters:
-            reasons.append(f"not all isolated after the scatter: {letters}")
-        if not _inside(after, summary["workspace"]):
-            reasons.append("a piece left the workspace")
-        return reasons
-    if summary["status"] != "SUCCESS":
-        reasons.append(f"tree returned {summary['status']}")
-    if summary["lost"]:
-        reasons.append(f"lost {summary['lost']}")
-    placed = [p["piece"] for p in summary["picks"] if "failed" not in p]
-    if sorted(placed) != sorted(b["piece"] for b in summary["initial"]["blocks"]):
-        reasons.append(f"picked {placed}")
-    for p in summary["picks"]:
-        if p["piece"] not in _isolated_in(p["table"]["blocks"], size, clearance):
-            reasons.append(f"unsafe pick of {p['piece']}")
-    return reasons
-
-
 def _sim_run(tmp_path: Path, tree: str, formation: str) -> dict:
     result = run(RunOptions(tree=tree, formation=formation, seed=0, gap=0.0, log_dir=tmp_path,
                             progress=False, images=False, max_ticks=6000))
@@ -490,13 +454,12 @@ def test_sim_acceptance_on_packed_shipped_formations(tmp_path, tree, formation) 
     # on three-a were tests of their own until the suite grew near 10 minutes on a slower
     # machine: these cover them.)
     s = _sim_run(tmp_path, tree, formation)
+    verdict = judge(s)
+    assert verdict.success and verdict.reasons == [], (verdict.reasons, s["error"])
     if tree == "scatter_once":
-        size, clearance = s["cube_size"], s["clearance"]
-        blocks = s["after_scatter"]["blocks"]
-        assert sorted(_isolated_in(blocks, size, clearance)) == sorted(b["piece"] for b in blocks)
-        assert _inside(blocks, s["workspace"]) and s["lost"] == []
+        assert sorted(verdict.isolated_after_scatter) == sorted("LTVZ")
     else:
-        assert judge(s) == [], s["error"]
+        assert sorted(verdict.picked) == sorted("ABLPTVZ") and verdict.unsafe_picks == []
 
 
 def test_sim_grasp_that_keeps_slipping_is_given_up(tmp_path) -> None:

@@ -33,7 +33,7 @@ class RunStats:
     """Counters and times of one run (what the run summary's `counts` and `times` read).
 
     `perception_s` and `planning_s` are wall-clock seconds; `pick_place_robot_s` is the robot
-    time spent in pick-and-place motions (excluded from the singulation time, DESIGN §5).
+    time spent in pick-and-place motions (excluded from the singulation time).
     """
 
     scatters: int = 0

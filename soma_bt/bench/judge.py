@@ -1,4 +1,4 @@
-"""Success of a run, judged from its summary's true state (DESIGN §6), never from the tree's
+"""Success of a run, judged from its summary's true state, never from the tree's
 status alone.
 
 Picking trees (`hybrid`, `pure_push`, any user tree): the run succeeds when the tree returned
@@ -6,8 +6,9 @@ SUCCESS, no piece was lost, and every piece of the initial state was picked safe
 time (`picks[i].table`) the picked piece is at least the clearance from every other piece on
 the table, and it is not on the table in the `final` state (a pick that did not take the
 piece away is no pick). `scatter_once`: the run succeeds when, in `after_scatter`, every
-piece is isolated and its centre of mass lies inside the workspace rectangle (the sim's own
-"lost" test).
+piece is isolated, its centre of mass lies inside the workspace rectangle and not below the
+table top, and no piece is in the summary's `lost` (the sim's test, which also counts a piece
+above the arm's reach or no longer at a finite point).
 """
 
 from __future__ import annotations

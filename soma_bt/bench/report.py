@@ -91,7 +91,7 @@ TARGETS = (
 
 @dataclass
 class GroupStats:
-    """The benchmark figures of one tree x piece count x gap (DESIGN §6)."""
+    """The benchmark figures of one tree x piece count x gap."""
 
     tree: str
     pieces: int

@@ -1,4 +1,4 @@
-"""The one safety envelope (DESIGN §2): every backend checks every motion here before it moves.
+"""The one safety envelope: every backend checks every motion here before it moves.
 
 A refused motion raises `SafetyError` naming the limit it broke; nothing has moved by then.
 """

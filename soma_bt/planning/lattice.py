@@ -1,17 +1,17 @@
 """Lattice refinement of a packed formation's perceived poses.
 
-A formation is built on a cube lattice (DESIGN §4: layers of grid cells, one yaw, neighbouring
-cubes `gap` apart), so the pieces of a packed group share one yaw (modulo a quarter turn) and
-their cube centres lie on one lattice of pitch edge + gap. Vision estimates every piece on
-its own (about 0.7 mm / 0.1 deg of error, see benchmarks/vision.py); a strike on a packed
-group is chaotic, and those errors decide which pieces separate in the virtual world. This
-module uses the lattice as a prior: for every group of pieces closer than `touch_m`, when all
-their yaws agree within `max_yaw_dev_rad` and every piece lies within `max_residual_m` of
+A formation is built on a cube lattice (layers of grid cells, one yaw, neighbouring cubes `gap`
+apart; README, File formats), so the pieces of a packed group share one yaw (modulo a quarter
+turn) and their cube centres lie on one lattice of pitch edge + gap. Vision estimates every
+piece on its own (about 0.7 mm / 0.1 deg of error, see benchmarks/vision.py); a strike on a
+packed group is chaotic, and those errors decide which pieces separate in the virtual world.
+This module uses the lattice as a prior: for every group of pieces closer than `touch_m`, when
+all their yaws agree within `max_yaw_dev_rad` and every piece lies within `max_residual_m` of
 one common lattice, each piece is turned onto the group's yaw (its rotation snapped to the
 nearest of the 24 cube rotations in the lattice frame) and moved onto the lattice; the
 lattice's yaw and offset are fitted to all the group's cubes at once (least squares on the
-circle), so the pieces' errors average out. Groups that do not fit (pieces scattered at
-random angles, hand-placed formations off the grid) are left exactly as perceived.
+circle), so the pieces' errors average out. Groups that do not fit (pieces scattered at random
+angles, hand-placed formations off the grid) are left exactly as perceived.
 
 Only perceived poses go in: this never reads the simulator.
 """

@@ -2,15 +2,16 @@
 world — a pybullet `SimWorld` built from what the camera saw and the *estimated* physical
 parameters, with the same UR5 and gripper as the cell, in which scatter strikes are rolled out.
 
-No ground truth enters here (DESIGN §2): pieces come from a vision `Scene`, parameters from the
+No ground truth enters here: pieces come from a vision `Scene`, parameters from the
 caller (an estimate or a parameter file), never from the simulated reality.
 
 Rollouts. A `VirtualWorld` is built once per decision from a `WorldSpec`; every rollout starts
-from a fresh pybullet client with the pieces at their settled perceived poses (never moved by
-hand while simulating) and the arm at the start of the strike. (Re-creating only the bodies
-in the same client is not enough: Bullet keeps contact and solver caches across steps, and
-such a rollout depends on the ones before it; pybullet's saveState/restoreState is not
-bit-identical either.) Three ways to drive the strike:
+in an emptied pybullet client (`resetSimulation`: a new dynamics world, so it steps as in a
+fresh client) with the pieces at their settled perceived poses (never moved by hand while
+simulating) and the arm at the start of the strike. (Re-creating only the bodies in the same
+dynamics world is not enough: Bullet keeps contact and solver caches across steps, and such a
+rollout depends on the ones before it; pybullet's saveState/restoreState is not bit-identical
+either.) Three ways to drive the strike:
 
 - ``"full"``: the cell's own `motion.strike` primitive from the home pose (transit, settle,
   line, retract) — the reference, slow (about 3 s of simulated transit before the line).

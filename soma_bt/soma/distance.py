@@ -1,4 +1,6 @@
-"""Distances between pieces as solid cubes, clusters and isolation (DESIGN §6).
+"""Distances between pieces as solid cubes, clusters and isolation: a piece is isolated when
+its distance to every other piece is at least the clearance; a cluster is a connected group
+of pieces closer than that.
 
 A piece is given by its cube centres (N, 3) in metres and its orientation (3x3 rotation; all its
 cubes share it). Distance between two pieces = the minimum Euclidean distance between their

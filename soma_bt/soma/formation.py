@@ -1,4 +1,5 @@
-"""Formation files: parse, validate, save and place Soma-piece formations (DESIGN §4).
+"""Formation files: parse, validate, save and place Soma-piece formations (README, File
+formats).
 
 A formation is a TOML file whose `layers` draw the pieces on a cube grid, bottom layer first.
 Grid coordinates of a character: x = column index, y = n_rows - 1 - row index (the first line

@@ -1,4 +1,4 @@
-"""Seeded random formations: pieces packed touching in one cluster on the table (DESIGN §4)."""
+"""Seeded random formations: pieces packed touching in one cluster on the table."""
 
 from __future__ import annotations
 

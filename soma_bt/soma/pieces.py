@@ -1,4 +1,4 @@
-"""The seven Soma-cube pieces: their unit cells and colours (DESIGN §3).
+"""The seven Soma-cube pieces: their unit cells and colours.
 
 A piece's *canonical frame* is the frame its cells are written in: cell (0, 0, 0) centred at
 the origin, one cell per cube edge. A piece body in a world carries this frame; its pose is the

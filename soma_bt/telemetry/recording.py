@@ -1,4 +1,5 @@
-"""Rerun telemetry of a run (DESIGN §8): one recording, saved as an `.rrd` file.
+"""Rerun telemetry of a run: one recording, saved as an `.rrd` file (README, Recordings and
+run summaries).
 
 Timelines: `tick` (sequence) and `sim_time` (duration, the cell's clock). Entities:
 

@@ -1,4 +1,5 @@
-"""The run summary (DESIGN §5): one JSON file per run, written whatever way the run ends.
+"""The run summary: one JSON file per run, written whatever way the run ends (README,
+Recordings and run summaries).
 
 `RunRecord` collects the states as the run goes (the run orchestration fills it from the sim
 backend's evaluation hooks, or from perception on the other backends); `build_summary` turns
@@ -25,7 +26,7 @@ SCHEMA = "soma-bt/run-summary/1"
 
 @dataclass
 class RunRecord:
-    """What a summary reports about one run (BLOCK lists are DESIGN §5 BLOCKs)."""
+    """What a summary reports about one run (BLOCK lists: the summary's BLOCKs)."""
 
     tree: str
     backend: str

@@ -109,8 +109,7 @@ class ScenePiece:
         return max(self.contours, key=lambda c: cv2.contourArea(c))
 
     def block(self) -> dict:
-        """The perceived piece (its `fitted_pose`) in the run summary's BLOCK form
-        (DESIGN §5)."""
+        """The perceived piece (its `fitted_pose`) in the run summary's BLOCK form."""
         pose = self.fitted_pose
         return {"piece": self.letter,
                 "quaternion": [round(float(v), 6) for v in quaternion_xyzw(pose.rotation)],

@@ -6,7 +6,7 @@ each `Cell` call into a non-blocking motion of the simulated arm. Every motion i
 safety envelope before anything moves.
 
 Evaluation hooks (`true_blocks`, `lost`, `picks_log`) expose the simulator's true state for the
-run summary and the tests; behaviours and planners must never read them (DESIGN §2).
+run summary and the tests; behaviours and planners must never read them.
 
 A physics blow-up (a piece's or the arm's state no longer finite, or a piece faster than
 `MAX_PIECE_SPEED_MPS`, which no motion of the cell can cause) is a cell fault, as a protective

@@ -11,7 +11,7 @@ velocity target (q_ref(next) - q_ref(now)) / dt, within the UR5 torque limits; t
 track the reference deadbeat while they have the torque, and the arm's inertia and limits act
 in every contact.
 
-Physics moves the pieces (DESIGN §2): the robot only touches them. A grasp that holds (both
+Physics moves the pieces: the robot only touches them. A grasp that holds (both
 finger pads touch the same piece) is completed with a fixed constraint TCP <-> piece at their
 current relative pose; from then on the arm carries the piece through that constraint, and
 `place` removes it. No piece pose is ever set.

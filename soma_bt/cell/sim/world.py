@@ -280,7 +280,7 @@ class SimWorld:
         return out
 
     def blocks(self) -> list[dict]:
-        """Every piece in the world in the run summary's BLOCK form (DESIGN §5)."""
+        """Every piece in the world in the run summary's BLOCK form."""
         out = []
         for k in self.pieces:
             _, rot = self.piece_pose(k)
