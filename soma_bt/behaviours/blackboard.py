@@ -8,7 +8,7 @@ The shipped trees wire every port to one of the keys below (at the root namespac
 | `frame` | `soma_bt.cell.frame.Frame` | Capture |
 | `scene` | `soma_bt.vision.scene.Scene` | Perceive |
 | `scatter_plan` | `soma_bt.planning.plans.ScatterPlan` | PlanScatter |
-| `push_plan` | `soma_bt.planning.plans.PushPlan` | PlanPush |
+| `push_plan` | `soma_bt.planning.plans.PushPlan` | PlanPush, PlanTiltedPush |
 | `picked` | `list[str]` (letters, in pick order) | PickNearestIsolated |
 """
 
@@ -17,7 +17,6 @@ from __future__ import annotations
 from py_trees.ports import PortInformation
 
 from soma_bt.cell.frame import Frame
-from soma_bt.planning.plans import PushPlan, ScatterPlan
 from soma_bt.vision.scene import Scene
 
 FRAME = "frame"
@@ -25,9 +24,6 @@ SCENE = "scene"
 SCATTER_PLAN = "scatter_plan"
 PUSH_PLAN = "push_plan"
 PICKED = "picked"
-
-KEYS: dict[str, type] = {FRAME: Frame, SCENE: Scene, SCATTER_PLAN: ScatterPlan,
-                         PUSH_PLAN: PushPlan, PICKED: list}
 
 
 def frame_port(description: str = "RGB-D frame") -> PortInformation:

@@ -238,7 +238,8 @@ def paper_table(rows: Sequence[dict], groups: Sequence[GroupStats]) -> list[str]
         row(f"{tree}: singulation time mean (SD, CV)",
             f"{ref.mean_time_s:.2f} s ({ref.sd_time_s:.2f} s, {ref.cv_percent:.1f} %)",
             lambda x, t=tree: _time(by.get((t, 7, x))))
-    row("hybrid: scatters + pushes per run", "1 + ~1",
+    row("hybrid: scatters + pushes per run",
+        f"{PAPER.hybrid_scatters:g} + ~{PAPER.hybrid_pushes:g}",
         lambda x: _actions(by.get(("hybrid", 7, x))))
     row("pure_push: pushes per run", f"~{PAPER.pure_push_mean_pushes:g} "
         f"({', '.join(map(str, PAPER.pure_push_pushes))})",

@@ -38,10 +38,6 @@ class PhysicalParams:
     restitution_piece_gripper: float
     source: str = field(default="<nominal>")
 
-    def mass_ratio(self, letter: str, cube_mass_kg: float) -> float:
-        """Mass of a piece over its nominal mass (cubes x cube mass)."""
-        return self.mass_kg[letter] / (PIECES[letter].n_cubes * cube_mass_kg)
-
 
 def nominal_params(cfg: CellConfig) -> PhysicalParams:
     """The cell file's nominal values."""

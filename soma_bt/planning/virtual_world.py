@@ -424,10 +424,6 @@ class WorldSpec:
                             np.asarray(self.home_q), self.settle_s))
         return replace(self, key=hashlib.sha1(raw).hexdigest()[:16])
 
-    def with_params(self, params: PhysicalParams) -> WorldSpec:
-        """The same scene with other physical parameters."""
-        return replace(self, params=params).keyed()
-
 
 def home_joints(cfg: CellConfig, robot: SimRobot, tcp_position_m: np.ndarray | None) -> np.ndarray:
     """Arm joints with the TCP at `tcp_position_m` in the scan orientation (the cell's home /

@@ -29,11 +29,6 @@ class Piece:
     def n_cubes(self) -> int:
         return int(self.cells.shape[0])
 
-    @property
-    def centroid_cells(self) -> np.ndarray:
-        """Centre of mass of the piece in cell units (all cubes of equal mass)."""
-        return self.cells.mean(axis=0)
-
 
 def _cells(*rows: tuple[int, int, int]) -> np.ndarray:
     array = np.array(rows, dtype=int)

@@ -412,8 +412,7 @@ def _summarise(value: Any) -> str:
 class TreeLogger:
     """Logs the tree, its running leaves and the blackboard changes after every tick.
 
-    Add `visitor` to the py_trees BehaviourTree (or call `visit_all` without one) and call
-    `after_tick` once per tick.
+    Add `visitor` to the py_trees BehaviourTree and call `after_tick` once per tick.
     """
 
     def __init__(self, recorder: Recorder, root: py_trees.behaviour.Behaviour) -> None:
@@ -428,11 +427,6 @@ class TreeLogger:
         self._rows.append((node, f"{'  ' * depth}{display_name(node)}"))
         for child in node.children:
             self._index(child, depth + 1)
-
-    def visit_all(self) -> None:
-        """Take the statuses from the tree itself (when no visitor ran)."""
-        self.visitor.visited = {n.id: n.status for n, _ in self._rows
-                                if n.status != Status.INVALID}
 
     def tree_markdown(self) -> str:
         """The tree with statuses; nodes ticked this tick are marked with `>` and followed by

@@ -153,19 +153,3 @@ def find_contacts(grid: TableGrid, footprints: dict[str, Footprint],
     result.clusters = group(sorted(footprints), [o.pair for o in result.overlaps])
     result.isolated = singletons(result.clusters)
     return result
-
-
-def footprint_gap_m(a: Footprint, b: Footprint, pitch_m: float) -> float:
-    """Estimated gap between two footprints: their nearest cell-centre distance (0 when they
-    overlap). A diagnostic; contacts never need it."""
-    r0, c0 = min(a.row0, b.row0), min(a.col0, b.col0)
-    r1 = max(a.row0 + a.mask.shape[0], b.row0 + b.mask.shape[0])
-    c1 = max(a.col0 + a.mask.shape[1], b.col0 + b.mask.shape[1])
-    not_a = np.ones((r1 - r0, c1 - c0), np.uint8)
-    not_a[a.row0 - r0:a.row0 - r0 + a.mask.shape[0],
-          a.col0 - c0:a.col0 - c0 + a.mask.shape[1]][a.mask] = 0
-    dist = cv2.distanceTransform(not_a, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    window = dist[b.row0 - r0:b.row0 - r0 + b.mask.shape[0],
-                  b.col0 - c0:b.col0 - c0 + b.mask.shape[1]]
-    d = float(window[b.mask].min()) if b.mask.any() else math.inf
-    return d * pitch_m if d > 0.5 else 0.0

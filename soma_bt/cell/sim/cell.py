@@ -212,11 +212,6 @@ class SimCell:
                                      self.options.shadow)
         return frame
 
-    def capture_with_truth(self) -> tuple[Frame, np.ndarray]:
-        """A frame and its true segmentation (body ids): for evaluation code only."""
-        return sim_camera.render(self.world.client, self.robot.camera_pose(),
-                                 self.config.camera, self.world.sim_time_s, self.options.shadow)
-
     def tcp_position(self) -> np.ndarray:
         """Current TCP position in the world."""
         return np.asarray(self.robot.tcp_pose()[0], float)
