@@ -120,12 +120,11 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
              f"{wall:.0f} s", f"isolated {{{shown}}}", f"best {best_text}",
              f"singulating {done} ({100.0 * done / max(len(results), 1):.2f} %)"]
     parts += [planned] if planned else []
-    parts += [band(name, cfg, cands, lines, every, n)] if args.band else []
+    parts += [band(name, cfg, lines, every, n)] if args.band else []
     return "; ".join(parts)
 
 
-def band(name: str, cfg: CellConfig, cands: list, lines: list[int], results: list,
-         n: int) -> str:
+def band(name: str, cfg: CellConfig, lines: list[int], results: list, n: int) -> str:
     """Strike the centre of the longest run of consecutive grid speeds (on one line) that
     singulate in the virtual world, in the simulated cell, and say whether it singulated."""
     runs: dict[int, list[list]] = collections.defaultdict(lambda: [[]])

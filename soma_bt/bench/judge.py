@@ -160,11 +160,12 @@ def judge_picking(summary: dict[str, Any]) -> Verdict:
                    isolated_after_scatter=_singles(groups), groups_after_scatter=groups)
 
 
-def judge(summary: dict[str, Any], scatter_only: bool | None = None) -> Verdict:
-    """Judge a run summary; `scatter_only` defaults to "the tree is scatter_once"."""
-    if scatter_only is None:
-        scatter_only = summary.get("tree") in SCATTER_ONLY_TREES
-    return judge_scatter(summary) if scatter_only else judge_picking(summary)
+def judge(summary: dict[str, Any]) -> Verdict:
+    """Judge a run summary: by `judge_scatter` when its tree is scatter_once, else by
+    `judge_picking`."""
+    if summary.get("tree") in SCATTER_ONLY_TREES:
+        return judge_scatter(summary)
+    return judge_picking(summary)
 
 
 def reason_kind(reason: str) -> str:

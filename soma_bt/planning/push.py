@@ -596,7 +596,6 @@ class PushDecision:
     rollouts: int = 0
     chosen: FallbackCandidate | None = None
     rolled: list[FallbackCandidate] = field(default_factory=list)
-    candidates_s: float = 0.0
     total_s: float = 0.0
     pool_note: str | None = None     # why the rollouts ran in this process (None: as planned)
 
@@ -902,7 +901,7 @@ def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate
 
 
 def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
-                  params: PhysicalParams, opts: PushOptions, t0: float,
+                  params: PhysicalParams, opts: PushOptions,
                   decision: PushDecision, spec: WorldSpec | None = None
                   ) -> FallbackCandidate | None:
     """The best executable push that is not clean (module doc, 5 to 7); None when there is
@@ -924,7 +923,6 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
     # decision is the same (a wave as wide as the pool that happened to start made another).
     width = 1 + max(0, opts.workers)
     decision.candidates = len(cands)
-    decision.candidates_s = time.perf_counter() - t0
     if not cands:
         pool.close()
         return None
@@ -1089,7 +1087,7 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
     if not scene.clusters:
         decision.total_s = time.perf_counter() - start
         return None
-    chosen = plan_fallback(scene, cfg, tcp_position_m, params, opts, start, decision,
+    chosen = plan_fallback(scene, cfg, tcp_position_m, params, opts, decision,
                            spec=vw.spec if vw is not None else None)
     decision.total_s = time.perf_counter() - start
     if chosen is None:

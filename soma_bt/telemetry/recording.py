@@ -50,8 +50,7 @@ def _colour(letter: str, alpha: int = 255) -> list[int]:
     return [*PIECES[letter].colour_rgb, alpha] if letter in PIECES else [200, 200, 200, alpha]
 
 
-def _box_arrays(blocks: list[dict], cube_size_m: float
-                ) -> tuple[np.ndarray, list[list[float]], list[str]]:
+def _box_arrays(blocks: list[dict]) -> tuple[np.ndarray, list[list[float]], list[str]]:
     centres, quats, letters = [], [], []
     for b in blocks:
         for c in b["cubes"]:
@@ -82,7 +81,6 @@ class Recorder:
             self.rec.save(str(self.path), default_blueprint=default_blueprint())
         self.tick = 0
         self.sim_time_s = 0.0
-        self.ticks_logged = 0
         self._tcp_path: list[np.ndarray] = []
         self._last_counts: dict[str, int] | None = None
         self._closed = False
@@ -128,7 +126,7 @@ class Recorder:
     def log_blocks(self, which: str, blocks: list[dict]) -> None:
         """Pieces as 3-D boxes at `world/pieces/<which>` (e.g. true, perceived)."""
         size = self.cfg.task.cube_size_m
-        centres, quats, letters = _box_arrays(blocks, size)
+        centres, quats, letters = _box_arrays(blocks)
         alpha = 255 if which == "true" else 150
         self.rec.log(f"world/pieces/{which}", rr.Boxes3D(
             centers=centres, half_sizes=[[size / 2] * 3] * len(centres),
@@ -305,7 +303,7 @@ class Recorder:
                 radii=0.0015))
         if plan.predicted_blocks:
             size = self.cfg.task.cube_size_m
-            centres, quats, letters = _box_arrays(plan.predicted_blocks, size)
+            centres, quats, letters = _box_arrays(plan.predicted_blocks)
             self.rec.log("world/scatter/predicted", rr.Boxes3D(
                 centers=centres, half_sizes=[[size / 2] * 3] * len(centres),
                 quaternions=[rr.Quaternion(xyzw=q) for q in quats],
@@ -470,4 +468,3 @@ class TreeLogger:
         rec.rec.log("tree/running", rr.TextDocument(", ".join(running) or "(none)"))
         for change in self.blackboard_changes():
             rec.rec.log("blackboard", rr.TextLog(change, level="DEBUG"))
-        rec.ticks_logged += 1

@@ -716,14 +716,14 @@ class _RunStart:
 # Display
 
 
-def display_name(node: py_trees.behaviour.Behaviour, relative: bool = True) -> str:
-    """A node's name without the parser's uuid suffixes; relative to its parent's name (so a
-    subtree instance shows as `Instance.RootName`) unless `relative` is False."""
+def display_name(node: py_trees.behaviour.Behaviour) -> str:
+    """A node's name without the parser's uuid suffixes, relative to its parent's name (so a
+    subtree instance shows as `Instance.RootName`)."""
     name = node.name or ""
     parent = node.parent
-    if relative and parent is not None and name.startswith(parent.name + "."):
+    if parent is not None and name.startswith(parent.name + "."):
         name = name[len(parent.name) + 1:]
-    elif relative and parent is not None:
+    elif parent is not None:
         name = name.split(".")[-1]
     return clean_name(name) or type(node).__name__
 
@@ -769,9 +769,9 @@ def _shown(value: Any) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def render_tree(root: py_trees.behaviour.Behaviour,
-                statuses: dict[Any, py_trees.common.Status] | None = None) -> str:
-    """The tree as indented text: symbol, name, class, port wiring (and status if given)."""
+def render_tree(root: py_trees.behaviour.Behaviour) -> str:
+    """The tree as indented text: symbol, name, class, port wiring and parameters (the
+    recording's `tree` document shows the statuses: `telemetry.recording.TreeLogger`)."""
     lines: list[str] = []
 
     def walk(node: py_trees.behaviour.Behaviour, depth: int) -> None:
@@ -782,11 +782,7 @@ def render_tree(root: py_trees.behaviour.Behaviour,
         shown = [f"{k}={v}" for k, v in ports.items()]
         shown += [f"{k}={_shown(v)}" for k, v in node_parameters(node).items()]
         wiring = ("  " + " ".join(shown)) if shown else ""
-        status = ""
-        if statuses is not None:
-            st = statuses.get(node.id)
-            status = f"  [{st.value}]" if st is not None else ""
-        lines.append(f"{'    ' * depth}{_symbol(node)} {label}{status}{wiring}")
+        lines.append(f"{'    ' * depth}{_symbol(node)} {label}{wiring}")
         for child in node.children:
             walk(child, depth + 1)
 

@@ -109,7 +109,6 @@ class FakeController:
         self.writers: list[asyncio.StreamWriter] = []
         self.servers: list[asyncio.AbstractServer] = []
         self._stop = asyncio.Event()
-        self._script_buffer = ""
 
     def log(self, message: str) -> None:
         """A line on stderr (only with --verbose, except faults)."""

@@ -114,7 +114,6 @@ class _Reference:
         self.lo = np.asarray(robot.params.q_min_rad)
         self.hi = np.asarray(robot.params.q_max_rad)
         self.qd_max = np.asarray(robot.params.qd_max_rad_s)
-        self.r_wb = robot.base_pose[:3, :3]
         self.peak_qd_ratio = 0.0
 
     def tcp_base(self, q: np.ndarray | None = None) -> np.ndarray:

@@ -336,7 +336,6 @@ class SimulatedCamera:
         if formation is not None:
             self.world.place_formation(formation)
         self.world.settle(1.0)
-        self.captures = 0
 
     def capture(self, camera_to_world: np.ndarray, time_s: float) -> Frame:
         """Render the world from the pose."""
@@ -344,7 +343,6 @@ class SimulatedCamera:
 
         frame, _ = sim_camera.render(self.world.client, camera_to_world, self.config.camera,
                                      time_s)
-        self.captures += 1
         return frame
 
     def remove(self, letter: str) -> None:

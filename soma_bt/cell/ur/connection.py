@@ -264,7 +264,6 @@ class UrLink:
         self._conn: Connection | None = None
         self._seq = 0
         self.dead: str | None = None
-        self.connect_time_s: float | None = None
 
     def open(self) -> None:
         """Connect within `connect_timeout_s` or raise CellFault (the child is killed).
@@ -272,7 +271,6 @@ class UrLink:
         The child is `python -m soma_bt.cell.ur.connection FD` on one end of a socket pair
         (not multiprocessing's spawn, which would re-import the caller's __main__)."""
         mine, theirs = socket.socketpair()
-        t0 = time.monotonic()
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "soma_bt.cell.ur.connection", str(theirs.fileno())],
@@ -295,7 +293,6 @@ class UrLink:
         if message[0] != "ready":
             self.kill(f"connect to {host}: {message[1]}")
             raise CellFault(f"robot: {self.dead}")
-        self.connect_time_s = time.monotonic() - t0
 
     def call(self, name: str, *args: Any, timeout_s: float | None = None) -> Any:
         """One request; raises CellFault when the child errs, dies or misses the deadline."""
