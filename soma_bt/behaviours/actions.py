@@ -606,8 +606,9 @@ class MoveHome(MotionLeaf, register=False):
         return self.ctx.cell.move_home()
 
 
-def without_picked(scene: Any, picked: list[str]) -> Any:
-    """The scene without the pieces already picked (they have left the table)."""
+def without_picked(scene: Scene, picked: list[str]) -> Scene:
+    """The scene without the pieces already picked (they have left the table): their
+    contacts go, and the others are grouped again (`Scene.without`)."""
     if not picked:
         return scene
     return scene.without(picked)

@@ -9,31 +9,28 @@ check: it counts every piece the scene holds, so a scene older than the last pic
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import py_trees
 from py_trees.common import Status
 
 from soma_bt.behaviours import blackboard as bb
-from soma_bt.behaviours.actions import SomaLeaf
+from soma_bt.behaviours.actions import SomaLeaf, without_picked
 from soma_bt.behaviours.context import TaskContext
 from soma_bt.behaviours.parameters import Minimum, parameter
 
-
-def remaining_clusters(scene: Any, picked: list[str]) -> list[list[str]]:
-    """Clusters of the scene with at least two pieces not yet picked."""
-    done = set(picked)
-    out = []
-    for cluster in scene.clusters:
-        left = [k for k in cluster if k not in done]
-        if len(left) >= 2:
-            out.append(left)
-    return out
+if TYPE_CHECKING:
+    from soma_bt.vision.scene import Scene
 
 
-def remaining_isolated(scene: Any, picked: list[str]) -> list[str]:
-    """Isolated pieces of the scene not yet picked."""
-    return [k for k in scene.isolated if k not in set(picked)]
+def remaining_clusters(scene: Scene, picked: list[str]) -> list[list[str]]:
+    """The clusters of the pieces of the scene not yet picked (`without_picked`)."""
+    return without_picked(scene, picked).clusters
+
+
+def remaining_isolated(scene: Scene, picked: list[str]) -> list[str]:
+    """The isolated pieces of the scene not yet picked (`without_picked`)."""
+    return without_picked(scene, picked).isolated
 
 
 class AllPicked(SomaLeaf, register=False):
@@ -71,7 +68,7 @@ class AllPicked(SomaLeaf, register=False):
                 self._whereabouts(k, scene) for k in left))
         return Status.FAILURE
 
-    def _whereabouts(self, letter: str, scene: Any) -> str:
+    def _whereabouts(self, letter: str, scene: Scene) -> str:
         if scene.piece(letter) is not None:
             return f"{letter} is still on the table"
         if letter in self.ctx.seen:
@@ -221,7 +218,7 @@ class AnyIsolated(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
-def remaining_tilted(scene: Any, picked: list[str], left: set[str]) -> list[str]:
+def remaining_tilted(scene: Scene, picked: list[str], left: set[str]) -> list[str]:
     """Isolated pieces of the scene not yet picked that stand tilted (`Scene.tilted`: on an
     edge, leaning), but for those in `left` (the tilted-piece leaf is done with them)."""
     tilted = set(scene.tilted)

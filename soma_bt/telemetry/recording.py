@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import py_trees
@@ -38,6 +38,11 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import LETTERS, PIECES
 from soma_bt.trees.loader import display_name
+
+if TYPE_CHECKING:
+    from soma_bt.planning.plans import ScatterPlan
+    from soma_bt.vision.arrows import PushArrow
+    from soma_bt.vision.scene import Scene, ScenePiece
 
 CLASS_IDS = {letter: i + 1 for i, letter in enumerate(LETTERS)}
 CAMERA = "world/camera"     # the camera's pose and pinhole: the images below are in its pixels
@@ -219,7 +224,7 @@ class Recorder:
             self.rec.log(RGB, rr.Image(frame.rgb))
             self.rec.log(DEPTH, rr.DepthImage(frame.depth_m, meter=1.0))
 
-    def log_scene(self, scene: Any) -> None:
+    def log_scene(self, scene: Scene) -> None:
         """Segmentation, contours, clusters and push arrows of a perceived scene; the
         perceived pieces as 3-D boxes."""
         pieces = list(scene.pieces)
@@ -286,7 +291,7 @@ class Recorder:
             self.text(f"vision: depth noise {1000 * noise_m:.2f} mm on the table; {strays} "
                       f"reading{'s' if strays != 1 else ''} from behind pieces dropped", "INFO")
 
-    def log_scatter_plan(self, plan: Any) -> None:
+    def log_scatter_plan(self, plan: ScatterPlan) -> None:
         """The planned strike, the strikes considered and the virtual world's rest state."""
         d = np.asarray(plan.direction, float)
         c = np.asarray(plan.contact_point_m, float)
@@ -324,38 +329,24 @@ class Recorder:
 # Reading scenes (duck-typed on vision's Scene: pieces, clusters, isolated, contacts)
 
 
-def piece_contours(piece: Any) -> list[np.ndarray]:
-    """Pixel contours (N, 2) of a perceived piece."""
-    contours = getattr(piece, "contours", None)
-    if contours is None:
-        contour = getattr(piece, "contour", None)
-        contours = [] if contour is None else [contour]
+def piece_contours(piece: ScenePiece) -> list[np.ndarray]:
+    """Pixel contours (N, 2) of a perceived piece (those of at least two points)."""
     out = []
-    for c in contours:
+    for c in piece.contours:
         arr = np.asarray(c, float).reshape(-1, 2)
         if len(arr) >= 2:
             out.append(arr)
     return out
 
 
-def scene_arrows(scene: Any) -> list[Any]:
-    """The push arrows of a scene's contacts (objects with start/end in px and m)."""
-    out = []
-    for contact in getattr(scene, "contacts", []) or []:
-        arrow = getattr(contact, "arrow", None)
-        if arrow is not None:
-            out.append(arrow)
-    return out
+def scene_arrows(scene: Scene) -> list[PushArrow]:
+    """The push arrows of a scene's contacts."""
+    return [c.arrow for c in scene.contacts if c.arrow is not None]
 
 
-def perceived_blocks(scene: Any) -> list[dict]:
+def perceived_blocks(scene: Scene) -> list[dict]:
     """The perceived pieces in BLOCK form (where vision estimated their cubes)."""
-    out = []
-    for p in scene.pieces:
-        block = p.block() if hasattr(p, "block") else None
-        if block:
-            out.append(block)
-    return out
+    return [p.block() for p in scene.pieces]
 
 
 def _closed(points: np.ndarray) -> np.ndarray:

@@ -46,7 +46,7 @@ import platform
 import time
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -54,6 +54,9 @@ from soma_bt.cell.base import CellFault
 from soma_bt.cell.config import CameraConfig, CellConfig, RealCameraConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.ur.lens import DISTORTION_MODELS, undistortion
+
+if TYPE_CHECKING:
+    from soma_bt.soma.formation import Formation
 
 INSTALL_HINT = "pip install soma-bt[realsense]  (pins pyrealsense2==2.54.2.5684 for the SR305)"
 FPS = 30
@@ -327,7 +330,7 @@ class RealSenseCamera:
 class SimulatedCamera:
     """Renders a settled pybullet world of a formation (tests of the `ur` backend)."""
 
-    def __init__(self, config: CellConfig, formation: Any | None = None) -> None:
+    def __init__(self, config: CellConfig, formation: Formation | None = None) -> None:
         from soma_bt.cell.sim.world import SimWorld
         from soma_bt.physics.params import nominal_params
 
