@@ -46,7 +46,7 @@ def test_strike_reaches_the_commanded_speed_at_contact(cell, speed, direction):
     contact = centre - 0.03 * u
     contact[2] = 0.022
     m = mo.strike(world, robot, contact, u, speed, accel_mps2=10.0, approach_m=0.15,
-                  follow_through_m=0.08)
+                  follow_through_m=0.08, retract_m=0.08)
     assert m.run() is mo.MotionStatus.SUCCEEDED, m.error
     r = m.result
     assert r["contact"] and r["contact_piece"] == "T"
@@ -61,12 +61,12 @@ def test_strike_too_fast_for_the_joints_is_refused_before_moving(cell):
     world, robot = cell
     q0 = robot.joint_positions()
     m = mo.strike(world, robot, np.array([0.0, 0.40, 0.022]), np.array([0.0, -1.0, 0.0]), 1.2,
-                  accel_mps2=10.0, approach_m=0.15)
+                  accel_mps2=10.0, approach_m=0.15, follow_through_m=0.08, retract_m=0.08)
     assert m.poll(100) is mo.MotionStatus.FAILED
     assert "speed limit" in m.error and m.steps == 0
     assert np.allclose(robot.joint_positions(), q0)
     short = mo.strike(world, robot, np.array([0.0, 0.45, 0.022]), np.array([1.0, 0, 0]), 1.0,
-                      accel_mps2=5.0, approach_m=0.05)
+                      accel_mps2=5.0, approach_m=0.05, follow_through_m=0.08, retract_m=0.08)
     assert short.run() is mo.MotionStatus.FAILED and "approach" in short.error
 
 

@@ -550,7 +550,7 @@ def scan_joints(cfg: CellConfig) -> np.ndarray | None:
     """The joints of the scan pose the arm moves to (also home): its elbow-up solution, the
     same every time. An inverse kinematics seeded from wherever the arm is can land on another
     arm configuration when the wrist has wound a turn, and the joint move would sweep the arm
-    round to it (out of the TCP box: `check_joint_move`). None when the pose is out of
+    round to it (out of the TCP box: `checked_joint_move`). None when the pose is out of
     reach."""
     target = np.linalg.inv(cfg.robot_base_pose()) @ cfg.scan_tcp_pose()
     tool = cfg.gripper_geometry().tcp_transform()

@@ -443,7 +443,8 @@ def _xyz(point: np.ndarray | tuple, z: float | None = None) -> np.ndarray:
 
 def move_linear(world: World, robot: SimRobot, pos: np.ndarray, quat: np.ndarray,
                 speed_mps: float = 0.1, accel_mps2: float = 0.5,
-                angular_speed_rad_s: float = 1.5, angular_accel_rad_s2: float = 4.0
+                angular_speed_rad_s: float = ANGULAR_SPEED_RAD_S,
+                angular_accel_rad_s2: float = ANGULAR_ACCEL_RAD_S2
                 ) -> SimMotion:
     """Straight TCP line to a world pose (position (3,), quaternion xyzw) with a trapezoidal
     speed profile; orientation slerped along the way."""
@@ -555,12 +556,12 @@ def plan_strike(robot: SimRobot, contact_point: np.ndarray, direction: np.ndarra
 
 
 def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: np.ndarray,
-           speed_mps: float, accel_mps2: float = 10.0, approach_m: float = 0.12,
-           follow_through_m: float = 0.08, retract_m: float = 0.08,
-           transit: Transit = DEFAULT_TRANSIT) -> SimMotion:
+           speed_mps: float, accel_mps2: float, approach_m: float, follow_through_m: float,
+           retract_m: float, transit: Transit = DEFAULT_TRANSIT) -> SimMotion:
     """Scatter strike with the closed gripper (fingers down, finger axis along the strike):
     transit to the start of the line, accelerate over the approach, cross `contact_point` at
-    `speed_mps`, stop within the follow-through, retract upward by `retract_m`.
+    `speed_mps`, stop within the follow-through, retract upward by `retract_m`. The line's
+    lengths depend on the speed: `paths.strike_route` gives them (`StrikePath`).
 
     `contact_point` is a point of the TCP path (its z is the TCP height). `.result`:
     contact (bool), contact_piece, contact_speed_mps (TCP speed just before the first contact
