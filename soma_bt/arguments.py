@@ -1,8 +1,15 @@
-"""Value types for the commands' options that several commands share (argparse `type=`)."""
+"""What the commands share: their exit codes, and value types for the options that several
+commands take (argparse `type=`)."""
 
 from __future__ import annotations
 
 import argparse
+
+EXIT_SUCCESS = 0      # done (a run: the tree returned SUCCESS; a check: nothing wrong)
+EXIT_FAILURE = 1      # it ran and failed (a run's tree did not succeed, a camera gave no frame)
+EXIT_BAD_INPUT = 2    # refused before anything moved: a bad file or option, said on stderr
+EXIT_SIGINT = 130     # stopped by Ctrl-C (128 + SIGINT)
+EXIT_SIGTERM = 143    # stopped by SIGTERM (128 + SIGTERM)
 
 
 def seed(text: str) -> int:

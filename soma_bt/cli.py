@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 
 from soma_bt import __version__
+from soma_bt.arguments import EXIT_FAILURE, EXIT_SIGINT
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,18 +50,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         # interpreter then killed itself with SIGINT on its way out (status -2 instead of 130,
         # 7 of 40 tries).
         print("interrupted", file=sys.stderr, flush=True)
-        os._exit(130)
+        os._exit(EXIT_SIGINT)
     try:
         return int(args.func(args))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_SIGINT
     except BrokenPipeError:
         # The reader of our output went away (`soma-bt tree show hybrid | head`): end quietly.
         # Point stdout at /dev/null so the interpreter's final flush does not fail again.
         with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

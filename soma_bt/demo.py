@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from soma_bt import arguments
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_SUCCESS
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.soma.formation import (
     Formation,
@@ -63,7 +64,7 @@ def run_demo(args: argparse.Namespace) -> int:
     """Run the demo; 0 when the strike ran, 1 when it failed, 2 on bad input."""
     inputs = load_inputs(args.cell, args.formation)
     if inputs is None:
-        return 2
+        return EXIT_BAD_INPUT
     cfg, formation = inputs
     import cv2  # the simulator and OpenCV load only when a demo actually runs
 
@@ -86,7 +87,7 @@ def run_demo(args: argparse.Namespace) -> int:
             motion = cell.strike(contact, direction, args.speed)
         except SafetyError as err:
             print(err)
-            return 2
+            return EXIT_BAD_INPUT
         status = motion.run()
         cell.world.settle(3.0)
         back = cell.move_to_scan().run()
@@ -112,7 +113,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"clusters at {cfg.task.clearance_m * 1000:.0f} mm: "
               f"{' '.join(''.join(g) for g in groups)}; lost: {report['lost'] or 'none'}")
         print(f"wrote {args.out}/before.png, after.png, state.json")
-        return 0 if status is MotionStatus.SUCCEEDED else 1
+        return EXIT_SUCCESS if status is MotionStatus.SUCCEEDED else EXIT_FAILURE
     finally:
         cell.close()
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from soma_bt import arguments
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_SUCCESS
 from soma_bt.demo import load_inputs, strike_from_formation
 from soma_bt.run import hsv_argument, hsv_file
 
@@ -42,7 +43,7 @@ def run_perceive(args: argparse.Namespace) -> int:
     """Run it; 0 on success, 2 on bad input."""
     inputs = load_inputs(args.cell, args.formation)
     if inputs is None:
-        return 2
+        return EXIT_BAD_INPUT
     cfg, formation = inputs
     import cv2
 
@@ -59,7 +60,7 @@ def run_perceive(args: argparse.Namespace) -> int:
                 status = cell.strike(contact, direction, args.scatter).run()
             except SafetyError as err:
                 print(err)
-                return 2
+                return EXIT_BAD_INPUT
             cell.world.settle(3.0)
             cell.move_to_scan().run()
             print(f"strike at {args.scatter} m/s: {status.value}")
@@ -69,7 +70,7 @@ def run_perceive(args: argparse.Namespace) -> int:
             scene = perceive(frame, cfg, hsv=hsv_file(args.hsv))
         except ValueError as err:
             print(err)
-            return 2
+            return EXIT_BAD_INPUT
         elapsed_ms = (time.perf_counter() - t0) * 1000
         out: Path = args.out
         out.mkdir(parents=True, exist_ok=True)
@@ -89,6 +90,6 @@ def run_perceive(args: argparse.Namespace) -> int:
                   f"confidence {piece.confidence:.2f}, explains {100 * pose.explained:.0f} % "
                   "of its depth")
         print(f"wrote {out}/scene.json and overlays")
-        return 0
+        return EXIT_SUCCESS
     finally:
         cell.close()

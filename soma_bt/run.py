@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import py_trees
 from py_trees.common import Status
 
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_SIGINT, EXIT_SIGTERM, EXIT_SUCCESS
 from soma_bt.behaviours.context import Event, RunStats, TaskContext, clean_name
 from soma_bt.cell.base import Cell, CellFault
 from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
@@ -78,8 +79,6 @@ REAL_CAMERA_HSV = (
     "hsv.toml` and pass --hsv hsv.toml, or pass --hsv builtin to use the built-in ranges "
     "anyway")
 DEFAULT_MAX_TICKS = 20000
-EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
-EXIT_SIGINT, EXIT_SIGTERM = 130, 143
 
 
 class InputError(ValueError):

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_SIGINT, EXIT_SUCCESS
 from soma_bt.bench.campaign import (
     DEFAULT_TIMEOUT_S,
     RESULTS_FILE,
@@ -25,7 +26,6 @@ from soma_bt.bench.campaign import (
 )
 from soma_bt.telemetry.summary import blocked_directory
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 DEFAULT_OUT = Path("logs/bench")
 T = TypeVar("T")
 
@@ -140,7 +140,7 @@ def bench_command(args: argparse.Namespace) -> int:
             print(f"--report-only: no rows in {out_dir / RESULTS_FILE}", file=sys.stderr)
             return EXIT_BAD_INPUT
         _report(out_dir, rows)
-        return EXIT_OK
+        return EXIT_SUCCESS
     problems = _problems(args)
     if problems and args.formations and not args.random:
         # the formations' problems too, at once (with --random, planning writes the random
@@ -191,8 +191,8 @@ def bench_command(args: argparse.Namespace) -> int:
         _report(out_dir, rows)
     if outcome.interrupted:
         print("interrupted: rerun the same command to resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return EXIT_OK
+        return EXIT_SIGINT
+    return EXIT_SUCCESS
 
 
 def _print_outcome(outcome: CampaignOutcome) -> None:
@@ -226,4 +226,4 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
+        return EXIT_SIGINT

@@ -12,6 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_SUCCESS
 from soma_bt.cell.config import (
     DEFAULT_HEADER,
     CellConfig,
@@ -78,32 +79,32 @@ def _init(args: argparse.Namespace) -> int:
     if args.backend == "ur":
         if not args.robot_host:
             print("cell init --backend ur: --robot-host HOST is required", file=sys.stderr)
-            return 2
+            return EXIT_BAD_INPUT
         try:
             cfg = real_cell_config(args.robot_host)
         except CellConfigError as err:
             print(err, file=sys.stderr)
-            return 2
+            return EXIT_BAD_INPUT
         text = config_to_toml(cfg, UR_HEADER)
         problems = _roundtrip_problems(text, str(args.output or "<stdout>"))
         if problems:
             print("\n".join(str(p) for p in problems), file=sys.stderr)
-            return 2
+            return EXIT_BAD_INPUT
     else:
         if args.robot_host:
             print("cell init: --robot-host needs --backend ur", file=sys.stderr)
-            return 2
+            return EXIT_BAD_INPUT
         text = config_to_toml(CellConfig(), DEFAULT_HEADER)
     if args.output is None:
         sys.stdout.write(text)
-        return 0
+        return EXIT_SUCCESS
     if args.output.exists() and not args.force:
         print(f"{args.output}: exists; use --force to overwrite", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(text, encoding="utf-8")
     print(args.output)
-    return 0
+    return EXIT_SUCCESS
 
 
 def _check(args: argparse.Namespace) -> int:

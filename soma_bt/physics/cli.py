@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from soma_bt import arguments
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_SUCCESS
 from soma_bt.cell.config import CellConfigError, load_cell_config
 from soma_bt.physics.estimation import (
     Estimate,
@@ -32,8 +33,6 @@ from soma_bt.soma.pieces import LETTERS
 if TYPE_CHECKING:  # the calibration pulls in the simulator: loaded only when it runs
     from soma_bt.physics.calibration import CalibrationPlan
 
-EXIT_OK = 0
-EXIT_INVALID = 2
 REFERENCE = "T"  # every pair experiment of the simulated calibration involves this piece
 
 
@@ -70,7 +69,7 @@ def register(subparsers: Any) -> None:
 
 def _fail(message: str) -> int:
     print(f"estimate: {message}")
-    return EXIT_INVALID
+    return EXIT_BAD_INPUT
 
 
 def _plan_for(pieces: str) -> CalibrationPlan:
@@ -190,4 +189,4 @@ def run_estimate(args: argparse.Namespace) -> int:
     except OSError as exc:
         return _fail(f"--out {out}: {exc.strerror or exc}")
     print(f"wrote {out}")
-    return EXIT_OK
+    return EXIT_SUCCESS

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from soma_bt import arguments
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_SUCCESS
 from soma_bt.soma.formation import (
     Formation,
     FormationError,
@@ -20,9 +21,6 @@ from soma_bt.soma.formation import (
 )
 from soma_bt.soma.generate import random_formation
 from soma_bt.soma.pieces import LETTERS, rest_pose_of
-
-EXIT_OK = 0
-EXIT_INVALID = 2
 
 
 def register(subparsers: Any) -> None:
@@ -67,15 +65,15 @@ def run_check(args: argparse.Namespace) -> int:
         cfg = load_cell_config(args.cell)
     except CellConfigError as exc:
         print(exc)
-        return EXIT_INVALID
-    status = EXIT_OK
+        return EXIT_BAD_INPUT
+    status = EXIT_SUCCESS
     for file in args.files:
         problems = check_formation(file)
         if not problems:
             problems = placement_problems(load_formation(Path(file)), cfg.task.cube_size_m,
                                           cfg.workspace.min_m, cfg.workspace.max_m)
         if problems:
-            status = EXIT_INVALID
+            status = EXIT_BAD_INPUT
             for problem in problems:
                 print(problem)
         else:
@@ -122,9 +120,9 @@ def run_show(args: argparse.Namespace) -> int:
         formation = load_formation(args.formation)
     except FormationError as exc:
         print(exc, file=sys.stderr)
-        return EXIT_INVALID
+        return EXIT_BAD_INPUT
     print(describe_formation(formation))
-    return EXIT_OK
+    return EXIT_SUCCESS
 
 
 def run_random(args: argparse.Namespace) -> int:
@@ -134,21 +132,21 @@ def run_random(args: argparse.Namespace) -> int:
         path = save_formation(formation, Path(args.output))
     except (ValueError, OSError) as exc:
         print(f"{args.output}: {exc}", file=sys.stderr)
-        return EXIT_INVALID
+        return EXIT_BAD_INPUT
     print(path)
-    return EXIT_OK
+    return EXIT_SUCCESS
 
 
 def run_list(args: argparse.Namespace) -> int:
     """Print each shipped formation with its piece count and description; returns the exit
     code (2 when a shipped file is invalid)."""
-    status = EXIT_OK
+    status = EXIT_SUCCESS
     for name in shipped_formation_names():
         try:
             formation = load_formation(name)
         except FormationError as exc:
             print(exc, file=sys.stderr)
-            status = EXIT_INVALID
+            status = EXIT_BAD_INPUT
             continue
         print(f"{name}\t{formation.n_pieces} pieces\t{formation.description}")
     return status

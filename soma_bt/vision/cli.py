@@ -12,12 +12,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from soma_bt.arguments import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_SUCCESS
 from soma_bt.soma.pieces import LETTERS
 from soma_bt.vision.segmentation import calibrate_hsv, default_hsv_ranges, save_hsv
-
-EXIT_OK = 0
-EXIT_CAMERA = 1          # the camera could not be opened, locked or deliver a frame
-EXIT_BAD_INPUT = 2
 
 
 def register(subparsers: Any) -> None:
@@ -102,15 +99,15 @@ def run_capture(args: argparse.Namespace, rs: ModuleType | Any | None = None) ->
     try:
         camera = RealSenseCamera(cfg.realsense, cfg.camera, rs=rs)
     except CellFault as exc:
-        return _fail(str(exc), "capture", EXIT_CAMERA)
+        return _fail(str(exc), "capture", EXIT_FAILURE)
     try:
         for note in camera.notes:
             print(note)
         frame = camera.capture(np.eye(4), 0.0)
     except CellFault as exc:
-        return _fail(str(exc), "capture", EXIT_CAMERA)
+        return _fail(str(exc), "capture", EXIT_FAILURE)
     except RuntimeError as exc:          # librealsense's errors (a device gone mid-capture)
-        return _fail(f"camera: {exc}", "capture", EXIT_CAMERA)
+        return _fail(f"camera: {exc}", "capture", EXIT_FAILURE)
     finally:
         camera.close()
     try:
@@ -135,7 +132,7 @@ def run_capture(args: argparse.Namespace, rs: ModuleType | Any | None = None) ->
             print(f"{key} = {cell_number(value)}")
     print(f"then: soma-bt vision calibrate --image {out} --letters LETTERS -o hsv.toml "
           "(LETTERS: the pieces in the frame; default all seven)")
-    return EXIT_OK
+    return EXIT_SUCCESS
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
@@ -172,4 +169,4 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(f"{k}: h {r.h_lo:3d}-{r.h_hi:3d}  s {r.s_lo:3d}-{r.s_hi:3d}  "
               f"v {r.v_lo:3d}-{r.v_hi:3d}{note}")
     print(f"wrote {out}")
-    return EXIT_OK
+    return EXIT_SUCCESS
