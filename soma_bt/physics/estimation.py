@@ -54,7 +54,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from soma_bt import tomlfiles
-from soma_bt.physics.impulse import G_MPS2
+from soma_bt.physics.impulse import G_MPS2, sliding_displacement
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.pieces import LETTERS
 
@@ -304,10 +304,8 @@ def slide_positions(t_s: np.ndarray, t0_s: float, s0_m: float, v0_mps: float, mu
                     g: float = G_MPS2) -> np.ndarray:
     """Eq (21) integrated: position along a line of a piece at rest at s0 until t0, then sliding
     from the signed speed v0 with deceleration mu g until it stops (vectorised over t)."""
-    speed = abs(v0_mps)
-    decel = max(mu, 1e-9) * g
-    tau = np.clip(np.asarray(t_s, float) - t0_s, 0.0, speed / decel)
-    return s0_m + math.copysign(1.0, v0_mps) * (speed * tau - 0.5 * decel * tau**2)
+    slid = sliding_displacement(v0_mps, max(mu, 1e-9), np.asarray(t_s, float) - t0_s, g)
+    return s0_m + math.copysign(1.0, v0_mps) * slid
 
 
 @dataclass

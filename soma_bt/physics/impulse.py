@@ -255,8 +255,9 @@ def sliding_displacement(v0_mps: float, mu: float, t_s: np.ndarray | float,
                          g: float = G_MPS2) -> np.ndarray | float:
     """Eq (21) integrated: distance slid after time t from speed v0, v0 t - mu g t^2 / 2 until
     the piece stops, then v0^2 / (2 mu g) (vectorised over t)."""
+    decel = mu * g
     tau = np.clip(np.asarray(t_s, float), 0.0, sliding_time(v0_mps, mu, g))
-    out = abs(v0_mps) * tau - 0.5 * mu * g * tau**2
+    out = abs(v0_mps) * tau - 0.5 * decel * tau**2
     return out if np.ndim(out) else float(out)
 
 
