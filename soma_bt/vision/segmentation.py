@@ -54,11 +54,10 @@ class HsvRange:
         return ((self.h_lo + hi) / 2.0) % HUE_PERIOD
 
     def contains(self, hsv: np.ndarray) -> np.ndarray:
-        """Boolean mask of the HSV pixels (..., 3) uint8 inside this range."""
-        h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-        in_h = (h >= self.h_lo) | (h <= self.h_hi) if self.wraps else \
-            (h >= self.h_lo) & (h <= self.h_hi)
-        return in_h & (s >= self.s_lo) & (s <= self.s_hi) & (v >= self.v_lo) & (v <= self.v_hi)
+        """Boolean mask of the HSV pixels (..., 3) uint8 inside this range (the test
+        segmentation applies, `_in_range`)."""
+        pixels = np.ascontiguousarray(np.asarray(hsv, np.uint8).reshape(-1, 1, 3))
+        return (_in_range(pixels, self) > 0).reshape(np.shape(hsv)[:-1])
 
 
 @dataclass
