@@ -18,9 +18,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from soma_bt.cell.fake_ur.__main__ import READY_LINE
-from soma_bt.cell.fake_ur.server import LOOPBACK
+from soma_bt.cell.fake_ur.server import (
+    DASHBOARD_PORT,
+    GRIPPER_PORT,
+    LOOPBACK,
+    RTDE_PORT,
+    SCRIPT_PORT,
+)
 
-STANDARD_PORTS = {"RTDE": 30004, "dashboard": 29999, "script": 30003}
+STANDARD_PORTS = {"RTDE": RTDE_PORT, "dashboard": DASHBOARD_PORT, "script": SCRIPT_PORT}
 
 
 class FakeUrError(RuntimeError):
@@ -64,10 +70,10 @@ class FakeUr:
     """
 
     inject: list[str] = field(default_factory=list)
-    rtde_port: int = 30004
-    dashboard_port: int = 29999
-    script_port: int = 30003
-    gripper_port: int = 63352
+    rtde_port: int = RTDE_PORT
+    dashboard_port: int = DASHBOARD_PORT
+    script_port: int = SCRIPT_PORT
+    gripper_port: int = GRIPPER_PORT
     initial_q: list[float] | None = None
     max_lifetime_s: float = 300.0
     time_scale: float = 1.0

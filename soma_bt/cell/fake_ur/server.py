@@ -37,6 +37,8 @@ from soma_bt.cell.fake_ur.robot import (
 )
 
 LOOPBACK = "127.0.0.1"
+# A UR controller's ports (the fake's defaults) and the Robotiq URCap's gripper socket.
+RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT, GRIPPER_PORT = 30004, 29999, 30003, 63352
 CONTROLLER_VERSION = (3, 15, 7, 106331)       # a CB3 UR5 on PolyScope 3.15
 POLYSCOPE_LINE = "URSoftware 3.15.7.106331 (Dec 01 2022)"
 FAULT_KINDS = ("protective_stop", "estop", "drop", "silent")
@@ -70,10 +72,10 @@ def parse_injection(text: str) -> Injection:
 class FakeOptions:
     """How the fake runs (ports, step rate, lifetime, faults)."""
 
-    rtde_port: int = 30004
-    dashboard_port: int = 29999
-    script_port: int = 30003
-    gripper_port: int = 63352
+    rtde_port: int = RTDE_PORT
+    dashboard_port: int = DASHBOARD_PORT
+    script_port: int = SCRIPT_PORT
+    gripper_port: int = GRIPPER_PORT
     step_hz: float = 250.0
     time_scale: float = 1.0
     max_lifetime_s: float = 600.0

@@ -93,7 +93,9 @@ def slider_note(fraction: float) -> str:
 
 _HOSTNAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
                        r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
-RESERVED_PORTS = (29999, 30001, 30002, 30003, 30004)
+DASHBOARD_PORT = 29999
+# The controller's own ports (dashboard, primary, secondary, script, RTDE): no gripper socket.
+RESERVED_PORTS = (DASHBOARD_PORT, 30001, 30002, 30003, 30004)
 
 
 def ur_config_problems(cfg: CellConfig) -> list[ConfigProblem]:
@@ -130,7 +132,7 @@ def check_ur_config(cfg: CellConfig) -> None:
         raise CellConfigError(problems)
 
 
-def dashboard_stop(host: str, port: int = 29999, timeout_s: float = 0.5) -> str | None:
+def dashboard_stop(host: str, port: int = DASHBOARD_PORT, timeout_s: float = 0.5) -> str | None:
     """Send `stop` to the dashboard server; its answer, or None when it cannot."""
     try:
         with socket.create_connection((host, port), timeout=timeout_s) as s:
