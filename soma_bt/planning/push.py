@@ -94,7 +94,7 @@ from soma_bt.planning.virtual_world import (
     swept_xy,
 )
 from soma_bt.planning.workers import PushJob, RolloutWorkers
-from soma_bt.soma.distance import piece_distance
+from soma_bt.soma.distance import group, piece_distance
 from soma_bt.vision.scene import Scene
 
 FALLBACK_TURNS_DEG = (180.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0)
@@ -849,24 +849,10 @@ def _stuck(table: _Table, cfg: CellConfig, opts: PushOptions, n_directions: int 
 
 
 def _groups(near: np.ndarray) -> list[list[int]]:
-    """Connected groups of a symmetric adjacency matrix (P, P)."""
-    n = len(near)
-    seen: set[int] = set()
-    out = []
-    for i in range(n):
-        if i in seen:
-            continue
-        stack, group = [i], []
-        seen.add(i)
-        while stack:
-            k = stack.pop()
-            group.append(k)
-            for j in np.nonzero(near[k])[0]:
-                if int(j) not in seen:
-                    seen.add(int(j))
-                    stack.append(int(j))
-        out.append(sorted(group))
-    return out
+    """Connected groups of a symmetric adjacency matrix (P, P), as sorted index lists."""
+    rows, cols = np.nonzero(np.triu(near, 1))
+    pairs = [(int(a), int(b)) for a, b in zip(rows, cols, strict=True)]
+    return group(list(range(len(near))), pairs)
 
 
 def _diverse(cands: list[FallbackCandidate], min_turn_deg: float = 20.0) -> list[FallbackCandidate]:

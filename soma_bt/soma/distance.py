@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import combinations
+from typing import TypeVar
 
 import numpy as np
 
@@ -135,11 +136,15 @@ def pairwise_distances(pieces: list[PieceGeometry]) -> dict[tuple[str, str], flo
             for a, b in combinations(pieces, 2)}
 
 
-def group(letters: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
-    """Connected groups of `letters` under the edges `pairs`, largest first, each sorted."""
+Node = TypeVar("Node", str, int)   # what `group` groups: piece letters or indices
+
+
+def group(letters: list[Node], pairs: list[tuple[Node, Node]]) -> list[list[Node]]:
+    """Connected groups of `letters` (piece letters, or indices) under the edges `pairs`,
+    largest first, each sorted."""
     parent = {k: k for k in letters}
 
-    def root(k: str) -> str:
+    def root(k: Node) -> Node:
         while parent[k] != k:
             parent[k] = parent[parent[k]]
             k = parent[k]
@@ -147,7 +152,7 @@ def group(letters: list[str], pairs: list[tuple[str, str]]) -> list[list[str]]:
 
     for a, b in pairs:
         parent[root(a)] = root(b)
-    groups: dict[str, list[str]] = {}
+    groups: dict[Node, list[Node]] = {}
     for k in letters:
         groups.setdefault(root(k), []).append(k)
     return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
