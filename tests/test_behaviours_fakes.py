@@ -10,8 +10,6 @@ remove one. `install_fakes` swaps vision and the planners for toy versions over 
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from dataclasses import dataclass, field
 from itertools import combinations
 from types import SimpleNamespace
@@ -283,16 +281,10 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
 
 
 def install_fakes(monkeypatch: pytest.MonkeyPatch, cell: FakeCell) -> None:
-    """Swap vision and the planners for the toy versions while a test runs."""
-    made: dict[str, types.ModuleType] = {}
+    """Swap vision and the planners for the toy versions while a test runs (each replaces a
+    function that exists where the leaves call it: a renamed one fails here, not silently)."""
     for (module, name), fn in toy_functions(cell).items():
-        try:
-            mod = importlib.import_module(module)
-        except ImportError:
-            mod = made.get(module) or types.ModuleType(module)
-            made[module] = mod
-            monkeypatch.setitem(sys.modules, module, mod)
-        monkeypatch.setattr(mod, name, fn, raising=False)
+        monkeypatch.setattr(importlib.import_module(module), name, fn)
 
 
 THREE_CLUSTERED = {"V": (0.0, 0.45), "L": (0.052, 0.45), "T": (0.2, 0.35)}

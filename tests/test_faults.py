@@ -10,7 +10,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,7 +25,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 from test_recording_helpers import log_texts
 from test_run import soma_bt_command
-from test_ur_helpers import parse_fake_state, ur_cell_file
+from test_ur_helpers import parse_fake_state, rtde_listener, ur_cell_file
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -420,48 +419,27 @@ def test_signal_to_the_whole_process_group_stops_the_arm_through_the_link(tmp_pa
 
 # --- bad input: refused before anything connects or moves --------------------------------------
 
-@pytest.fixture
-def rtde_listener() -> Iterator[socket.socket | None]:
-    """A listener where ur_rtde would connect first (None when the port is busy)."""
-    try:
-        listener = socket.socket()
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind(("127.0.0.1", 30004))
-        listener.listen(4)
-        listener.setblocking(False)
-    except OSError:
-        yield None
-        return
-    try:
-        yield listener
-    finally:
-        listener.close()
-
-
-@pytest.mark.realtime
 @pytest.mark.parametrize("what, words", [
     ("formation", "Q: unknown letter"),
     ("tree", "unknown node <Grab>"),
     ("inject", "faults are injected on the sim backend only"),
 ])
-def test_ur_run_with_bad_input_exits_2_without_connecting(tmp_path, capsys, rtde_listener,
-                                                           what, words):
+def test_ur_run_with_bad_input_exits_2_without_connecting(tmp_path, capsys, what, words):
     formation = tmp_path / "f.toml"
     formation.write_text('name = "f"\nlayers = ["""\nVV.\nV.Q\n"""]\n')
     tree = tmp_path / "t.xml"
     tree.write_text('<root BTCPP_format="4"><BehaviorTree ID="t"><Grab/></BehaviorTree></root>')
     extra = {"formation": ["--formation", str(formation)], "tree": ["--tree", str(tree)],
              "inject": ["--inject", "slip@1"]}[what]
-    t0 = time.monotonic()
-    code = main(["run", "--backend", "ur", "--cell", str(ur_cell_file(tmp_path)), "--quiet",
-                 "--no-recording", "--summary", str(tmp_path / "s.json"), "--hsv", "builtin",
-                 *extra])
+    with rtde_listener() as (host, listener):
+        code = main(["run", "--backend", "ur", "--cell", str(ur_cell_file(tmp_path, host)),
+                     "--quiet", "--no-recording", "--summary", str(tmp_path / "s.json"),
+                     "--hsv", "builtin", *extra])
+        with pytest.raises(BlockingIOError):
+            listener.accept()                                 # nobody connected
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and words in err[0]
-    assert time.monotonic() - t0 < 5.0 and not (tmp_path / "s.json").exists()
-    if rtde_listener is not None:
-        with pytest.raises(BlockingIOError):
-            rtde_listener.accept()                            # nobody connected
+    assert not (tmp_path / "s.json").exists()
 
 
 @pytest.mark.parametrize("body, words", [

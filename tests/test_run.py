@@ -151,10 +151,11 @@ def test_sigint_is_left_alone_when_the_caller_says_so(monkeypatch, tmp_path) -> 
 
 def test_sigterm_writes_the_summary(monkeypatch, tmp_path) -> None:
     cell = FakeCell(THREE_CLUSTERED)
+    before = signal.getsignal(signal.SIGTERM)
     signal_on_first_push(monkeypatch, cell, signal.SIGTERM)
     result = fake_run(monkeypatch, tmp_path, cell, tree="pure_push")
     assert result.exit_code == 143 and summary_of(result)["error"] == "terminated (SIGTERM)"
-    assert signal.getsignal(signal.SIGTERM) is not None
+    assert signal.getsignal(signal.SIGTERM) == before      # the run put the handler back
 
 
 def test_a_signal_after_a_soma_bt_run_is_noted_until_the_process_exits(monkeypatch, tmp_path,
@@ -480,15 +481,8 @@ def test_sim_grasp_that_keeps_slipping_is_given_up(tmp_path) -> None:
 
 
 def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
-    have_planners = True
-    try:
-        import soma_bt.planning.pick  # noqa: F401
-        import soma_bt.planning.push  # noqa: F401
-    except ImportError:
-        have_planners = False
-    tree = "hybrid" if have_planners else "scatter_once"
     out = io.StringIO()
-    result = run(RunOptions(tree=tree, formation="three-a", backend="dry-run", log_dir=tmp_path,
+    result = run(RunOptions(tree="hybrid", formation="three-a", backend="dry-run", log_dir=tmp_path,
                             images=False), out=out)
     s = summary_of(result)
     # Every motion it would make is in the progress lines and the recording, with its time,
@@ -499,11 +493,10 @@ def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
     path = tcp_path(result.recording_path)
     assert path[:, 2].min() < 0.03 and path[:, 2].max() > 0.3
     assert s["backend"] == "dry-run" and s["counts"]["scatters"] == 1
-    if tree == "hybrid":
-        # It ends on its own (long before --max-ticks): once the planned push repeats itself,
-        # because nothing moved, the dry run stops and says why.
-        assert s["counts"]["ticks"] < 100 and s["counts"]["pushes"] >= 1
-        assert "repeats the previous one" in s["error"]
+    # It ends on its own (long before --max-ticks): once the planned push repeats itself,
+    # because nothing moved, the dry run stops and says why.
+    assert s["counts"]["ticks"] < 100 and s["counts"]["pushes"] >= 1
+    assert "repeats the previous one" in s["error"]
     assert s["counts"]["perceptions"] >= 2
     # Nothing moved: the perceived pieces are where they were at the start.
     first = {b["piece"]: np.mean(b["cubes"], axis=0) for b in s["initial"]["blocks"]}

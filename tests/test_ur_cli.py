@@ -4,10 +4,9 @@ a bad cell file before anything connects."""
 from __future__ import annotations
 
 import re
-import socket
-import time
 
 import pytest
+from test_ur_helpers import rtde_listener
 
 from soma_bt.cell.cli import REAL_MAX_JOINT_TCP_SPEED_MPS, REAL_MAX_STRIKE_SPEED_MPS
 from soma_bt.cell.config import CellConfig, load_cell_config
@@ -56,7 +55,6 @@ def test_check_backend_ur_adds_the_real_cell_checks(tmp_path, capsys):
     assert f"{path}: ur.connect_timeout_s: must be >= 1.0 s" in capsys.readouterr().out
 
 
-@pytest.mark.realtime                 # listens on the standard RTDE port
 @pytest.mark.parametrize("body, key", [
     ('[ur]\nrobot_host = "127.0.0.1"\nconnect_timeout_s = 0.5\n', "ur.connect_timeout_s"),
     ('[ur]\nrobot_host = "not a host"\n', "ur.robot_host"),
@@ -66,25 +64,13 @@ def test_check_backend_ur_adds_the_real_cell_checks(tmp_path, capsys):
 ])
 def test_run_refuses_a_bad_cell_file_before_connecting(tmp_path, capsys, body, key):
     path = tmp_path / "bad.toml"
-    path.write_text(body)
-    listener = None
-    try:
-        listener = socket.socket()
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        listener.bind(("127.0.0.1", 30004))          # where ur_rtde would connect first
-        listener.listen(4)
-        listener.setblocking(False)
-    except OSError:
-        listener = None                              # busy: the exit code still tells
-    t0 = time.monotonic()
-    code = main(["run", "--backend", "ur", "--cell", str(path), "--no-recording", "--quiet",
-                 "--summary", str(tmp_path / "s.json"), "--hsv", "builtin"])
-    elapsed = time.monotonic() - t0
+    with rtde_listener() as (host, listener):
+        path.write_text(body.replace("127.0.0.1", host))
+        code = main(["run", "--backend", "ur", "--cell", str(path), "--no-recording", "--quiet",
+                     "--summary", str(tmp_path / "s.json"), "--hsv", "builtin"])
+        with pytest.raises(BlockingIOError):
+            listener.accept()                                      # nobody connected
     err = capsys.readouterr().err
     assert code == 2 and f"{path}: {key}" in err
     assert len(err.strip().splitlines()) == 1                       # one clear line
-    assert not (tmp_path / "s.json").exists() and elapsed < 10.0
-    if listener is not None:
-        with pytest.raises(BlockingIOError):
-            listener.accept()                                      # nobody connected
-        listener.close()
+    assert not (tmp_path / "s.json").exists()

@@ -1,16 +1,22 @@
 """Shared set-up for the tests of the ur backend against the loopback fake controller."""
 
+import random
 import re
+import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+RTDE_PORT = 30004
 
-def ur_cell_file(tmp_path: Path) -> Path:
-    """A real-cell file for the fake controller on 127.0.0.1, with a 0.3 s command deadline
+
+def ur_cell_file(tmp_path: Path, host: str = "127.0.0.1") -> Path:
+    """A real-cell file for the fake controller on `host`, with a 0.3 s command deadline
     (the tests' faults must end quickly)."""
     from soma_bt.cell.cli import real_cell_config
     from soma_bt.cell.config import config_to_toml
 
-    cfg = real_cell_config("127.0.0.1")
+    cfg = real_cell_config(host)
     cfg.ur.command_timeout_s = 0.3
     path = tmp_path / "cell.toml"
     path.write_text(config_to_toml(cfg), encoding="utf-8")
@@ -20,3 +26,27 @@ def ur_cell_file(tmp_path: Path) -> Path:
 def parse_fake_state(reply: str) -> dict[str, str]:
     """The fake controller's `fake state` reply, key by key (q, tcp, commands, last, ...)."""
     return dict(re.findall(r"(\w+)=(\S+)", reply))
+
+
+@contextmanager
+def rtde_listener() -> Iterator[tuple[str, socket.socket]]:
+    """A listener on the RTDE port, where ur_rtde connects first, on a loopback address of
+    its own (127.0.0.2-254, never the fakes' 127.0.0.1, so it is never busy); yields (host,
+    socket). `socket.accept()` raising BlockingIOError then says nobody connected."""
+    for last in random.sample(range(2, 255), 20):
+        host = f"127.0.0.{last}"
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            listener.bind((host, RTDE_PORT))
+        except OSError:
+            listener.close()
+            continue
+        listener.listen(4)
+        listener.setblocking(False)
+        try:
+            yield host, listener
+        finally:
+            listener.close()
+        return
+    raise RuntimeError(f"no loopback address has the RTDE port {RTDE_PORT} free")
