@@ -136,6 +136,7 @@ def test_the_simulated_arm_follows_the_shared_push_route() -> None:
         legs = push_legs(here, np.array([*start[:2], tcp_z]), np.array([*end[:2], tcp_z]), 0.08)
         assert cell.push(start, end, 0.08).run() is MotionStatus.SUCCEEDED
         path = np.array(cell.tcp_path)
+        assert sum(leg.pose is not None for leg in legs) >= 3       # down, along, up at least
         for leg in legs:
             if leg.pose is not None:
                 gap_m = float(np.min(np.linalg.norm(path - leg.pose[:3, 3], axis=1)))

@@ -201,10 +201,11 @@ def test_unstable_orientation_is_not_a_rest_pose() -> None:
     assert rest_pose_of("L", cells) is None
 
 
-def test_import_is_cheap() -> None:
-    code = (
-        "import time, numpy; t = time.perf_counter(); import soma_bt.soma.pieces; "
-        "print(time.perf_counter() - t)"
-    )
+def test_import_loads_no_simulator_vision_or_recording() -> None:
+    # The pieces are plain data: tools that only read formations must not pay for pybullet,
+    # OpenCV or rerun (how long an import takes is a benchmark's business, not a test's).
+    heavy = ("pybullet", "cv2", "rerun", "py_trees")
+    code = (f"import sys, soma_bt.soma.pieces; "
+            f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert float(out.stdout) < 0.2
+    assert out.stdout.strip() == ""

@@ -41,6 +41,8 @@ def three_a():
 def test_world_uses_the_given_parameters_and_perceived_poses(three_a):
     scene, vw, _ = three_a
     params = nominal_params(CFG)
+    assert sorted(vw.world.piece_ids) == sorted(pc.letter for pc in perceived_pieces(scene))
+    assert len(vw.start_pieces) == len(vw.world.piece_ids) == 3
     for letter, body in vw.world.piece_ids.items():
         mass = p.getDynamicsInfo(body, -1, physicsClientId=vw.world.client)[0]
         assert mass == pytest.approx(params.mass_kg[letter])

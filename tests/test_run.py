@@ -214,11 +214,13 @@ def test_a_pick_that_never_holds_fails_the_run_naming_the_piece(monkeypatch, tmp
     (["--seed", "-1"], "--seed -1: must be 0 or more"),     # crashed on the sim backend
     (["--random-pieces", "3", "--seed", "-1"], "--seed -1: must be 0 or more"),
 ])
-def test_bad_input_exits_2_before_anything_moves(tmp_path, capsys, argv, words) -> None:
+def test_bad_input_exits_2_before_anything_moves(tmp_path, monkeypatch, capsys, argv,
+                                                  words) -> None:
+    monkeypatch.chdir(tmp_path)                  # where the default logs/ would be made
     code = cli(["run", "--quiet", "--summary", str(tmp_path / "s.json"), *argv])
     assert code == 2
     assert words in capsys.readouterr().err
-    assert not (tmp_path / "s.json").exists()
+    assert not (tmp_path / "s.json").exists() and not (tmp_path / "logs").exists()
 
 
 OFF_WORKSPACE = 'name = "off"\ncentre = [5.0, 5.0]\nlayers = ["""\nVV\nV.\n"""]\n'
@@ -233,8 +235,9 @@ PARSER_REFUSES = ('<root BTCPP_format="4"><BehaviorTree ID="t"><ReactiveSequence
     ("t.xml", PARSER_REFUSES, "--tree", "py_trees' parser refuses it"),
     ("dir", None, "--recording", "is a directory"),
 ])
-def test_input_found_bad_only_once_set_up_is_refused_first(tmp_path, capsys, name, text, flag,
-                                                          words) -> None:
+def test_input_found_bad_only_once_set_up_is_refused_first(tmp_path, monkeypatch, capsys, name,
+                                                          text, flag, words) -> None:
+    monkeypatch.chdir(tmp_path)                  # where the default logs/ would be made
     path = tmp_path / name
     if text is None:
         path.mkdir()
@@ -244,10 +247,12 @@ def test_input_found_bad_only_once_set_up_is_refused_first(tmp_path, capsys, nam
     assert code == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err
-    assert not (tmp_path / "s.json").exists()          # the run never started
+    assert not (tmp_path / "s.json").exists()          # the run never started: no summary,
+    assert not (tmp_path / "logs").exists()            # no recording
 
 
-def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
+def test_bad_cell_and_tree_files_exit_2(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.chdir(tmp_path)                  # where the default logs/ would be made
     bad_cell = tmp_path / "cell.toml"
     bad_cell.write_text("[safety]\nmax_speed_mps = -1\n")
     assert cli(["run", "--quiet", "--cell", str(bad_cell)]) == 2
@@ -259,6 +264,7 @@ def test_bad_cell_and_tree_files_exit_2(tmp_path, capsys) -> None:
     assert f"{bad_tree}:1: unknown node <Grab>" in capsys.readouterr().err
     with pytest.raises(InputError):
         run(RunOptions(tree=str(bad_tree), progress=False))
+    assert not (tmp_path / "logs").exists()      # refused: neither summary nor recording
 
 
 def test_hsv_file_reaches_vision(tmp_path, capsys) -> None:
