@@ -29,6 +29,7 @@ from soma_bt.physics.impulse import (
     strike_speed_for_distance,
 )
 from soma_bt.physics.params import nominal_params
+from soma_bt.transforms import rot_z
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -193,11 +194,6 @@ def test_strike_speed_inverse():
 
 # --- against pybullet ------------------------------------------------------------------------
 
-def _rz(deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _collide(params, striker: str, target: str, target_offset_m: np.ndarray, target_yaw_deg: float,
              v0: float):
     """Slide `striker` along +x into `target` at rest; return the model's prediction and the
@@ -206,7 +202,7 @@ def _collide(params, striker: str, target: str, target_offset_m: np.ndarray, tar
     try:
         world.add_piece(striker, np.array([-0.1, 0.45, S / 2]), np.array([0, 0, 0, 1.0]))
         world.add_piece(target, np.array([-0.1, 0.45, S / 2]) + target_offset_m,
-                        quaternion_from_matrix(_rz(target_yaw_deg)))
+                        quaternion_from_matrix(rot_z(math.radians(target_yaw_deg))))
         world.settle(0.3)
         ia, ib = world.piece_ids[striker], world.piece_ids[target]
         p.resetBaseVelocity(ia, [v0, 0, 0], [0, 0, 0], physicsClientId=world.client)

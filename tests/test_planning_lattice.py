@@ -9,6 +9,7 @@ from soma_bt.planning.lattice import formation_yaw, piece_yaw, snap_to_lattice
 from soma_bt.planning.virtual_world import PerceivedPiece, perceived_pieces
 from soma_bt.soma.formation import load_formation, piece_poses_world
 from soma_bt.soma.pieces import PIECES
+from soma_bt.transforms import rot_z
 
 S = CFG.task.cube_size_m
 PITCH = S + 0.0005
@@ -25,10 +26,6 @@ def _formation_pieces(name: str, yaw_deg: float) -> list[PerceivedPiece]:
     poses = piece_poses_world(load_formation(name), S, (0.02, 0.45), math.radians(yaw_deg))
     return [PerceivedPiece(k, pos, _quat_matrix(q), S, pitch_m=PITCH)
             for k, (pos, q) in sorted(poses.items())]
-
-
-def _rot_z(a: float) -> np.ndarray:
-    return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
 
 
 def _max_cube_error(a: list[PerceivedPiece], b: list[PerceivedPiece]) -> float:
@@ -71,8 +68,8 @@ def test_a_piece_off_the_lattice_leaves_its_group_alone():
 
 
 def test_isolated_pieces_are_untouched():
-    a = PerceivedPiece("V", np.array([0.0, 0.4, S / 2]), _rot_z(0.3), S, pitch_m=PITCH)
-    b = PerceivedPiece("L", np.array([0.15, 0.5, S / 2]), _rot_z(0.31), S, pitch_m=PITCH)
+    a = PerceivedPiece("V", np.array([0.0, 0.4, S / 2]), rot_z(0.3), S, pitch_m=PITCH)
+    b = PerceivedPiece("L", np.array([0.15, 0.5, S / 2]), rot_z(0.31), S, pitch_m=PITCH)
     refined, report = snap_to_lattice([a, b], PITCH)
     assert report.snapped == [] and report.skipped == []
     assert _max_cube_error(refined, [a, b]) < 1e-12

@@ -11,6 +11,7 @@ from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.distance import piece_distance
+from soma_bt.transforms import rot_z
 from soma_bt.vision.contacts import (
     find_contacts,
     raster_pitch_for,
@@ -23,11 +24,6 @@ from soma_bt.vision.scene import VisionParams, perceive
 CFG = CellConfig()
 S = CFG.task.cube_size_m
 C = CFG.task.clearance_m
-
-
-def _rz(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def test_pitch_makes_the_clearance_an_even_number_of_cells():
@@ -59,7 +55,7 @@ def test_grown_footprints_overlap_exactly_below_the_clearance(axis):
 def _pair_world(gap_m: float, yaw: float, shift: float = 0.0) -> SimWorld:
     """L with T beside its long side (along the turned x axis) at a gap, both flat."""
     world = SimWorld(CFG, nominal_params(CFG))
-    rot = _rz(yaw)
+    rot = rot_z(yaw)
     base = np.array([-0.01, 0.40])
     world.add_piece("L", resting_origin("L", rot, base, S), quaternion_from_matrix(rot))
     other = base + rot[:2, :2] @ np.array([shift, 2 * S + gap_m])
@@ -108,7 +104,7 @@ def test_push_arrow_runs_along_the_seam_and_separates_the_pair():
         assert [c.pair for c in scene.contacts] == [("L", "T")]
         arrow = scene.contacts[0].arrow
         assert arrow.reliable
-        seam = _rz(yaw)[:2, 0]
+        seam = rot_z(yaw)[:2, 0]
         assert abs(float(arrow.direction_xy @ seam)) > 0.97  # the PCA long axis
         assert arrow.end_m[1] > arrow.start_m[1]  # from the robot side, away from it
         assert arrow.start_px[1] > arrow.end_px[1]  # starts low in the image

@@ -123,6 +123,8 @@ class SegmentationTracker:
 # --- experiment geometry ----------------------------------------------------------------------
 
 def _rz(yaw_rad: float) -> np.ndarray:
+    """`transforms.rot_z` with exact quarter turns (cos and sin rounded there), which the
+    experiments' piece placements are built on."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     if abs(c) < 1e-12 or abs(s) < 1e-12:  # exact quarter turns
         c, s = round(c), round(s)

@@ -25,6 +25,7 @@ import numpy as np
 
 from soma_bt.planning.virtual_world import PerceivedPiece
 from soma_bt.soma.distance import clusters
+from soma_bt.transforms import rot_z
 
 
 @dataclass
@@ -45,11 +46,6 @@ class LatticeReport:
     skipped: list[tuple[list[str], str]] = field(default_factory=list)
     moves_m: dict[str, float] = field(default_factory=dict)
     turns_rad: dict[str, float] = field(default_factory=dict)
-
-
-def _rot_z(angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def piece_yaw(rotation: np.ndarray) -> float:
@@ -109,7 +105,7 @@ def snap_to_lattice(pieces: list[PerceivedPiece], pitch_m: float,
         if dev > opts.max_yaw_dev_rad:
             report.skipped.append((letters, f"yaws differ by up to {math.degrees(dev):.1f} deg"))
             continue
-        rz, rz_inv = _rot_z(theta), _rot_z(-theta)
+        rz, rz_inv = rot_z(theta), rot_z(-theta)
         turned: list[PerceivedPiece] = []
         for pc in members:
             snapped = _snap_rotation(rz_inv @ np.asarray(pc.rotation, float))

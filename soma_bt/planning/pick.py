@@ -43,6 +43,7 @@ from soma_bt.planning.virtual_world import (
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.pieces import LETTERS, PIECES
+from soma_bt.transforms import rot_z
 from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
@@ -216,9 +217,7 @@ def reachable(cfg: CellConfig, grasp_m: np.ndarray, yaw_rad: float) -> bool:
     or the half turn of it)."""
     g = cfg.gripper_geometry()
     base = np.eye(4)
-    yaw_b = math.radians(cfg.robot.base_yaw_deg)
-    base[:3, :3] = np.array([[math.cos(yaw_b), -math.sin(yaw_b), 0.0],
-                             [math.sin(yaw_b), math.cos(yaw_b), 0.0], [0.0, 0.0, 1.0]])
+    base[:3, :3] = rot_z(math.radians(cfg.robot.base_yaw_deg))
     base[:3, 3] = cfg.robot.base_position_m
     for yaw in (yaw_rad, yaw_rad + math.pi):
         c, s = math.cos(yaw), math.sin(yaw)

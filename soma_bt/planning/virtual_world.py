@@ -75,6 +75,7 @@ from soma_bt.soma.distance import (
     singletons,
 )
 from soma_bt.soma.pieces import PIECES
+from soma_bt.transforms import rot_z
 from soma_bt.vision.poses import PiecePose
 from soma_bt.vision.scene import Scene, ScenePiece
 
@@ -150,8 +151,7 @@ class PerceivedPiece:
 
     def turned(self, yaw_rad: float) -> PerceivedPiece:
         """The same piece turned about the vertical through its centre of mass."""
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        rz = rot_z(yaw_rad)
         com = self.centroid_m
         return replace(self, origin_m=com + rz @ (np.asarray(self.origin_m, float) - com),
                        rotation=rz @ np.asarray(self.rotation, float))

@@ -30,6 +30,7 @@ from soma_bt.soma.pieces import (
     find_placement,
     identify,
 )
+from soma_bt.transforms import rot_z
 
 DEFAULT_GAP_M = 0.0005
 EMPTY = "."
@@ -595,11 +596,6 @@ def placement_problems(formation: Formation, cube_size_m: float,
     return problems
 
 
-def _yaw_matrix(yaw_rad: float) -> np.ndarray:
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def quaternion_xyzw_from_matrix(rot: np.ndarray) -> np.ndarray:
     """Return the unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
     m = np.asarray(rot, dtype=float)
@@ -651,7 +647,7 @@ def piece_poses_world(
     pitch = float(cube_size_m) + float(formation.gap_m)
     all_cells = np.concatenate(list(formation.pieces.values())).astype(float)
     bbox_centre = pitch * (all_cells[:, :2].min(axis=0) + all_cells[:, :2].max(axis=0)) / 2.0
-    yaw = _yaw_matrix(float(yaw_rad))
+    yaw = rot_z(float(yaw_rad))
     origin = np.array(
         [
             *(np.asarray(centre_xy_m, dtype=float) - yaw[:2, :2] @ bbox_centre),

@@ -28,6 +28,7 @@ from soma_bt.soma.distance import PieceGeometry, pairwise_distances, piece_dista
 from soma_bt.soma.formation import load_formation, piece_poses_world, shipped_formation_names
 from soma_bt.soma.generate import random_formation
 from soma_bt.soma.pieces import LETTERS, PIECES, ROTATIONS, normalised, rest_pose_of, rest_poses
+from soma_bt.transforms import rot_z
 from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import Scene, VisionParams, perceive
 
@@ -68,11 +69,6 @@ class EvalScene:
     truth: dict[str, TruthPiece]
     distances_m: dict[tuple[str, str], float]
     true_labels: np.ndarray
-
-
-def _rz(angle_rad: float) -> np.ndarray:
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def true_rest(letter: str, rotation: np.ndarray, centres_m: np.ndarray,
@@ -175,12 +171,12 @@ def scattered_scene(cfg: CellConfig, n_pieces: int, seed: int, flat: bool,
         options = rest_poses(letter)
         rest = options[0] if flat else options[int(rng.integers(len(options)))]
         for _attempt in range(200):
-            rot = _rz(float(rng.uniform(0, 2 * math.pi))) @ rest.rotation.astype(float)
+            rot = rot_z(float(rng.uniform(0, 2 * math.pi))) @ rest.rotation.astype(float)
             if placed and rng.random() < near_share:
                 anchor = placed[int(rng.integers(len(placed)))]
                 target = float(rng.uniform(2e-4, 5e-4)) if rng.random() < 1 / 3 else \
                     float(clearance + rng.uniform(-0.006, 0.006))
-                direction = _rz(float(rng.uniform(0, 2 * math.pi)))[:2, 0]
+                direction = rot_z(float(rng.uniform(0, 2 * math.pi)))[:2, 0]
                 start = anchor.centres_m.mean(axis=0)[:2]
                 t_lo, t_hi = 0.0, 0.25
                 for _ in range(40):

@@ -44,6 +44,7 @@ from soma_bt.soma.pieces import (
     rest_pose_of,
     rest_poses,
 )
+from soma_bt.transforms import rot_z
 from soma_bt.vision.depth import nearest_other_depth, noise_tolerance_m
 from soma_bt.vision.segmentation import PieceMask, Segmentation
 
@@ -165,12 +166,6 @@ def _make_candidates(letter: str) -> tuple[_Candidate, ...]:
 
 
 _CANDIDATES = MappingProxyType({k: _make_candidates(k) for k in LETTERS})
-
-
-def rot_z(angle_rad: float) -> np.ndarray:
-    """Rotation (3x3) by `angle_rad` about the vertical."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 # --- step 1: edges ----------------------------------------------------------------------------

@@ -31,13 +31,13 @@ from scipy.spatial.transform import Rotation
 
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.pieces import PIECES, ROTATIONS
+from soma_bt.transforms import rot_z
 from soma_bt.vision.depth import noise_tolerance_m
 from soma_bt.vision.poses import (
     TILTED_EXPLAINED,
     PiecePose,
     render_depth,
     render_pixels,
-    rot_z,
 )
 from soma_bt.vision.segmentation import Segmentation
 
