@@ -12,7 +12,7 @@ from test_estimation import synthetic_calibration
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim import camera as sim_camera
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics import cli
 from soma_bt.physics.calibration import (
     CalibrationError,
@@ -37,6 +37,7 @@ from soma_bt.physics.estimation import (
 )
 from soma_bt.physics.params import draw_true_params, load_params, nominal_params
 from soma_bt.soma.pieces import LETTERS, PIECES
+from soma_bt.transforms import quaternion_from_matrix
 
 S = 0.025
 PAD_HALF = 0.012

@@ -9,7 +9,6 @@ from soma_bt.soma.distance import (
     group,
     isolated,
     piece_distance,
-    quaternion_matrix,
 )
 
 S = 0.025
@@ -60,11 +59,6 @@ def test_clusters_and_isolated():
     assert clusters([a, b, c], 0.02) == [["L", "V"], ["T"]]
     assert isolated([a, b, c], 0.02) == ["T"]
     assert isolated([a, b, c], 0.004) == ["L", "T", "V"]
-
-
-def test_quaternion_matrix():
-    q = [0, 0, np.sin(np.pi / 8), np.cos(np.pi / 8)]
-    assert np.allclose(quaternion_matrix(q), rz(45))
 
 
 def test_grouping_of_a_pair_graph():

@@ -17,7 +17,6 @@ from soma_bt.soma.formation import (
     cube_centres_world,
     formation_to_toml,
     load_formation,
-    matrix_from_quaternion_xyzw,
     parse_formation,
     piece_poses_world,
     placement_problems,
@@ -26,6 +25,7 @@ from soma_bt.soma.formation import (
     shipped_formation_names,
 )
 from soma_bt.soma.pieces import LETTERS, PIECES, ROTATIONS, flat_rest_pose, rest_pose_of
+from soma_bt.transforms import matrix_from_quaternion
 
 DESIGN_EXAMPLE = '''
 name = "three-a"
@@ -512,7 +512,7 @@ def test_cube_centres_agree_with_poses_and_grid(name: str, yaw: float) -> None:
     for letter, (position, quat) in poses.items():
         assert position.shape == (3,) and quat.shape == (4,)
         assert np.linalg.norm(quat) == pytest.approx(1.0)
-        rot = matrix_from_quaternion_xyzw(quat)
+        rot = matrix_from_quaternion(quat)
         expected = position + (pitch * PIECES[letter].cells) @ rot.T
         np.testing.assert_allclose(centres[letter], expected, atol=1e-12)
         assert {tuple(round(float(v), 9) for v in p) for p in centres[letter]} == direct[letter]
@@ -583,7 +583,7 @@ def test_quaternion_matrix_round_trip() -> None:
             full = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ rot
             quat = quaternion_xyzw_from_matrix(full)
             assert quat[3] >= 0 and np.linalg.norm(quat) == pytest.approx(1.0)
-            np.testing.assert_allclose(matrix_from_quaternion_xyzw(quat), full, atol=1e-12)
+            np.testing.assert_allclose(matrix_from_quaternion(quat), full, atol=1e-12)
 
 
 def test_letters_order_is_canonical() -> None:

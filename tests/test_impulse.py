@@ -7,7 +7,7 @@ import pybullet as p
 import pytest
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.impulse import (
     RigidBody,
     arm_piece_impulse,
@@ -29,7 +29,7 @@ from soma_bt.physics.impulse import (
     strike_speed_for_distance,
 )
 from soma_bt.physics.params import nominal_params
-from soma_bt.transforms import rot_z
+from soma_bt.transforms import quaternion_from_matrix, rot_z
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m

@@ -19,8 +19,9 @@ from soma_bt.planning.virtual_world import (
     swept_xy,
 )
 from soma_bt.soma.distance import isolated, pairwise_distances
-from soma_bt.soma.formation import load_formation, matrix_from_quaternion_xyzw
+from soma_bt.soma.formation import load_formation
 from soma_bt.soma.pieces import PIECES
+from soma_bt.transforms import matrix_from_quaternion
 from soma_bt.vision.scene import perceive
 
 CFG = CellConfig()
@@ -58,7 +59,7 @@ def on_edges_cell(cfg: CellConfig, letter: str, quat_xyzw: np.ndarray, xy: tuple
     (x, y), its lowest corner on the table, settled (set-up only)."""
     cell = SimCell(cfg, None, seed=seed)
     pitch = S + 0.0005
-    rot = matrix_from_quaternion_xyzw(quat_xyzw)
+    rot = matrix_from_quaternion(quat_xyzw)
     offsets = (PIECES[letter].cells * pitch) @ rot.T
     corners = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]) * S / 2
     lowest = float((offsets[:, None, :] + corners @ rot.T)[..., 2].min())

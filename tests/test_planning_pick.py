@@ -26,7 +26,7 @@ from soma_bt.planning.pick import (
     plan_pick,
 )
 from soma_bt.planning.virtual_world import PerceivedPiece, perceived_pieces
-from soma_bt.soma.formation import matrix_from_quaternion_xyzw
+from soma_bt.transforms import matrix_from_quaternion
 
 
 def test_grasp_is_across_one_cube_and_near_the_centre_of_mass():
@@ -133,7 +133,7 @@ def test_planned_grasps_of_scattered_pieces_hold(letter):
 
 
 def test_a_piece_on_its_edges_is_grasped_across_its_level_axis():
-    rot = matrix_from_quaternion_xyzw(ON_EDGES_QUAT["P-hub"])
+    rot = matrix_from_quaternion(ON_EDGES_QUAT["P-hub"])
     tilted = PerceivedPiece("P", np.array([0.0, 0.44, 0.018]), rot, S)
     flat = PerceivedPiece("P", np.array([0.0, 0.44, S / 2]), np.eye(3), S)
     assert lies_on_a_face(flat) and not lies_on_a_face(tilted)

@@ -5,9 +5,10 @@ import pytest
 
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.sim.camera import render
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import draw_true_params, nominal_params
 from soma_bt.soma.pieces import PIECES
+from soma_bt.transforms import quaternion_from_matrix
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m

@@ -8,10 +8,10 @@ import pytest
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.camera import render
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.distance import piece_distance
-from soma_bt.transforms import rot_z
+from soma_bt.transforms import quaternion_from_matrix, rot_z
 from soma_bt.vision.contacts import (
     find_contacts,
     raster_pitch_for,

@@ -9,8 +9,9 @@ import pytest
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.sim.camera import render
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import nominal_params
+from soma_bt.transforms import quaternion_from_matrix
 from soma_bt.vision import evaluate as ev
 from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import SCENE_SCHEMA, perceive, resting_on_unseen

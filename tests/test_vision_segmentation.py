@@ -12,9 +12,10 @@ from test_realsense_fakes import SETTLED, FakeFrameSet, H, W, fake_rs
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.camera import render
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.pieces import LETTERS, PIECES, rest_poses
+from soma_bt.transforms import quaternion_from_matrix
 from soma_bt.vision import cli as vision_cli
 from soma_bt.vision import evaluate as ev
 from soma_bt.vision.degrade import add_noise, rgb_noise

@@ -27,7 +27,6 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.cell import SimCell, SimOptions
 from soma_bt.cell.sim.motion import MotionStatus
-from soma_bt.cell.sim.world import quaternion_from_matrix
 from soma_bt.physics.estimation import (
     CalibrationEvents,
     Correction,
@@ -40,6 +39,7 @@ from soma_bt.physics.estimation import (
 )
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.pieces import LETTERS, PIECES
+from soma_bt.transforms import quaternion_from_matrix
 from soma_bt.vision.raster import mask_points
 from soma_bt.vision.segmentation import segment
 

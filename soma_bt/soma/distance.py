@@ -14,6 +14,8 @@ from itertools import combinations
 
 import numpy as np
 
+from soma_bt.transforms import matrix_from_quaternion
+
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 _EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8)
                    if np.sum(_CORNERS[i] != _CORNERS[j]) == 1])
@@ -29,20 +31,10 @@ class PieceGeometry:
     size_m: float
 
 
-def quaternion_matrix(quat_xyzw: np.ndarray | list[float]) -> np.ndarray:
-    """Rotation matrix of a unit quaternion [x, y, z, w]."""
-    x, y, z, w = np.asarray(quat_xyzw, float) / np.linalg.norm(quat_xyzw)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def geometry_from_block(block: dict, size_m: float) -> PieceGeometry:
     """A PieceGeometry from a run-summary BLOCK ({"piece", "quaternion", "cubes"})."""
     return PieceGeometry(block["piece"], np.asarray(block["cubes"], float),
-                         quaternion_matrix(block["quaternion"]), size_m)
+                         matrix_from_quaternion(block["quaternion"]), size_m)
 
 
 def _points_to_box(points: np.ndarray, centre: np.ndarray, rot: np.ndarray,

@@ -30,7 +30,7 @@ from soma_bt.soma.pieces import (
     find_placement,
     identify,
 )
-from soma_bt.transforms import rot_z
+from soma_bt.transforms import matrix_from_quaternion, rot_z
 
 DEFAULT_GAP_M = 0.0005
 EMPTY = "."
@@ -597,7 +597,10 @@ def placement_problems(formation: Formation, cube_size_m: float,
 
 
 def quaternion_xyzw_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """Return the unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix."""
+    """Return the unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix.
+
+    Not `transforms.quaternion_from_matrix`: it orders the terms of one branch otherwise, so
+    some poses differ in the last bit, and the formations' pieces are placed with these."""
     m = np.asarray(rot, dtype=float)
     trace = m[0, 0] + m[1, 1] + m[2, 2]
     if trace > 0:
@@ -615,18 +618,6 @@ def quaternion_xyzw_from_matrix(rot: np.ndarray) -> np.ndarray:
     quat = np.array(q, dtype=float)
     quat /= np.linalg.norm(quat)
     return -quat if quat[3] < 0 else quat
-
-
-def matrix_from_quaternion_xyzw(quat: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Return the 3x3 rotation matrix of a quaternion (x, y, z, w)."""
-    x, y, z, w = np.asarray(quat, dtype=float) / np.linalg.norm(quat)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def piece_poses_world(
@@ -680,6 +671,6 @@ def cube_centres_world(
     poses = piece_poses_world(formation, cube_size_m, centre_xy_m, yaw_rad, table_z_m)
     centres: dict[str, np.ndarray] = {}
     for letter, (position, quat) in poses.items():
-        rot = matrix_from_quaternion_xyzw(quat)
+        rot = matrix_from_quaternion(quat)
         centres[letter] = position + (pitch * PIECES[letter].cells.astype(float)) @ rot.T
     return centres

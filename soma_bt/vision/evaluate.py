@@ -22,13 +22,13 @@ import numpy as np
 from soma_bt.cell.config import CellConfig, pose_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.sim.camera import render
-from soma_bt.cell.sim.world import SimWorld, quaternion_from_matrix
+from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import nominal_params
 from soma_bt.soma.distance import PieceGeometry, pairwise_distances, piece_distance
 from soma_bt.soma.formation import load_formation, piece_poses_world, shipped_formation_names
 from soma_bt.soma.generate import random_formation
 from soma_bt.soma.pieces import LETTERS, PIECES, ROTATIONS, normalised, rest_pose_of, rest_poses
-from soma_bt.transforms import rot_z
+from soma_bt.transforms import quaternion_from_matrix, rot_z
 from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import Scene, VisionParams, perceive
 

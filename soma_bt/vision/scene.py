@@ -267,7 +267,8 @@ def resting_on_unseen(cubes_m: Mapping[str, np.ndarray], size_m: float) -> list[
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix."""
+    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix: vision's own formula (not
+    `transforms.quaternion_from_matrix`), whose values the scene and summary BLOCKs hold."""
     m = np.asarray(rotation, float)
     w = math.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2.0
     x = math.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2.0

@@ -54,7 +54,10 @@ def _matrix(pos: np.ndarray | tuple, quat_xyzw: np.ndarray | tuple) -> np.ndarra
 
 
 def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] of a 3x3 rotation matrix (Shepperd's method)."""
+    """Unit quaternion [x, y, z, w] of a 3x3 rotation matrix (Shepperd's method).
+
+    Not `transforms.quaternion_from_matrix`: it picks its branch otherwise (trace >= every
+    diagonal entry), and the arm's targets and the virtual world's pieces take its floats."""
     m = np.asarray(rot, float)
     trace = m[0, 0] + m[1, 1] + m[2, 2]
     diag = (m[0, 0], m[1, 1], m[2, 2])

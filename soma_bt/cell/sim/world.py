@@ -22,9 +22,10 @@ import pybullet as p
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.physics.params import PhysicalParams
-from soma_bt.soma.distance import PieceGeometry, quaternion_matrix
+from soma_bt.soma.distance import PieceGeometry
 from soma_bt.soma.formation import Formation, piece_poses_world
 from soma_bt.soma.pieces import PIECES
+from soma_bt.transforms import matrix_from_quaternion, quaternion_from_matrix
 
 TABLE_THICKNESS_M = 0.04
 FLOOR_Z_M = -0.75  # the room's floor: a piece knocked off the table lands there
@@ -48,30 +49,6 @@ class PieceBody:
     def canonical_offsets_m(self) -> np.ndarray:
         """Cube centres in the canonical frame (N, 3)."""
         return PIECES[self.letter].cells * self.pitch_m
-
-
-def _quat_of(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] of a rotation matrix."""
-    m = rot
-    tr = np.trace(m)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k]) * 2
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
-        q[i] = s / 4
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q, float)
-    return q / np.linalg.norm(q)
-
-
-def quaternion_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] of a 3x3 rotation matrix."""
-    return _quat_of(np.asarray(rot, float))
 
 
 class SimWorld:
@@ -187,7 +164,7 @@ class SimWorld:
         if np.linalg.det(axes) < 0:
             axes[:, 2] *= -1
         local = (offsets - com) @ axes  # cube centres in the principal frame
-        box_quat = _quat_of(axes.T)
+        box_quat = quaternion_from_matrix(axes.T)
         half = [[size / 2] * 3] * n
         client = self.client
         col = p.createCollisionShapeArray([p.GEOM_BOX] * n, halfExtents=half,
@@ -199,11 +176,11 @@ class SimWorld:
                                        visualFramePositions=local.tolist(),
                                        visualFrameOrientations=[box_quat.tolist()] * n,
                                        rgbaColors=[rgba] * n, physicsClientId=client)
-        r_canon = quaternion_matrix(quaternion_xyzw)
+        r_canon = matrix_from_quaternion(quaternion_xyzw)
         r_body = r_canon @ axes
         pos_body = np.asarray(position_m, float) + r_canon @ com
         body = p.createMultiBody(mass, col, vis, basePosition=pos_body.tolist(),
-                                 baseOrientation=_quat_of(r_body).tolist(),
+                                 baseOrientation=quaternion_from_matrix(r_body).tolist(),
                                  physicsClientId=client)
         p.changeDynamics(body, -1, localInertiaDiagonal=eigvals.tolist(),
                          lateralFriction=self.params.friction_piece_table[letter]
@@ -262,7 +239,7 @@ class SimWorld:
         """World pose of the piece's canonical frame: position (3,), rotation (3x3)."""
         b = self.pieces[letter]
         pos, quat = p.getBasePositionAndOrientation(b.body_id, physicsClientId=self.client)
-        r_body = quaternion_matrix(quat)
+        r_body = matrix_from_quaternion(quat)
         r_canon = r_body @ b.principal_to_canonical.T
         return np.asarray(pos) - r_canon @ b.com_canonical_m, r_canon
 
@@ -284,7 +261,8 @@ class SimWorld:
         out = []
         for k in self.pieces:
             _, rot = self.piece_pose(k)
-            out.append({"piece": k, "quaternion": [round(float(v), 6) for v in _quat_of(rot)],
+            quat = quaternion_from_matrix(rot)
+            out.append({"piece": k, "quaternion": [round(float(v), 6) for v in quat],
                         "cubes": np.round(self.cube_centres(k), 6).tolist()})
         return out
 
