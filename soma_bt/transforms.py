@@ -1,5 +1,5 @@
-"""Rotations and rigid transforms in numpy: the turn about the vertical and quaternion <->
-matrix. Quaternions are [x, y, z, w]."""
+"""Rotations and rigid transforms in numpy: the turn about the vertical, quaternion <-> matrix,
+and the 4x4 pose of a position and a rotation. Quaternions are [x, y, z, w]."""
 
 from __future__ import annotations
 
@@ -42,3 +42,11 @@ def matrix_from_quaternion(quat_xyzw: Sequence[float] | np.ndarray) -> np.ndarra
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def pose_of(position: Sequence[float] | np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """4x4 transform of a position (3,) and a rotation (3, 3)."""
+    t = np.eye(4)
+    t[:3, :3] = rotation
+    t[:3, 3] = position
+    return t

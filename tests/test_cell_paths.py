@@ -25,7 +25,6 @@ from soma_bt.cell.paths import (
     nearest_symmetric_yaw,
     pick_legs,
     place_legs,
-    pose_of,
     push_legs,
     rotation_along,
     strike_joint_speed_ratio,
@@ -35,6 +34,7 @@ from soma_bt.cell.paths import (
 )
 from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.cell.sim.cell import SimCell
+from soma_bt.transforms import pose_of
 
 
 def _at(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:

@@ -10,7 +10,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
+from soma_bt.cell.sim.robot import SimRobot, pybullet_pose, quat_from_matrix
 from soma_bt.cell.sim.urdf import ur5_gripper_urdf, write_urdf
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
@@ -48,7 +48,7 @@ def test_tcp_and_camera_frames_hang_off_the_flange(robot):
     robot.reset_joints(np.array([0.3, -1.4, 1.2, -1.3, -1.5, 0.6]))
     flange = robot.flange_pose()
     pos, quat = robot.tcp_pose()
-    assert np.allclose(pose_matrix(pos, quat), flange @ robot.gripper.tcp_transform(), atol=1e-6)
+    assert np.allclose(pybullet_pose(pos, quat), flange @ robot.gripper.tcp_transform(), atol=1e-6)
     assert np.allclose(robot.camera_pose(), flange @ CAMERA, atol=1e-6)
 
 
@@ -157,7 +157,8 @@ def test_urdf_colours_are_low_saturation_greys():
 def test_processes_with_one_set_up_share_one_urdf_file(tmp_path):
     first = write_urdf(ur5.UR5, GripperGeometry(), CAMERA)
     again = write_urdf(ur5.UR5, GripperGeometry(), CAMERA)
-    other = write_urdf(ur5.UR5, GripperGeometry(), CAMERA @ pose_matrix([0, 0, 0.01], [0, 0, 0, 1]))
+    other = write_urdf(ur5.UR5, GripperGeometry(),
+                       CAMERA @ pybullet_pose([0, 0, 0.01], [0, 0, 0, 1]))
     script = ("import numpy as np; from soma_bt.cell.sim.urdf import write_urdf; "
               "from soma_bt.robot import ur5; from soma_bt.robot.gripper import GripperGeometry; "
               f"print(write_urdf(ur5.UR5, GripperGeometry(), np.array({CAMERA.tolist()})))")

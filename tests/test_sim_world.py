@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from soma_bt.cell.config import CellConfig, pose_matrix
+from soma_bt.cell.config import CellConfig, rpy_matrix
 from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import draw_true_params, nominal_params
 from soma_bt.soma.pieces import PIECES
-from soma_bt.transforms import quaternion_from_matrix
+from soma_bt.transforms import pose_of, quaternion_from_matrix
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -80,7 +80,7 @@ def test_lost_piece_detection(world):
 
 def test_camera_table_depth_and_projection(world):
     world.add_piece("T", np.array([0.02, 0.47, S / 2]), np.array([0, 0, 0, 1.0]))
-    cam_pose = pose_matrix([0.0, 0.45, 0.5], [180, 0, 0])
+    cam_pose = pose_of([0.0, 0.45, 0.5], rpy_matrix([180, 0, 0]))
     frame, seg = render(world.client, cam_pose, CFG.camera)
     assert frame.rgb.shape == (480, 640, 3) and frame.depth_m.dtype == np.float32
     # table plane: planar depth 0.5 m wherever the table is seen
@@ -115,7 +115,8 @@ def test_camera_renders_on_the_pinhole_model_to_a_tenth_of_a_pixel(world):
                             p.createVisualShape(p.GEOM_BOX, halfExtents=half,
                                                 physicsClientId=world.client),
                             basePosition=[0.03, 0.42, 0.0125], physicsClientId=world.client)
-    frame, seg = render(world.client, pose_matrix([0.03, 0.42, 0.45], [180, 0, 0]), CFG.camera)
+    frame, seg = render(world.client, pose_of([0.03, 0.42, 0.45], rpy_matrix([180, 0, 0])),
+                        CFG.camera)
     ys, xs = np.nonzero(seg == box)
     assert len(xs) > 1000
     assert abs(xs.mean() - CFG.camera.cx_px) < 0.1

@@ -5,7 +5,7 @@ import math
 import numpy as np
 
 from soma_bt.soma.pieces import ROTATIONS
-from soma_bt.transforms import matrix_from_quaternion, quaternion_from_matrix, rot_z
+from soma_bt.transforms import matrix_from_quaternion, pose_of, quaternion_from_matrix, rot_z
 
 
 def test_rot_z_turns_x_towards_y():
@@ -27,3 +27,9 @@ def test_quaternion_round_trip():
             assert abs(np.linalg.norm(quat) - 1.0) < 1e-15
             np.testing.assert_allclose(matrix_from_quaternion(quat), full, atol=1e-12)
 
+
+def test_pose_of():
+    t = pose_of([0.1, 0.2, 0.3], rot_z(0.5))
+    assert np.array_equal(t[:3, :3], rot_z(0.5))
+    assert np.array_equal(t[:3, 3], [0.1, 0.2, 0.3])
+    assert np.array_equal(t[3], [0.0, 0.0, 0.0, 1.0])

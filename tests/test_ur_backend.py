@@ -50,8 +50,9 @@ def fake_state(fake: FakeUr) -> dict[str, str]:
 def _over_the_bin(cfg: CellConfig, wound: bool) -> list[float]:
     """Joints over the bin; `wound`: with the wrist wound a turn, as picks at turned yaws
     leave it."""
-    from soma_bt.cell.paths import TRANSIT_Z_M, down_rotation, place_target, pose_of
+    from soma_bt.cell.paths import TRANSIT_Z_M, down_rotation, place_target
     from soma_bt.robot import ur5
+    from soma_bt.transforms import pose_of
 
     base_inv = np.linalg.inv(cfg.robot_base_pose())
     tool = cfg.gripper_geometry().tcp_transform()

@@ -21,6 +21,7 @@ from soma_bt import tomlfiles
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.soma.pieces import LETTERS
+from soma_bt.transforms import pose_of
 
 
 def _key(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
@@ -245,7 +246,7 @@ class CellConfig:
 
     def camera_in_flange(self) -> np.ndarray:
         """4x4 hand-eye transform: the camera optical frame in the flange frame."""
-        return pose_matrix(self.camera.in_flange_xyz_m, self.camera.in_flange_rpy_deg)
+        return pose_of(self.camera.in_flange_xyz_m, rpy_matrix(self.camera.in_flange_rpy_deg))
 
     def gripper_geometry(self) -> GripperGeometry:
         """The gripper model of the [gripper] section."""
@@ -259,11 +260,11 @@ class CellConfig:
 
     def scan_tcp_pose(self) -> np.ndarray:
         """4x4 world pose of the TCP at the scan pose."""
-        return pose_matrix(self.scan.tcp_position_m, self.scan.tcp_rpy_deg)
+        return pose_of(self.scan.tcp_position_m, rpy_matrix(self.scan.tcp_rpy_deg))
 
     def robot_base_pose(self) -> np.ndarray:
         """4x4 world pose of the robot base."""
-        return pose_matrix(self.robot.base_position_m, [0.0, 0.0, self.robot.base_yaw_deg])
+        return pose_of(self.robot.base_position_m, rpy_matrix([0.0, 0.0, self.robot.base_yaw_deg]))
 
     def tcp_to_camera(self) -> np.ndarray:
         """4x4 pose of the camera's optical frame in the TCP frame (the flange's TCP offset
@@ -282,14 +283,6 @@ def rpy_matrix(rpy_deg: list[float] | np.ndarray) -> np.ndarray:
     ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
     rz = np.array([[math.cos(y), -math.sin(y), 0], [math.sin(y), math.cos(y), 0], [0, 0, 1]])
     return rz @ ry @ rx
-
-
-def pose_matrix(xyz_m: list[float] | np.ndarray, rpy_deg: list[float] | np.ndarray) -> np.ndarray:
-    """4x4 homogeneous transform from a position and roll-pitch-yaw in degrees."""
-    t = np.eye(4)
-    t[:3, :3] = rpy_matrix(rpy_deg)
-    t[:3, 3] = np.asarray(xyz_m, dtype=float)
-    return t
 
 
 # ----------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from soma_bt.cell.base import CellFault, MotionStatus, check_idle
-from soma_bt.cell.config import CellConfig, pose_matrix
+from soma_bt.cell.config import CellConfig, rpy_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     Leg,
@@ -49,6 +49,7 @@ from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.soma.formation import Formation
+from soma_bt.transforms import pose_of
 
 LOGGER = logging.getLogger("soma_bt.dryrun")
 
@@ -178,7 +179,7 @@ class DryRunCell:
 
     def capture(self) -> Frame:
         """Render the (never moving) world from the camera at the current virtual TCP pose."""
-        tcp = pose_matrix(self._pose[:3, 3], self.config.scan.tcp_rpy_deg)
+        tcp = pose_of(self._pose[:3, 3], rpy_matrix(self.config.scan.tcp_rpy_deg))
         frame, _ = sim_camera.render(self.world.client, tcp @ self._tcp_to_camera,
                                      self.config.camera, self._robot_time_s)
         self._note("capture", tell=False)

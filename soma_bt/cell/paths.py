@@ -21,6 +21,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
+from soma_bt.transforms import pose_of
 
 # Transits (and the lifts of pushes, picks and places) on every backend run at, and are
 # envelope-checked at, these; the real cell's moveL / moveJ and the simulated arm alike.
@@ -129,14 +130,6 @@ def nearest_symmetric_yaw(yaw_rad: float, tcp_world: np.ndarray) -> float:
     nearer the yaw of the tool pose `tcp_world` (4x4)."""
     current = math.atan2(tcp_world[1, 0], tcp_world[0, 0])
     return yaw_rad + math.pi * round((current - yaw_rad) / math.pi)
-
-
-def pose_of(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """4x4 transform of a position (3,) and a rotation (3, 3)."""
-    t = np.eye(4)
-    t[:3, :3] = rotation
-    t[:3, 3] = position
-    return t
 
 
 def follow_ik(poses_world: list[np.ndarray], base_inv: np.ndarray, tool_offset: np.ndarray,

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.cell.paths import down_rotation
 from soma_bt.planning.plans import PickPlan
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
@@ -43,7 +44,7 @@ from soma_bt.planning.virtual_world import (
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.pieces import LETTERS, PIECES
-from soma_bt.transforms import rot_z
+from soma_bt.transforms import pose_of, rot_z
 from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
@@ -216,14 +217,9 @@ def reachable(cfg: CellConfig, grasp_m: np.ndarray, yaw_rad: float) -> bool:
     """True when the UR5 can put the TCP at the grasp pose (fingers down, closing axis at yaw,
     or the half turn of it)."""
     g = cfg.gripper_geometry()
-    base = np.eye(4)
-    base[:3, :3] = rot_z(math.radians(cfg.robot.base_yaw_deg))
-    base[:3, 3] = cfg.robot.base_position_m
+    base = pose_of(cfg.robot.base_position_m, rot_z(math.radians(cfg.robot.base_yaw_deg)))
     for yaw in (yaw_rad, yaw_rad + math.pi):
-        c, s = math.cos(yaw), math.sin(yaw)
-        target = np.eye(4)
-        target[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-        target[:3, 3] = grasp_m
+        target = pose_of(grasp_m, down_rotation(yaw))
         if ur5.ik(np.linalg.inv(base) @ target, _HOME_SEED, UR5Params(),
                   g.tcp_transform()) is not None:
             return True

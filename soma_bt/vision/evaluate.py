@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from soma_bt.cell.config import CellConfig, pose_matrix
+from soma_bt.cell.config import CellConfig, rpy_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld
@@ -28,7 +28,7 @@ from soma_bt.soma.distance import PieceGeometry, pairwise_distances, piece_dista
 from soma_bt.soma.formation import load_formation, piece_poses_world, shipped_formation_names
 from soma_bt.soma.generate import random_formation
 from soma_bt.soma.pieces import LETTERS, PIECES, ROTATIONS, normalised, rest_pose_of, rest_poses
-from soma_bt.transforms import quaternion_from_matrix, rot_z
+from soma_bt.transforms import pose_of, quaternion_from_matrix, rot_z
 from soma_bt.vision.degrade import add_noise
 from soma_bt.vision.scene import Scene, VisionParams, perceive
 
@@ -40,7 +40,7 @@ TILT_LIMIT_DEG = 5.0  # a piece tilted more than this is in no rest pose
 
 def scan_camera() -> np.ndarray:
     """4x4 camera_to_world of the evaluation scan camera."""
-    return pose_matrix(list(SCAN_CAMERA_XYZ_M), list(SCAN_CAMERA_RPY_DEG))
+    return pose_of(SCAN_CAMERA_XYZ_M, rpy_matrix(SCAN_CAMERA_RPY_DEG))
 
 
 @dataclass

@@ -55,14 +55,14 @@ from soma_bt.cell.paths import (
     linear_profile,
     pick_legs,
     place_legs,
-    pose_of,
     push_legs,
     rotation_along,
     strike_legs,
     too_fast_for_the_joints,
 )
-from soma_bt.cell.sim.robot import SimRobot, pose_matrix, quat_from_matrix
+from soma_bt.cell.sim.robot import SimRobot, pybullet_pose, quat_from_matrix
 from soma_bt.robot import ur5
+from soma_bt.transforms import pose_of
 
 Body = Generator[None, None, None]
 
@@ -448,7 +448,7 @@ def move_linear(world: World, robot: SimRobot, pos: np.ndarray, quat: np.ndarray
                 ) -> SimMotion:
     """Straight TCP line to a world pose (position (3,), quaternion xyzw) with a trapezoidal
     speed profile; orientation slerped along the way."""
-    target = pose_matrix(pos, quat)
+    target = pybullet_pose(pos, quat)
 
     def body(m: SimMotion) -> Body:
         if robot.ik_tcp(target[:3, 3], quat, m.ref.q) is None:

@@ -23,6 +23,7 @@ from soma_bt.cell.sim.urdf import (
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.robot.ur5 import UR5, UR5Params
+from soma_bt.transforms import pose_of
 
 
 @dataclass(frozen=True)
@@ -45,12 +46,10 @@ def default_camera_in_flange() -> np.ndarray:
     return t
 
 
-def _matrix(pos: np.ndarray | tuple, quat_xyzw: np.ndarray | tuple) -> np.ndarray:
-    """4x4 transform of a position and an [x, y, z, w] quaternion."""
-    t = np.eye(4)
-    t[:3, :3] = np.asarray(p.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3)
-    t[:3, 3] = pos
-    return t
+def pybullet_pose(position: np.ndarray | tuple, quat_xyzw: np.ndarray | tuple) -> np.ndarray:
+    """4x4 transform of a position (3,) and a quaternion [x, y, z, w], by pybullet's own
+    quaternion -> matrix conversion (not `transforms.matrix_from_quaternion`'s floats)."""
+    return pose_of(position, np.asarray(p.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3))
 
 
 def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
@@ -77,11 +76,6 @@ def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def pose_matrix(pos: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
-    """4x4 transform of a position (3,) and a quaternion [x, y, z, w]."""
-    return _matrix(np.asarray(pos, float), np.asarray(quat_xyzw, float))
-
-
 class SimRobot:
     """UR5 + two-finger gripper loaded as one fixed-base multibody into `client`."""
 
@@ -98,7 +92,7 @@ class SimRobot:
                                  else np.asarray(camera_in_flange, float))
         self.tcp_offset = self.gripper.tcp_transform()
         base_quat = p.getQuaternionFromEuler([0.0, 0.0, base_yaw_rad])
-        self.base_pose = _matrix(np.asarray(base_position_m, float), base_quat)
+        self.base_pose = pybullet_pose(np.asarray(base_position_m, float), base_quat)
         self._base_inv = np.linalg.inv(self.base_pose)
         path = write_urdf(params, self.gripper, self.camera_in_flange)
         self.body_id = p.loadURDF(str(path), basePosition=list(base_position_m),
@@ -208,7 +202,8 @@ class SimRobot:
                                 physicsClientId=self.client)
         child_pos, child_quat = p.getBasePositionAndOrientation(body_id,
                                                                 physicsClientId=self.client)
-        rel = np.linalg.inv(_matrix(parent[0], parent[1])) @ _matrix(child_pos, child_quat)
+        rel = (np.linalg.inv(pybullet_pose(parent[0], parent[1]))
+               @ pybullet_pose(child_pos, child_quat))
         cid = p.createConstraint(self.body_id, self.tcp_link, body_id, -1, p.JOINT_FIXED,
                                  [0.0, 0.0, 0.0], rel[:3, 3].tolist(), [0.0, 0.0, 0.0],
                                  parentFrameOrientation=quat_from_matrix(rel[:3, :3]).tolist(),
@@ -254,7 +249,7 @@ class SimRobot:
     def _link_frame(self, link: int) -> np.ndarray:
         state = p.getLinkState(self.body_id, link, computeForwardKinematics=1,
                                physicsClientId=self.client)
-        return _matrix(state[4], state[5])
+        return pybullet_pose(state[4], state[5])
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """World TCP position (3,) and orientation quaternion [x, y, z, w] (4,)."""
@@ -326,5 +321,5 @@ class SimRobot:
         """Arm joints putting the TCP at a world pose (nearest the seed, default: the current
         joints); None when unreachable."""
         seed = self.joint_positions() if q_seed is None else np.asarray(q_seed, float)
-        target = self.world_to_base(pose_matrix(pos, quat_xyzw))
+        target = self.world_to_base(pybullet_pose(pos, quat_xyzw))
         return ur5.ik(target, seed, self.params, self.tcp_offset)

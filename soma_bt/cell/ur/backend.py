@@ -56,7 +56,6 @@ from soma_bt.cell.paths import (
     into_the_table,
     pick_route,
     place_route,
-    pose_of,
     push_route,
     scan_joints,
     strike_kinematics_problem,
@@ -74,6 +73,7 @@ from soma_bt.cell.ur.connection import (
 )
 from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
+from soma_bt.transforms import pose_of
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
 POSITION_TOL_M = 1e-3
