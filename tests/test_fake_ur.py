@@ -15,7 +15,7 @@ import pytest
 
 from soma_bt.cell.fake_ur import rtde
 from soma_bt.cell.fake_ur.launcher import FakeUr, FakeUrError, busy_ports
-from soma_bt.cell.fake_ur.robot import FakeRobot, matrix_to_pose, pose_to_matrix
+from soma_bt.cell.fake_ur.robot import FakeRobot
 from soma_bt.robot import ur5
 
 # These tests talk to the fake UR controller in real time on the standard UR ports
@@ -99,7 +99,7 @@ def test_raw_rtde_handshake_recipes_and_data():
         assert values[-2] == 1                   # safety_status_bits: normal mode
         q = np.array(values[1:7])
         tcp = np.array(values[7:13])
-        assert np.allclose(pose_to_matrix(tcp), ur5.fk(q), atol=1e-9)
+        assert np.allclose(ur5.pose_to_matrix(tcp), ur5.fk(q), atol=1e-9)
         c.send(rtde.PAUSE)
         while True:                              # data packages may still be in flight
             kind, body = c.receive()
@@ -211,7 +211,7 @@ def test_robot_model_moves_stops_and_pauses():
     start = robot.tcp.copy()
     goal = start.copy()
     goal[1, 3] += 0.1
-    robot.in_double.update(enumerate(matrix_to_pose(goal) + [0.2, 1.0]))
+    robot.in_double.update(enumerate(ur5.matrix_to_pose(goal) + [0.2, 1.0]))
     robot.write_inputs({"input_int_register_0": 3, "input_int_register_1": 1})   # async moveL
     robot.step(0.004)
     assert robot.out_int[0] == 2 and robot.out_int[2] & 0x8000                # done, running
@@ -243,8 +243,8 @@ def test_ur_rtde_clients_connect_and_move(fake):
         assert c.setTcp([0.0, 0.0, 0.12, 0.0, 0.0, 0.0])
         time.sleep(0.05)
         pose = r.getActualTCPPose()
-        assert np.allclose(pose_to_matrix(pose), ur5.fk(np.array(r.getActualQ()),
-                                                         tool_offset=pose_to_matrix(
+        assert np.allclose(ur5.pose_to_matrix(pose), ur5.fk(np.array(r.getActualQ()),
+                                                         tool_offset=ur5.pose_to_matrix(
                                                              [0, 0, 0.12, 0, 0, 0])), atol=1e-6)
         target = list(pose)
         target[1] += 0.05

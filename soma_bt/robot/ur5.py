@@ -9,9 +9,12 @@ as a 4x4 transform tool0 -> TCP (`tool_offset`). Units: m, rad, kg, N*m.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from soma_bt.transforms import pose_of
 
 TWO_PI = 2.0 * math.pi
 N_JOINTS = 6
@@ -279,3 +282,15 @@ def rotation_exp(rotvec: np.ndarray) -> np.ndarray:
     k = v / angle
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+
+
+def pose_to_matrix(pose: Sequence[float] | np.ndarray) -> np.ndarray:
+    """4x4 transform of a UR pose [x, y, z, rx, ry, rz] (rotation vector)."""
+    v = np.asarray(pose, float)
+    return pose_of(v[:3], rotation_exp(v[3:6]))
+
+
+def matrix_to_pose(t: np.ndarray) -> list[float]:
+    """UR pose [x, y, z, rx, ry, rz] (rotation vector) of a 4x4 transform."""
+    rotvec = rotation_error(t[:3, :3], np.eye(3))
+    return [float(x) for x in (*t[:3, 3], *rotvec)]

@@ -53,21 +53,6 @@ HOME_Q = (-math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0)
 """Default start configuration: elbow up, tool pointing down in front of the base."""
 
 
-def pose_to_matrix(pose: list[float] | np.ndarray) -> np.ndarray:
-    """4x4 transform of a UR pose [x, y, z, rx, ry, rz] (rotation vector)."""
-    v = np.asarray(pose, float)
-    t = np.eye(4)
-    t[:3, :3] = ur5.rotation_exp(v[3:6])
-    t[:3, 3] = v[:3]
-    return t
-
-
-def matrix_to_pose(t: np.ndarray) -> list[float]:
-    """UR pose [x, y, z, rx, ry, rz] of a 4x4 transform."""
-    rotvec = ur5.rotation_error(t[:3, :3], np.eye(3))
-    return [float(x) for x in (*t[:3, 3], *rotvec)]
-
-
 @dataclass
 class Segment:
     """One segment of a path: a joint move (`q_goal`) or a linear move (`pose_goal`)."""
@@ -219,7 +204,7 @@ class FakeRobot:
 
     def tcp_pose(self) -> list[float]:
         """The current TCP as a UR pose."""
-        return matrix_to_pose(self._tcp)
+        return ur5.matrix_to_pose(self._tcp)
 
     # --- inputs from the clients --------------------------------------------------------------
     def write_inputs(self, values: dict[str, object]) -> None:
@@ -261,7 +246,7 @@ class FakeRobot:
             if m.group(1) == "movej" and not m.group(2):
                 out.append(Segment("joint", values, v, a))
             elif m.group(2):
-                out.append(Segment("linear", pose_to_matrix(values), v, a))
+                out.append(Segment("linear", ur5.pose_to_matrix(values), v, a))
         return out
 
     # --- safety -------------------------------------------------------------------------------
@@ -353,7 +338,7 @@ class FakeRobot:
         cmd = self.in_int.get(0, 0)
         if cmd in REALTIME_COMMANDS:
             if cmd == GET_FLANGE_POSE:
-                self._write_out_doubles(matrix_to_pose(ur5.fk(self.q, self.params)))
+                self._write_out_doubles(ur5.matrix_to_pose(ur5.fk(self.q, self.params)))
             elif cmd not in self.commands:
                 self.log(f"realtime command {cmd}: not emulated")
             if cmd not in self.commands:
@@ -386,12 +371,12 @@ class FakeRobot:
             if cmd == MOVEJ:
                 seg = Segment("joint", args, speed, accel)
             elif cmd == MOVEJ_IK:
-                q = ur5.ik(pose_to_matrix(args), self.q, self.params, self.tcp_offset)
+                q = ur5.ik(ur5.pose_to_matrix(args), self.q, self.params, self.tcp_offset)
                 if q is None:
                     return self._script_error("movej: inverse kinematics failed")
                 seg = Segment("joint", q, speed, accel)
             elif cmd == MOVEL:
-                seg = Segment("linear", pose_to_matrix(args), speed, accel)
+                seg = Segment("linear", ur5.pose_to_matrix(args), speed, accel)
             else:
                 seg = Segment("linear", self._fk(args), speed, accel)
             self._start_motion([seg])
@@ -410,7 +395,7 @@ class FakeRobot:
             self._stop_motion(accel)
             return asynchronous or cmd in (SPEED_STOP, SERVO_STOP)
         if cmd == SET_TCP:
-            self.tcp_offset = pose_to_matrix(self._dv(0, 6))
+            self.tcp_offset = ur5.pose_to_matrix(self._dv(0, 6))
             self._tcp = self._fk(self.q)
         elif cmd == SET_PAYLOAD:
             self.payload_kg = self._d(0)
@@ -422,14 +407,14 @@ class FakeRobot:
         elif cmd == GET_FK_DEFAULT:
             self._write_out_doubles(self.tcp_pose())
         elif cmd == GET_FK_ARGS:
-            self._write_out_doubles(matrix_to_pose(self._fk(self._dv(0, 6))))
+            self._write_out_doubles(ur5.matrix_to_pose(self._fk(self._dv(0, 6))))
         elif cmd in (GET_IK_DEFAULT, GET_IK_ARGS):
             seed = self._dv(6, 6) if cmd == GET_IK_ARGS else self.q
-            q = ur5.ik(pose_to_matrix(self._dv(0, 6)), seed, self.params, self.tcp_offset)
+            q = ur5.ik(ur5.pose_to_matrix(self._dv(0, 6)), seed, self.params, self.tcp_offset)
             self._write_out_doubles(list(q) if q is not None else list(self.q))
             self.out_int[1] = int(q is not None)
         elif cmd == GET_TCP_OFFSET:
-            self._write_out_doubles(matrix_to_pose(self.tcp_offset))
+            self._write_out_doubles(ur5.matrix_to_pose(self.tcp_offset))
         elif cmd == IS_STEADY:
             self.out_int[1] = int(float(np.max(np.abs(self.qd))) < 1e-4)
         elif cmd == STOP_SCRIPT:

@@ -73,7 +73,6 @@ from soma_bt.cell.ur.connection import (
 )
 from soma_bt.cell.ur.gripper import Gripper, RobotiqGripper, ToolIoGripper
 from soma_bt.robot import ur5
-from soma_bt.transforms import pose_of
 
 # Motion parameters of the real cell's own moves (the shared geometry is soma_bt.cell.paths).
 POSITION_TOL_M = 1e-3
@@ -139,17 +138,6 @@ def dashboard_stop(host: str, port: int = 29999, timeout_s: float = 0.5) -> str 
             return s.recv(256).decode("utf-8", "replace").strip()
     except OSError:
         return None
-
-
-def ur_pose(t: np.ndarray) -> list[float]:
-    """UR pose [x, y, z, rx, ry, rz] (rotation vector) of a 4x4 transform."""
-    rotvec = ur5.rotation_error(t[:3, :3], np.eye(3))
-    return [float(v) for v in (*t[:3, 3], *rotvec)]
-
-
-def matrix_of(pose: list[float]) -> np.ndarray:
-    """4x4 transform of a UR pose."""
-    return pose_of(np.asarray(pose[:3], float), ur5.rotation_exp(np.asarray(pose[3:6], float)))
 
 
 @dataclass
@@ -280,10 +268,10 @@ class UrMotion:
             return
         if step.kind == "linear":
             assert step.base_target is not None
-            here = matrix_of(snap.tcp_pose)
+            here = ur5.pose_to_matrix(snap.tcp_pose)
             dist = float(np.linalg.norm(step.base_target[:3, 3] - here[:3, 3]))
-            ok = cell.link.call("moveL", ur_pose(step.base_target), step.speed, step.accel,
-                                True, timeout_s=cell._command_timeout_s())
+            ok = cell.link.call("moveL", ur5.matrix_to_pose(step.base_target), step.speed,
+                                step.accel, True, timeout_s=cell._command_timeout_s())
         else:
             dist = float(np.max(np.abs(step.target - np.asarray(snap.q))))
             ok = cell.link.call("moveJ", [float(v) for v in step.target], step.speed,
@@ -320,7 +308,7 @@ class UrMotion:
             return True
         if step.kind == "linear":
             assert step.base_target is not None
-            here = matrix_of(snap.tcp_pose)
+            here = ur5.pose_to_matrix(snap.tcp_pose)
             pos_err = float(np.linalg.norm(step.base_target[:3, 3] - here[:3, 3]))
             rot_err = float(np.linalg.norm(ur5.rotation_error(step.base_target[:3, :3],
                                                               here[:3, :3])))
@@ -391,7 +379,7 @@ class UrCell:
         self.link = UrLink(LinkOptions(
             host=u.robot_host, frequency_hz=u.rtde_frequency_hz,
             connect_timeout_s=u.connect_timeout_s, command_timeout_s=u.command_timeout_s,
-            watchdog_s=u.watchdog_s, tcp_offset_pose=ur_pose(self.tcp_offset),
+            watchdog_s=u.watchdog_s, tcp_offset_pose=ur5.matrix_to_pose(self.tcp_offset),
             tool_io=u.gripper == "tool_io" and gripper is None,
             stop_accel_mps2=self.stop_accel_mps2))
         try:
@@ -538,7 +526,7 @@ class UrCell:
     # --- planning helpers -------------------------------------------------------------------
     def _world_tcp(self) -> np.ndarray:
         snap = self._snap or self._checked_state()
-        return self.base_pose @ matrix_of(snap.tcp_pose)
+        return self.base_pose @ ur5.pose_to_matrix(snap.tcp_pose)
 
     def _linear(self, target_world: np.ndarray, speed: float, accel: float,
                 label: str) -> _Move:
@@ -588,7 +576,7 @@ class UrCell:
     def capture(self) -> Frame:
         """One frame from the camera at the current pose (robot checked first)."""
         snap = self._checked_state()
-        tcp_world = self.base_pose @ matrix_of(snap.tcp_pose)
+        tcp_world = self.base_pose @ ur5.pose_to_matrix(snap.tcp_pose)
         return self.camera.capture(tcp_world @ self._tcp_to_camera, snap.controller_time_s)
 
     def tcp_position(self) -> np.ndarray:
