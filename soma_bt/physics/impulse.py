@@ -24,6 +24,7 @@ import numpy as np
 from soma_bt.soma.pieces import PIECES
 
 G_MPS2 = 9.81
+"""Gravity (m/s^2): the models' and the simulated worlds'."""
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 import pybullet as p
 
 from soma_bt.cell.base import CellFault
+from soma_bt.physics.impulse import G_MPS2
 from soma_bt.soma.pieces import LETTERS
 
 if TYPE_CHECKING:
@@ -44,7 +45,6 @@ KNOCK_MARGIN_M = 0.10       # slide this far past the table edge
 KNOCK_SPEED_FACTOR = 1.5    # on top of the Coulomb sliding speed (tumbling loses energy)
 KNOCK_MIN_SPEED_MPS = 1.0
 KNOCK_MAX_SPEED_MPS = 5.0
-GRAVITY_MPS2 = 9.81
 
 _SYNTAX = re.compile(r"^(?P<kind>[a-z-]+)@(?P<first>\d+)(?:-(?P<last>\d+))?(?::(?P<piece>.+))?$")
 
@@ -231,7 +231,7 @@ class FaultInjector:
         direction = away / norm if norm > 1e-6 else np.array([0.0, 1.0])
         distance = _to_table_edge(cell, com, direction) + KNOCK_MARGIN_M
         mu = float(cell.true_params.friction_piece_table[letter])
-        speed = KNOCK_SPEED_FACTOR * math.sqrt(2.0 * mu * GRAVITY_MPS2 * distance)
+        speed = KNOCK_SPEED_FACTOR * math.sqrt(2.0 * mu * G_MPS2 * distance)
         speed = min(max(speed, KNOCK_MIN_SPEED_MPS), KNOCK_MAX_SPEED_MPS)
         body = cell.world.piece_ids[letter]
         impulse = _mass_kg(cell, body) * speed

@@ -21,6 +21,7 @@ import numpy as np
 import pybullet as p
 
 from soma_bt.cell.config import CellConfig
+from soma_bt.physics.impulse import G_MPS2
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.distance import PieceGeometry
 from soma_bt.soma.formation import Formation, piece_poses_world
@@ -66,7 +67,7 @@ class SimWorld:
         self.sim_time_s = 0.0
         self.client = p.connect(p.DIRECT) if client is None else client
         p.resetSimulation(physicsClientId=self.client)
-        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        p.setGravity(0, 0, -G_MPS2, physicsClientId=self.client)
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt_s, numSolverIterations=50,
                                     deterministicOverlappingPairs=1,
                                     restitutionVelocityThreshold=0.02,
