@@ -49,7 +49,6 @@ from soma_bt.vision.scene import Scene
 
 PLACE_ABOVE_FLOOR_M = 0.03       # release height above the bin walls
 SLACKS_M = (0.010, 0.008, 0.006, 0.004)   # finger clearance to the piece per side, tried in turn
-_HOME_SEED = np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
 LEVEL_TOLERANCE = 0.17           # |z component| of a canonical axis counted level (~10 deg)
 EDGE_OWN_TOLERANCE_M = 0.002     # own cubes the pads may graze on a piece on its edges
 
@@ -220,7 +219,7 @@ def reachable(cfg: CellConfig, grasp_m: np.ndarray, yaw_rad: float) -> bool:
     base = pose_of(cfg.robot.base_position_m, rot_z(math.radians(cfg.robot.base_yaw_deg)))
     for yaw in (yaw_rad, yaw_rad + math.pi):
         target = pose_of(grasp_m, down_rotation(yaw))
-        if ur5.ik(np.linalg.inv(base) @ target, _HOME_SEED, UR5Params(),
+        if ur5.ik(np.linalg.inv(base) @ target, np.array(ur5.HOME_Q), UR5Params(),
                   g.tcp_transform()) is not None:
             return True
     return False

@@ -80,6 +80,10 @@ class UR5Params:
 UR5 = UR5Params()
 """The default (immutable) UR5 parameters."""
 
+HOME_Q = (math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0)
+"""An elbow-up, tool-down configuration (rad), the flange 0.41 m from the base along its -y:
+the seed of reach checks and the simulated arm's home when its IK finds none."""
+
 
 def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
     """Rz(theta) Tz(d) Tx(a) Rx(alpha) as a 4x4 matrix."""

@@ -136,7 +136,7 @@ class SimRobot:
         target[:3, 3] = self.base_pose[:3, 3] + (0.0, 0.40, 0.30)
         q = ur5.elbow_up(self._base_inv @ target, self.params, self.tcp_offset)
         if q is None:
-            return np.array([math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0])
+            return np.array(ur5.HOME_Q)
         return q
 
     def reset_joints(self, q: np.ndarray, opening_m: float | None = None) -> None:
