@@ -18,7 +18,7 @@ from soma_bt.planning.virtual_world import (
     rectangle_xy,
     swept_xy,
 )
-from soma_bt.soma.distance import isolated, pairwise_distances
+from soma_bt.soma.distance import CUBE_CORNERS, isolated, pairwise_distances
 from soma_bt.soma.formation import load_formation
 from soma_bt.soma.pieces import PIECES
 from soma_bt.transforms import matrix_from_quaternion
@@ -61,7 +61,7 @@ def on_edges_cell(cfg: CellConfig, letter: str, quat_xyzw: np.ndarray, xy: tuple
     pitch = S + 0.0005
     rot = matrix_from_quaternion(quat_xyzw)
     offsets = (PIECES[letter].cells * pitch) @ rot.T
-    corners = np.array([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)]) * S / 2
+    corners = CUBE_CORNERS * S / 2
     lowest = float((offsets[:, None, :] + corners @ rot.T)[..., 2].min())
     origin = np.array([*(np.asarray(xy) - offsets[:, :2].mean(axis=0)), 1e-4 - lowest])
     cell.world.add_piece(letter, origin, np.asarray(quat_xyzw, float), pitch_m=pitch)

@@ -68,6 +68,7 @@ from soma_bt.physics.params import PhysicalParams
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.distance import (
+    CUBE_CORNERS,
     PieceGeometry,
     clusters,
     isolated,
@@ -83,8 +84,6 @@ NEAR_START_M = 0.01              # "near" rollouts start this far before the con
 PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
 REST_SPIN_RAD_S = 0.2
-
-_UNIT_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 
 
 # ----------------------------------------------------------------------------------------
@@ -131,7 +130,7 @@ class PerceivedPiece:
     def corners_m(self) -> np.ndarray:
         """World corners (N, 8, 3) of every cube."""
         half = self.cube_size_m / 2.0
-        return self.cubes_m[:, None, :] + (_UNIT_CORNERS * half) @ np.asarray(self.rotation).T
+        return self.cubes_m[:, None, :] + (CUBE_CORNERS * half) @ np.asarray(self.rotation).T
 
     def top_m(self) -> float:
         """Height of the piece's highest point above the table."""

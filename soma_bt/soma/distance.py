@@ -16,9 +16,11 @@ import numpy as np
 
 from soma_bt.transforms import matrix_from_quaternion
 
-_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+"""Corners (8, 3) of the cube [-1, 1]^3; times half the edge, a cube's corner offsets."""
+CUBE_CORNERS.setflags(write=False)
 _EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8)
-                   if np.sum(_CORNERS[i] != _CORNERS[j]) == 1])
+                   if np.sum(CUBE_CORNERS[i] != CUBE_CORNERS[j]) == 1])
 
 
 @dataclass(frozen=True)
@@ -89,8 +91,8 @@ def cube_distance(c1: np.ndarray, r1: np.ndarray, c2: np.ndarray, r2: np.ndarray
                   size_m: float) -> float:
     """Minimum distance between two solid cubes of edge `size_m` (0 when they overlap)."""
     half = size_m / 2.0
-    v1 = c1 + (_CORNERS * half) @ r1.T
-    v2 = c2 + (_CORNERS * half) @ r2.T
+    v1 = c1 + (CUBE_CORNERS * half) @ r1.T
+    v2 = c2 + (CUBE_CORNERS * half) @ r2.T
     best = min(_points_to_box(v1, c2, r2, half).min(), _points_to_box(v2, c1, r1, half).min())
     if best <= 0.0:
         return 0.0
