@@ -1,4 +1,5 @@
-"""`Frame.defect`: what makes a camera frame unusable for vision; a frame written as PNGs."""
+"""`Frame.defect`: what makes a camera frame unusable for vision; a frame written as PNGs; the
+projection into the camera."""
 
 import cv2
 import numpy as np
@@ -64,3 +65,12 @@ def test_a_frame_written_as_pngs_reads_back_as_it_was(tmp_path) -> None:
     assert np.all(mm[0, :3] == 0) and np.abs(mm / 1000.0 - depth)[1:].max() <= 0.0005
     with pytest.raises(OSError):
         write_frame_pngs(f, tmp_path / "missing" / "rgb.png")
+
+
+def test_camera_points_give_the_planar_depth_and_deproject_undoes_project() -> None:
+    f = frame()
+    points = np.array([[0.0, 0.45, 0.0], [0.1, 0.4, 0.02], [-0.05, 0.5, 0.05]])
+    cam = f.camera_points(points)
+    np.testing.assert_allclose(cam[:, 2], (points - f.camera_to_world[:3, 3])
+                               @ f.camera_to_world[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(f.deproject(f.project(points), cam[:, 2]), points, atol=1e-9)

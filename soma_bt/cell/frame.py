@@ -57,12 +57,15 @@ class Frame:
         """(width, height) in pixels."""
         return int(self.rgb.shape[1]), int(self.rgb.shape[0])
 
-    def project(self, points_world_m: np.ndarray) -> np.ndarray:
-        """Pixel coordinates (N, 2) [u, v] of world points (N, 3); pixel centres are integers."""
+    def camera_points(self, points_world_m: np.ndarray) -> np.ndarray:
+        """World points (N, 3) in the optical frame (N, 3); z is their planar depth."""
         pts = np.atleast_2d(np.asarray(points_world_m, float))
         world_to_cam = np.linalg.inv(self.camera_to_world)
-        cam = pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-        uvw = cam @ self.intrinsics.T
+        return pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+
+    def project(self, points_world_m: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N, 2) [u, v] of world points (N, 3); pixel centres are integers."""
+        uvw = self.camera_points(points_world_m) @ self.intrinsics.T
         return uvw[:, :2] / uvw[:, 2:3]
 
     def deproject(self, uv_px: np.ndarray, depth_m: np.ndarray) -> np.ndarray:

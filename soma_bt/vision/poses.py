@@ -306,19 +306,15 @@ def _evidence(frame: Frame, labels: np.ndarray, letter_index: int, corners_xy: n
     pts = np.concatenate([np.broadcast_to(xy[:, :, None, :], (n, m, len(z), 2)),
                           np.broadcast_to(z[None, None, :, None], (n, m, len(z), 1))], axis=-1)
     flat = pts.reshape(-1, 3)
-    world_to_cam = np.linalg.inv(frame.camera_to_world)
-    cam = flat @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    uvw = cam @ frame.intrinsics.T
+    expected = frame.camera_points(flat)[:, 2]    # the planar depth of each sample point
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(uvw[:, 0] / uvw[:, 2])
-        v = np.rint(uvw[:, 1] / uvw[:, 2])
-    valid = (cam[:, 2] > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        u, v = np.rint(frame.project(flat)).T
+    valid = (expected > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
     ui = np.where(valid, u, 0).astype(np.int64)
     vi = np.where(valid, v, 0).astype(np.int64)
     d = np.where(valid, frame.depth_m[vi, ui], 0.0)
     lab = np.where(valid, labels[vi, ui], -2)
     valid &= d > 0
-    expected = cam[:, 2]
     shape = (n, m, len(z))
     d, lab, valid, expected = (a.reshape(shape) for a in (d, lab, valid, expected))
     mids, tops = slice(0, MAX_LEVEL), slice(MAX_LEVEL, 2 * MAX_LEVEL)
