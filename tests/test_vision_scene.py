@@ -11,10 +11,10 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.sim.camera import render
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import nominal_params
-from soma_bt.transforms import quaternion_from_matrix
+from soma_bt.transforms import matrix_from_quaternion, quaternion_from_matrix, rot_z
 from soma_bt.vision import evaluate as ev
 from soma_bt.vision.degrade import add_noise
-from soma_bt.vision.scene import SCENE_SCHEMA, perceive, resting_on_unseen
+from soma_bt.vision.scene import SCENE_SCHEMA, perceive, quaternion_xyzw, resting_on_unseen
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -216,3 +216,16 @@ def test_a_piece_standing_on_edges_is_reported_tilted(results):
     # every piece lying on a face in the regression scenes explains its depth
     assert all(not sc.tilted for sc, _ in results)
     assert min(p.pose.explained for sc, _ in results for p in sc.pieces) > 0.85
+
+
+@pytest.mark.parametrize("axis", [(1, 1, 0), (1, -1, 0), (0, 1, -1), (1, 0, -1), (1, -1, 1)])
+def test_scene_quaternions_give_back_the_rotation_also_for_half_turns(axis):
+    # An upside-down piece is a half turn (w = 0), where the old formula's signs came from a
+    # skew part that is zero: the half turn about (1, -1, 0) came out about (1, 1, 0).
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    for rot in (2 * np.outer(a, a) - np.eye(3),                       # half turn about a
+                rot_z(0.7) @ (2 * np.outer(a, a) - np.eye(3)),        # ... then a yaw
+                rot_z(2.0)):
+        q = quaternion_xyzw(rot)
+        assert q[3] >= 0 and np.isclose(np.linalg.norm(q), 1.0)
+        assert np.allclose(matrix_from_quaternion(q), rot, atol=1e-12)

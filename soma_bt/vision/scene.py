@@ -24,6 +24,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.distance import group, singletons
 from soma_bt.soma.pieces import LETTERS
+from soma_bt.transforms import quaternion_from_matrix
 from soma_bt.vision.arrows import PushArrow, push_arrow
 from soma_bt.vision.contacts import (
     ContactResult,
@@ -266,18 +267,12 @@ def resting_on_unseen(cubes_m: Mapping[str, np.ndarray], size_m: float) -> list[
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix: vision's own formula (not
-    `transforms.quaternion_from_matrix`), whose values the scene and summary BLOCKs hold."""
-    m = np.asarray(rotation, float)
-    w = math.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2.0
-    x = math.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2.0
-    y = math.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2.0
-    z = math.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2.0
-    x = math.copysign(x, m[2, 1] - m[1, 2])
-    y = math.copysign(y, m[0, 2] - m[2, 0])
-    z = math.copysign(z, m[1, 0] - m[0, 1])
-    q = np.array([x, y, z, w])
-    return q / np.linalg.norm(q)
+    """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix, as the scene JSON and the
+    perceived BLOCKs hold it. (Vision's earlier formula took the signs of x, y and z from the
+    matrix's skew part, which is zero for a half turn: an upside-down piece turned about a
+    diagonal got the other diagonal's quaternion.)"""
+    q = quaternion_from_matrix(rotation)
+    return -q if q[3] < 0 else q
 
 
 def _check_frame(frame: Frame) -> None:
