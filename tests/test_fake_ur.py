@@ -12,9 +12,10 @@ import time
 
 import numpy as np
 import pytest
+from test_ur_helpers import skip_if_ports_busy
 
 from soma_bt.cell.fake_ur import rtde
-from soma_bt.cell.fake_ur.launcher import FakeUr, FakeUrError, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr, FakeUrError
 from soma_bt.cell.fake_ur.robot import FakeRobot
 from soma_bt.robot import ur5
 
@@ -26,10 +27,7 @@ HOST = "127.0.0.1"
 
 
 def _standard_fake(**kwargs: object) -> FakeUr:
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
-                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+    skip_if_ports_busy()
     return FakeUr(**kwargs).start()  # type: ignore[arg-type]
 
 

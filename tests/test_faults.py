@@ -25,7 +25,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 from test_recording_helpers import log_texts
 from test_run import soma_bt_command
-from test_ur_helpers import parse_fake_state, rtde_listener, ur_cell_file
+from test_ur_helpers import parse_fake_state, rtde_listener, skip_if_ports_busy, ur_cell_file
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -33,11 +33,6 @@ from soma_bt.run import RunOptions, run
 
 SIM = ["run", "--formation", "three-a", "--seed", "0", "--gap", "0", "--quiet",
        "--max-ticks", "6000"]
-
-
-@pytest.fixture(autouse=True)
-def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("RERUN", raising=False)
 
 
 def sim_run(tmp_path: Path, *argv: str, record: bool = False) -> tuple[int, dict]:
@@ -291,12 +286,9 @@ def test_ctrl_c_while_the_cell_is_set_up_writes_summary_and_recording(monkeypatc
 
 @pytest.fixture
 def fake_ur() -> Iterator[object]:
-    from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+    from soma_bt.cell.fake_ur.launcher import FakeUr
 
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
-                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+    skip_if_ports_busy()
     with FakeUr(time_scale=5.0) as fake:
         yield fake
 

@@ -30,11 +30,6 @@ from soma_bt.bench.judge import judge
 from soma_bt.run import InputError, RunOptions, run
 
 
-@pytest.fixture(autouse=True)
-def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("RERUN", raising=False)
-
-
 def cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="soma-bt")
     run_module.register(parser.add_subparsers(dest="command", required=True))

@@ -25,11 +25,6 @@ from soma_bt.telemetry.recording import Recorder
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
 
 
-@pytest.fixture(autouse=True)
-def rerun_on(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("RERUN", raising=False)
-
-
 def recorded_fake_run(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> RunResult:
     """A hybrid run of three-a on the fake cell, recorded to tmp_path/run.rrd."""
     cell = FakeCell(THREE_CLUSTERED)

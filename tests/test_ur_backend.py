@@ -9,11 +9,11 @@ import re
 
 import numpy as np
 import pytest
-from test_ur_helpers import parse_fake_state
+from test_ur_helpers import parse_fake_state, skip_if_ports_busy
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.ur.backend import UrCell, ur_config_problems
 from soma_bt.cell.ur.camera import SimulatedCamera
@@ -36,10 +36,7 @@ def ur_config(**ur: object) -> CellConfig:
 
 
 def start_fake(**kwargs: object) -> FakeUr:
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
-                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+    skip_if_ports_busy()
     return FakeUr(time_scale=TIME_SCALE, **kwargs).start()  # type: ignore[arg-type]
 
 

@@ -10,10 +10,11 @@ import time
 
 import numpy as np
 import pytest
+from test_ur_helpers import skip_if_ports_busy
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
 
@@ -23,13 +24,6 @@ pytestmark = pytest.mark.realtime
 
 FAULT_LATENCY_S = 1.0
 PUSH = (np.array([0.0, 0.45, 0.018]), np.array([0.1, 0.45, 0.018]), 0.04)
-
-
-def skip_if_busy() -> None:
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
-                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
 
 
 def config(**ur: object) -> CellConfig:
@@ -43,7 +37,7 @@ def config(**ur: object) -> CellConfig:
 
 @pytest.fixture
 def rig():
-    skip_if_busy()
+    skip_if_ports_busy()
     fake = FakeUr(time_scale=2.0).start()
     cfg = config()
     cell = UrCell(cfg, camera=SimulatedCamera(cfg))
@@ -135,7 +129,7 @@ def test_executive_stall_stops_the_robot(rig):
 
 
 def test_connect_deadline_on_a_controller_that_never_answers():
-    skip_if_busy()
+    skip_if_ports_busy()
     with FakeUr(inject=["silent"]):
         cfg = config(connect_timeout_s=5.0)
         t0 = time.monotonic()
@@ -146,7 +140,7 @@ def test_connect_deadline_on_a_controller_that_never_answers():
 
 
 def test_refused_connection_fails_at_once():
-    skip_if_busy()
+    skip_if_ports_busy()
     cfg = config()
     t0 = time.monotonic()
     with pytest.raises(CellFault, match="connect to 127.0.0.1: .*Could not connect"):

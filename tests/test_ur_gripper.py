@@ -9,10 +9,11 @@ import time
 
 import numpy as np
 import pytest
+from test_ur_helpers import skip_if_ports_busy
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.gripper import RobotiqGripper, ToolIoGripper
@@ -148,9 +149,7 @@ def test_tool_io_reading_follows_the_output_and_the_actuation_time():
 
 
 def test_tool_io_gripper_through_the_cell_switches_the_tool_output():
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy ({', '.join(busy)}): ur_rtde only talks to them")
+    skip_if_ports_busy()
     with FakeUr(time_scale=3.0) as fake:
         cfg = CellConfig(source="test")
         cfg.ur.robot_host, cfg.ur.gripper, cfg.ur.gripper_output = "127.0.0.1", "tool_io", 1

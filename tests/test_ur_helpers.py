@@ -7,6 +7,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import pytest
+
 RTDE_PORT = 30004
 
 
@@ -50,3 +52,14 @@ def rtde_listener() -> Iterator[tuple[str, socket.socket]]:
             listener.close()
         return
     raise RuntimeError(f"no loopback address has the RTDE port {RTDE_PORT} free")
+
+
+def skip_if_ports_busy() -> None:
+    """Skip the test, saying why, when the standard UR ports are taken on 127.0.0.1 (the
+    unmodified ur_rtde clients talk to those alone)."""
+    from soma_bt.cell.fake_ur.launcher import busy_ports
+
+    busy = busy_ports()
+    if busy:
+        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
+                    "ur_rtde clients only talk to 30004 / 29999 / 30003")

@@ -11,9 +11,9 @@ import time
 
 import pytest
 from test_recording_helpers import log_texts
-from test_ur_helpers import ur_cell_file
+from test_ur_helpers import skip_if_ports_busy, ur_cell_file
 
-from soma_bt.cell.fake_ur.launcher import FakeUr, busy_ports
+from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
 from soma_bt.cell.ur.twin import DigitalTwin
@@ -25,12 +25,8 @@ pytestmark = pytest.mark.realtime
 
 
 @pytest.fixture(autouse=True)
-def standard_ports(monkeypatch):
-    monkeypatch.delenv("RERUN", raising=False)
-    busy = busy_ports()
-    if busy:
-        pytest.skip(f"standard UR ports busy on 127.0.0.1 ({', '.join(busy)}): the unmodified "
-                    "ur_rtde clients only talk to 30004 / 29999 / 30003")
+def standard_ports():
+    skip_if_ports_busy()
 
 
 def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
