@@ -55,7 +55,7 @@ HOME_Q = (-math.pi / 2, -1.75, 1.9, -1.72, -math.pi / 2, 0.0)
 
 @dataclass
 class Segment:
-    """One segment of a path: a joint move (`q_goal`) or a linear move (`pose_goal`)."""
+    """One segment of a path: a joint move or a linear move to `goal` (joints, or a TCP pose)."""
 
     kind: str                  # "joint" or "linear"
     goal: np.ndarray           # q (6,) or base-frame TCP pose (4, 4)
@@ -179,7 +179,6 @@ class FakeRobot:
         self.async_running = False
         self.async_progress = 0
         self.script_state = BUSY
-        self.program_text = ""
         self.program_start_at: float | None = None
         self.path_segments: list[Segment] = []
         self.watchdog_min_hz = 0.0
@@ -189,7 +188,6 @@ class FakeRobot:
         self.speed_slider = 1.0         # the teach pendant's speed slider (0, 1]: scales time
         self.gripper = GripperModel()
         self._tcp = self._fk(self.q)
-        self._tcp_prev = self._tcp.copy()
         self.tcp_speed = np.zeros(6)
         self._pending_cmd: int | None = None
 
@@ -228,7 +226,6 @@ class FakeRobot:
 
     def upload_script(self, text: str) -> None:
         """A program arrived on the script port: (re)start it."""
-        self.program_text = text
         self.path_segments = self._parse_path(text)
         self._stop_motion(4.0)
         self.runtime_state = RUNTIME_STOPPED

@@ -112,7 +112,6 @@ class SimRobot:
         self.tcp_link: int = links["tcp"]
         self.camera_link: int = links["camera"]
         self.link_ids: tuple[int, ...] = (-1, *sorted(links.values()))
-        self._movable = self.arm_joints + self.finger_joints
         for link in self.link_ids:
             p.changeDynamics(self.body_id, link, linearDamping=0.0, angularDamping=0.0,
                              jointDamping=0.0, physicsClientId=client)
@@ -257,10 +256,6 @@ class SimRobot:
                                physicsClientId=self.client)
         return np.asarray(state[4]), np.asarray(state[5])
 
-    def tcp_matrix(self) -> np.ndarray:
-        """4x4 world <- TCP transform."""
-        return self._link_frame(self.tcp_link)
-
     def tcp_velocity(self) -> tuple[np.ndarray, np.ndarray]:
         """World linear (3,) m/s and angular (3,) rad/s velocity of the TCP."""
         state = p.getLinkState(self.body_id, self.tcp_link, computeLinkVelocity=1,
@@ -307,10 +302,6 @@ class SimRobot:
     def world_to_base(self, t_world: np.ndarray) -> np.ndarray:
         """A 4x4 world pose expressed in the robot base frame."""
         return self._base_inv @ t_world
-
-    def base_to_world(self, t_base: np.ndarray) -> np.ndarray:
-        """A 4x4 base-frame pose expressed in the world frame."""
-        return self.base_pose @ t_base
 
     def fk_tcp_world(self, q: np.ndarray) -> np.ndarray:
         """4x4 world TCP pose of q from the numpy DH model."""
