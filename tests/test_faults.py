@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_behaviours_fakes import (  # noqa: F401 - fixture
     THREE_CLUSTERED,
@@ -69,6 +71,22 @@ def test_knocked_piece_is_lost_and_the_run_fails_naming_it(tmp_path):
     assert lost not in [p["piece"] for p in s["picks"]]
     verdict = judge_picking(s)
     assert not verdict.success and verdict.lost == [lost]
+    # the default target: the piece farthest from the robot base (at the origin here)
+    far = max(s["initial"]["blocks"],
+              key=lambda b: float(np.linalg.norm(np.mean(b["cubes"], axis=0)[:2])))
+    assert lost == far["piece"]
+
+
+def test_knock_of_a_named_piece_loses_that_one_and_says_so_in_the_progress_lines(tmp_path):
+    out = io.StringIO()
+    result = run(RunOptions(tree="pure_push", formation="three-a", gap=0.0, inject=["knock@1:V"],
+                            summary=tmp_path / "s.json", record=False, max_ticks=6000), out=out)
+    s = json.loads((tmp_path / "s.json").read_text())
+    far = max(s["initial"]["blocks"],
+              key=lambda b: float(np.linalg.norm(np.mean(b["cubes"], axis=0)[:2])))
+    assert far["piece"] != "V"                               # not the one knocked by default
+    assert result.exit_code == 1 and s["lost"] == ["V"]
+    assert re.search(r"inject.*knock@1:V: knocking V off the table", out.getvalue())
 
 
 def test_dropped_frame_is_retried_and_the_run_goes_on(tmp_path):
@@ -359,6 +377,8 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
 UR_RUN = """
 import sys
 from pathlib import Path
+
+import numpy as np
 from soma_bt.run import RunOptions, run
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera

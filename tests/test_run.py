@@ -299,8 +299,11 @@ def test_the_real_camera_needs_calibrated_colours_or_builtin_said_explicitly(tmp
     assert f"soma-bt vision capture --cell {cell_file} " in err[0]
     # opted in: validation passes and the run goes on to set up the camera (no pyrealsense2
     # or no RealSense here: the cell cannot be set up, exit 1, still before the robot connects)
-    assert cli([*argv, "--hsv", "builtin"]) == 1
+    recording = tmp_path / "r.rrd"
+    opted_in = [a for a in argv if a != "--no-recording"] + ["--recording", str(recording)]
+    assert cli([*opted_in, "--hsv", "builtin"]) == 1
     assert capsys.readouterr().err.startswith("camera: ")
+    assert not summary.exists() and not recording.exists()     # no run started: no files
     options = RunOptions(backend="ur", cell=cell_file)
     assert run_module.prepare(options, own_cell=True).hsv is None
     options.hsv = run_module.BUILTIN_HSV

@@ -183,3 +183,23 @@ def test_a_push_failing_on_the_way_leaves_the_arm_where_it_stopped():
         assert np.allclose(sim.tcp_position(), sim.config.scan.tcp_position_m, atol=0.005)
     finally:
         sim.close()
+
+
+def test_a_physics_blow_up_stops_the_motion_and_the_cell_refuses_every_later_command():
+    import pybullet as p
+
+    from soma_bt.cell.base import CellFault
+
+    sim = SimCell(CFG, load_formation("three-a"), seed=0)
+    try:
+        push = sim.push(np.array([-0.05, 0.45, 0.01]), np.array([0.0, 0.45, 0.01]), 0.08)
+        p.resetBaseVelocity(sim.world.piece_ids["T"], [0.0, 0.0, 300.0], [0.0, 0.0, 0.0],
+                            physicsClientId=sim.world.client)   # no motion of the cell does this
+        assert push.run() is MotionStatus.FAILED
+        assert "physics: the simulation blew up" in sim.fault
+        for command in (sim.move_to_scan, sim.move_home, sim.capture):
+            with pytest.raises(CellFault, match="physics: the simulation blew up"):
+                command()
+        assert "T" in sim.world.lost_pieces()                   # it rose above the safety box
+    finally:
+        sim.close()

@@ -76,6 +76,9 @@ def test_lost_piece_detection(world):
     world.add_piece("V", np.array([0.0, 0.45, S / 2]), np.array([0, 0, 0, 1.0]))
     world.add_piece("Z", np.array([0.3, 0.45, S / 2]), np.array([0, 0, 0, 1.0]))
     assert world.lost_pieces() == ["Z"]
+    ceiling = CFG.safety.tcp_max_m[2]                # above the safety box: lost too
+    world.add_piece("L", np.array([0.0, 0.5, ceiling + 0.05]), np.array([0, 0, 0, 1.0]))
+    assert world.lost_pieces() == ["Z", "L"]
 
 
 def test_camera_table_depth_and_projection(world):
