@@ -27,7 +27,13 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 )
 from test_recording_helpers import log_texts
 from test_run import soma_bt_command
-from test_ur_helpers import parse_fake_state, rtde_listener, skip_if_ports_busy, ur_cell_file
+from test_ur_helpers import (
+    fake_joints,
+    parse_fake_state,
+    rtde_listener,
+    skip_if_ports_busy,
+    ur_cell_file,
+)
 
 from soma_bt.bench.judge import judge_picking
 from soma_bt.cli import main
@@ -311,11 +317,6 @@ def fake_ur() -> Iterator[object]:
         yield fake
 
 
-def joints(fake) -> list[float]:
-    state = fake.dashboard("fake state")
-    return [float(v) for v in state.split()[0].removeprefix("q=").split(",")]
-
-
 # Each stopping signal, the exit code it gives and the summary's error. (SIGINT failed in the
 # test below whenever the suite ran as a background job, which starts with SIGINT ignored,
 # until the run took SIGINT over: tests/test_run.py covers that case on its own.)
@@ -336,13 +337,13 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
         def push(self, *args, **kwargs):
             motion = super().push(*args, **kwargs)
             seen.setdefault("push", time.monotonic())
-            seen.setdefault("q_push", joints(fake_ur))
+            seen.setdefault("q_push", fake_joints(fake_ur))
             return motion
 
         def tcp_position(self):               # called on every tick, in the main thread
             if "push" in seen and "signal" not in seen and \
                     time.monotonic() - seen["push"] > 0.4:
-                seen["q_signal"] = joints(fake_ur)
+                seen["q_signal"] = fake_joints(fake_ur)
                 seen["signal"] = time.monotonic()
                 os.kill(os.getpid(), signum)
             return super().tcp_position()
@@ -352,9 +353,9 @@ def test_signal_during_a_ur_push_stops_the_robot_and_writes_everything(tmp_path,
             super().stop()
 
         def close(self) -> None:              # still connected: is the arm standing still?
-            seen["q_close"] = [joints(fake_ur)]
+            seen["q_close"] = [fake_joints(fake_ur)]
             time.sleep(0.2)
-            seen["q_close"].append(joints(fake_ur))
+            seen["q_close"].append(fake_joints(fake_ur))
             super().close()
 
     progress = io.StringIO()

@@ -5,12 +5,11 @@ cell refusing every further command."""
 
 from __future__ import annotations
 
-import re
 import time
 
 import numpy as np
 import pytest
-from test_ur_helpers import skip_if_ports_busy
+from test_ur_helpers import fake_joints, skip_if_ports_busy
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
@@ -46,11 +45,6 @@ def rig():
     fake.stop()
 
 
-def fake_q(fake: FakeUr) -> np.ndarray:
-    text = re.search(r"q=(\S+)", fake.dashboard("fake state")).group(1)
-    return np.array([float(v) for v in text.split(",")])
-
-
 def push_until_line(cell: UrCell):
     """Start the push and poll until its push line has run for a moment."""
     m = cell.push(*PUSH)
@@ -80,9 +74,9 @@ def test_safety_stop_mid_push_fails_the_motion_and_the_cell(rig, kind, words):
     assert m.status is MotionStatus.FAILED and words in m.error
     assert latency < FAULT_LATENCY_S
     assert cell.fault == m.error
-    q = fake_q(fake)
+    q = np.array(fake_joints(fake))
     time.sleep(0.1)
-    assert np.allclose(fake_q(fake), q)                           # the arm stands still
+    assert np.allclose(fake_joints(fake), q)                      # the arm stands still
     with pytest.raises(CellFault, match=words):
         cell.move_home()
     with pytest.raises(CellFault, match=words):
@@ -118,9 +112,9 @@ def test_executive_stall_stops_the_robot(rig):
     m = push_until_line(cell)
     limit = cell.config.ur.watchdog_s
     time.sleep(limit + 0.3)                                      # the executive stalls
-    q = fake_q(fake)
+    q = np.array(fake_joints(fake))
     time.sleep(0.2)
-    assert np.allclose(fake_q(fake), q)                           # stopped during the stall
+    assert np.allclose(fake_joints(fake), q)                      # stopped during the stall
     assert "last=" in fake.dashboard("fake state") and \
         fake.dashboard("fake state").rstrip().endswith("33")      # by a stopL
     assert m.poll() is MotionStatus.FAILED

@@ -30,6 +30,12 @@ def parse_fake_state(reply: str) -> dict[str, str]:
     return dict(re.findall(r"(\w+)=(\S+)", reply))
 
 
+def fake_joints(fake: object) -> list[float]:
+    """The fake controller's joint positions now (rad), from its `fake state` reply."""
+    state = parse_fake_state(fake.dashboard("fake state"))  # type: ignore[attr-defined]
+    return [float(v) for v in state["q"].split(",")]
+
+
 @contextmanager
 def rtde_listener() -> Iterator[tuple[str, socket.socket]]:
     """A listener on the RTDE port, where ur_rtde connects first, on a loopback address of
