@@ -72,17 +72,16 @@ def test_the_scan_move_goes_to_the_one_scan_configuration_from_a_wound_wrist() -
     from soma_bt.cell.paths import scan_joints
 
     cfg = ur_config()
-    fake = start_fake(initial_q=_over_the_bin(cfg, wound=True))
-    cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
-    try:
-        m = cell.move_to_scan()
-        assert m.run(60) is MotionStatus.SUCCEEDED, m.error
-        q = np.array([float(v) for v in fake_state(fake)["q"].split(",")])
-        assert np.allclose(q, scan_joints(cfg), atol=2e-3)
-        assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
-    finally:
-        cell.close()
-        fake.stop()
+    with start_fake(initial_q=_over_the_bin(cfg, wound=True)) as fake:
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+        try:
+            m = cell.move_to_scan()
+            assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+            q = np.array([float(v) for v in fake_state(fake)["q"].split(",")])
+            assert np.allclose(q, scan_joints(cfg), atol=2e-3)
+            assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
+        finally:
+            cell.close()
 
 
 def test_the_scan_move_is_held_to_the_joint_moves_tcp_speed_cap() -> None:
@@ -93,19 +92,18 @@ def test_the_scan_move_is_held_to_the_joint_moves_tcp_speed_cap() -> None:
     import time
 
     def fastest_tcp_mps(cfg: CellConfig) -> float:
-        fake = start_fake(initial_q=_over_the_bin(cfg, wound=False))
-        cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
-        try:
-            samples = [(time.monotonic(), cell.tcp_position())]
-            m = cell.move_to_scan()
-            while m.poll() is MotionStatus.RUNNING:
-                time.sleep(0.02)
-                samples.append((time.monotonic(), cell.tcp_position()))
-            assert m.status is MotionStatus.SUCCEEDED, m.error
-            assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
-        finally:
-            cell.close()
-            fake.stop()
+        with start_fake(initial_q=_over_the_bin(cfg, wound=False)):
+            cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+            try:
+                samples = [(time.monotonic(), cell.tcp_position())]
+                m = cell.move_to_scan()
+                while m.poll() is MotionStatus.RUNNING:
+                    time.sleep(0.02)
+                    samples.append((time.monotonic(), cell.tcp_position()))
+                assert m.status is MotionStatus.SUCCEEDED, m.error
+                assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
+            finally:
+                cell.close()
         # Over windows of 0.1 s of wall time (robot time = wall x TIME_SCALE).
         speeds = [float(np.linalg.norm(p1 - p0)) / ((t1 - t0) * TIME_SCALE)
                   for (t0, p0), (t1, p1) in zip(samples, samples[5:], strict=False)]
@@ -127,35 +125,34 @@ def test_a_speed_slider_below_100_percent_refuses_strikes_and_stretches_deadline
     import time
 
     cfg = ur_config()
-    fake = start_fake(initial_q=_over_the_bin(cfg, wound=False))
-    assert fake.dashboard("fake speed_slider 0") == "speed slider 0: must be in (0, 1]"
-    assert fake.dashboard("fake speed_slider 0.1") == "speed slider 0.1"
-    assert fake.dashboard("fake safety_mode reduced") == "safety mode reduced"
-    cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
-    try:
-        assert [n for n in cell.notes if n.startswith("robot: ")] == [
-            "robot: the teach pendant's speed slider is at 10 %: every move runs that much "
-            "slower, and strikes are refused until it is at 100 %",
-            "robot: safety mode REDUCED: the controller's reduced limits apply and may slow a "
-            "strike below its planned speed (the run notes a strike that was)"]
-        t0 = time.monotonic()
-        m = cell.move_to_scan()                   # 2.2 rad at 1.5 rad/s: ~2.2 s at 100 %
-        assert m.run(60) is MotionStatus.SUCCEEDED, m.error
-        assert (time.monotonic() - t0) * TIME_SCALE > 10.0
-        sent = int(fake_state(fake)["commands"])
-        strike = cell.strike(np.array([0.0, 0.42, 0.03]), np.array([0.6, 0.8, 0.0]), 0.8)
-        assert strike.poll() is MotionStatus.FAILED
-        assert "speed slider is at 10 %: the arm would strike at 0.08 m/s, not the planned " \
-               "0.80 m/s" in strike.error
-        assert int(fake_state(fake)["commands"]) == sent          # nothing was sent
-        assert cell.fault is None
-        fake.dashboard("fake speed_slider 1")
-        time.sleep(0.2)                           # a few RTDE periods: the state has it
-        again = cell.strike(np.array([0.0, 0.42, 0.03]), np.array([0.6, 0.8, 0.0]), 0.8)
-        assert again.run(60) is MotionStatus.SUCCEEDED, again.error
-    finally:
-        cell.close()
-        fake.stop()
+    with start_fake(initial_q=_over_the_bin(cfg, wound=False)) as fake:
+        assert fake.dashboard("fake speed_slider 0") == "speed slider 0: must be in (0, 1]"
+        assert fake.dashboard("fake speed_slider 0.1") == "speed slider 0.1"
+        assert fake.dashboard("fake safety_mode reduced") == "safety mode reduced"
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+        try:
+            assert [n for n in cell.notes if n.startswith("robot: ")] == [
+                "robot: the teach pendant's speed slider is at 10 %: every move runs that much "
+                "slower, and strikes are refused until it is at 100 %",
+                "robot: safety mode REDUCED: the controller's reduced limits apply and may slow a "
+                "strike below its planned speed (the run notes a strike that was)"]
+            t0 = time.monotonic()
+            m = cell.move_to_scan()                   # 2.2 rad at 1.5 rad/s: ~2.2 s at 100 %
+            assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+            assert (time.monotonic() - t0) * TIME_SCALE > 10.0
+            sent = int(fake_state(fake)["commands"])
+            strike = cell.strike(np.array([0.0, 0.42, 0.03]), np.array([0.6, 0.8, 0.0]), 0.8)
+            assert strike.poll() is MotionStatus.FAILED
+            assert "speed slider is at 10 %: the arm would strike at 0.08 m/s, not the planned " \
+                   "0.80 m/s" in strike.error
+            assert int(fake_state(fake)["commands"]) == sent          # nothing was sent
+            assert cell.fault is None
+            fake.dashboard("fake speed_slider 1")
+            time.sleep(0.2)                           # a few RTDE periods: the state has it
+            again = cell.strike(np.array([0.0, 0.42, 0.03]), np.array([0.6, 0.8, 0.0]), 0.8)
+            assert again.run(60) is MotionStatus.SUCCEEDED, again.error
+        finally:
+            cell.close()
 
 
 def test_the_cell_keeps_the_real_cameras_colour_lock_for_the_run() -> None:
@@ -169,25 +166,23 @@ def test_the_cell_keeps_the_real_cameras_colour_lock_for_the_run() -> None:
     cfg = ur_config()
     cfg.realsense.warmup_frames = 2
     camera = RealSenseCamera(cfg.realsense, cfg.camera, rs=fake_rs([]))
-    fake = start_fake()
-    cell = UrCell(cfg, camera=camera)
-    try:
-        assert len(cell.notes) == 2 and cell.notes == camera.notes
-        assert cell.notes[0].startswith("camera: colour locked: exposure_us = ")
-        assert cell.notes[1].startswith("camera: colour lens distortion: none reported")
-    finally:
-        cell.close()
-        fake.stop()
+    with start_fake():
+        cell = UrCell(cfg, camera=camera)
+        try:
+            assert len(cell.notes) == 2 and cell.notes == camera.notes
+            assert cell.notes[0].startswith("camera: colour locked: exposure_us = ")
+            assert cell.notes[1].startswith("camera: colour lens distortion: none reported")
+        finally:
+            cell.close()
 
 
 @pytest.fixture(scope="module")
 def rig():
-    fake = start_fake()
-    cfg = ur_config()
-    cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
-    yield fake, cell
-    cell.close()
-    fake.stop()
+    with start_fake() as fake:            # stopped also when the cell cannot be built
+        cfg = ur_config()
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+        yield fake, cell
+        cell.close()
 
 
 @pytest.fixture

@@ -37,12 +37,11 @@ def config(**ur: object) -> CellConfig:
 @pytest.fixture
 def rig():
     skip_if_ports_busy()
-    fake = FakeUr(time_scale=2.0).start()
-    cfg = config()
-    cell = UrCell(cfg, camera=SimulatedCamera(cfg))
-    yield fake, cell
-    cell.close()
-    fake.stop()
+    with FakeUr(time_scale=2.0) as fake:  # stopped also when the cell cannot be built
+        cfg = config()
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg))
+        yield fake, cell
+        cell.close()
 
 
 def push_until_line(cell: UrCell):
