@@ -40,6 +40,9 @@ def test_holes_in_the_depth_are_no_defect_above_the_minimum_coverage() -> None:
     ({"depth_m": np.full((5, 10), 0.4, np.float32)}, "depth shape (5, 10) differs"),
     ({"intrinsics": np.eye(4)}, "3x3 intrinsics"),
     ({"camera_to_world": np.full((4, 4), np.nan)}, "not finite"),
+    # a saved depth PNG loaded as it is (uint16 millimetres) crashed vision (77 GiB asked for)
+    ({"depth_m": np.full((6, 10), 400, np.uint16)}, "depth must be float metres, got uint16"),
+    ({"depth_m": np.full((6, 10), 400.0, np.float32)}, "400 m away at the median"),
 ])
 def test_malformed_frames_say_what_is_wrong(kw: dict, words: str) -> None:
     assert words in frame(**kw).defect()

@@ -45,10 +45,19 @@ def test_a_rendered_frame_is_left_as_it_is(scattered):
     assert scene.to_json()["depth"] == {"noise_m": 0.0, "stray_readings": 0}
 
 
-@pytest.mark.parametrize("sigma_m", [0.001, 0.004])
-def test_the_noise_estimate_reads_the_noise_added(scattered, sigma_m):
-    frame = depth_noise(scattered.frame, np.random.default_rng(1), sigma_m)
-    assert depth_noise_m(frame, segment(frame.rgb)) == pytest.approx(sigma_m, rel=0.1)
+@pytest.mark.parametrize(("sigma_m", "correlation_px"),
+                         [(0.001, 0.0), (0.004, 0.0), (0.002, 3.0), (0.004, 3.0)])
+def test_the_noise_estimate_reads_the_noise_added(scattered, sigma_m, correlation_px):
+    # A real camera's noise is correlated over a few pixels: differences of neighbouring
+    # readings read 2 mm correlated over 3 px as 0.3 mm.
+    frame = depth_noise(scattered.frame, np.random.default_rng(1), sigma_m, correlation_px)
+    assert depth_noise_m(frame, segment(frame.rgb)) == pytest.approx(sigma_m, rel=0.15)
+
+
+def test_correlated_depth_noise_does_not_make_flat_pieces_tilted(scattered):
+    frame = depth_noise(scattered.frame, np.random.default_rng(2), 0.004, correlation_px=3.0)
+    scene = perceive(frame, CFG)
+    assert len(scene.pieces) == 7 and scene.tilted == []
 
 
 def test_depth_noise_does_not_make_flat_pieces_tilted(scattered):

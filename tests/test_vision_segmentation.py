@@ -106,6 +106,9 @@ def test_calibration_of_a_subset_keeps_the_other_defaults(seven):
     learned = calibrate_hsv(frame, "LTB")
     defaults = default_hsv_ranges()
     assert learned["V"] == defaults["V"] and learned["P"] == defaults["P"]
+    assert learned["B"] != defaults["B"]
+    # letters given as an iterator are read once, not used up after the first letter
+    assert calibrate_hsv(frame, (k for k in "LTB")) == learned
     with pytest.raises(ValueError):
         calibrate_hsv(frame, "LX")
 

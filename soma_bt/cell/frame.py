@@ -12,6 +12,7 @@ DEPTH_PNG_MAX_MM = 65535        # a 16-bit depth PNG holds millimetres up to thi
 # Least share of pixels with a depth reading for a frame to be used: a depth stream that
 # delivers (almost) nothing, all zeros or NaN, is a camera fault, not an empty table.
 MIN_DEPTH_COVERAGE = 0.2
+MAX_MEDIAN_DEPTH_M = 10.0   # a table cell's camera reads nothing this far: other units
 
 
 @dataclass
@@ -30,14 +31,17 @@ class Frame:
     time_s: float = 0.0
 
     def defect(self) -> str | None:
-        """Why vision cannot use this frame (array shapes or types, a calibration that is not
-        finite, a depth stream with readings at under `MIN_DEPTH_COVERAGE` of the pixels),
-        or None when it can."""
+        """Why vision cannot use this frame (array shapes or types, depth that is not float
+        metres, a calibration that is not finite, a depth stream with readings at under
+        `MIN_DEPTH_COVERAGE` of the pixels), or None when it can."""
         rgb, depth = np.asarray(self.rgb), np.asarray(self.depth_m)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             return f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}"
         if depth.shape != rgb.shape[:2]:
             return f"depth shape {depth.shape} differs from rgb {rgb.shape[:2]}"
+        if not np.issubdtype(depth.dtype, np.floating):
+            return (f"depth must be float metres, got {depth.dtype} (a {depth.dtype} depth "
+                    "image is in sensor units or millimetres: scale it to metres first)")
         k, pose = np.asarray(self.intrinsics), np.asarray(self.camera_to_world)
         if k.shape != (3, 3) or pose.shape != (4, 4):
             return "the frame needs 3x3 intrinsics and a 4x4 camera_to_world"
@@ -50,6 +54,12 @@ class Frame:
         if coverage < MIN_DEPTH_COVERAGE:
             return (f"depth readings at {coverage:.0%} of the pixels (at least "
                     f"{MIN_DEPTH_COVERAGE:.0%} needed): the depth stream delivered no image")
+        with np.errstate(invalid="ignore"):
+            median_m = float(np.median(depth[np.isfinite(depth) & (depth > 0)]))
+        if median_m > MAX_MEDIAN_DEPTH_M:
+            return (f"depth readings {median_m:.4g} m away at the median: depth must be in "
+                    f"metres (the cell's camera looks at a table under {MAX_MEDIAN_DEPTH_M:g} m "
+                    "away)")
         return None
 
     @property

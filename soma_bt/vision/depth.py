@@ -8,7 +8,7 @@ lands on the table up to a cube's height x tan(view angle) outside the piece (14
 image border), widens its footprint and shrinks its gaps to its neighbours.
 
 - `depth_noise_m`: the depth noise, measured on the table around the pieces (robust standard
-  deviation of neighbouring readings' differences). The tolerances that say whether a pose
+  deviation of the readings about the table's plane). The tolerances that say whether a pose
   explains a piece's depth widen with it (`vision.poses`, `vision.tilted`).
 - `stray_readings`: which of a piece's points are readings from behind it. A point the camera
   saw low on a piece (below a quarter of a cube above the table) is the foot of a wall, and
@@ -46,7 +46,7 @@ class DepthParams:
     """`window_pad_px`, `row_step`: the table is sampled this far around the pieces' bounding
     box, on every row_step-th row;
     `table_band_m`: readings within this of the table's median height count as table;
-    `min_pairs`: fewer neighbouring table readings than this give no noise estimate (0);
+    `min_readings`: fewer table readings than this give no noise estimate (0);
     `low_fraction`: a piece's point lower than this x cube above the table needs support;
     `support_radius_m`, `support_rise_m`: support is a point of the same piece at least the rise
     higher within the radius (top-down); both widen to `support_sigmas` x the depth noise;
@@ -56,7 +56,7 @@ class DepthParams:
     window_pad_px: int = 40
     row_step: int = 4
     table_band_m: float = 0.010
-    min_pairs: int = 200
+    min_readings: int = 200
     low_fraction: float = 0.25
     support_radius_m: float = 0.003
     support_rise_m: float = 0.002
@@ -65,10 +65,12 @@ class DepthParams:
 
 
 def depth_noise_m(frame: Frame, seg: Segmentation, params: DepthParams | None = None) -> float:
-    """Robust standard deviation (m) of the depth readings on the table around the pieces, from
-    the differences of horizontally neighbouring readings (on every `row_step`-th row) of the
-    readings near the table's median height, so a table off z = 0 measures alike; 0.0 when
-    too few are seen."""
+    """Robust standard deviation (m) of the depth readings on the table around the pieces (on
+    every `row_step`-th row): of their heights about the plane fitted to the readings near the
+    table's median height, so a table off z = 0 or tilted against the camera measures alike;
+    0.0 when too few are seen. (Differences of neighbouring readings, used before, read a real
+    camera's noise, which is correlated over a few pixels, several times too low: 0.3 mm for 2
+    mm correlated over 3 px.)"""
     params = DepthParams() if params is None else params
     if not seg.pieces:
         return 0.0
@@ -82,17 +84,18 @@ def depth_noise_m(frame: Frame, seg: Segmentation, params: DepthParams | None = 
     depth = frame.depth_m[y0:y1:step, x0:x1].astype(float)
     free = (seg.labels[y0:y1:step, x0:x1] < 0) & (depth > 0)
     vs, us = np.nonzero(free)
-    if len(vs) < params.min_pairs:
+    if len(vs) < params.min_readings:
         return 0.0
     height = frame.deproject(np.stack([us + x0, vs * step + y0], axis=1), depth[vs, us])[:, 2]
-    table = np.zeros_like(free)
-    table[vs, us] = np.abs(height - np.median(height)) < params.table_band_m
-    pairs = table[:, :-1] & table[:, 1:]
-    if int(pairs.sum()) < params.min_pairs:
+    table = np.abs(height - np.median(height)) < params.table_band_m
+    if int(table.sum()) < params.min_readings:
         return 0.0
-    diff = (depth[:, 1:] - depth[:, :-1])[pairs]
-    mad = float(np.median(np.abs(diff - np.median(diff))))
-    return MAD_TO_SIGMA * mad / math.sqrt(2.0)
+    # the table plane z = a + b u + c v over the readings' pixels (u, v)
+    uv1 = np.stack([us[table] + x0, vs[table] * step + y0, np.ones(int(table.sum()))], axis=1)
+    coef, *_ = np.linalg.lstsq(uv1.astype(float), height[table], rcond=None)
+    residual = height[table] - uv1 @ coef
+    mad = float(np.median(np.abs(residual - np.median(residual))))
+    return MAD_TO_SIGMA * mad
 
 
 def noise_tolerance_m(tolerance_m: float, noise_m: float) -> float:

@@ -281,6 +281,17 @@ def _check_frame(frame: Frame) -> None:
         raise ValueError(f"frame: {problem}")
 
 
+def _nan_as_no_reading(frame: Frame) -> Frame:
+    """The frame with non-finite depth readings as 0, the "no reading" the rest of vision
+    knows (a NaN passed every `d <= 0` test and was deprojected as a reading); the frame
+    itself when every reading is finite (a rendered one)."""
+    depth = np.asarray(frame.depth_m)
+    finite = np.isfinite(depth)
+    if finite.all():
+        return frame
+    return replace(frame, depth_m=np.where(finite, depth, 0).astype(depth.dtype))
+
+
 def _resolve_hsv(hsv: Mapping[str, HsvRange] | str | Path | None) -> Mapping[str, HsvRange] | None:
     if hsv is None or isinstance(hsv, Mapping):
         return hsv
@@ -288,9 +299,10 @@ def _resolve_hsv(hsv: Mapping[str, HsvRange] | str | Path | None) -> Mapping[str
 
 
 def _fallback_arrow(region: Overlap, grid: TableGrid, frame: Frame,
-                    pieces: dict[str, ScenePiece], length_m: float) -> PushArrow:
+                    pieces: dict[str, ScenePiece], length_m: float,
+                    robot_xy_m: np.ndarray) -> PushArrow:
     """An unreliable arrow for a region too small for PCA: through its centre, across the line
-    joining the two pieces' centroids, pointing away from the robot (world origin side)."""
+    joining the two pieces' centroids, pointing away from the robot base at `robot_xy_m`."""
     xy = grid.centres_m(region.rows, region.cols)
     centre = xy.mean(axis=0)
     a, b = (pieces[k].centroid_m[:2] for k in region.pair)
@@ -298,7 +310,7 @@ def _fallback_arrow(region: Overlap, grid: TableGrid, frame: Frame,
     direction = np.array([-join[1], join[0]])
     norm = float(np.linalg.norm(direction))
     direction = np.array([0.0, 1.0]) if norm < 1e-9 else direction / norm
-    if float(direction @ centre) < 0:
+    if float(direction @ (centre - robot_xy_m)) < 0:
         direction = -direction
     z = grid.table_z_m
     start = np.array([*centre, z])
@@ -315,6 +327,7 @@ def perceive(frame: Frame, cfg: CellConfig,
     arrows, clusters, isolated and missing pieces. `hsv` overrides the colour ranges (a dict
     or an HSV TOML file). Raises ValueError on a malformed frame or HSV file."""
     _check_frame(frame)
+    frame = _nan_as_no_reading(frame)
     params = VisionParams() if params is None else params
     ranges = _resolve_hsv(hsv)
     clearance = cfg.task.clearance_m + params.isolation_margin_m
@@ -362,7 +375,7 @@ def perceive(frame: Frame, cfg: CellConfig,
     for region in result.overlaps:
         arrow = push_arrow(region, grid, seen, ee, params.min_overlap_area_m2, robot_xy)
         if arrow is None:
-            arrow = _fallback_arrow(region, grid, seen, pieces, ee)
+            arrow = _fallback_arrow(region, grid, seen, pieces, ee, robot_xy)
         row, col = region.centre_cell()
         centre = grid.centres_world_m(np.array([row]), np.array([col]))[0]
         contacts.append(Contact(region.pair, region, centre, arrow))

@@ -267,8 +267,9 @@ def calibrate_hsv(frame: Frame | np.ndarray, letters_present: Iterable[str],
     Raises ValueError when a present letter is unknown or no saturated pixels are found.
     """
     rgb = frame.rgb if isinstance(frame, Frame) else np.asarray(frame)
-    letters = [k for k in LETTERS if k in set(letters_present)]
-    unknown = set(letters_present) - set(LETTERS)
+    present = set(letters_present)              # once: an iterator is read only once
+    letters = [k for k in LETTERS if k in present]
+    unknown = present - set(LETTERS)
     if unknown:
         raise ValueError(f"unknown piece letters {sorted(unknown)}")
     out = dict(default_hsv_ranges() if base is None else base)
