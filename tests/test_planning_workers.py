@@ -50,3 +50,33 @@ def test_a_pool_closed_mid_rollout_ends_its_workers_without_a_traceback(tmp_path
                           timeout=120, cwd=tmp_path)
     assert done.returncode == 0 and "closed" in done.stdout, done.stdout + done.stderr
     assert "Traceback" not in done.stderr, done.stderr
+
+
+def test_a_decision_whose_every_rollout_crashed_says_so(monkeypatch) -> None:
+    # A rollout that raises inside the simulator came back as a refused one: when all did,
+    # the scatter planner said "no strike found" and the push planner fell back, with no
+    # trace of the crash. Now the decision raises, naming it.
+    import pytest
+    from test_planning_helpers import CFG, formation_cell, perceived
+
+    from soma_bt.physics.params import nominal_params
+    from soma_bt.planning.push import PushDecision, PushOptions, plan_fallback
+    from soma_bt.planning.scatter import plan_scatter
+    from soma_bt.planning.virtual_world import VirtualWorld
+    from soma_bt.planning.workers import RolloutCrash, RolloutWorkers
+
+    cell = formation_cell("three-a")
+    scene, tcp = perceived(cell), cell.tcp_position()
+    cell.close()
+
+    def broken(self, *args, **kwargs):
+        raise ZeroDivisionError("in the contact model")
+
+    monkeypatch.setattr(VirtualWorld, "rollout", broken)
+    monkeypatch.setattr(VirtualWorld, "rollout_push", broken)
+    with RolloutWorkers(0) as pool, pytest.raises(RolloutCrash, match="in the contact model"):
+        plan_scatter(scene, CFG, nominal_params(CFG), tcp, workers=pool)
+    # (a clean push's own check runs in this process, where the error propagates as it is)
+    with pytest.raises(RolloutCrash, match="rollouts of the decision raised"):
+        plan_fallback(scene, CFG, tcp, nominal_params(CFG), PushOptions(workers=0),
+                      PushDecision())

@@ -941,6 +941,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
             rolled += _record(pool, spec, wave, cfg, opts)
         best = best_of(rolled)
         if best is None:
+            pool.raise_if_all_crashed((0, 0))  # the pool is this decision's own
             return None                      # no candidate could be executed
         for _ in range(opts.max_extensions):
             if best.rolled.progress() >= best.predicted.progress():

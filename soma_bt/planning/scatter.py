@@ -481,6 +481,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     scenes = hypothesis_scenes(scene) if len(pieces) <= SMALL_FORMATION else [scene]
     own_pool = workers is None
     pool = RolloutWorkers() if own_pool else workers
+    since = pool.mark()
     worlds: list[VirtualWorld] = []
     try:
         found = []
@@ -489,8 +490,11 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
                                                    planning_pieces(hyp, opts),
                                                    cfg, params, tcp_position_m))
             found.append(_decide(worlds[-1], cfg, params, opts, len(pieces), pool, start))
-        if len(worlds) == 1 or all(f is None for f in found):
-            return None if found[0] is None else found[0][0]
+        if all(f is None for f in found):
+            pool.raise_if_all_crashed(since)
+            return None
+        if len(worlds) == 1:
+            return found[0][0]
         return _across_hypotheses(found, worlds, pool, start)
     finally:
         for vw in worlds:

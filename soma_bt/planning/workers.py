@@ -38,6 +38,12 @@ from soma_bt.processes import main_script_hidden
 
 _PRELOAD = ["numpy", "pybullet", "soma_bt.planning.virtual_world"]
 CACHE_WORLDS = 10   # virtual worlds a worker keeps (a decision's scene and its samples)
+CRASH_PREFIX = "rollout failed: "   # the error of a rollout the simulator raised in
+
+
+class RolloutCrash(RuntimeError):
+    """Every rollout of a decision raised inside the simulator: a bug, not the scene's
+    answer, so the planner says so instead of reporting that no strike or push exists."""
 
 
 @dataclass(frozen=True)
@@ -107,7 +113,7 @@ class WorldCache:
         try:
             return job.run_in(self.get(job.spec))
         except Exception as exc:  # a broken rollout must not kill the pool
-            return job.failed(f"rollout failed: {exc!r}")
+            return job.failed(f"{CRASH_PREFIX}{exc!r}")
 
     def close(self) -> None:
         """Disconnect every world."""
@@ -140,6 +146,7 @@ class RolloutWorkers:
         self.n_workers = max(0, int(n))
         self.inline = inline
         self.rollouts = 0
+        self.crashes: list[str] = []      # the errors of the rollouts that raised, in order
         self.busy_s = 0.0
         self.fallback_reason: str | None = None
         self._held: dict[int, OrderedDict[str, None]] = {}
@@ -187,9 +194,23 @@ class RolloutWorkers:
             for i, job in enumerate(jobs):
                 if results[i] is None:
                     results[i] = local.run(job)
+        out = [r for r in results if r is not None]
         self.rollouts += len(jobs)
+        self.crashes += [r.error for r in out if r.error and r.error.startswith(CRASH_PREFIX)]
         self.busy_s += time.perf_counter() - start
-        return [r for r in results if r is not None]
+        return out
+
+    def mark(self) -> tuple[int, int]:
+        """Where the pool stands (rollouts, crashes), for `raise_if_all_crashed`."""
+        return self.rollouts, len(self.crashes)
+
+    def raise_if_all_crashed(self, since: tuple[int, int]) -> None:
+        """Raise RolloutCrash when every rollout since `since` (a `mark`) raised."""
+        n = self.rollouts - since[0]
+        crashed = self.crashes[since[1]:]
+        if n and len(crashed) == n:
+            raise RolloutCrash(f"all {n} virtual-world rollouts of the decision raised in the "
+                               f"simulator (a bug, not the scene): {crashed[0]}")
 
     def _serial(self, reason: str | None) -> WorldCache:
         """Stop the workers and run in this process from now on (noting why)."""
@@ -244,7 +265,7 @@ class RolloutWorkers:
         for conn in self._conns:
             with contextlib.suppress(BrokenPipeError, OSError):   # the worker is already gone
                 conn.send(None)
-                conn.close()
+            conn.close()                                          # its end, in any case
         for proc in self._procs:
             proc.join(timeout=2.0)
             if proc.is_alive():
