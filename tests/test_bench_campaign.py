@@ -3,7 +3,6 @@ a run that raises / dies / hangs becomes a failed row, bad CLI input exits 2."""
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -17,7 +16,6 @@ from pathlib import Path
 import pytest
 
 from soma_bt.bench import campaign
-from soma_bt.bench import cli as bench_cli
 from soma_bt.bench.campaign import (
     BenchInputError,
     FormationSpec,
@@ -49,10 +47,10 @@ def hanging_run(options: object) -> None:
 
 
 def bench(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="soma-bt")
-    bench_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["bench", *argv])
-    return int(args.func(args))
+    """`soma-bt bench ARGV` through the command's own entry point."""
+    from soma_bt.cli import main
+
+    return main(["bench", *argv])
 
 
 JOB = Job("scatter_once", "scatter_once", FormationSpec("three-a", "three-a", 3, "shipped"), 0,

@@ -1,6 +1,5 @@
 """Calibration experiments in the simulated cell, the tracker, and the `estimate` command."""
 
-import argparse
 import math
 import os
 import subprocess
@@ -13,7 +12,6 @@ from test_estimation import synthetic_calibration
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim import camera as sim_camera
 from soma_bt.cell.sim.world import SimWorld
-from soma_bt.physics import cli
 from soma_bt.physics.calibration import (
     CalibrationError,
     CalibrationPlan,
@@ -174,12 +172,11 @@ def test_calibration_tracks_come_from_frames(calibration):
 
 # --- the command ------------------------------------------------------------------------------
 
-def _run(argv):
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers()
-    cli.register(sub)
-    args = parser.parse_args(["estimate", *argv])
-    return args.func(args)
+def _run(argv: list[str]) -> int:
+    """`soma-bt estimate ARGV` through the command's own entry point."""
+    from soma_bt.cli import main
+
+    return main(["estimate", *argv])
 
 
 def test_cli_estimates_from_track_files(tmp_path, capsys):

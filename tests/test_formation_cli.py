@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import pytest
 
-from soma_bt.soma import cli as formation_cli
 from soma_bt.soma.formation import check_formation, load_formation, shipped_formation_names
 
 VALID = '''name = "mine"
@@ -20,11 +18,10 @@ V..TL
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="soma-bt")
-    sub = parser.add_subparsers(dest="command", required=True)
-    formation_cli.register(sub)
-    args = parser.parse_args(argv)
-    return args.func(args)
+    """`soma-bt ARGV` through the command's own entry point."""
+    from soma_bt.cli import main as soma_bt
+
+    return soma_bt(argv)
 
 
 def test_check_valid_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -3,7 +3,6 @@ before anything moves, `tree show|check`, the dry-run backend."""
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import os
@@ -31,10 +30,10 @@ from soma_bt.run import InputError, RunOptions, run
 
 
 def cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="soma-bt")
-    run_module.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
+    """`soma-bt ARGV` through the command's own entry point (its Ctrl-C and pipe handling)."""
+    from soma_bt.cli import main
+
+    return main(argv)
 
 
 def fake_run(monkeypatch, tmp_path: Path, cell: FakeCell, **kw) -> run_module.RunResult:
