@@ -904,6 +904,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
     finally:
         starter.join()
     pool = started[0] if started else RolloutWorkers(0)
+    since = pool.mark()
     # The waves are those of the planned pool whether or not its processes started: a pool
     # that fell back to running here (`fallback_reason`) runs them one by one, slower, and the
     # decision is the same (a wave as wide as the pool that happened to start made another).
@@ -941,7 +942,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
             rolled += _record(pool, spec, wave, cfg, opts)
         best = best_of(rolled)
         if best is None:
-            pool.raise_if_all_crashed((0, 0))  # the pool is this decision's own
+            pool.raise_if_all_crashed(since)
             return None                      # no candidate could be executed
         for _ in range(opts.max_extensions):
             if best.rolled.progress() >= best.predicted.progress():
