@@ -50,12 +50,15 @@ class Frame:
         if depth.size == 0:
             return "an empty frame"
         with np.errstate(invalid="ignore"):
-            coverage = float(np.count_nonzero(np.isfinite(depth) & (depth > 0))) / depth.size
+            reading = np.isfinite(depth) & (depth > 0)
+        coverage = float(np.count_nonzero(reading)) / depth.size
         if coverage < MIN_DEPTH_COVERAGE:
             return (f"depth readings at {coverage:.0%} of the pixels (at least "
                     f"{MIN_DEPTH_COVERAGE:.0%} needed): the depth stream delivered no image")
-        with np.errstate(invalid="ignore"):
-            median_m = float(np.median(depth[np.isfinite(depth) & (depth > 0)]))
+        # The units need no exact median: every 4th row and column of the readings tell them
+        # (the whole image's took 6 ms, and every frame is checked twice).
+        sample = depth[::4, ::4][reading[::4, ::4]]
+        median_m = float(np.median(sample if sample.size else depth[reading]))
         if median_m > MAX_MEDIAN_DEPTH_M:
             return (f"depth readings {median_m:.4g} m away at the median: depth must be in "
                     f"metres (the cell's camera looks at a table under {MAX_MEDIAN_DEPTH_M:g} m "
@@ -73,10 +76,14 @@ class Frame:
         world_to_cam = np.linalg.inv(self.camera_to_world)
         return pts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
 
+    def pixels(self, camera_points_m: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (N, 2) [u, v] of points (N, 3) in the optical frame."""
+        uvw = camera_points_m @ self.intrinsics.T
+        return uvw[:, :2] / uvw[:, 2:3]
+
     def project(self, points_world_m: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) [u, v] of world points (N, 3); pixel centres are integers."""
-        uvw = self.camera_points(points_world_m) @ self.intrinsics.T
-        return uvw[:, :2] / uvw[:, 2:3]
+        return self.pixels(self.camera_points(points_world_m))
 
     def deproject(self, uv_px: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
         """World points (N, 3) of pixels (N, 2) at planar depths (N,)."""

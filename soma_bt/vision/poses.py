@@ -306,9 +306,10 @@ def _evidence(frame: Frame, labels: np.ndarray, letter_index: int, corners_xy: n
     pts = np.concatenate([np.broadcast_to(xy[:, :, None, :], (n, m, len(z), 2)),
                           np.broadcast_to(z[None, None, :, None], (n, m, len(z), 1))], axis=-1)
     flat = pts.reshape(-1, 3)
-    expected = frame.camera_points(flat)[:, 2]    # the planar depth of each sample point
+    cam = frame.camera_points(flat)
+    expected = cam[:, 2]                          # the planar depth of each sample point
     with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = np.rint(frame.project(flat)).T
+        u, v = np.rint(frame.pixels(cam)).T
     valid = (expected > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
     ui = np.where(valid, u, 0).astype(np.int64)
     vi = np.where(valid, v, 0).astype(np.int64)
