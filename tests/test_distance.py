@@ -1,5 +1,7 @@
 """Exact distances between solid cubes and pieces; clusters and isolation."""
 
+import math
+
 import numpy as np
 
 from soma_bt.soma.distance import (
@@ -10,14 +12,14 @@ from soma_bt.soma.distance import (
     isolated,
     piece_distance,
 )
+from soma_bt.transforms import rot_z
 
 S = 0.025
 I3 = np.eye(3)
 
 
 def rz(deg):
-    a = np.radians(deg)
-    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    return rot_z(math.radians(deg))
 
 
 def test_face_to_face_gap():

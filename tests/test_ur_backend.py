@@ -9,7 +9,7 @@ import re
 
 import numpy as np
 import pytest
-from test_ur_helpers import parse_fake_state, skip_if_ports_busy
+from test_ur_helpers import fake_joints, parse_fake_state, skip_if_ports_busy
 
 from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.cell.config import CellConfig
@@ -77,7 +77,7 @@ def test_the_scan_move_goes_to_the_one_scan_configuration_from_a_wound_wrist() -
         try:
             m = cell.move_to_scan()
             assert m.run(60) is MotionStatus.SUCCEEDED, m.error
-            q = np.array([float(v) for v in fake_state(fake)["q"].split(",")])
+            q = np.array(fake_joints(fake))
             assert np.allclose(q, scan_joints(cfg), atol=2e-3)
             assert np.allclose(cell.tcp_position(), cfg.scan.tcp_position_m, atol=1e-3)
         finally:
