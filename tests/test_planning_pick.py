@@ -53,6 +53,22 @@ def test_grasp_is_across_one_cube_and_near_the_centre_of_mass():
         cell.close()
 
 
+@pytest.mark.parametrize(("letter", "rows"), [("Z", [1, 1, 2, 2, 2]), ("A", [1, 1, 2, 2]),
+                                             ("B", [1, 1, 2, 2]), ("L", [1, 1, 1, 2, 3])])
+def test_the_rows_of_a_flat_piece_are_found_at_every_yaw(letter, rows):
+    # Z, A and B have their centre of mass half a cube off their cubes: rows counted from it
+    # were split or merged by rounding (Z: a 75 mm "row" across both rows at 45 degrees, the
+    # central 2-cube row missing at 0 degrees), at 40 of 91 yaws.
+    from soma_bt.transforms import rot_z
+
+    for deg in range(0, 91, 3):
+        piece = PerceivedPiece(letter, np.array([0.0, 0.45, 0.0125]), rot_z(math.radians(deg)),
+                               CFG.task.cube_size_m, pitch_m=CFG.task.cube_size_m + 0.0005)
+        widths = sorted(round(g.width_m / CFG.task.cube_size_m)
+                        for g in grasp_candidates(piece, CFG))
+        assert widths == rows, (letter, deg)
+
+
 def test_a_retry_takes_the_next_best_grasp():
     cell = cell_with(CFG, [("L", -0.05, 0.45, 0.3)])
     try:

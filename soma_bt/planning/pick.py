@@ -108,11 +108,16 @@ def grasp_candidates(piece: PerceivedPiece, cfg: CellConfig) -> list[GraspCandid
         b = np.array([-a[1], a[0]])
         along = (cubes[:, :2] - com) @ a
         across = (cubes[:, :2] - com) @ b
+        # Rows and their steps are counted in cubes from a cube, where they are whole numbers;
+        # from the centre of mass (half a cube off for Z, A and B) rounding split one row in
+        # two or merged two rows into one.
+        step_along = np.round((along - along[0]) / pitch).astype(int)
+        step_across = np.round((across - across[0]) / pitch).astype(int)
         rows: dict[int, list[int]] = {}
-        for i, c in enumerate(np.round(across / pitch).astype(int)):
+        for i, c in enumerate(step_across):
             rows.setdefault(int(c), []).append(i)
         for members in rows.values():
-            idx = np.round(along[members] / pitch).astype(int)
+            idx = step_along[members]
             steps = sorted(set(idx.tolist()))
             if steps[-1] - steps[0] + 1 != len(steps):
                 continue                                    # a hole in the row
