@@ -17,6 +17,7 @@ from soma_bt.planning.scatter import (
     strike_candidates,
 )
 from soma_bt.planning.virtual_world import (
+    PerceivedPiece,
     RolloutResult,
     Strike,
     VirtualWorld,
@@ -53,6 +54,19 @@ def test_candidates_reach_their_piece_first_and_the_baseline_has_max_impulse():
             assert abs(np.linalg.norm(c.direction) - 1.0) < 1e-9 and c.direction[2] == 0.0
         v_seed, v_open = seed_speed(cands[0], vw.start_pieces, nominal_params(CFG), 0.03)
         assert 0.1 < v_seed < v_open < 3.0
+        # the struck piece's own friction sets the speed, not the mean over all seven
+        import dataclasses
+
+        struck = cands[0].piece
+        def with_friction(letter: str, mu: float):
+            params = nominal_params(CFG)
+            return dataclasses.replace(params, friction_piece_table={
+                **params.friction_piece_table, letter: mu})
+        other = next(k for k in "ABLPTVZ" if k != struck)
+        assert seed_speed(cands[0], vw.start_pieces, with_friction(other, 0.9), 0.03) == \
+            (v_seed, v_open)
+        assert seed_speed(cands[0], vw.start_pieces, with_friction(struck, 0.9), 0.03)[0] > \
+            v_seed
     finally:
         vw.close()
 
@@ -243,3 +257,26 @@ def test_a_hidden_cube_vision_cannot_place_is_planned_for_both_ways(pool):
         assert true_outcome(cell)[2] == []
     finally:
         cell.close()
+
+
+def test_strike_lines_do_not_depend_on_the_order_of_the_pieces():
+    # T and L in a row along x: the line through both centres hits T first from the left and
+    # L first from the right. A line rejected for one piece (the other is in the way) used to
+    # be marked seen, so the other piece's own strike on it was never made: which two
+    # strikes existed depended on the pieces' order.
+    from soma_bt.transforms import rot_z
+
+    t = PerceivedPiece("T", np.array([-0.08, 0.45, 0.0125]), rot_z(0.0), CFG.task.cube_size_m)
+    l_ = PerceivedPiece("L", np.array([0.06, 0.45, 0.0125]), rot_z(0.0), CFG.task.cube_size_m)
+    found = []
+    for pieces in ([t, l_], [l_, t]):
+        vw = VirtualWorld.from_pieces(pieces, CFG, nominal_params(CFG), None)
+        try:
+            cands = strike_candidates(vw.start_pieces, CFG, vw, direction_offset_deg=0.0)
+        finally:
+            vw.close()
+        found.append(sorted((c.piece, round(float(np.degrees(np.arctan2(c.direction[1],
+                                                                          c.direction[0])))))
+                            for c in cands))
+    assert found[0] == found[1]
+    assert ("T", 0) in found[0] and ("L", -180) in found[0]   # each struck along the row

@@ -129,7 +129,8 @@ class StrikeCandidate:
     contact_point_m: np.ndarray
     effective_mass_kg: float
     open_space_m: float
-    squareness: float                 # |cos| between u and the line to the formation centre
+    squareness: float                 # cos from u to the struck piece's line to the formation
+                                      # centre, 0 when u points away from it
     prior: float = 0.0
     baseline: bool = False            # the paper's choice (max effective mass)
     offset_m: float = 0.0             # line's sideways offset from the struck piece's COM
@@ -234,13 +235,16 @@ def strike_candidates(pieces: list[PerceivedPiece], cfg: CellConfig, vw: Virtual
                 w = float(pc.centroid_m[:2] @ n) + off * pc.cube_size_m
                 if any(abs(w - s) < 2e-3 for s in seen):
                     continue
-                seen.append(w)
                 line = _line_candidate(pieces, u, w, cfg, tip_height_m)
                 if line is None:
+                    seen.append(w)
                     continue
                 hit, contact = line
                 if off == 0.0 and hit is not pc:
-                    continue                   # another piece is in the fingers' way
+                    # another piece is in the fingers' way; the line is not marked seen, so
+                    # that piece's own central strike on it is still made (pieces in line)
+                    continue
+                seen.append(w)
                 u3 = np.array([*u, 0.0])
                 q = vw.robot.ik_tcp(contact, motion.down_quat(ang), vw.home_q)
                 if q is None:
@@ -371,7 +375,7 @@ def seed_speed(cand: StrikeCandidate, pieces: list[PerceivedPiece], params: Phys
     piece alone would slide the spread the formation needs (`spread_per_piece` desired gaps
     per piece: the impulse is shared along the formation), and the bound at which it would
     slide the whole open space ahead (a piece would be lost)."""
-    mu = float(np.mean(list(params.friction_piece_table.values())))
+    mu = float(params.friction_piece_table[cand.piece])     # the struck piece's own
 
     def speed(distance_m: float) -> float:
         return strike_speed_for_distance(max(distance_m, 0.0), mu,
