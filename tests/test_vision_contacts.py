@@ -134,3 +134,18 @@ def test_push_arrow_runs_along_the_seam_and_separates_the_pair():
         assert piece_distance(g["L"], g["T"]) > before + 0.002
     finally:
         world.close()
+
+
+@pytest.mark.parametrize("standing", [False, True])
+def test_a_completed_footprint_covers_each_cube_square_whatever_the_rest_pose(standing):
+    # A piece standing on an end has a vertical canonical axis: its cubes' squares were drawn
+    # from the rotation's 2x2 block, of rank 1 then, as lines (40 cells instead of ~2200).
+    from soma_bt.vision.raster import complete_footprint
+
+    grid = TableGrid(-0.3, 0.8, 0.0005, (1600, 1200))
+    empty = Footprint("V", 800, 600, np.zeros((1, 1), bool), np.zeros((0, 3)))
+    tip = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])          # canonical y up
+    rot = rot_z(math.radians(30)) @ (tip if standing else np.eye(3))
+    fp = complete_footprint(empty, grid, np.array([[0.0, 0.45, 0.0125]]), rot, 0.025, 0.001)
+    square_cells = (0.023 / 0.0005) ** 2
+    assert fp.mask.sum() == pytest.approx(square_cells, rel=0.1)

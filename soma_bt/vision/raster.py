@@ -133,7 +133,14 @@ def complete_footprint(footprint: Footprint, grid: TableGrid, cube_centres_m: np
     if half <= 0 or len(cube_centres_m) == 0:
         return footprint
     corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-    squares = cube_centres_m[:, None, :2] + corners[None] @ rotation[:2, :2].T
+    # A cube seen from above is a square along the pose's most level canonical axis: the
+    # rotation's top-left 2x2 block, used before, has rank 1 for a piece standing on an end
+    # (a canonical axis vertical) and drew its squares as lines.
+    rot = np.asarray(rotation, float)
+    level = rot[:2, int(np.argmin(np.abs(rot[2, :])))]
+    a = level / np.linalg.norm(level)
+    turn = np.array([[a[0], -a[1]], [a[1], a[0]]])
+    squares = cube_centres_m[:, None, :2] + corners[None] @ turn.T
     # grid (col, row) coordinates with cell centres at integers
     cols = (squares[..., 0] - grid.x_min_m) / grid.pitch_m - 0.5
     rows = (grid.y_max_m - squares[..., 1]) / grid.pitch_m - 0.5
