@@ -149,3 +149,25 @@ def test_a_completed_footprint_covers_each_cube_square_whatever_the_rest_pose(st
     fp = complete_footprint(empty, grid, np.array([[0.0, 0.45, 0.0125]]), rot, 0.025, 0.001)
     square_cells = (0.023 / 0.0005) ** 2
     assert fp.mask.sum() == pytest.approx(square_cells, rel=0.1)
+
+
+@pytest.mark.parametrize("centre_x_m", [-0.085, 0.165])
+def test_a_seam_across_the_image_is_pushed_away_from_the_robot(centre_x_m):
+    # A band along x: every cell of its bottom image row is as low as the others, and the
+    # first of them (argmax) put the reference point at the band's left end, so the push went
+    # +x on either side of the robot. With the bottom row's mean, the reference point lies at
+    # the middle and the push points away from the robot base (x = 0).
+    from soma_bt.cell.frame import Frame
+    from soma_bt.vision.arrows import push_arrow
+    from soma_bt.vision.contacts import Overlap
+
+    pitch = 0.0005
+    grid = TableGrid(-0.3, 0.8, pitch, (1600, 1200))
+    col0 = int(round((centre_x_m - 0.02 - grid.x_min_m) / pitch))
+    row0 = int(round((grid.y_max_m - 0.452) / pitch))
+    band = Overlap(("L", "T"), row0, col0, np.ones((8, 80), bool))     # 40 x 4 mm, along x
+    frame = Frame(np.zeros((480, 640, 3), np.uint8), np.full((480, 640), 0.4, np.float32),
+                  CFG.intrinsics(), CFG.scan_tcp_pose())
+    arrow = push_arrow(band, grid, frame, 0.02, 1e-6, np.zeros(2))
+    assert abs(arrow.direction_xy[0]) > 0.99                          # along the seam
+    assert np.sign(arrow.direction_xy[0]) == np.sign(centre_x_m)      # away from the robot

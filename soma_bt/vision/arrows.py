@@ -27,6 +27,7 @@ from soma_bt.vision.contacts import Overlap
 from soma_bt.vision.raster import TableGrid
 
 _AXIS_RESOLUTION_M = 0.001  # cell spacing used for the PCA and the end points
+_BOTTOM_ROW_TOL_PX = 0.5   # cells this close to the lowest image row share the bottom row
 
 
 @dataclass
@@ -94,7 +95,12 @@ def push_arrow(overlap: Overlap, grid: TableGrid, frame: Frame, end_effector_len
     cam = xy @ world_to_cam[:3, :2].T + (world_to_cam[:3, 2] * grid.table_z_m
                                          + world_to_cam[:3, 3])
     uvw = cam @ frame.intrinsics.T
-    ref = xy[int(np.argmax(uvw[:, 1] / uvw[:, 2]))]
+    v_px = uvw[:, 1] / uvw[:, 2]
+    # All cells within half a pixel of the lowest row make the reference point: along a seam
+    # across the image the bottom row is the whole band, and the first of its cells (argmax)
+    # put the point at its left end, so such pushes always went right, whatever the side of
+    # the robot.
+    ref = xy[v_px >= v_px.max() - _BOTTOM_ROW_TOL_PX].mean(axis=0)
     along = (xy - centre) @ axis
     ref_along = float((ref - centre) @ axis)
     span = float(along.max() - along.min())
