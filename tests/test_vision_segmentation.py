@@ -328,3 +328,14 @@ def test_colour_noise_on_dark_greys_is_no_piece():
     frame = rgb_noise(es.frame, np.random.default_rng([0, 0, 5]), 15.0)
     assert _found(frame) == set(es.truth)
     assert _found(frame, SegmentationParams(min_chroma=0)) - set(es.truth) == {"P"}
+
+
+@pytest.mark.parametrize("row", [100, 103])
+def test_a_thin_sliver_of_a_piece_is_found_wherever_it_falls_on_the_coarse_grid(row):
+    # The coloured blobs' bounding box is found on a 4x smaller image; a 2-pixel strip across
+    # two of its blocks covered each by a quarter (64 of 255) and was dropped (> 64).
+    from soma_bt.soma.pieces import PIECES
+
+    rgb = np.full((480, 640, 3), 128, np.uint8)
+    rgb[row:row + 2, 200:310] = PIECES["L"].colour_rgb
+    assert "L" in segment(rgb).pieces

@@ -194,7 +194,8 @@ def segment(rgb: np.ndarray, ranges: Mapping[str, HsvRange] | None = None,
     block = 4
     small = cv2.resize(coloured, (width // block, height // block),
                        interpolation=cv2.INTER_AREA)
-    x, y, w, h = cv2.boundingRect((small > 64).astype(np.uint8))
+    # a block a quarter covered counts (64): a 2-pixel strip across two blocks is one
+    x, y, w, h = cv2.boundingRect((small >= 64).astype(np.uint8))
     if w == 0 or h == 0:
         return out
     x, y, w, h = x * block - block, y * block - block, w * block + 2 * block, h * block + 2 * block
