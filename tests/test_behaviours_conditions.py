@@ -20,6 +20,7 @@ from soma_bt.behaviours.conditions import (
     AnyCluster,
     AnyIsolated,
     AnyTilted,
+    AnyUncovered,
     NoneGivenUp,
     NoneMissing,
     TableClear,
@@ -103,6 +104,18 @@ def test_table_clear_only_when_the_scene_holds_no_piece(ctx: TaskContext) -> Non
                               "the table since the pick of T")
     # Without `report` it records nothing.
     assert table_clear(ctx, t, [], report=False) == Status.FAILURE and len(ctx.errors) == 2
+
+
+def test_any_uncovered_wants_a_piece_out_of_view_and_a_pick_since_the_look(ctx) -> None:
+    ctx.expected = ["V", "L", "T", "Z"]               # Z is not in the scene
+    assert status_of(AnyUncovered, ctx, []) == Status.FAILURE      # nothing picked since
+    ctx.placed_piece("T")
+    assert status_of(AnyUncovered, ctx, ["T"]) == Status.SUCCESS
+    ctx.looked(["V", "L"])                           # that look missed Z again
+    assert status_of(AnyUncovered, ctx, ["T"]) == Status.FAILURE
+    ctx.placed_piece("V")
+    ctx.expected = ["V", "L", "T"]                   # every needed piece is in view
+    assert status_of(AnyUncovered, ctx, ["T", "V"]) == Status.FAILURE
 
 
 def test_none_given_up_reads_the_context(ctx: TaskContext) -> None:

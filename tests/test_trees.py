@@ -115,6 +115,28 @@ def test_a_lost_piece_makes_the_tree_fail(monkeypatch: pytest.MonkeyPatch) -> No
     assert sorted(cell.picked) == ["T", "V"]
 
 
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_a_piece_hidden_under_the_last_one_picked_is_looked_for_and_picked(
+        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    # L lies under T, out of view, until T is picked (seven-e at gap 0.2 in the campaign: A
+    # under T); the tree must look again then, not report L lost.
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35)})
+    install_fakes(monkeypatch, cell)
+    real_place = cell.place
+
+    def place():
+        if cell.held == "T":
+            cell.positions["L"] = cell.positions["T"].copy()     # uncovered where T lay
+        return real_place()
+    monkeypatch.setattr(cell, "place", place)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS, ctx.errors
+    assert sorted(cell.picked) == ["L", "T", "V"] and cell.picked[-1] == "L"
+    assert cell.positions == {} and ctx.errors == []
+
+
 def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],
                            then=None) -> list[str]:
     """Make the given places (1-based) drop their piece back onto the table, unnoticed (a

@@ -4,8 +4,8 @@
 - `blackboard`: the keys the shipped trees use and the shared port declarations.
 - `actions`: Capture, Perceive, PlanScatter, ExecuteScatter, PickNearestIsolated, PlanPush,
   ExecutePush, MoveHome.
-- `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated, NoneMissing, NoneGivenUp,
-  TableClear.
+- `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyTilted, AnyUncovered,
+  NoneMissing, NoneGivenUp, TableClear.
 - `control`: the BehaviorTree.CPP control nodes py_trees' XML parser lacks.
 - `parameters`: node parameters from XML attributes: conversion and least values.
 - `registry`: tag -> node for the parser, and node descriptions for the validator.

@@ -218,6 +218,35 @@ class AnyIsolated(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
+class AnyUncovered(SomaLeaf, register=False):
+    """Some piece the task needs, not yet picked, was out of the scene's view, and a piece has
+    been placed in the bin since that look (`TaskContext.placed_since_look`): the placed piece
+    may have lain on it, and the next look may see it. (seven-e at reality gap 0.2: A lay
+    hidden under T for seven looks; once T was picked nothing looked again, and A was reported
+    lost on the table.)
+
+    Reads `scene`, `picked`. SUCCESS when there is such a piece, else FAILURE (after the next
+    look, a piece still out of view is `NoneMissing`'s to judge).
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for needed pieces out of view since a pick."""
+        scene = self.get_input(bb.SCENE)
+        picked = set(self.picked_input())
+        hidden = sorted(k for k in self.ctx.required_letters() - picked
+                        if scene.piece(k) is None)
+        placed = self.ctx.placed_since_look
+        if hidden and placed:
+            self.feedback_message = (f"{''.join(hidden)} out of view, "
+                                     f"{''.join(placed)} picked since")
+            return Status.SUCCESS
+        self.feedback_message = "nothing out of view since a pick"
+        return Status.FAILURE
+
+
 def remaining_tilted(scene: Scene, picked: list[str], left: set[str]) -> list[str]:
     """Isolated pieces of the scene not yet picked that stand tilted (`Scene.tilted`: on an
     edge, leaning), but for those in `left` (the tilted-piece leaf is done with them)."""
@@ -246,5 +275,5 @@ class AnyTilted(SomaLeaf, register=False):
 
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
     cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyTilted,
-                                  NoneMissing, NoneGivenUp, TableClear)
+                                  AnyUncovered, NoneMissing, NoneGivenUp, TableClear)
 }

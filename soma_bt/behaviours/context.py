@@ -106,8 +106,10 @@ class TaskContext:
     `placed_piece`): `seen`, every letter ever perceived; `unseen_looks`, per letter seen
     before, how many looks in a row have missed it; `last_cubes`, the cubes last seen of each
     piece (those missed by no look since are the last look's: see `covered`); `placed`, the letters
-    placed in the bin and not seen since; `back_on_table`, letters recorded as picked that a
-    later look saw on the table again (the grasp slipped): they are not picked.
+    placed in the bin and not seen since; `placed_since_look`, those placed since the last look
+    (one of them may have lain on a piece that look missed); `back_on_table`, letters recorded
+    as picked that a later look saw on the table again (the grasp slipped): they are not
+    picked.
 
     What the picking leaf keeps (`pick_started`, `give_up`): `pick_attempts`, per letter, how
     many picks of it have been started in this run (each failed grasp, refused place or pick a
@@ -131,6 +133,7 @@ class TaskContext:
     seen: set[str] = field(default_factory=set)
     unseen_looks: dict[str, int] = field(default_factory=dict)
     placed: list[str] = field(default_factory=list)
+    placed_since_look: list[str] = field(default_factory=list)
     back_on_table: set[str] = field(default_factory=set)
     pick_attempts: dict[str, int] = field(default_factory=dict)
     given_up: dict[str, str] = field(default_factory=dict)
@@ -191,6 +194,7 @@ class TaskContext:
         for k in now:
             self.unseen_looks[k] = 0
         self.seen |= now
+        self.placed_since_look = []
         back = [k for k in self.placed if k in now]
         for k in back:
             self.placed.remove(k)
@@ -201,6 +205,7 @@ class TaskContext:
     def placed_piece(self, letter: str) -> None:
         """Book a piece placed in the bin (the picking leaf has just counted the pick)."""
         self.placed.append(letter)
+        self.placed_since_look.append(letter)
         self.back_on_table.discard(letter)
 
     def pick_started(self, letter: str) -> int:

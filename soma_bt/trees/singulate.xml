@@ -43,7 +43,8 @@
 
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
        of its contact and look again; or, when a piece is still isolated (its pick failed),
-       just look again. FAILURE when none of these applies. -->
+       just look again; or, when a piece is out of view and one has been picked since the last
+       look (it may have lain on the other), look again. FAILURE when none of these applies. -->
   <BehaviorTree ID="PushNearestCluster" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="PushOrLook">
@@ -57,6 +58,11 @@
       <Sequence name="LookAgain">
         <AnyIsolated scene="{scene}" picked="{picked}"/>
         <SubTree ID="PerceiveScene" name="PerceiveAfterFailedPick" frame="{frame}"
+                 scene="{scene}"/>
+      </Sequence>
+      <Sequence name="LookUnderPicked">
+        <AnyUncovered scene="{scene}" picked="{picked}"/>
+        <SubTree ID="PerceiveScene" name="PerceiveAfterUncovering" frame="{frame}"
                  scene="{scene}"/>
       </Sequence>
     </Fallback>
