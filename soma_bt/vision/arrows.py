@@ -90,12 +90,11 @@ def push_arrow(overlap: Overlap, grid: TableGrid, frame: Frame, end_effector_len
     evals, evecs = np.linalg.eigh(rel.T @ rel / max(1, len(rel) - 1))
     axis = evecs[:, 1]
     elongation = float(np.sqrt(max(evals[1], 0.0) / max(evals[0], 1e-18)))
-    # The paper's reference point: the region cell with the largest image row.
+    # The paper's reference point: the region cells in the largest image row.
     world_to_cam = np.linalg.inv(frame.camera_to_world)
     cam = xy @ world_to_cam[:3, :2].T + (world_to_cam[:3, 2] * grid.table_z_m
                                          + world_to_cam[:3, 3])
-    uvw = cam @ frame.intrinsics.T
-    v_px = uvw[:, 1] / uvw[:, 2]
+    v_px = frame.pixels(cam)[:, 1]
     # All cells within half a pixel of the lowest row make the reference point: along a seam
     # across the image the bottom row is the whole band, and the first of its cells (argmax)
     # put the point at its left end, so such pushes always went right, whatever the side of
