@@ -13,6 +13,7 @@ from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import (
     DESCENT_SPEED_MPS,
+    MAX_PUSH_TIP_HEIGHT_M,
     PICK_APPROACH_M,
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
@@ -26,13 +27,14 @@ from soma_bt.cell.paths import (
     pick_legs,
     place_legs,
     push_legs,
+    push_route,
     rotation_along,
     strike_joint_speed_ratio,
     strike_kinematics_problem,
     strike_legs,
     transit_route,
 )
-from soma_bt.cell.safety import SafetyEnvelope
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.transforms import pose_of
 
@@ -122,6 +124,22 @@ def test_a_strike_line_crosses_the_contact_at_the_strike_speed_and_retracts() ->
     assert np.allclose(legs[2].pose[:3, 3], w[0]) and np.allclose(legs[4].pose[:3, 3], w[2])
     assert (legs[4].speed_mps, legs[4].accel_mps2) == (0.9, path.accel_mps2)
     assert np.allclose(legs[5].pose[:3, 3], w[3])
+
+
+def test_a_push_runs_with_its_fingertips_at_the_height_asked_within_limits() -> None:
+    """A push passing over a piece (off one the camera does not see) runs higher; below the
+    usual push height or above MAX_PUSH_TIP_HEIGHT_M it is refused."""
+    cfg = CellConfig()
+    envelope, g = SafetyEnvelope.from_config(cfg), cfg.gripper_geometry()
+    here = pose_of(np.array([0.0, 0.3, 0.3]), down_rotation(0.0))
+    start, end = np.array([0.0, 0.45, 0.018]), np.array([0.05, 0.45, 0.018])
+    for tip_m in (PUSH_HEIGHT_M, 0.028):
+        _, _, legs = push_route(envelope, here, start, end, 0.05, g, tip_m)
+        line = next(leg for leg in legs if leg.label == "push line")
+        assert line.pose[2, 3] == pytest.approx(tip_m + g.tcp_above_tip_m)
+    for tip_m in (0.0, MAX_PUSH_TIP_HEIGHT_M + 0.001):
+        with pytest.raises(SafetyError, match="push_height"):
+            push_route(envelope, here, start, end, 0.05, g, tip_m)
 
 
 def test_the_simulated_arm_follows_the_shared_push_route() -> None:

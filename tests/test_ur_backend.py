@@ -246,6 +246,14 @@ def test_push_runs_at_push_height(cell):
     assert np.allclose(cell.tcp_position(), [0.06, 0.45, 0.15], atol=1e-3)
 
 
+def test_a_push_over_a_piece_runs_with_its_fingertips_that_high(cell):
+    first = len(cell.tcp_path)
+    m = cell.push(np.array([0.0, 0.45, 0.043]), np.array([0.06, 0.45, 0.043]), 0.05, 0.028)
+    assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    path = np.array(cell.tcp_path[first:])
+    assert path[:, 2].min() == pytest.approx(0.028 + cell.geometry.tcp_above_tip_m, abs=1e-3)
+
+
 def test_pick_and_place_with_the_robotiq_gripper(rig, cell):
     fake, _ = rig
     grasp = np.array([0.02, 0.5, 0.02])

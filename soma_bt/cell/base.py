@@ -14,6 +14,7 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
+from soma_bt.cell.paths import PUSH_HEIGHT_M
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 
 
@@ -97,8 +98,10 @@ class Cell(Protocol):
         `speed_mps`, then stop and retract. Checked against the strike caps first."""
         ...
 
-    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> Motion:
-        """Push with the closed gripper along the segment start -> end (table-level points)."""
+    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float,
+             tip_height_m: float = PUSH_HEIGHT_M) -> Motion:
+        """Push with the closed gripper along the segment start -> end (their x, y), the
+        fingertips `tip_height_m` above the table."""
         ...
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float, opening_m: float) -> Motion:

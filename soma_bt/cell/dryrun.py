@@ -31,6 +31,7 @@ from soma_bt.cell.base import CellFault, MotionStatus, check_idle
 from soma_bt.cell.config import CellConfig, rpy_matrix
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
+    PUSH_HEIGHT_M,
     Leg,
     Trapezoid,
     checked_joint_move,
@@ -211,12 +212,13 @@ class DryRunCell:
                                       f"{np.round(d[:2], 2).tolist()} at {speed_mps:.2f} m/s", t,
                             refused=low)
 
-    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> DryRunMotion:
+    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float,
+             tip_height_m: float = PUSH_HEIGHT_M) -> DryRunMotion:
         """Would push along start -> end (a push repeating the previous one, with no pick in
         between, raises CellFault: nothing moved, so the plan cannot progress)."""
         check_idle(self._running, "push")
         start, end, legs = push_route(self.envelope, self._pose, start_m, end_m, speed_mps,
-                                      self._geometry)
+                                      self._geometry, tip_height_m)
         last = self._last_push
         if last is not None and (np.linalg.norm(start - last[0]) < 1e-3
                                  and np.linalg.norm(end - last[1]) < 1e-3):

@@ -34,6 +34,7 @@ JOINT_SPEED_RAD_S = 1.5          # joint-space moves (home, scan pose)
 JOINT_ACCEL_RAD_S2 = 2.0
 PUSH_ACCEL_MPS2 = 1.0
 PUSH_HEIGHT_M = 0.003            # fingertips above the table while pushing
+MAX_PUSH_TIP_HEIGHT_M = 0.08     # the highest a push passes over pieces (two cubes and more)
 MIN_TIP_HEIGHT_M = 0.002         # no motion brings the fingertips closer to the table
 MAX_JOINT_SPEED_RATIO = 0.98     # no strike needs more of any joint's speed limit
 MAX_PUSH_LENGTH_M = 0.15         # the farthest a push drives a piece
@@ -294,11 +295,12 @@ def push_legs(here_world: np.ndarray, start_tcp_m: np.ndarray, end_tcp_m: np.nda
             _lift("push: lift", end, max(0.0, transit.z_m - b[2]), transit)]
 
 
-def push_tcp_points(start_m: np.ndarray, end_m: np.ndarray,
-                    geometry: GripperGeometry) -> tuple[np.ndarray, np.ndarray]:
+def push_tcp_points(start_m: np.ndarray, end_m: np.ndarray, geometry: GripperGeometry,
+                    tip_height_m: float = PUSH_HEIGHT_M) -> tuple[np.ndarray, np.ndarray]:
     """The TCP positions (world) of a push from `start_m` to `end_m` (their x, y) with the
-    fingertips PUSH_HEIGHT_M above the table."""
-    tcp_z = PUSH_HEIGHT_M + geometry.tcp_above_tip_m
+    fingertips `tip_height_m` above the table (PUSH_HEIGHT_M but for a push that passes over
+    a piece, as off one the camera does not see)."""
+    tcp_z = tip_height_m + geometry.tcp_above_tip_m
     return (np.array([start_m[0], start_m[1], tcp_z]),
             np.array([end_m[0], end_m[1], tcp_z]))
 
@@ -497,14 +499,18 @@ def strike_route(envelope: SafetyEnvelope, here_world: np.ndarray, contact_m: np
 
 
 def push_route(envelope: SafetyEnvelope, here_world: np.ndarray, start_m: np.ndarray,
-               end_m: np.ndarray, speed_mps: float, geometry: GripperGeometry
-               ) -> tuple[np.ndarray, np.ndarray, list[Leg]]:
+               end_m: np.ndarray, speed_mps: float, geometry: GripperGeometry,
+               tip_height_m: float = PUSH_HEIGHT_M) -> tuple[np.ndarray, np.ndarray, list[Leg]]:
     """A push every backend makes from `here_world`: the checked start and end (the points
-    given, `checked_push`), and its legs, checked where they really run (the TCP at push
-    height, `push_tcp_points`; `check_route`); a push of no length is refused too. Raises
-    SafetyError when refused."""
+    given, `checked_push`), and its legs, checked where they really run (the TCP with the
+    fingertips `tip_height_m` above the table, `push_tcp_points`; `check_route`); a push of
+    no length, or with the fingertips outside [PUSH_HEIGHT_M, MAX_PUSH_TIP_HEIGHT_M], is
+    refused too. Raises SafetyError when refused."""
     _, start, end, _ = checked_push(envelope, start_m, end_m, speed_mps)
-    a, b = push_tcp_points(start, end, geometry)
+    if not PUSH_HEIGHT_M - 1e-9 <= tip_height_m <= MAX_PUSH_TIP_HEIGHT_M:
+        raise SafetyError("push_height", f"push: fingertips {tip_height_m} m above the table, "
+                                         f"outside [{PUSH_HEIGHT_M}, {MAX_PUSH_TIP_HEIGHT_M}] m")
+    a, b = push_tcp_points(start, end, geometry, tip_height_m)
     if np.linalg.norm(b - a) < 1e-6:
         raise SafetyError("push_length", "push: start and end coincide")
     legs = push_legs(here_world, a, b, speed_mps)

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from soma_bt.cell.paths import PUSH_HEIGHT_M
 from soma_bt.soma.distance import singletons
 
 
@@ -42,6 +43,7 @@ class PushPlan:
     end_m: np.ndarray               # (3,) TCP end
     speed_mps: float
     planning_time_s: float = 0.0
+    tip_height_m: float = PUSH_HEIGHT_M   # fingertips above the table while pushing
 
 
 @dataclass

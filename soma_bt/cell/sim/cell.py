@@ -243,13 +243,14 @@ class SimCell:
                                              path.approach_m, path.stop_m, STRIKE_RETRACT_M),
                            "strike")
 
-    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> SimCellMotion:
-        """Closed-gripper push along start -> end at fingertip height PUSH_HEIGHT_M."""
+    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float,
+             tip_height_m: float = PUSH_HEIGHT_M) -> SimCellMotion:
+        """Closed-gripper push along start -> end, fingertips `tip_height_m` above the table."""
         check_idle(self._running, "push")
         start, end, _ = push_route(self.envelope, self._here(), start_m, end_m, speed_mps,
-                                   self.robot.gripper)
+                                   self.robot.gripper, tip_height_m)
         return self._start(primitives.push(self.world, self.robot, start, end, speed_mps,
-                                           PUSH_ACCEL_MPS2, PUSH_HEIGHT_M), "push")
+                                           PUSH_ACCEL_MPS2, tip_height_m), "push")
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
              opening_m: float) -> SimCellMotion:

@@ -50,6 +50,7 @@ from soma_bt.cell.base import CellFault, MotionStatus, check_idle
 from soma_bt.cell.config import CellConfig, CellConfigError, ConfigProblem
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
+    PUSH_HEIGHT_M,
     Leg,
     checked_joint_move,
     follow_ik,
@@ -638,12 +639,13 @@ class UrCell:
         return self._motion("strike", steps, result={
             "commanded_speed_mps": speed_mps, "contact_point_m": path.contact_m.tolist()})
 
-    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float) -> UrMotion:
-        """Closed-gripper push along start -> end, fingertips PUSH_HEIGHT_M above the table."""
+    def push(self, start_m: np.ndarray, end_m: np.ndarray, speed_mps: float,
+             tip_height_m: float = PUSH_HEIGHT_M) -> UrMotion:
+        """Closed-gripper push along start -> end, fingertips `tip_height_m` above the table."""
         check_idle(self._running, "push")
         self._checked_state()
         _, _, legs = push_route(self.envelope, self._world_tcp(), start_m, end_m, speed_mps,
-                                self.geometry)
+                                self.geometry, tip_height_m)
         return self._motion("push", self._steps(legs))
 
     def pick(self, piece: str, grasp_m: np.ndarray, yaw_rad: float,
