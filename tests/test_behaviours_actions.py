@@ -10,6 +10,7 @@ import py_trees
 import pytest
 from py_trees.common import Status
 from test_behaviours_fakes import (  # noqa: F401 - fixture
+    CUBE_M,
     THREE_CLUSTERED,
     FakeCell,
     clean_blackboard,
@@ -25,6 +26,7 @@ from soma_bt.behaviours.actions import (
     Perceive,
     PickNearestIsolated,
     PlanPush,
+    PlanPushOffUnseen,
     PlanScatter,
     PlanTiltedPush,
 )
@@ -518,6 +520,39 @@ def test_no_tilted_push_for_a_piece_with_room(monkeypatch: pytest.MonkeyPatch) -
     node.tick_once()
     assert node.status == Status.FAILURE
     assert ctx.tilted_pushes == {} and ctx.left_tilted == set() and ctx.errors == []
+
+
+def test_push_off_unseen_for_a_perched_piece_up_to_max_pushes(monkeypatch: pytest.MonkeyPatch
+                                                               ) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35, 1.5 * CUBE_M), "L": (0.2, 0.35)})
+    install_fakes(monkeypatch, cell)
+    notes: list[str] = []
+    ctx = TaskContext(cell, sinks=[SimpleNamespace(
+        on_event=lambda e: notes.append(e.message) if e.kind == "note" else None)])
+    put("scene", perceive_positions(dict(cell.positions)))
+    put("picked", [])
+    for n in (1, 2):
+        node = wired(PlanPushOffUnseen, ctx, scene="scene", picked="picked",
+                     push_plan="push_plan")
+        node.tick_once()
+        assert node.status == Status.SUCCESS
+        assert get("push_plan").pushed == "T" and ctx.unseen_pushes == {"T": n}
+        assert f"push {n} of 2" in node.feedback_message
+    node.tick_once()                        # still perched after max_pushes (2): as it lies
+    assert node.status == Status.FAILURE
+    assert ctx.left_on_unseen == {"T"} and ctx.errors == []
+    assert notes == ["T still rests on something unseen after 2 pushes: picking it as it lies"]
+
+
+def test_no_push_off_unseen_for_pieces_on_the_table(monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.45)})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell)
+    put("scene", perceive_positions(dict(cell.positions)))
+    node = wired(PlanPushOffUnseen, ctx, scene="scene", picked="picked", push_plan="push_plan")
+    node.tick_once()
+    assert node.status == Status.FAILURE
+    assert ctx.unseen_pushes == {} and ctx.left_on_unseen == set() and ctx.errors == []
 
 
 def test_pick_place_robot_time_is_booked_once(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -7,6 +7,7 @@ import py_trees
 import pytest
 from py_trees.common import Status
 from test_behaviours_fakes import (  # noqa: F401 - fixture
+    CUBE_M,
     THREE_CLUSTERED,
     FakeCell,
     clean_blackboard,
@@ -19,6 +20,7 @@ from soma_bt.behaviours.conditions import (
     AllPicked,
     AnyCluster,
     AnyIsolated,
+    AnyOnUnseen,
     AnyTilted,
     AnyUncovered,
     NoneGivenUp,
@@ -67,6 +69,21 @@ def test_any_tilted_sees_isolated_unpicked_tilted_pieces_not_left() -> None:
     py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(cell.positions),
                                                                     tilted={"V"}))
     assert status_of(AnyTilted, TaskContext(cell)) == Status.FAILURE
+
+
+def test_any_on_unseen_sees_isolated_unpicked_pieces_perched_on_hidden_ones() -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35, 1.5 * CUBE_M), "L": (0.2, 0.35)})
+    ctx = TaskContext(cell)
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(cell.positions)))
+    assert status_of(AnyOnUnseen, ctx) == Status.SUCCESS
+    assert status_of(AnyOnUnseen, ctx, ["T"]) == Status.FAILURE     # picked
+    py_trees.blackboard.Blackboard.set("/picked", [])
+    ctx.left_on_unseen.add("T")                                      # to be picked as it lies
+    assert status_of(AnyOnUnseen, ctx) == Status.FAILURE
+    # on the table, nothing rests on an unseen piece
+    py_trees.blackboard.Blackboard.set("/scene", perceive_positions(dict(FakeCell(
+        THREE_CLUSTERED).positions)))
+    assert status_of(AnyOnUnseen, TaskContext(cell)) == Status.FAILURE
 
 
 def test_picked_pieces_are_left_out(ctx: TaskContext) -> None:

@@ -21,11 +21,13 @@ import pytest
 from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
+from soma_bt.cell.paths import PUSH_HEIGHT_M
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
 from soma_bt.vision.scene import Contact, Scene
 
 PIECE_SIZE_M = 0.05   # a toy piece is a 5 cm disc
+CUBE_M = 0.025        # ... one cube high: on the table at z = CUBE_M / 2, perched on one above
 
 
 @dataclass
@@ -48,7 +50,7 @@ class FakePiece:
     def pose(self) -> SimpleNamespace:
         """The toy piece's pose: one cube at its position."""
         return SimpleNamespace(cube_centres_m=np.asarray(self.position_m, float).reshape(1, 3),
-                               explained=self.explained)
+                               explained=self.explained, cube_size_m=CUBE_M)
 
     @property
     def fitted_pose(self) -> SimpleNamespace:
@@ -65,7 +67,11 @@ def perceive_positions(positions: dict[str, np.ndarray], frame: Frame | None = N
                        clearance_m: float = 0.02, tilted: set[str] | frozenset = frozenset()
                        ) -> Scene:
     """Clusters and isolated pieces of toy pieces at these positions; the `tilted` ones are
-    perceived standing on edges (their poses explain 0.3 of their depth)."""
+    perceived standing on edges (their poses explain 0.3 of their depth). A piece under a
+    higher one (their centres closer across than a piece's radius) is out of view."""
+    positions = {k: p for k, p in positions.items()
+                 if not any(np.linalg.norm(q[:2] - p[:2]) < PIECE_SIZE_M / 2 and q[2] > p[2]
+                            for j, q in positions.items() if j != k)}
     letters = sorted(positions)
     parent = {k: k for k in letters}
 
@@ -142,11 +148,13 @@ class FakeCell:
 
     backend = "fake"
 
-    def __init__(self, positions: dict[str, tuple[float, float]], polls: int = 3,
+    def __init__(self, positions: dict[str, tuple[float, ...]], polls: int = 3,
                  fail: dict[str, str] | None = None, tilted: set[str] | None = None) -> None:
         self.config = CellConfig()
         self.envelope = SafetyEnvelope.from_config(self.config)
-        self.positions = {k: np.array([x, y, 0.0125]) for k, (x, y) in positions.items()}
+        self.positions = {k: np.array([*p[:2], p[2] if len(p) > 2 else CUBE_M / 2])
+                          for k, p in positions.items()}   # (x, y) on the table, or (x, y, z)
+        self.held_at: dict[str, np.ndarray] = {}   # letter -> where it was when grasped
         self.polls = polls
         self.fail = fail or {}
         self.robot_time = 0.0
@@ -191,13 +199,16 @@ class FakeCell:
                 self.positions[k] = centre + (p - centre) * 4.0
         return self._motion("strike", spread)
 
-    def push(self, start_m, end_m, speed_mps) -> FakeMotion:
+    def push(self, start_m, end_m, speed_mps, tip_height_m=PUSH_HEIGHT_M) -> FakeMotion:
         start, end = np.asarray(start_m, float), np.asarray(end_m, float)
         self.envelope.check_move([start, end], speed_mps, 1.0, "push")
 
         def move() -> None:
             k = min(self.positions, key=lambda k: np.linalg.norm(self.positions[k] - start))
-            self.positions[k] = self.positions[k] + (end - start)
+            self.positions[k] = self.positions[k] + (end - start) * [1.0, 1.0, 0.0]
+            if not any(np.linalg.norm(q[:2] - self.positions[k][:2]) < PIECE_SIZE_M
+                       for j, q in self.positions.items() if j != k):
+                self.positions[k][2] = CUBE_M / 2           # off what it lay on: on the table
         return self._motion("push", move, end)
 
     def pick(self, piece, grasp_m, yaw_rad, opening_m) -> FakeMotion:
@@ -205,6 +216,8 @@ class FakeCell:
 
         def grasp() -> None:
             self.held = piece
+            if piece in self.positions:
+                self.held_at[piece] = self.positions[piece].copy()
         return self._motion("pick", grasp, grasp_m)
 
     def place(self) -> FakeMotion:
@@ -243,6 +256,11 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
         return PushPlan(pair=(letter, near.letter), pushed=letter, start_m=at,
                         end_m=at + d * 0.04, speed_mps=0.1)
 
+    def plan_push_off_unseen(scene, letter, cfg, options=None):
+        at = next(p.position_m for p in scene.pieces if p.letter == letter)
+        return PushPlan(pair=(letter, "?"), pushed=letter, start_m=at,
+                        end_m=at + np.array([0.08, 0.0, 0.0]), speed_mps=0.1)
+
     def plan_scatter(scene, cfg, params, tcp_position_m):
         centre = np.mean([p.position_m for p in scene.pieces], axis=0)
         return ScatterPlan(piece=scene.pieces[0].letter, contact_point_m=centre,
@@ -275,6 +293,7 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
             ("soma_bt.planning.scatter", "plan_scatter"): plan_scatter,
             ("soma_bt.planning.push", "plan_push"): plan_push,
             ("soma_bt.planning.push", "plan_tilted_push"): plan_tilted_push,
+            ("soma_bt.planning.push", "plan_push_off_unseen"): plan_push_off_unseen,
             ("soma_bt.planning.push", "tilted_room_m"): tilted_room_m,
             ("soma_bt.planning.pick", "order_picks"): order_picks,
             ("soma_bt.planning.pick", "plan_pick"): plan_pick}
@@ -303,6 +322,17 @@ def test_toy_perception_finds_the_cluster_and_the_isolated_piece() -> None:
     scene = perceive_positions({k: np.array([*v, 0.0]) for k, v in THREE_CLUSTERED.items()})
     assert scene.clusters[0] == ["L", "V"]
     assert scene.isolated == ["T"]
+
+
+def test_toy_perception_hides_a_piece_under_a_perched_one_until_a_push_drops_it() -> None:
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35, 1.5 * CUBE_M), "L": (0.2, 0.35)})
+    scene = perceive_positions(dict(cell.positions))
+    assert [p.letter for p in scene.pieces] == ["T", "V"] and scene.resting_on_unseen() == ["T"]
+    m = cell.push(cell.positions["T"], cell.positions["T"] + [0.08, 0.0, 0.0], 0.1)
+    while m.poll() is MotionStatus.RUNNING:
+        pass
+    assert cell.positions["T"][2] == CUBE_M / 2
+    assert sorted(perceive_positions(dict(cell.positions)).isolated) == ["L", "T", "V"]
 
 
 def test_fake_motion_runs_for_its_polls_and_cancels() -> None:

@@ -23,10 +23,12 @@ from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.pick import plan_pick
 from soma_bt.planning.push import (
+    UNSEEN,
     PushDecision,
     PushOptions,
     fallback_candidates,
     plan_push,
+    plan_push_off_unseen,
     plan_tilted_push,
     predict_sweep,
     push_candidates,
@@ -420,6 +422,40 @@ def test_a_crowded_tilted_piece_is_pushed_until_it_has_room():
         after = pairwise_distances(cell.world.geometries())[("L", "V")]
         assert after > target - 0.003 and not cell.world.lost_pieces()
         assert tilted_room_m(perceived(cell), "V") >= target - 0.003
+    finally:
+        cell.close()
+
+
+def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
+    # T lies flat on V, one cube up, and hides it from the camera (as T hid A in pure_push
+    # seven-e at reality gap 0.2). The pads push at the height of T's bottom, over V: T comes
+    # off onto the table, V stays nearly where it was, and the look after sees both apart.
+    # (At the usual push height the pads drive V too, and V carries T along.)
+    cell = SimCell(CFG, None, seed=0)
+    try:
+        x, y = -0.05, 0.43
+        cell.world.add_piece("V", np.array([x + S + 0.0005, y, S / 2]), yaw_quat(np.pi / 2))
+        cell.world.add_piece("T", np.array([x, y, 1.5 * S + 0.0005]), yaw_quat(0.0))
+        cell.world.settle(1.0)
+        v_before = cell.world.geometries()[0].centres_m.copy()
+        scene = perceived(cell)
+        assert [p.letter for p in scene.pieces] == ["T"] and scene.isolated == ["T"]
+        assert scene.resting_on_unseen() == ["T"]
+        plan = plan_push_off_unseen(scene, "T", CFG)
+        assert plan is not None and plan.pushed == "T" and plan.pair == ("T", UNSEEN)
+        assert plan.tip_height_m == pytest.approx(S + PushOptions().push_tip_height_m, abs=0.003)
+        assert plan.start_m[2] == pytest.approx(
+            plan.tip_height_m + CFG.gripper_geometry().tcp_above_tip_m)
+        motion = cell.push(plan.start_m, plan.end_m, plan.speed_mps, plan.tip_height_m)
+        assert motion.run() is MotionStatus.SUCCEEDED, motion.error
+        cell.world.settle(1.0)
+        v, t = cell.world.geometries()
+        assert (v.letter, t.letter) == ("V", "T") and not cell.world.lost_pieces()
+        assert t.centres_m[:, 2].min() < S                             # on the table
+        assert np.abs(v.centres_m - v_before).max() < 0.015             # V stayed
+        after = perceived(cell)
+        assert sorted(after.isolated) == ["T", "V"] and after.resting_on_unseen() == []
+        assert plan_push_off_unseen(after, "T", CFG) is None
     finally:
         cell.close()
 

@@ -11,6 +11,7 @@ import pytest
 from py_trees.common import Status
 from py_trees.ports import PortInformation
 from test_behaviours_fakes import (  # noqa: F401 - fixture
+    CUBE_M,
     THREE_CLUSTERED,
     FakeCell,
     clean_blackboard,
@@ -135,6 +136,22 @@ def test_a_piece_hidden_under_the_last_one_picked_is_looked_for_and_picked(
     assert root.status == Status.SUCCESS, ctx.errors
     assert sorted(cell.picked) == ["L", "T", "V"] and cell.picked[-1] == "L"
     assert cell.positions == {} and ctx.errors == []
+
+
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_a_piece_perched_on_a_hidden_one_is_pushed_off_before_its_pick(
+        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    # T perched on L hides it (pure_push seven-e at gap 0.2: T on A); picked there, T is not
+    # isolated: it must be pushed off first, and L found and picked after.
+    cell = FakeCell({"V": (0.0, 0.45), "T": (0.2, 0.35, 1.5 * CUBE_M), "L": (0.2, 0.35)})
+    install_fakes(monkeypatch, cell)
+    ctx = TaskContext(cell, expected=["V", "L", "T"])
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS, ctx.errors
+    assert sorted(cell.picked) == ["L", "T", "V"] and cell.positions == {}
+    assert cell.held_at["T"][2] == CUBE_M / 2                # picked on the table, off L
+    assert ctx.unseen_pushes == {"T": 1} and ctx.left_on_unseen == set()
 
 
 def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],

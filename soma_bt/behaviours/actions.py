@@ -572,6 +572,64 @@ class PlanTiltedPush(SomaLeaf, register=False):
         self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
 
 
+class PlanPushOffUnseen(SomaLeaf, register=False):
+    """Plan a push that slides an isolated piece resting on something the camera does not see
+    (a piece it hides: `Scene.resting_on_unseen`) off it before it is picked
+    (`planning.push.plan_push_off_unseen`): picked where it lies, it is not isolated from the
+    hidden piece.
+
+    Pieces are taken nearest the gripper first. One that has had `max_pushes` such pushes
+    this run (parameter, default 2; a push that failed counts), or has no such push, is left
+    to be picked as it lies (`TaskContext.left_on_unseen`, with a "note" event saying why).
+
+    Reads `scene`, `picked`; writes `push_plan`. SUCCESS with a plan; FAILURE, recording no
+    error, when no such piece is left to push (the tree then picks).
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+    PARAMETER_MINIMUMS = {"max_pushes": Minimum(0)}
+
+    def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.max_pushes = max(0, parameter(max_pushes, int))
+
+    def update(self) -> Status:
+        """Plan the push of the nearest piece resting on unseen that has one left."""
+        from soma_bt.behaviours.conditions import remaining_on_unseen
+        from soma_bt.planning.push import plan_push_off_unseen
+
+        scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
+        tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
+        resting = remaining_on_unseen(scene, [], self.ctx.left_on_unseen)
+        resting.sort(key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
+        for letter in resting:
+            if self.ctx.unseen_pushes.get(letter, 0) >= self.max_pushes:
+                self._leave(letter, f"{letter} still rests on something unseen after "
+                                    f"{self.max_pushes} pushes")
+                continue
+            with self.ctx.timed("planning"):
+                plan = plan_push_off_unseen(scene, letter, self.ctx.cfg)
+            if plan is None:
+                self._leave(letter, f"{letter} rests on something unseen and no push slides "
+                                    "it off")
+                continue
+            n = self.ctx.unseen_pushes[letter] = self.ctx.unseen_pushes.get(letter, 0) + 1
+            self._set_output(bb.PUSH_PLAN, plan)
+            self.feedback_message = (f"push {letter} off what it rests on, unseen "
+                                     f"(push {n} of {self.max_pushes})")
+            self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
+            return Status.SUCCESS
+        self.feedback_message = "no piece resting on unseen left to push"
+        return Status.FAILURE
+
+    def _leave(self, letter: str, why: str) -> None:
+        """Leave a piece resting on unseen to be picked as it lies."""
+        self.ctx.left_on_unseen.add(letter)
+        self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
+
+
 class ExecutePush(MotionLeaf, register=False):
     """Push as planned, with the closed gripper.
 
@@ -585,7 +643,7 @@ class ExecutePush(MotionLeaf, register=False):
     def start(self) -> Motion:
         """Start the push."""
         plan: PushPlan = self.get_input(bb.PUSH_PLAN)
-        motion = self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+        motion = self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps, plan.tip_height_m)
         self.ctx.stats.pushes += 1
         self.ctx.emit("action", self.name, f"pushing {plan.pushed}", phase="start", plan=plan)
         return motion
@@ -616,6 +674,6 @@ def without_picked(scene: Scene, picked: list[str]) -> Scene:
 
 ACTIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
     cls.__name__: cls for cls in (Capture, Perceive, PlanScatter, ExecuteScatter,
-                                  PickNearestIsolated, PlanPush, PlanTiltedPush, ExecutePush,
-                                  MoveHome)
+                                  PickNearestIsolated, PlanPush, PlanTiltedPush,
+                                  PlanPushOffUnseen, ExecutePush, MoveHome)
 }

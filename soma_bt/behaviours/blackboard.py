@@ -8,7 +8,7 @@ The shipped trees wire every port to one of the keys below (at the root namespac
 | `frame` | `soma_bt.cell.frame.Frame` | Capture |
 | `scene` | `soma_bt.vision.scene.Scene` | Perceive |
 | `scatter_plan` | `soma_bt.planning.plans.ScatterPlan` | PlanScatter |
-| `push_plan` | `soma_bt.planning.plans.PushPlan` | PlanPush, PlanTiltedPush |
+| `push_plan` | `soma_bt.planning.plans.PushPlan` | PlanPush, PlanTiltedPush, PlanPushOffUnseen |
 | `picked` | `list[str]` (letters, in pick order) | PickNearestIsolated |
 """
 

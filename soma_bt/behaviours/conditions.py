@@ -273,7 +273,37 @@ class AnyTilted(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
+def remaining_on_unseen(scene: Scene, picked: list[str], left: set[str]) -> list[str]:
+    """Isolated pieces of the scene not yet picked that rest on something the camera does not
+    see (`Scene.resting_on_unseen`: a piece lies hidden beneath them, so they are not isolated
+    from it), but for those in `left` (the leaf pushing them off is done with them)."""
+    resting = set(scene.resting_on_unseen())
+    if not resting:
+        return []
+    return [k for k in remaining_isolated(scene, picked) if k in resting and k not in left]
+
+
+class AnyOnUnseen(SomaLeaf, register=False):
+    """Some isolated piece not yet picked rests on something the camera does not see (a piece
+    it hides), and the leaf pushing such pieces off is not done with it
+    (`TaskContext.left_on_unseen`).
+
+    Reads `scene`, `picked`. SUCCESS when there is one, else FAILURE.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for an isolated unpicked piece resting on an unseen one."""
+        left = remaining_on_unseen(self.get_input(bb.SCENE), self.picked_input(),
+                                   self.ctx.left_on_unseen)
+        self.feedback_message = (f"resting on unseen: {''.join(left)}" if left
+                                 else "none resting on unseen")
+        return Status.SUCCESS if left else Status.FAILURE
+
+
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
-    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyTilted,
-                                  AnyUncovered, NoneMissing, NoneGivenUp, TableClear)
+    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyOnUnseen,
+                                  AnyTilted, AnyUncovered, NoneMissing, NoneGivenUp, TableClear)
 }

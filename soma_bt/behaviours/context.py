@@ -120,7 +120,8 @@ class TaskContext:
 
     What the tilted-piece leaf keeps (`PlanTiltedPush`): `tilted_pushes`, per letter, how many
     pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
-    with (pushes used up, or none found): they are picked as they lie.
+    with (pushes used up, or none found): they are picked as they lie. Likewise for pieces
+    resting on something unseen (`PlanPushOffUnseen`): `unseen_pushes` and `left_on_unseen`.
     """
 
     cell: Cell
@@ -142,6 +143,8 @@ class TaskContext:
     last_cubes: dict[str, np.ndarray] = field(default_factory=dict)
     tilted_pushes: dict[str, int] = field(default_factory=dict)
     left_tilted: set[str] = field(default_factory=set)
+    unseen_pushes: dict[str, int] = field(default_factory=dict)
+    left_on_unseen: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.params is None:

@@ -1121,7 +1121,7 @@ class _Seen:
 
     letter: str
     points_m: np.ndarray                                        # (N, 3), thinned
-    others: dict[str, tuple[PerceivedPiece, cKDTree | None]]    # letter -> (pose, its points)
+    others: dict[str, tuple[PerceivedPiece | None, cKDTree | None]]  # letter -> (pose, points)
 
     @classmethod
     def of(cls, scene: Scene, letter: str) -> _Seen | None:
@@ -1142,7 +1142,7 @@ class _Seen:
         xy = self.points_m[:, :2] + (0.0 if shift_xy is None else np.asarray(shift_xy)[None])
         pose, tree = self.others[other]
         seen = math.inf if tree is None else float(tree.query(xy)[0].min())
-        return min(seen, _points_to_piece_xy(xy, pose))
+        return seen if pose is None else min(seen, _points_to_piece_xy(xy, pose))
 
     def nearest_m(self, shift_xy: np.ndarray | None = None) -> float:
         """Distance to the nearest other piece, this one moved by shift_xy (2,)."""
@@ -1198,6 +1198,40 @@ def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
     return None
 
 
+UNSEEN = "?"              # the partner of a push off something the camera does not see
+
+
+def plan_push_off_unseen(scene: Scene, letter: str, cfg: CellConfig, *,
+                         options: PushOptions | None = None) -> PushPlan | None:
+    """A push that slides a piece resting on something the camera does not see
+    (`Scene.resting_on_unseen`) off it, before it is picked: picked there it is not isolated
+    (pure_push seven-e at reality gap 0.2: T perched on its stem on A, which it hid from the
+    camera for seven looks; picked so, "unsafe pick: T 0.0 mm from A").
+
+    What it rests on lies under its cubes that nothing seen holds up (`Scene.unseen_support`):
+    the push (`_room_push`, on what the camera saw of the piece) slides it until its footprint
+    is the clearance from the spots under those cubes, with the fingertips `push_tip_height_m`
+    above the piece's lowest cube bottom instead of the table, so that the pads drive the piece
+    and pass over what it rests on, which its friction on the table keeps in place. The pair of
+    the plan is (letter, `UNSEEN`). None when the piece is not such a piece or has no such
+    push."""
+    opts = options or PushOptions()
+    support = scene.unseen_support().get(letter)
+    seen = _Seen.of(scene, letter)
+    sp = scene.piece(letter)
+    if support is None or seen is None or sp is None:
+        return None
+    size = sp.pose.cube_size_m
+    rotation = np.asarray(sp.pose.rotation, float)
+    grid = (np.stack(np.meshgrid(*[np.linspace(-0.5, 0.5, 5)] * 3), -1).reshape(-1, 3)
+            * size) @ rotation.T                         # a cube's volume, in the world frame
+    under = (support[:, None, :] + grid[None]).reshape(-1, 3)[:, :2]
+    seen.others[UNSEEN] = (None, cKDTree(under))
+    bottom_m = float(np.asarray(sp.pose.cube_centres_m)[:, 2].min()) - size / 2.0
+    raised = replace(opts, push_tip_height_m=max(bottom_m, 0.0) + opts.push_tip_height_m)
+    return _room_push(seen, UNSEEN, cfg.task.clearance_m, cfg, raised)
+
+
 def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellConfig,
                opts: PushOptions) -> PushPlan | None:
     """The shortest push sliding the piece `seen` until it is `target_m` from `away_from` (from
@@ -1216,7 +1250,7 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
     xy = pts[:, :2]
     centre = xy.mean(axis=0)                  # the push line: through the seen centroid
     floor = min(seen.nearest_m(), cfg.task.clearance_m) - _SEEN_TOL_M
-    others = [pose for pose, _ in seen.others.values()]
+    others = [pose for pose, _ in seen.others.values() if pose is not None]
     g = cfg.gripper_geometry()
     pad_t, pad_w, pad_z = g.pad_size_m
     bx, by, _ = g.body_size_m
@@ -1274,5 +1308,6 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
         if best is None or length < best[0] - 1e-9 or room > best[1] + 1e-9:
             partner = away_from if away_from is not None else min(seen.others,
                                                                   key=seen.distance_m)
-            best = (length, room, PushPlan((mover, partner), mover, start, end, opts.speed_mps))
+            best = (length, room, PushPlan((mover, partner), mover, start, end, opts.speed_mps,
+                                           tip_height_m=opts.push_tip_height_m))
     return None if best is None else best[2]

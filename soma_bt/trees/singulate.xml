@@ -41,6 +41,26 @@
     </ForceSuccess>
   </BehaviorTree>
 
+  <!-- Before picking: a piece resting on something the camera does not see (vision: a cube
+       of it is held up by nothing seen) hides a piece it touches, so it is not isolated. It is
+       pushed off, the pads passing over what it rests on, and looked at again, each piece at
+       most max_pushes times; then it is picked as it lies. Always SUCCESS. -->
+  <BehaviorTree ID="OffUnseen" frame="{frame}" scene="{scene}" picked="{picked}"
+                push_plan="{push_plan}">
+    <ForceSuccess name="PushWhileAnyOnUnseen">
+      <KeepRunningUntilFailure name="EachOnUnseen">
+        <Sequence name="PushOffUnseen">
+          <AnyOnUnseen scene="{scene}" picked="{picked}"/>
+          <PlanPushOffUnseen scene="{scene}" picked="{picked}" push_plan="{push_plan}"
+                             max_pushes="2"/>
+          <ExecutePush push_plan="{push_plan}"/>
+          <SubTree ID="PerceiveScene" name="PerceiveAfterPushOffUnseen" frame="{frame}"
+                   scene="{scene}"/>
+        </Sequence>
+      </KeepRunningUntilFailure>
+    </ForceSuccess>
+  </BehaviorTree>
+
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
        of its contact and look again; or, when a piece is still isolated (its pick failed),
        just look again; or, when a piece is out of view and one has been picked since the last
@@ -68,8 +88,9 @@
     </Fallback>
   </BehaviorTree>
 
-  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2); a tilted
-       piece is given room before the picks of a round.
+  <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2); a piece
+       resting on an unseen one is pushed off it, and a tilted piece given room, before the
+       picks of a round.
        Once every piece seems picked, one last look at the table: a grasp that slipped without
        the gripper noticing leaves its piece in view, that piece counts as not picked, and the
        rounds go on to pick it again. Done only when every piece is picked and that last look
@@ -85,6 +106,8 @@
             <AllPicked scene="{scene}" picked="{picked}"/>
           </Inverter>
           <NoneMissing name="NoneLost" picked="{picked}"/>
+          <SubTree ID="OffUnseen" name="OffUnseen" frame="{frame}" scene="{scene}"
+                   picked="{picked}" push_plan="{push_plan}"/>
           <SubTree ID="RoomForTilted" name="RoomForTilted" frame="{frame}" scene="{scene}"
                    picked="{picked}" push_plan="{push_plan}"/>
           <SubTree ID="PickAllIsolated" name="PickIsolated" scene="{scene}" picked="{picked}"/>

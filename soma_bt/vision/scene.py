@@ -180,8 +180,13 @@ class Scene:
     def resting_on_unseen(self) -> list[str]:
         """The perceived pieces that rest on something the camera does not see (see the
         module function `resting_on_unseen`): pieces are hidden beneath them."""
+        return sorted(self.unseen_support())
+
+    def unseen_support(self) -> dict[str, np.ndarray]:
+        """Those pieces, each with its cubes (K, 3) that nothing seen holds up (the module
+        function `unseen_support`): the hidden pieces lie under them."""
         size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
-        return resting_on_unseen({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
+        return unseen_support({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
 
     def to_json(self) -> dict:
         """JSON-ready summary: pieces with their pose (and, for a tilted piece, `tilted_fit`:
@@ -232,14 +237,21 @@ class Scene:
 
 def resting_on_unseen(cubes_m: Mapping[str, np.ndarray], size_m: float) -> list[str]:
     """Letters of the pieces (world cube centres (N, 3), table top z = 0) that rest on
-    something not among these cubes: a piece with a cube whose bottom is half a cube or more
-    above the table with none of these cubes right under it, unless the piece holds that cube
-    up by itself (its centre of mass is over one of its feet: the cubes on the table or right
-    on another piece's cube; a T on its stem holds its bar up). In a top view, pieces hidden
-    under others (the upper layers of the assembled 3x3x3 cube) show up so."""
+    something not among these cubes (`unseen_support`). In a top view, pieces hidden under
+    others (the upper layers of the assembled 3x3x3 cube) show up so."""
+    return sorted(unseen_support(cubes_m, size_m))
+
+
+def unseen_support(cubes_m: Mapping[str, np.ndarray], size_m: float) -> dict[str, np.ndarray]:
+    """The pieces (world cube centres (N, 3), table top z = 0) that rest on something not
+    among these cubes, each with its cubes (K, 3) that nothing seen holds up: a piece with a
+    cube whose bottom is half a cube or more above the table with none of these cubes right
+    under it, unless the piece holds that cube up by itself (its centre of mass is over one of
+    its feet: the cubes on the table or right on another piece's cube; a T on its stem holds
+    its bar up). Whatever the piece rests on lies under those cubes."""
     letters = sorted(cubes_m)
     if not letters or size_m <= 0.0:
-        return []
+        return {}
     arrays = {k: np.asarray(cubes_m[k], float).reshape(-1, 3) for k in letters}
 
     def right_under(c: np.ndarray, others: np.ndarray) -> np.ndarray:
@@ -248,21 +260,22 @@ def resting_on_unseen(cubes_m: Mapping[str, np.ndarray], size_m: float) -> list[
         return np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m),
                       axis=1)
 
-    held: list[str] = []
+    held: dict[str, np.ndarray] = {}
     for k in letters:
         c = arrays[k]
         others = [arrays[j] for j in letters if j != k]
         on_other = (right_under(c, np.vstack(others)) if others
                     else np.zeros(len(c), bool))
         raised = c[:, 2] >= size_m
-        if not np.any(raised & ~on_other & ~right_under(c, c)):
+        unheld = raised & ~on_other & ~right_under(c, c)
+        if not np.any(unheld):
             continue
         feet = c[~raised | on_other]
         com = c[:, :2].mean(axis=0)
         if len(feet) and np.any(np.all(np.abs(feet[:, :2] - com) <= 0.5 * size_m + 1e-4,
                                        axis=1)):
             continue                                     # holds itself up
-        held.append(k)
+        held[k] = c[unheld]
     return held
 
 
