@@ -507,7 +507,46 @@ class PlanPush(SomaLeaf, register=False):
         return Status.SUCCESS
 
 
-class PlanTiltedPush(SomaLeaf, register=False):
+class PushBeforePick(SomaLeaf, register=False):
+    """What the leaves that push an isolated piece before its pick share (`PlanTiltedPush`,
+    `PlanPushOffUnseen`): their ports, the `max_pushes` parameter (default 2), pieces taken
+    nearest the gripper first, the per-letter push counts, and the pieces they are done with,
+    left to be picked as they lie (with a "note" event saying why). Not a node itself."""
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+    PARAMETER_MINIMUMS = {"max_pushes": Minimum(0)}
+
+    def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.max_pushes = max(0, parameter(max_pushes, int))
+
+    def nearest_first(self, scene: Scene, letters: list[str]) -> list[str]:
+        """The letters by their piece's distance to the gripper, in the table plane."""
+        tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
+        return sorted(letters,
+                      key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
+
+    def counted(self, pushes: dict[str, int], letter: str) -> int:
+        """Count one more push of `letter` in `pushes`; returns its number."""
+        pushes[letter] = pushes.get(letter, 0) + 1
+        return pushes[letter]
+
+    def planned(self, plan: PushPlan, scene: Scene, message: str) -> Status:
+        """Write the plan, say and log it; SUCCESS."""
+        self._set_output(bb.PUSH_PLAN, plan)
+        self.feedback_message = message
+        self.ctx.emit("push_plan", self.name, message, plan=plan, scene=scene)
+        return Status.SUCCESS
+
+    def leave(self, left: set[str], letter: str, why: str) -> None:
+        """Be done with a piece (add it to `left`): it is picked as it lies."""
+        left.add(letter)
+        self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
+
+
+class PlanTiltedPush(PushBeforePick, register=False):
     """Plan a push that slides a tilted isolated piece (on cube edges, leaning) away from the
     others before it is picked (`planning.push.plan_tilted_push`): its pose, and so the grasp
     planned on it, can be a cube off, and fingers closing off-centre shove it that far.
@@ -522,57 +561,38 @@ class PlanTiltedPush(SomaLeaf, register=False):
     error, when no tilted piece is left to push (the tree then picks).
     """
 
-    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
-    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
-    PARAMETER_MINIMUMS = {"max_pushes": Minimum(0)}
-
-    def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
-                 **kwargs: Any) -> None:
-        super().__init__(name=name, ctx=ctx, **kwargs)
-        self.max_pushes = max(0, parameter(max_pushes, int))
-
     def update(self) -> Status:
         """Plan the push of the nearest tilted piece that needs and has one."""
         from soma_bt.behaviours.conditions import remaining_tilted
         from soma_bt.planning.push import plan_tilted_push, tilted_room_m, tilted_room_needed_m
 
         scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
-        tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
         room = tilted_room_needed_m(self.ctx.cfg)
-        tilted = remaining_tilted(scene, [], self.ctx.left_tilted)
-        tilted.sort(key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
-        for letter in tilted:
+        left = self.ctx.left_tilted
+        for letter in self.nearest_first(scene, remaining_tilted(scene, [], left)):
             with self.ctx.timed("planning"):
                 near = tilted_room_m(scene, letter)
                 if near >= room:             # room enough, for now: picked as it lies
                     continue
                 if self.ctx.tilted_pushes.get(letter, 0) >= self.max_pushes:
-                    self._leave(letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the "
-                                        f"nearest piece after {self.max_pushes} pushes")
+                    self.leave(left, letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the "
+                                             f"nearest piece after {self.max_pushes} pushes")
                     continue
                 plan = plan_tilted_push(scene, letter, self.ctx.cfg)
             if plan is None:
-                self._leave(letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the nearest "
-                                    "piece, and no push gives it more room")
+                self.leave(left, letter, f"{letter} is tilted, {near * 1e3:.0f} mm from the "
+                                         "nearest piece, and no push gives it more room")
                 continue
-            n = self.ctx.tilted_pushes[letter] = self.ctx.tilted_pushes.get(letter, 0) + 1
-            self._set_output(bb.PUSH_PLAN, plan)
+            n = self.counted(self.ctx.tilted_pushes, letter)
             what = (f"push tilted {letter} away from the others" if plan.pushed == letter else
                     f"push {plan.pushed} away from tilted {letter}")
-            self.feedback_message = (f"{what} ({letter} {near * 1e3:.0f} mm from the nearest; "
-                                     f"push {n} of {self.max_pushes})")
-            self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
-            return Status.SUCCESS
+            return self.planned(plan, scene, f"{what} ({letter} {near * 1e3:.0f} mm from the "
+                                             f"nearest; push {n} of {self.max_pushes})")
         self.feedback_message = "no tilted piece left to push"
         return Status.FAILURE
 
-    def _leave(self, letter: str, why: str) -> None:
-        """Leave a tilted piece to be picked as it lies."""
-        self.ctx.left_tilted.add(letter)
-        self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
 
-
-class PlanPushOffUnseen(SomaLeaf, register=False):
+class PlanPushOffUnseen(PushBeforePick, register=False):
     """Plan a push that slides an isolated piece resting on something the camera does not see
     (a piece it hides: `Scene.resting_on_unseen`) off it before it is picked
     (`planning.push.plan_push_off_unseen`): picked where it lies, it is not isolated from the
@@ -586,48 +606,29 @@ class PlanPushOffUnseen(SomaLeaf, register=False):
     error, when no such piece is left to push (the tree then picks).
     """
 
-    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
-    OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
-    PARAMETER_MINIMUMS = {"max_pushes": Minimum(0)}
-
-    def __init__(self, name: str, ctx: TaskContext, max_pushes: int = 2,
-                 **kwargs: Any) -> None:
-        super().__init__(name=name, ctx=ctx, **kwargs)
-        self.max_pushes = max(0, parameter(max_pushes, int))
-
     def update(self) -> Status:
         """Plan the push of the nearest piece resting on unseen that has one left."""
         from soma_bt.behaviours.conditions import remaining_on_unseen
         from soma_bt.planning.push import plan_push_off_unseen
 
         scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
-        tcp = np.asarray(self.ctx.cell.tcp_position(), float)[:2]
-        resting = remaining_on_unseen(scene, [], self.ctx.left_on_unseen)
-        resting.sort(key=lambda k: float(np.linalg.norm(scene.piece(k).centroid_m[:2] - tcp)))
-        for letter in resting:
+        left = self.ctx.left_on_unseen
+        for letter in self.nearest_first(scene, remaining_on_unseen(scene, [], left)):
             if self.ctx.unseen_pushes.get(letter, 0) >= self.max_pushes:
-                self._leave(letter, f"{letter} still rests on something unseen after "
-                                    f"{self.max_pushes} pushes")
+                self.leave(left, letter, f"{letter} still rests on something unseen after "
+                                         f"{self.max_pushes} pushes")
                 continue
             with self.ctx.timed("planning"):
                 plan = plan_push_off_unseen(scene, letter, self.ctx.cfg)
             if plan is None:
-                self._leave(letter, f"{letter} rests on something unseen and no push slides "
-                                    "it off")
+                self.leave(left, letter, f"{letter} rests on something unseen and no push "
+                                         "slides it off")
                 continue
-            n = self.ctx.unseen_pushes[letter] = self.ctx.unseen_pushes.get(letter, 0) + 1
-            self._set_output(bb.PUSH_PLAN, plan)
-            self.feedback_message = (f"push {letter} off what it rests on, unseen "
-                                     f"(push {n} of {self.max_pushes})")
-            self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
-            return Status.SUCCESS
+            n = self.counted(self.ctx.unseen_pushes, letter)
+            return self.planned(plan, scene, f"push {letter} off what it rests on, unseen "
+                                             f"(push {n} of {self.max_pushes})")
         self.feedback_message = "no piece resting on unseen left to push"
         return Status.FAILURE
-
-    def _leave(self, letter: str, why: str) -> None:
-        """Leave a piece resting on unseen to be picked as it lies."""
-        self.ctx.left_on_unseen.add(letter)
-        self.ctx.emit("note", self.name, f"{why}: picking it as it lies")
 
 
 class ExecutePush(MotionLeaf, register=False):
