@@ -441,6 +441,9 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
         scene = perceived(cell)
         assert [p.letter for p in scene.pieces] == ["T"] and scene.isolated == ["T"]
         assert scene.resting_on_unseen() == ["T"]
+        t = scene.piece("T")
+        up = replace(t, pose=replace(t.pose, cube_centres_m=t.pose.cube_centres_m + [0, 0, 0.06]))
+        assert plan_push_off_unseen(replace(scene, pieces=[up]), "T", CFG) is None  # 85 mm up
         plan = plan_push_off_unseen(scene, "T", CFG)
         assert plan is not None and plan.pushed == "T" and plan.pair == ("T", UNSEEN)
         assert plan.tip_height_m == pytest.approx(S + PushOptions().push_tip_height_m, abs=0.003)

@@ -73,7 +73,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.paths import MAX_PUSH_LENGTH_M, checked_push
+from soma_bt.cell.paths import MAX_PUSH_LENGTH_M, MAX_PUSH_TIP_HEIGHT_M, checked_push
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
@@ -1229,6 +1229,8 @@ def plan_push_off_unseen(scene: Scene, letter: str, cfg: CellConfig, *,
     seen.others[UNSEEN] = (None, cKDTree(under))
     bottom_m = float(np.asarray(sp.pose.cube_centres_m)[:, 2].min()) - size / 2.0
     raised = replace(opts, push_tip_height_m=max(bottom_m, 0.0) + opts.push_tip_height_m)
+    if raised.push_tip_height_m > MAX_PUSH_TIP_HEIGHT_M:
+        return None                          # higher than any push runs (push_route)
     return _room_push(seen, UNSEEN, cfg.task.clearance_m, cfg, raised)
 
 
