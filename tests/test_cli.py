@@ -3,7 +3,6 @@
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -66,15 +65,30 @@ def test_console_script_entry_point_runs():
 
 
 def test_ctrl_c_while_the_commands_load_is_an_interrupt_not_a_traceback():
-    # building the parser imports every command's module, about a second: a Ctrl-C then
-    # printed a KeyboardInterrupt traceback from inside an import and died by the signal
-    proc = subprocess.Popen([sys.executable, "-m", "soma_bt.cli", "formation", "list"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert "Traceback" not in err, err
-    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "interrupted", err
+    # building the parser imports every command's module: a Ctrl-C then printed a
+    # KeyboardInterrupt traceback from inside an import and died by the signal. The Ctrl-C
+    # comes as soon as the first of those modules is in (Python's import-time lines say so):
+    # after a fixed 0.3 s, a fast, warm machine had already listed the formations. An attempt
+    # where the command still finished first says nothing, and is made again.
+    interrupted = 0
+    for _ in range(5):
+        proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "soma_bt.cli",
+                                 "formation", "list"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        lines = []
+        for line in proc.stderr:
+            lines.append(line)
+            if line.rstrip().endswith("| soma_bt.demo"):      # build_parser's first import
+                break
+        proc.send_signal(signal.SIGINT)
+        _, rest = proc.communicate(timeout=60)
+        err = "".join(lines) + rest
+        if proc.returncode == 0:
+            continue                                          # done before the Ctrl-C
+        interrupted += 1
+        assert "Traceback" not in err, err
+        assert proc.returncode == 130 and err.strip().splitlines()[-1] == "interrupted", err
+    assert interrupted
 
 
 def test_output_piped_into_a_reader_that_stops_early_is_no_crash():
