@@ -69,12 +69,16 @@ def test_ctrl_c_while_the_commands_load_is_an_interrupt_not_a_traceback():
     # KeyboardInterrupt traceback from inside an import and died by the signal. The Ctrl-C
     # comes as soon as the first of those modules is in (Python's import-time lines say so):
     # after a fixed 0.3 s, a fast, warm machine had already listed the formations. An attempt
-    # where the command still finished first says nothing, and is made again.
+    # where the command still finished first says nothing, and is made again. The command
+    # starts with SIGINT at its default, as from a terminal: a `make test` started in the
+    # background of a shell script runs with SIGINT ignored, children inherit that, and this
+    # test then saw exit 0 in every try.
     interrupted = 0
     for _ in range(5):
         proc = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "soma_bt.cli",
                                  "formation", "list"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         lines = []
         for line in proc.stderr:
             lines.append(line)
