@@ -504,3 +504,67 @@ def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
         assert motion.run() is MotionStatus.SUCCEEDED, motion.error
     finally:
         cell.close()
+
+
+COLUMN = '''name = "column"
+layers = ["""
+VVTTT........
+V..T.........
+.............
+.......L..ZZ.
+...........ZZ
+""", """
+.............
+.............
+.............
+.......L.....
+.............
+""", """
+.............
+.............
+.............
+.......LL....
+.............
+"""]
+'''
+
+
+def test_a_clean_push_is_not_blamed_for_a_piece_that_settles_onto_another():
+    """The clean-push check compares the rollout with the virtual world it starts from: a
+    piece vision placed a little off (here L, a column standing on one cube, perceived tipped
+    15 degrees towards Z) falls onto Z while that world settles, before any push; the V-T
+    push must not be refused as one that drove L and Z together."""
+    cell = SimCell(CFG, parse_formation(COLUMN, "column"), seed=0)
+    try:
+        scene = perceived(cell)
+        tcp = cell.tcp_position()
+    finally:
+        cell.close()
+    assert [set(c) for c in scene.clusters] == [{"V", "T"}]
+    column = scene.piece("L").fitted_pose
+    cubes = column.cube_centres_m
+    pivot = np.array([cubes[:, 0].min() + S / 2, 0.0, 0.0])  # the base's edge facing Z
+    pivot[1] = cubes[cubes[:, 2].argmin(), 1]
+    c, s = np.cos(np.radians(15.0)), np.sin(np.radians(15.0))
+    tip = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # about +y: the top to +x
+    tipped = replace(column, origin_m=pivot + tip @ (np.asarray(column.origin_m) - pivot),
+                     rotation=tip @ np.asarray(column.rotation))
+    sp = scene.piece("L")
+    scene = replace(scene, pieces=[replace(p, pose=tipped, tilted_pose=None) if p is sp else p
+                                   for p in scene.pieces])
+
+    pieces = perceived_pieces(scene)
+    vw = VirtualWorld.from_pieces(pieces, CFG, nominal_params(CFG), tcp)
+    try:
+        settled = {pc.letter: pc for pc in vw.start_pieces}
+    finally:
+        vw.close()
+    by_letter = {pc.letter: pc for pc in pieces}
+    assert piece_distance(by_letter["L"].geometry(), by_letter["Z"].geometry()) > (
+        CFG.task.clearance_m)
+    assert piece_distance(settled["L"].geometry(), settled["Z"].geometry()) < 0.005
+
+    decision = PushDecision()
+    plan = plan_push(scene, CFG, tcp, decision=decision)
+    assert plan is not None and decision.kind == "clean", decision
+    assert set(plan.pair) == {"V", "T"}

@@ -999,7 +999,12 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
     from 17.7 mm left the pair 14.3 mm apart.)"""
     envelope = SafetyEnvelope.from_config(cfg)
     isolated_m = cfg.task.clearance_m + opts.robust_margin_m
-    before = _Table(pieces, cfg).base
+    # The rollouts start from the virtual world's settled poses, not the perceived ones: a
+    # piece vision placed a little off comes to rest before the push, and the push must not
+    # be blamed for that.
+    start = {pc.letter: pc for pc in vw.start_pieces}
+    letters = [pc.letter for pc in pieces if pc.letter in start]
+    before = _Table([start[k] for k in letters], cfg).base
     u = np.asarray(plan.end_m, float) - np.asarray(plan.start_m, float)
     u[2] = 0.0
     u /= max(float(np.linalg.norm(u)), 1e-12)
@@ -1022,9 +1027,10 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
             continue
         if piece_distance(after[a].geometry(), after[b].geometry()) < isolated_m:
             continue
-        table = _Table([after[pc.letter] for pc in pieces if pc.letter in after], cfg).base
-        if table.shape == before.shape and np.any((table < cfg.task.clearance_m)
-                                                  & (table < before - 1e-3)):
+        if any(k not in after for k in letters):
+            continue
+        table = _Table([after[k] for k in letters], cfg).base
+        if np.any((table < cfg.task.clearance_m) & (table < before - 1e-3)):
             continue                                     # drove two pieces together
         return replace(plan, end_m=end)
     return None
