@@ -20,6 +20,7 @@ from soma_bt.cell.sim.urdf import (
     FINGER_LINKS,
     write_urdf,
 )
+from soma_bt.physics.impulse import effective_mass
 from soma_bt.robot import ur5
 from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.robot.ur5 import UR5, UR5Params
@@ -290,13 +291,9 @@ class SimRobot:
         return np.vstack([np.asarray(lin), np.asarray(ang)])[:, :6]
 
     def effective_mass(self, direction_world: np.ndarray, q: np.ndarray | None = None) -> float:
-        """Apparent mass (kg) of the arm at the TCP along a world direction:
-        1 / (n^T J_v M^-1 J_v^T n)."""
-        n = np.asarray(direction_world, float)
-        n = n / np.linalg.norm(n)
-        jv = self.tcp_jacobian(q)[:3]
-        inv_lambda = jv @ np.linalg.solve(self.mass_matrix(q), jv.T)
-        return float(1.0 / (n @ inv_lambda @ n))
+        """Apparent mass (kg) of the arm at the TCP along a world direction (the paper's eq (6)
+        manipulator term, `physics.impulse.effective_mass`, with this arm's J and M)."""
+        return effective_mass(self.tcp_jacobian(q), self.mass_matrix(q), direction_world)
 
     # --- kinematics helpers (numpy model, base <-> world) ---------------------------------
     def world_to_base(self, t_world: np.ndarray) -> np.ndarray:
