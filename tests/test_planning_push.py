@@ -463,6 +463,41 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
         cell.close()
 
 
+def test_the_virtual_world_pushes_at_the_height_asked():
+    # T lies on V, one cube up. Rolled out with the fingertips over V (3 mm above V's top),
+    # the push drives T alone; at the usual 3 mm it drives V, which carries T along. A height
+    # no backend would run is refused, as the cell refuses it.
+    from soma_bt.planning.virtual_world import PerceivedPiece
+    from soma_bt.transforms import rot_z
+
+    pitch = S + 0.0005
+    x, y = -0.05, 0.43
+    v = PerceivedPiece("V", np.array([x + pitch, y, S / 2]), rot_z(np.pi / 2), S,
+                       pitch_m=pitch)
+    t = PerceivedPiece("T", np.array([x, y, 1.5 * S + 0.0005]), np.eye(3), S, pitch_m=pitch)
+    vw = VirtualWorld.from_pieces([v, t], CFG, nominal_params(CFG), np.array([0.0, 0.3, 0.4]))
+    try:
+        start = {pc.letter: pc for pc in vw.start_pieces}
+        t_cubes = start["T"].cubes_m
+        centre = t_cubes.mean(axis=0)
+        tip_above_tcp = CFG.gripper_geometry().tcp_above_tip_m
+        moved = {}
+        for tip in (PushOptions().push_tip_height_m, S + 0.003):
+            a = np.array([centre[0], t_cubes[:, 1].min() - S / 2 - 0.015, tip + tip_above_tcp])
+            b = a + np.array([0.0, 0.09, 0.0])
+            r = vw.rollout_push(Push("T", a, b, 0.08, tip))
+            assert r.ok and not r.lost, r.error
+            after = {pc.letter: pc for pc in r.pieces}
+            moved[tip] = {k: float(np.linalg.norm(after[k].centroid_m[:2]
+                                                  - start[k].centroid_m[:2])) for k in "TV"}
+        low, high = moved[PushOptions().push_tip_height_m], moved[S + 0.003]
+        assert low["V"] > 0.03 and high["V"] < 0.01 and high["T"] > 0.03, moved
+        refused = vw.rollout_push(Push("T", a, b, 0.08, 0.12))
+        assert not refused.ok and "push_height" in refused.error
+    finally:
+        vw.close()
+
+
 def test_a_boxed_in_tilted_piece_gets_room_by_pushing_its_neighbour():
     # the arch in the workspace's corner, L 31 mm from it along the near edge and Z 43 mm
     # beyond it: V has no push of its own, so L is slid away from it and V is left alone.

@@ -498,6 +498,15 @@ def strike_route(envelope: SafetyEnvelope, here_world: np.ndarray, contact_m: np
     return path, rot, legs
 
 
+def check_push_height(tip_height_m: float) -> None:
+    """Refuses (SafetyError "push_height") fingertips outside [PUSH_HEIGHT_M,
+    MAX_PUSH_TIP_HEIGHT_M] above the table: lower would drag the pads on it, higher is no push
+    any piece needs."""
+    if not PUSH_HEIGHT_M - 1e-9 <= tip_height_m <= MAX_PUSH_TIP_HEIGHT_M:
+        raise SafetyError("push_height", f"push: fingertips {tip_height_m} m above the table, "
+                                         f"outside [{PUSH_HEIGHT_M}, {MAX_PUSH_TIP_HEIGHT_M}] m")
+
+
 def push_route(envelope: SafetyEnvelope, here_world: np.ndarray, start_m: np.ndarray,
                end_m: np.ndarray, speed_mps: float, geometry: GripperGeometry,
                tip_height_m: float = PUSH_HEIGHT_M) -> tuple[np.ndarray, np.ndarray, list[Leg]]:
@@ -507,9 +516,7 @@ def push_route(envelope: SafetyEnvelope, here_world: np.ndarray, start_m: np.nda
     no length, or with the fingertips outside [PUSH_HEIGHT_M, MAX_PUSH_TIP_HEIGHT_M], is
     refused too. Raises SafetyError when refused."""
     _, start, end, _ = checked_push(envelope, start_m, end_m, speed_mps)
-    if not PUSH_HEIGHT_M - 1e-9 <= tip_height_m <= MAX_PUSH_TIP_HEIGHT_M:
-        raise SafetyError("push_height", f"push: fingertips {tip_height_m} m above the table, "
-                                         f"outside [{PUSH_HEIGHT_M}, {MAX_PUSH_TIP_HEIGHT_M}] m")
+    check_push_height(tip_height_m)
     a, b = push_tcp_points(start, end, geometry, tip_height_m)
     if np.linalg.norm(b - a) < 1e-6:
         raise SafetyError("push_length", "push: start and end coincide")

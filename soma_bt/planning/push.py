@@ -1017,7 +1017,8 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
             checked_push(envelope, plan.start_m, end, plan.speed_mps)
         except SafetyError:
             break
-        r = vw.rollout_push(Push(plan.pushed, plan.start_m, end, plan.speed_mps))
+        r = vw.rollout_push(Push(plan.pushed, plan.start_m, end, plan.speed_mps,
+                                 plan.tip_height_m))
         decision.rollouts += 1
         if not r.ok or r.lost:
             continue

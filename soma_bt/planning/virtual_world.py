@@ -56,6 +56,7 @@ from soma_bt.cell.paths import (
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
     StrikePath,
+    check_push_height,
     checked_push,
     checked_strike,
     nearest_symmetric_yaw,
@@ -373,13 +374,15 @@ class RolloutResult:
 
 @dataclass(frozen=True)
 class Push:
-    """A closed-gripper push: the TCP moves from `start_m` to `end_m` (3,) at push height at
-    `speed_mps`; `pushed` is the piece it should drive first."""
+    """A closed-gripper push: the TCP moves from `start_m` to `end_m` (3,) with the fingertips
+    `tip_height_m` above the table at `speed_mps`; `pushed` is the piece it should drive
+    first."""
 
     pushed: str
     start_m: np.ndarray
     end_m: np.ndarray
     speed_mps: float
+    tip_height_m: float = PUSH_HEIGHT_M
 
 
 @dataclass
@@ -580,12 +583,13 @@ class VirtualWorld:
         try:
             _, start, end, _ = checked_push(SafetyEnvelope.from_config(self.cfg), push.start_m,
                                             push.end_m, push.speed_mps)
+            check_push_height(push.tip_height_m)
         except SafetyError as exc:
             return refused(str(exc))
         d = end[:2] - start[:2]
         if float(np.linalg.norm(d)) < 1e-6:
             return refused("push: start and end coincide")
-        tcp_z = PUSH_HEIGHT_M + robot.gripper.tcp_above_tip_m
+        tcp_z = push.tip_height_m + robot.gripper.tcp_above_tip_m
         tool = robot.fk_tcp_world(self.home_q)
         yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), tool)
         above = np.array([start[0], start[1], tcp_z + PUSH_APPROACH_M])
@@ -594,8 +598,8 @@ class VirtualWorld:
             return refused(f"push: start {np.round(above, 4).tolist()} is unreachable")
         robot.reset_joints(q, opening_m=0.0)
         transit = replace(motion.DEFAULT_TRANSIT, z_m=tcp_z + PUSH_APPROACH_M)
-        m = motion.push(world, robot, start, end, push.speed_mps, PUSH_ACCEL_MPS2, PUSH_HEIGHT_M,
-                        transit)
+        m = motion.push(world, robot, start, end, push.speed_mps, PUSH_ACCEL_MPS2,
+                        push.tip_height_m, transit)
         m.run(timeout_s=30.0)
         if m.error:
             return refused(m.error)
