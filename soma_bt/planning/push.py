@@ -73,7 +73,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from soma_bt.cell.config import CellConfig
-from soma_bt.cell.paths import MAX_PUSH_LENGTH_M, MAX_PUSH_TIP_HEIGHT_M, checked_push
+from soma_bt.cell.paths import (
+    MAX_PUSH_LENGTH_M,
+    MAX_PUSH_TIP_HEIGHT_M,
+    PUSH_HEIGHT_M,
+    checked_push,
+)
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
@@ -109,7 +114,7 @@ class PushOptions:
 
     margin_m: float = 0.012          # the pair ends at least clearance + margin apart
     speed_mps: float = 0.08
-    push_tip_height_m: float = 0.003  # fingertips above the table while pushing
+    push_tip_height_m: float = PUSH_HEIGHT_M  # fingertips above the table while pushing
     gap_m: float = 0.006             # leading pad face to the pushed piece at the start
     sweep_margin_m: float = 0.003    # the swept gripper keeps this far from other pieces
     max_length_m: float = MAX_PUSH_LENGTH_M
