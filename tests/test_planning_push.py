@@ -83,6 +83,22 @@ def test_push_separates_a_two_piece_contact(name):
         cell.close()
 
 
+def test_a_push_planned_at_another_height_is_run_at_that_height():
+    # The plan carries the height it was planned at, which is the height the cell and the
+    # virtual world push at (they take it from tip_height_m, not from the TCP's z).
+    cell = SimCell(CFG, parse_formation(PAIRS["seam"], "seam"), seed=0)
+    try:
+        scene = perceived(cell)
+        tcp = cell.tcp_position()
+    finally:
+        cell.close()
+    for check in (True, False):
+        opts = PushOptions(push_tip_height_m=0.006, check_clean=check)
+        plan = plan_push(scene, CFG, tcp, options=opts)
+        assert plan is not None and plan.tip_height_m == pytest.approx(0.006)
+        assert plan.start_m[2] == pytest.approx(0.006 + CFG.gripper_geometry().tcp_above_tip_m)
+
+
 def test_push_path_sweeps_no_other_piece_and_uses_the_nearest_contact():
     # Two contacts: V-L near the robot (low y), and T-Z far; a third piece A right behind L.
     cell = cell_with(CFG, [
@@ -461,6 +477,31 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
         assert plan_push_off_unseen(after, "T", CFG) is None
     finally:
         cell.close()
+
+
+def test_a_piece_pushed_off_a_hidden_one_is_not_driven_into_a_seen_neighbour():
+    # T lies on a hidden V, and Z lies 40 mm south of T. Sliding T south is as short a way off
+    # V as any (about 75 mm), but it would drive T into Z: the push goes another way.
+    cell = SimCell(CFG, None, seed=0)
+    try:
+        x, y = -0.05, 0.43
+        cell.world.add_piece("V", np.array([x + S + 0.0005, y, S / 2]), yaw_quat(np.pi / 2))
+        cell.world.add_piece("T", np.array([x, y, 1.5 * S + 0.0005]), yaw_quat(0.0))
+        cell.world.add_piece("Z", np.array([x, y - 2 * S - 0.040, S / 2]), yaw_quat(0.0))
+        cell.world.settle(1.0)
+        scene = perceived(cell)
+    finally:
+        cell.close()
+    assert sorted(p.letter for p in scene.pieces) == ["T", "Z"]
+    assert scene.resting_on_unseen() == ["T"]
+    plan = plan_push_off_unseen(scene, "T", CFG)
+    assert plan is not None and plan.pushed == "T"
+    shift = (plan.end_m - plan.start_m)[:2]
+    t_xy = np.asarray(scene.piece("T").footprint.points_m)[:, :2]
+    z_xy = np.asarray(scene.piece("Z").footprint.points_m)[:, :2]
+    for f in np.linspace(0.0, 1.0, 11):               # on the way and where it ends
+        gaps = np.linalg.norm((t_xy + f * shift)[:, None] - z_xy[None], axis=-1)
+        assert gaps.min() > CFG.task.clearance_m - 0.003, (f, shift)
 
 
 def test_the_virtual_world_pushes_at_the_height_asked():

@@ -874,7 +874,7 @@ def _diverse(cands: list[FallbackCandidate], min_turn_deg: float = 20.0) -> list
 
 def _push_of(cand: FallbackCandidate, opts: PushOptions) -> Push:
     """The candidate as the virtual world's push."""
-    return Push(cand.pushed, cand.start_m, cand.end_m, opts.speed_mps)
+    return Push(cand.pushed, cand.start_m, cand.end_m, opts.speed_mps, opts.push_tip_height_m)
 
 
 def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate],
@@ -1068,7 +1068,7 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
                 continue
             best = min(cands, key=lambda c: (c.rank, c.offset_m, c.length_m))
             plan = PushPlan(tuple(contact.pair), best.pushed, best.start_m, best.end_m,
-                            opts.speed_mps)
+                            opts.speed_mps, tip_height_m=opts.push_tip_height_m)
             if not opts.check_clean:
                 decision.kind, decision.total_s = "clean", time.perf_counter() - start
                 plan.planning_time_s = decision.total_s
@@ -1097,7 +1097,8 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
         return unchecked
     decision.kind, decision.chosen = "fallback", chosen
     return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,
-                    chosen.end_m, opts.speed_mps, decision.total_s)
+                    chosen.end_m, opts.speed_mps, decision.total_s,
+                    tip_height_m=opts.push_tip_height_m)
 
 
 # ----------------------------------------------------------------------------------------
@@ -1156,9 +1157,12 @@ class _Seen:
         seen = math.inf if tree is None else float(tree.query(xy)[0].min())
         return seen if pose is None else min(seen, _points_to_piece_xy(xy, pose))
 
-    def nearest_m(self, shift_xy: np.ndarray | None = None) -> float:
-        """Distance to the nearest other piece, this one moved by shift_xy (2,)."""
-        return min((self.distance_m(k, shift_xy) for k in self.others), default=math.inf)
+    def nearest_m(self, shift_xy: np.ndarray | None = None, *,
+                  besides: str | None = None) -> float:
+        """Distance to the nearest other piece (but `besides`), this one moved by shift_xy
+        (2,)."""
+        return min((self.distance_m(k, shift_xy) for k in self.others if k != besides),
+                   default=math.inf)
 
 
 def tilted_room_needed_m(cfg: CellConfig, options: PushOptions | None = None) -> float:
@@ -1263,7 +1267,10 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
     pts = seen.points_m
     xy = pts[:, :2]
     centre = xy.mean(axis=0)                  # the push line: through the seen centroid
-    floor = min(seen.nearest_m(), cfg.task.clearance_m) - _SEEN_TOL_M
+    # The piece pushed away from (`away_from`, the unseen support included) is not a
+    # neighbour to keep: counted, it would set the floor at ~0 and let the push drive the
+    # piece into any other.
+    floor = min(seen.nearest_m(besides=away_from), cfg.task.clearance_m) - _SEEN_TOL_M
     others = [pose for pose, _ in seen.others.values() if pose is not None]
     g = cfg.gripper_geometry()
     pad_t, pad_w, pad_z = g.pad_size_m
@@ -1303,7 +1310,7 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
             moved = xy + s * u
             if np.any(moved < lo) or np.any(moved > hi):
                 break
-            nearest = seen.nearest_m(s * u)
+            nearest = seen.nearest_m(s * u, besides=away_from)
             if nearest < floor:
                 break                            # driven towards a neighbour
             d = nearest if away_from is None else seen.distance_m(away_from, s * u)
