@@ -658,9 +658,15 @@ def _finish(root: py_trees.behaviour.Behaviour | None, cell: Cell | None,
     the run went on: `output_problems` checked it before anything moved), why; the reason
     also ends the recording's text log."""
     record.status = status.value
+    # Two stops, each on its own: a leaf whose cancel raises must not keep the robot from
+    # being stopped. A leaf can be running under a root that is not (an exception or signal
+    # on the first tick), so any running node preempts the tree.
     try:
-        if root is not None and root.status == Status.RUNNING:
+        if root is not None and any(b.status == Status.RUNNING for b in root.iterate()):
             root.stop(Status.INVALID)   # preempt: running motions are cancelled safely
+    except Exception as exc:  # noqa: BLE001 - keep going: the robot must stop, the summary
+        record.error = record.error or f"stopping: {type(exc).__name__}: {exc}"
+    try:
         if cell is not None:
             cell.stop()
     except Exception as exc:  # noqa: BLE001 - keep going: the summary must be written

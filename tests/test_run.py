@@ -97,6 +97,26 @@ def test_keyboard_interrupt_stops_safely_and_writes_the_summary(monkeypatch, tmp
     assert "stop" in cell.calls and cell.closed
 
 
+def test_a_cancel_that_raises_does_not_keep_the_robot_from_being_stopped(monkeypatch,
+                                                                         tmp_path) -> None:
+    # Stopped (--max-ticks) while a motion runs, the tree is preempted and that motion's
+    # cancel raises: the cell is still stopped and closed, and the summary keeps the first
+    # error.
+    from test_behaviours_fakes import FakeMotion
+
+    cell = FakeCell(THREE_CLUSTERED, polls=50)
+    cancels: list[str] = []
+
+    def cancel(motion: FakeMotion) -> None:
+        cancels.append(motion.kind)
+        raise RuntimeError("the controller did not answer")
+    monkeypatch.setattr(FakeMotion, "cancel", cancel)
+    result = fake_run(monkeypatch, tmp_path, cell, max_ticks=5)
+    assert len(cancels) == 1
+    assert "stop" in cell.calls and cell.closed
+    assert result.exit_code == 1 and "max-ticks" in summary_of(result)["error"]
+
+
 def signal_on_first_push(monkeypatch, cell: FakeCell, signum: int) -> list[int]:
     """The cell's first push sends `signum` to this process first; returns the signals sent."""
     original = cell.push
