@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 
 import numpy as np
 import pytest
@@ -397,6 +398,23 @@ def test_cancel_stops_the_arm_on_the_way(rig, cell):
     assert float(state["stop_accel"]) >= cell.envelope.max_strike_accel_mps2
     far = cell.tcp_position()
     assert np.linalg.norm(far[:2] - [0.1, 0.4]) > 0.02
+
+
+def test_a_cancelled_motion_ends_with_the_arm_at_rest(rig, cell):
+    # stopL returns while the arm still brakes; the next motion is planned and checked from
+    # where the arm is, so cancel returns once it reports no motion.
+    assert cell.move_to_scan().run(30) is MotionStatus.SUCCEEDED
+    m = cell.push(np.array([0.1, 0.4, 0.018]), np.array([0.15, 0.4, 0.018]), 0.05)
+    steps = []
+    for _ in range(15):                      # on its way down from the scan pose, at speed
+        m.poll()
+        steps.append(m.step)
+    assert m.status is MotionStatus.RUNNING, steps
+    m.cancel()
+    assert m.status is MotionStatus.FAILED and cell.fault is None
+    here = cell.tcp_position()
+    time.sleep(0.3)
+    assert np.linalg.norm(cell.tcp_position() - here) < 1e-4
 
 
 def test_ur_config_problems():

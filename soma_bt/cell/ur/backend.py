@@ -132,6 +132,10 @@ def check_ur_config(cfg: CellConfig) -> None:
         raise CellConfigError(problems)
 
 
+DASHBOARD_STOP_WAIT_S = 1.6     # `close` waits this long for a dashboard stop in flight (its
+                                # connect and two reads at 0.5 s each)
+
+
 def dashboard_stop(host: str, port: int = DASHBOARD_PORT, timeout_s: float = 0.5) -> str | None:
     """Send `stop` to the dashboard server; its answer, or None when it cannot."""
     try:
@@ -244,10 +248,11 @@ class UrMotion:
         return self.plan.steps[self._index].label
 
     def cancel(self) -> None:
-        """Stop the arm (stopL) and end FAILED."""
+        """Stop the arm (stopL), wait until it is at rest, and end FAILED."""
         if self.status is not MotionStatus.RUNNING:
             return
         self._cell._stop_arm()
+        self._cell._wait_at_rest()
         self.status = MotionStatus.FAILED
         self.error = self.error or "cancelled"
         self._cell._finished(self)
@@ -497,6 +502,27 @@ class UrCell:
                 return
         self._dashboard_stop()
 
+    def _wait_at_rest(self) -> None:
+        """After a stop: wait, at most the command timeout, until the arm reports no motion,
+        so that the next motion is planned and checked from where it came to rest (stopL
+        returns while the arm still brakes). Still moving then is a fault."""
+        if not self.link.alive or self.fault is not None:
+            return
+        deadline = time.monotonic() + self._command_timeout_s()
+        last: float | None = None
+        while True:
+            last = self._pace(last)
+            try:
+                snap = self._checked_state()
+            except CellFault:
+                return                                  # recorded; no motion starts now
+            if not snap.moving:
+                return
+            if last > deadline:
+                self._set_fault(f"stop: the arm still moves {self._command_timeout_s():g} s "
+                                "after the stop")
+                return
+
     def _record(self, snap: RobotSnapshot, last_controller_s: float | None) -> None:
         """Count the controller time since the last poll as robot time; sample the TCP."""
         if last_controller_s is not None:
@@ -678,14 +704,19 @@ class UrCell:
         self._stop_arm()
 
     def close(self) -> None:
-        """Stop the arm and the control script, release gripper, camera and link."""
+        """Stop the arm and the control script, release gripper, camera and link (after the
+        dashboard stop, when one was sent, has had its time: the process may exit next)."""
         try:
             self.gripper.close()
         finally:
             try:
                 self.camera.close()
             finally:
-                self.link.close()
+                try:
+                    self.link.close()
+                finally:
+                    if self._stopper is not None:
+                        self._stopper.join(timeout=DASHBOARD_STOP_WAIT_S)
 
     def _new(self, plan: _Plan) -> UrMotion:
         """The motion of `plan`, remembered as the one running (`check_idle`)."""
