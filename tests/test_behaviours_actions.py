@@ -158,6 +158,33 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
     assert "scatter_plan" in events and "scatter_done" in events
 
 
+@pytest.mark.parametrize("leaf, kind", [(ExecuteScatter, "strike"), (ExecutePush, "push")])
+def test_a_motion_the_cell_refuses_is_not_counted(leaf, kind) -> None:
+    # The real cell refuses a strike while the pendant's slider is below 100 % (and any
+    # backend a pose out of reach) by a motion that fails at its first poll, nothing sent:
+    # no scatter or push happened, so none is counted and no "start" is reported.
+    why = f"{kind}: the teach pendant's speed slider is at 90 %"
+    cell = FakeCell(THREE_CLUSTERED, refuse={kind: why})
+    events: list[tuple[str, str]] = []
+    ctx = TaskContext(cell, sinks=[SimpleNamespace(
+        on_event=lambda e: events.append((e.kind, e.message)))])
+    put("plan", ScatterPlan("V", np.array([0.0, 0.45, 0.03]), np.array([1.0, 0, 0]), 0.8, 0.0))
+    put("push", PushPlan(("V", "L"), "V", np.array([0.0, 0.40, 0.018]),
+                         np.array([0.0, 0.45, 0.018]), 0.08))
+    node = wired(leaf, ctx, **({"scatter_plan": "plan"} if kind == "strike"
+                               else {"push_plan": "push"}))
+    node.tick_once()
+    assert node.status == Status.FAILURE and why in ctx.errors[-1]
+    assert (ctx.stats.scatters, ctx.stats.pushes) == (0, 0)
+    assert not [m for k, m in events if k == "action"], events
+    cell.refuse = {}                                  # the same leaf, not refused: counted
+    node.tick_once()
+    while node.status == Status.RUNNING:
+        node.tick_once()
+    assert node.status == Status.SUCCESS
+    assert (ctx.stats.scatters, ctx.stats.pushes) == ((1, 0) if kind == "strike" else (0, 1))
+
+
 @pytest.mark.parametrize("contact_mps, note", [(0.78, False), (0.60, True)])
 def test_a_strike_says_how_fast_it_crossed_the_contact(contact_mps, note) -> None:
     """The strike's speed at the contact is what the scatter was planned on; a real arm under

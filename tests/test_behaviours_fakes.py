@@ -105,9 +105,12 @@ class FakeMotion:
     "<kind>: approach", the rest in "<kind>: work"."""
 
     def __init__(self, cell: FakeCell, kind: str, polls: int, effect=None,
-                 fail: str | None = None, target: np.ndarray | None = None) -> None:
+                 fail: str | None = None, target: np.ndarray | None = None,
+                 refuse: str | None = None) -> None:
         self.cell, self.kind, self.left, self.effect, self.fail = cell, kind, polls, effect, fail
         self.target = target
+        self.refuse = refuse                # FAILED at the first poll, nothing moved
+        self.refused = False
         self.error: str | None = None
         self.result: dict = {}
         self.status = MotionStatus.RUNNING
@@ -121,6 +124,9 @@ class FakeMotion:
 
     def poll(self) -> MotionStatus:
         if self.status is not MotionStatus.RUNNING:
+            return self.status
+        if self.refuse is not None:
+            self.status, self.error, self.refused = MotionStatus.FAILED, self.refuse, True
             return self.status
         if self.cell.interrupt_on == self.kind:
             raise KeyboardInterrupt
@@ -149,7 +155,8 @@ class FakeCell:
     backend = "fake"
 
     def __init__(self, positions: dict[str, tuple[float, ...]], polls: int = 3,
-                 fail: dict[str, str] | None = None, tilted: set[str] | None = None) -> None:
+                 fail: dict[str, str] | None = None, tilted: set[str] | None = None,
+                 refuse: dict[str, str] | None = None) -> None:
         self.config = CellConfig()
         self.envelope = SafetyEnvelope.from_config(self.config)
         self.positions = {k: np.array([*p[:2], p[2] if len(p) > 2 else CUBE_M / 2])
@@ -157,6 +164,7 @@ class FakeCell:
         self.held_at: dict[str, np.ndarray] = {}   # letter -> where it was when grasped
         self.polls = polls
         self.fail = fail or {}
+        self.refuse = refuse or {}           # kind -> why the backend refuses such a motion
         self.robot_time = 0.0
         self.tilted = set(tilted or ())      # pieces standing on edges (a push does not fix it)
         self.tcp = np.array(self.config.scan.tcp_position_m, float)
@@ -182,7 +190,8 @@ class FakeCell:
 
     def _motion(self, kind: str, effect=None, target=None) -> FakeMotion:
         self.calls.append(kind)
-        return FakeMotion(self, kind, self.polls, effect, self.fail.get(kind), target)
+        return FakeMotion(self, kind, self.polls, effect, self.fail.get(kind), target,
+                          self.refuse.get(kind))
 
     def move_to_scan(self) -> FakeMotion:
         return self._motion("scan", target=self.config.scan.tcp_position_m)

@@ -87,10 +87,11 @@ def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
     sim, dry = SimCell(cfg, load_formation("three-a"), seed=0), DryRunCell(cfg)
     far = (np.array([0.45, 0.72, 0.01]), np.array([0.52, 0.72, 0.01]))   # in the box
     try:
-        assert sim.push(*far, 0.08).run() is MotionStatus.FAILED
+        assert sim.push(*far, 0.08).run() is MotionStatus.FAILED  # (found on its way there)
         t0, tcp0 = dry.robot_time_s, dry.tcp_position()
         motion = dry.push(*far, 0.08)
         assert motion.poll() is MotionStatus.FAILED and "is unreachable" in motion.error
+        assert motion.refused
         assert dry.robot_time_s == t0 and np.allclose(dry.tcp_position(), tcp0)
         assert any(line.endswith("is unreachable") and "refused: push" in line
                    for line in dry.log)
@@ -99,6 +100,7 @@ def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
             pick = cell.pick("V", low, 0.0, 0.05)
             status = pick.run() if cell is sim else pick.poll()
             assert status is MotionStatus.FAILED and "into the table" in pick.error
+            assert pick.refused
             strike = cell.strike(low, np.array([1.0, 0.0, 0.0]), 0.5)
             status = strike.run() if cell is sim else strike.poll()
             assert status is MotionStatus.FAILED and "into the table" in strike.error
@@ -106,9 +108,10 @@ def test_dry_run_refuses_what_the_simulated_arm_cannot_do() -> None:
             fast = cell.strike(np.array([0.0, 0.30, 0.03]), np.array([1.0, 0.0, 0.0]), 1.4)
             status = fast.run() if cell is sim else fast.poll()
             assert status is MotionStatus.FAILED and "of its speed limit" in fast.error
+            assert fast.refused
         # the refused pick holds nothing: the next pick is planned, not refused as "holding"
         ok = dry.pick("V", np.array([0.0, 0.45, 0.02]), 0.0, 0.05)
-        assert ok.poll() is MotionStatus.SUCCEEDED
+        assert ok.poll() is MotionStatus.SUCCEEDED and not ok.refused
     finally:
         sim.close()
         dry.close()

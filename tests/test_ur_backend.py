@@ -345,6 +345,7 @@ def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
         cell.pick("V", np.array([0.0, 2.0, 0.02]), 0.0, 0.05)
     unreachable = cell.strike(np.array([0.0, 0.42, 0.01]), np.array([1.0, 0.0, 0.0]), 0.5)
     assert unreachable.poll() is MotionStatus.FAILED and "into the table" in unreachable.error
+    assert unreachable.refused
     # across the front of the base at 1.4 m/s (inside the strike cap) the base joint would
     # need about 150 % of its speed: refused, as the simulated arm refuses it
     too_fast = cell.strike(np.array([0.0, 0.30, 0.03]), np.array([1.0, 0.0, 0.0]), 1.4)
@@ -354,6 +355,7 @@ def test_out_of_envelope_motions_are_refused_before_anything_is_sent(rig, cell):
     far = cell.push(np.array([0.45, 0.72, 0.018]), np.array([0.52, 0.72, 0.018]), 0.05)
     assert far.poll() is MotionStatus.FAILED
     assert re.search(r"push: pose .* \(push: .*\) is unreachable", far.error), far.error
+    assert far.refused
     assert fake_state(fake)["commands"] == sent
 
 
@@ -411,7 +413,7 @@ def test_a_cancelled_motion_ends_with_the_arm_at_rest(rig, cell):
         steps.append(m.step)
     assert m.status is MotionStatus.RUNNING, steps
     m.cancel()
-    assert m.status is MotionStatus.FAILED and cell.fault is None
+    assert m.status is MotionStatus.FAILED and cell.fault is None and not m.refused
     here = cell.tcp_position()
     time.sleep(0.3)
     assert np.linalg.norm(cell.tcp_position() - here) < 1e-4

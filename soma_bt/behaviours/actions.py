@@ -65,6 +65,7 @@ class MotionLeaf(SomaLeaf):
         self.motion_status: MotionStatus | None = None
         self._start_error: str | None = None
         self._step: str | None = None
+        self._begun = False
 
     def start(self) -> Motion | None:
         """Return the first motion, or None after `refuse()` (update() then fails)."""
@@ -74,6 +75,10 @@ class MotionLeaf(SomaLeaf):
         """The current motion succeeded: return the next motion or the final status."""
         return Status.SUCCESS
 
+    def begun(self, motion: Motion) -> None:
+        """The first motion was not refused at its first poll: it runs (or ran). Counting and
+        "start" events go here, so that a motion the backend refused is not counted."""
+
     def refuse(self, message: str) -> None:
         """Mark the start as refused (update() then returns FAILURE with this message)."""
         self._start_error = message
@@ -82,6 +87,7 @@ class MotionLeaf(SomaLeaf):
         """Start the motion (checked by the safety envelope before anything moves)."""
         self.motion, self.motion_status, self._start_error = None, None, None
         self._step = None
+        self._begun = False
         try:
             self.motion = self.start()
         except (SafetyError, CellFault) as exc:
@@ -95,6 +101,10 @@ class MotionLeaf(SomaLeaf):
         if self.motion is None:
             return self.fail(self._start_error or "no motion started")
         self.motion_status = self.motion.poll()
+        if not self._begun:
+            self._begun = True
+            if not self.motion.refused:
+                self.begun(self.motion)
         step = self.motion.step
         if step is not None and step != self._step:
             self._step = step
@@ -258,7 +268,8 @@ class ExecuteScatter(MotionLeaf, register=False):
     """Strike as planned.
 
     Reads `scatter_plan`. RUNNING during the strike; SUCCESS when it is done; FAILURE when the
-    strike is refused (strike caps, workspace box) or fails. Counts one scatter once it starts.
+    strike is refused (strike caps, workspace box) or fails. Counts one scatter once it starts
+    (not one the cell refused).
     """
 
     INPUT_PORTS = {bb.SCATTER_PLAN: PortInformation(ScatterPlan, True, "the strike to run")}
@@ -268,11 +279,14 @@ class ExecuteScatter(MotionLeaf, register=False):
     def start(self) -> Motion:
         """Start the strike."""
         plan: ScatterPlan = self.get_input(bb.SCATTER_PLAN)
-        motion = self.ctx.cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
+        return self.ctx.cell.strike(plan.contact_point_m, plan.direction, plan.speed_mps)
+
+    def begun(self, motion: Motion) -> None:
+        """Count the scatter (a strike the cell refused is none)."""
+        plan: ScatterPlan = self.get_input(bb.SCATTER_PLAN)
         self.ctx.stats.scatters += 1
         self.ctx.emit("action", self.name, f"striking {plan.piece} at {plan.speed_mps:.2f} m/s",
                       phase="start", plan=plan)
-        return motion
 
     def finished(self, motion: Motion) -> Status:
         """Report the strike as done, with the TCP speed the cell measured at the contact
@@ -635,7 +649,7 @@ class ExecutePush(MotionLeaf, register=False):
     """Push as planned, with the closed gripper.
 
     Reads `push_plan`. RUNNING while pushing; SUCCESS when done; FAILURE when refused or
-    failed. Counts one push once it starts.
+    failed. Counts one push once it starts (not one the cell refused).
     """
 
     INPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the push to run")}
@@ -644,10 +658,13 @@ class ExecutePush(MotionLeaf, register=False):
     def start(self) -> Motion:
         """Start the push."""
         plan: PushPlan = self.get_input(bb.PUSH_PLAN)
-        motion = self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps, plan.tip_height_m)
+        return self.ctx.cell.push(plan.start_m, plan.end_m, plan.speed_mps, plan.tip_height_m)
+
+    def begun(self, motion: Motion) -> None:
+        """Count the push (a push the cell refused is none)."""
+        plan: PushPlan = self.get_input(bb.PUSH_PLAN)
         self.ctx.stats.pushes += 1
         self.ctx.emit("action", self.name, f"pushing {plan.pushed}", phase="start", plan=plan)
-        return motion
 
 
 class MoveHome(MotionLeaf, register=False):

@@ -34,11 +34,15 @@ class CellFault(RuntimeError):
 class Motion(Protocol):
     """A motion in progress. `poll()` advances it by one tick's worth and returns its status.
     `step` names the leg of its route running now (`paths.Leg.label`, e.g. "pick T:
-    descend"), None when there is none (not started, finished, a motion of one step)."""
+    descend"), None when there is none (not started, finished, a motion of one step).
+    `refused` is True once the motion has ended FAILED without anything sent to the robot:
+    the backend refused it at its first poll (a pose out of reach, fingertips into the table,
+    the pendant's speed slider below 100 % for a strike...)."""
 
     error: str | None
     result: dict
     step: str | None
+    refused: bool
 
     def poll(self) -> MotionStatus:
         """Advance (sim) or check (real robot); SUCCEEDED / FAILED when finished."""

@@ -113,12 +113,13 @@ class DryRunMotion:
     result: dict = field(default_factory=dict)
     status: MotionStatus = MotionStatus.RUNNING
     step: str | None = None            # done at its first poll: no step is ever running
+    refused: bool = False              # its first poll refused it (`error` set at creation)
 
     def poll(self) -> MotionStatus:
         """Finish: the robot time advances by the estimated duration; a refused motion (its
         `error` set: the arm could not make it) FAILS and nothing happens."""
         if self.status is MotionStatus.RUNNING and self.error is not None:
-            self.status = MotionStatus.FAILED
+            self.status, self.refused = MotionStatus.FAILED, True
             self.cell._not_done(self, f"refused: {self.error}")
         if self.status is MotionStatus.RUNNING:
             self.status = MotionStatus.SUCCEEDED

@@ -77,6 +77,12 @@ class SimCellMotion:
         self.status = MotionStatus.RUNNING
 
     @property
+    def refused(self) -> bool:
+        """Refused by the arm's primitive before any physics step (see `Motion`)."""
+        return (self.status is MotionStatus.FAILED and self._motion.steps == 0
+                and self.error != "cancelled")
+
+    @property
     def step(self) -> str | None:
         """The route leg the arm is in now (None once finished)."""
         return self._motion.step if self.status is MotionStatus.RUNNING else None

@@ -241,6 +241,11 @@ class UrMotion:
         return self.status
 
     @property
+    def refused(self) -> bool:
+        """Refused before anything was sent (see `Motion`)."""
+        return self.plan.refused is not None and self.status is MotionStatus.FAILED
+
+    @property
     def step(self) -> str | None:
         """Label of the step running now (None once finished)."""
         if self.status is not MotionStatus.RUNNING or self._index >= len(self.plan.steps):
