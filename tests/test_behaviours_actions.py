@@ -31,7 +31,7 @@ from soma_bt.behaviours.actions import (
     PlanTiltedPush,
 )
 from soma_bt.behaviours.context import TaskContext
-from soma_bt.cell.base import MotionStatus
+from soma_bt.cell.base import CellFault, MotionStatus
 from soma_bt.planning.plans import PushPlan, ScatterPlan
 
 
@@ -89,6 +89,22 @@ def test_capture_retries_a_frame_without_depth_then_gives_up() -> None:
     statuses = [node.tick_once() or node.status for _ in range(2)]
     assert statuses == [Status.RUNNING, Status.FAILURE]
     assert "camera: unusable frame: depth readings at 0% of the pixels" in ctx.errors[-1]
+
+
+def test_a_robot_fault_found_by_the_capture_fails_it_at_once() -> None:
+    # The real cell checks the robot before it reads the camera: a protective stop is the
+    # robot's fault, not a dropped frame, so it is neither retried nor called a camera fault.
+    cell = FakeCell(THREE_CLUSTERED, polls=1)
+
+    def capture():
+        cell.calls.append("capture")
+        raise CellFault("robot: protective stop (safety mode PROTECTIVE_STOP)")
+    cell.capture = capture
+    ctx = TaskContext(cell)
+    node = wired(Capture, ctx, frame="frame")
+    node.tick_once()
+    assert node.status == Status.FAILURE and cell.calls.count("capture") == 1
+    assert ctx.errors[-1] == "Capture: robot: protective stop (safety mode PROTECTIVE_STOP)"
 
 
 def test_preempted_motion_is_cancelled() -> None:

@@ -20,7 +20,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
 
 from soma_bt.behaviours.actions import SomaLeaf
 from soma_bt.behaviours.context import TaskContext
-from soma_bt.cell.base import CellFault
+from soma_bt.cell.base import CameraFault
 from soma_bt.trees import SHIPPED_DIR, TreeError, check_tree_file, load_tree, render_tree
 from soma_bt.trees.loader import shipped_tree_names
 
@@ -216,7 +216,7 @@ def test_a_failed_last_look_never_counts_as_a_clear_table(monkeypatch: pytest.Mo
 
     def capture():
         if not cell.positions:                    # the camera dies before the last look
-            raise CellFault("camera: no frame")
+            raise CameraFault("camera: no frame")
         return real_capture()
     monkeypatch.setattr(cell, "capture", capture)
     ctx = TaskContext(cell, expected=["V", "L", "T"])

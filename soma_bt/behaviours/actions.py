@@ -27,7 +27,7 @@ from py_trees.ports import BehaviourWithPorts, PortInformation
 from soma_bt.behaviours import blackboard as bb
 from soma_bt.behaviours.context import TaskContext
 from soma_bt.behaviours.parameters import Minimum, parameter
-from soma_bt.cell.base import CellFault, Motion, MotionStatus
+from soma_bt.cell.base import CameraFault, CellFault, Motion, MotionStatus
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.safety import SafetyError
 from soma_bt.planning.plans import PickPlan, PushPlan, ScatterPlan
@@ -139,8 +139,9 @@ class Capture(MotionLeaf, register=False):
     Python, below 0 counts as 0).
 
     Writes `frame` (Frame). RUNNING while moving and retrying; SUCCESS once the frame is
-    written; FAILURE if the move is refused or fails, or the camera delivered nothing usable
-    `retries` + 1 times in a row.
+    written; FAILURE if the move is refused or fails, the camera delivered nothing usable
+    `retries` + 1 times in a row (`CameraFault`), or the capture found the cell itself at
+    fault (the robot, the physics: no retry, with the cell's reason).
     """
 
     INPUT_PORTS: dict[str, PortInformation] = {}
@@ -181,8 +182,8 @@ class Capture(MotionLeaf, register=False):
             frame = self.ctx.cell.capture()
             problem = frame.defect()
             if problem is not None:          # delivered, but nothing vision could use
-                raise CellFault(f"camera: unusable frame: {problem}")
-        except CellFault as exc:
+                raise CameraFault(f"camera: unusable frame: {problem}")
+        except CameraFault as exc:
             reason = str(exc) if str(exc).startswith("camera") else f"camera: {exc}"
             if self.attempts > self.retries:
                 return self.fail(f"{reason}; no frame in {self.attempts} attempt(s), giving up")
@@ -190,6 +191,8 @@ class Capture(MotionLeaf, register=False):
                                      f"{self.retries})")
             self.ctx.emit("action", self.name, self.feedback_message, phase="retry")
             return Status.RUNNING
+        except CellFault as exc:             # the robot or the physics: a retry cannot help
+            return self.fail(str(exc))
         self._set_output(bb.FRAME, frame)
         self.feedback_message = "captured"
         self.ctx.emit("frame", self.name, "captured a frame", frame=frame)

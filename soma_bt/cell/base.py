@@ -30,6 +30,11 @@ class CellFault(RuntimeError):
     """A fault of the cell itself (camera, robot, physics): the run must stop safely."""
 
 
+class CameraFault(CellFault):
+    """The camera delivered no usable frame (dropped, late, unusable, the sensor failed): a
+    look may be tried again, unlike a fault of the robot or of the physics."""
+
+
 @runtime_checkable
 class Motion(Protocol):
     """A motion in progress. `poll()` advances it by one tick's worth and returns its status.

@@ -11,7 +11,7 @@ Syntax (repeatable): `KIND@N`, `KIND@N-M` (every event from the N-th to the M-th
   over `KNOCK_STEPS` physics steps, horizontal, away from the robot base - large enough to slide
   it off the table's far edge onto the floor.
 - `drop-frame@N` (N counts captures): that `capture()` delivers no frame; it raises
-  `CellFault("camera: no frame ...")`.
+  `CameraFault("camera: no frame ...")`.
 
 `FaultPlan` is the parsed option (plain data); `FaultInjector` applies it to one `SimCell`
 through the cell's hooks (`before_capture`, `on_grasp`, `on_motion`, `before_step`) and keeps
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from soma_bt.cell.base import CellFault
+from soma_bt.cell.base import CameraFault
 from soma_bt.physics.impulse import G_MPS2
 from soma_bt.soma.pieces import LETTERS
 
@@ -159,12 +159,12 @@ class FaultInjector:
 
     # --- hooks the SimCell calls -------------------------------------------------------------
     def before_capture(self, cell: SimCell) -> None:
-        """Count a capture; raise CellFault when it is to be dropped."""
+        """Count a capture; raise CameraFault when it is to be dropped."""
         n = self.counts["capture"] = self.counts["capture"] + 1
         fault = self.plan.find("drop-frame", n)
         if fault is not None:
             self._fire(f"{fault}: capture {n} delivers no frame")
-            raise CellFault(f"camera: no frame (capture {n} dropped by --inject {fault})")
+            raise CameraFault(f"camera: no frame (capture {n} dropped by --inject {fault})")
 
     def on_grasp(self, cell: SimCell, piece: str) -> None:
         """Count a grasp (the fingers hold `piece`); arm a slip when it is to slip."""

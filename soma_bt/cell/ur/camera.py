@@ -14,7 +14,7 @@ uint8, planar depth float32 in metres (0 = no reading), the 3x3 intrinsics, that
   hand-eye transform is the one of the colour optical frame (x right, y down, z forward).
   Frames queued during the motion are drained first; a dropped or late frame (none within
   `frame_timeout_s`, a missing stream, a repeated frame number) is retried `retries` times,
-  then the capture fails with a CellFault.
+  then the capture fails with a CameraFault.
   The colour sensor's exposure, gain and white balance are locked for the run (vision's HSV
   ranges hold only under the ones they were calibrated under, and auto-exposure / auto white
   balance drifting between frames turns one piece's colour into another's): a value given in
@@ -26,7 +26,7 @@ uint8, planar depth float32 in metres (0 = no reading), the 3x3 intrinsics, that
   that back would undo the settling; what is read once the auto control is off is what is in
   effect. The values in effect are read back and kept in `colour_lock` (cell-file units) and
   `notes` (the run logs them). An explicit value the device has no control for, or outside the
-  device's range, is a CellFault naming the key, the value and the range, raised at start
+  device's range, is a CameraFault naming the key, the value and the range, raised at start
   (before the robot connects).
   The colour stream's lens distortion (the intrinsics' `model` and `coeffs`) is undone at
   capture, so that every frame is the ideal pinhole frame of the intrinsics K that it carries
@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from soma_bt.cell.base import CellFault
+from soma_bt.cell.base import CameraFault, CellFault
 from soma_bt.cell.config import CameraConfig, CellConfig, RealCameraConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.cell.ur.lens import DISTORTION_MODELS, undistortion
@@ -98,7 +98,7 @@ class Camera(Protocol):
     run logs, as `RealSenseCamera`'s colour lock)."""
 
     def capture(self, camera_to_world: np.ndarray, time_s: float) -> Frame:
-        """One RGB-D frame taken now, with the given extrinsics (raises CellFault)."""
+        """One RGB-D frame taken now, with the given extrinsics (raises CameraFault)."""
         ...
 
     def close(self) -> None:
@@ -107,11 +107,11 @@ class Camera(Protocol):
 
 
 def import_realsense() -> ModuleType:
-    """`pyrealsense2`, or a CellFault saying how to install it."""
+    """`pyrealsense2`, or a CameraFault saying how to install it."""
     try:
         import pyrealsense2
     except ImportError as exc:
-        raise CellFault(f"camera: pyrealsense2 is not installed: {INSTALL_HINT}") from exc
+        raise CameraFault(f"camera: pyrealsense2 is not installed: {INSTALL_HINT}") from exc
     return pyrealsense2
 
 
@@ -137,7 +137,7 @@ class RealSenseCamera:
             profile = self.pipeline.start(config)
         except RuntimeError as exc:
             which = f"serial {real.serial}" if real.serial else "any device"
-            raise CellFault(f"camera: cannot start the RealSense ({which}, colour "
+            raise CameraFault(f"camera: cannot start the RealSense ({which}, colour "
                             f"{camera.width_px}x{camera.height_px} rgb8 and depth "
                             f"{DEPTH_SIZE_PX[0]}x{DEPTH_SIZE_PX[1]} z16 @ {FPS} Hz; "
                             "rs-enumerate-devices lists the modes the device has): "
@@ -186,15 +186,15 @@ class RealSenseCamera:
             if any(p.stream_type() == self.rs.stream.color
                    for p in sensor.get_stream_profiles()):
                 return sensor
-        raise CellFault("camera: the RealSense has no colour sensor")
+        raise CameraFault("camera: the RealSense has no colour sensor")
 
     def _device_value(self, sensor: Any, control: ColourControl, value: float) -> float:
-        """A given value in device units, on the device's steps; CellFault naming the key when
+        """A given value in device units, on the device's steps; CameraFault naming the key when
         the device has no such control or the value is outside its range."""
         option = getattr(self.rs.option, control.option)
         shown = f"realsense.{control.key} = {cell_number(value)}"
         if not sensor.supports(option):
-            raise CellFault(f"camera: {shown}: this RealSense's colour sensor has no "
+            raise CameraFault(f"camera: {shown}: this RealSense's colour sensor has no "
                             f"{control.option} control (set {control.key} = "
                             f"{cell_number(control.freeze)} to leave it as it is)")
         r = sensor.get_option_range(option)
@@ -202,7 +202,7 @@ class RealSenseCamera:
         if not r.min <= device <= r.max:
             step = f" in steps of {cell_number(r.step * control.per_unit)}" if r.step > 0 else ""
             lo, hi = (cell_number(v * control.per_unit) for v in (r.min, r.max))
-            raise CellFault(f"camera: {shown}: outside this RealSense's range {lo}..{hi}{step}")
+            raise CameraFault(f"camera: {shown}: outside this RealSense's range {lo}..{hi}{step}")
         if r.step > 0:
             device = min(r.min + round((device - r.min) / r.step) * r.step, r.max)
         return device
@@ -211,7 +211,7 @@ class RealSenseCamera:
         try:
             sensor.set_option(getattr(self.rs.option, option_name), value)
         except RuntimeError as exc:
-            raise CellFault(f"camera: setting the colour sensor's {option_name} to "
+            raise CameraFault(f"camera: setting the colour sensor's {option_name} to "
                             f"{cell_number(value)} (realsense.{key}) failed: {exc}") from exc
 
     def _switch_off(self, sensor: Any, auto: str, values: dict[str, float]) -> None:
@@ -238,7 +238,7 @@ class RealSenseCamera:
             except CellFault as exc:
                 problems.append(str(exc).removeprefix("camera: "))
         if problems:
-            raise CellFault("camera: " + "; ".join(problems))
+            raise CameraFault("camera: " + "; ".join(problems))
         early = [auto for auto, key in AUTO_SETTLES.items() if key in values]
         for auto in early:
             self._switch_off(sensor, auto, values)
@@ -256,7 +256,7 @@ class RealSenseCamera:
             try:
                 value = float(sensor.get_option(option)) * control.per_unit
             except RuntimeError as exc:
-                raise CellFault(f"camera: reading the colour sensor's {control.option} "
+                raise CameraFault(f"camera: reading the colour sensor's {control.option} "
                                 f"failed: {exc}") from exc
             self.colour_lock[control.key] = value
             how = "set" if control.key in values else "frozen"
@@ -279,7 +279,7 @@ class RealSenseCamera:
                 return
 
     def capture(self, camera_to_world: np.ndarray, time_s: float) -> Frame:
-        """A fresh aligned frame; retried `retries` times, then CellFault."""
+        """A fresh aligned frame; retried `retries` times, then CameraFault."""
         self._drain()
         problems: list[str] = []
         for _ in range(self.real.retries + 1):
@@ -316,7 +316,7 @@ class RealSenseCamera:
                          intrinsics=self.intrinsics.copy(),
                          camera_to_world=np.asarray(camera_to_world, float).copy(),
                          time_s=time_s)
-        raise CellFault(f"camera: no usable frame after {self.real.retries + 1} attempts "
+        raise CameraFault(f"camera: no usable frame after {self.real.retries + 1} attempts "
                         f"({'; '.join(problems)})")
 
     def close(self) -> None:

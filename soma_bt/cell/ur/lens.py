@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from soma_bt.cell.base import CellFault
+from soma_bt.cell.base import CameraFault
 
 # librealsense's distortion models (rs2_distortion in rs_types.h), as pyrealsense2's
 # `rs.distortion` names them; a Brown-Conrady stream's `coeffs` are [k1, k2, p1, p2, k3].
@@ -105,15 +105,15 @@ def undistortion(model: str, coeffs: Sequence[float], intrinsics: np.ndarray,
     """The remap that undoes a colour stream's lens distortion (librealsense `model` and its 5
     `coeffs`; `intrinsics` K, `size_px` (width, height), `machine` the CPU, for
     `align_distorts_depth`), or None for no distortion (model none, or every coefficient 0).
-    CellFault naming the model for a fisheye or an unknown one."""
+    CameraFault naming the model for a fisheye or an unknown one."""
     if model in FISHEYE_MODELS or model not in DISTORTION_MODELS:
         kind = "a fisheye model" if model in FISHEYE_MODELS else "a model unknown to soma-bt"
-        raise CellFault(f"camera: the colour stream's lens distortion model is {model}, {kind}: "
+        raise CameraFault(f"camera: the colour stream's lens distortion model is {model}, {kind}: "
                         "soma-bt undoes librealsense's Brown-Conrady models only ("
                         f"{', '.join(BROWN_CONRADY_MODELS)})")
     coeffs = tuple(float(c) for c in coeffs)
     if len(coeffs) != len(COEFF_NAMES):
-        raise CellFault(f"camera: the colour stream's lens distortion {model} has "
+        raise CameraFault(f"camera: the colour stream's lens distortion {model} has "
                         f"{len(coeffs)} coefficients, not {len(COEFF_NAMES)}")
     if model == "none" or not any(coeffs):
         return None
