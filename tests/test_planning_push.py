@@ -442,17 +442,29 @@ def test_a_crowded_tilted_piece_is_pushed_until_it_has_room():
         cell.close()
 
 
+T_ON_V_XY = (-0.05, 0.43)
+
+
+def t_on_v_cell(*others: tuple[str, np.ndarray]) -> SimCell:
+    """A cell with T lying flat on V, one cube up, at `T_ON_V_XY` (V hidden under it from the
+    camera), and `others` lying flat at their origins, settled."""
+    cell = SimCell(CFG, None, seed=0)
+    x, y = T_ON_V_XY
+    cell.world.add_piece("V", np.array([x + S + 0.0005, y, S / 2]), yaw_quat(np.pi / 2))
+    cell.world.add_piece("T", np.array([x, y, 1.5 * S + 0.0005]), yaw_quat(0.0))
+    for letter, origin in others:
+        cell.world.add_piece(letter, origin, yaw_quat(0.0))
+    cell.world.settle(1.0)
+    return cell
+
+
 def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
     # T lies flat on V, one cube up, and hides it from the camera (as T hid A in pure_push
     # seven-e at reality gap 0.2). The pads push at the height of T's bottom, over V: T comes
     # off onto the table, V stays nearly where it was, and the look after sees both apart.
     # (At the usual push height the pads drive V too, and V carries T along.)
-    cell = SimCell(CFG, None, seed=0)
+    cell = t_on_v_cell()
     try:
-        x, y = -0.05, 0.43
-        cell.world.add_piece("V", np.array([x + S + 0.0005, y, S / 2]), yaw_quat(np.pi / 2))
-        cell.world.add_piece("T", np.array([x, y, 1.5 * S + 0.0005]), yaw_quat(0.0))
-        cell.world.settle(1.0)
         v_before = cell.world.geometries()[0].centres_m.copy()
         scene = perceived(cell)
         assert [p.letter for p in scene.pieces] == ["T"] and scene.isolated == ["T"]
@@ -482,13 +494,9 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_it():
 def test_a_piece_pushed_off_a_hidden_one_is_not_driven_into_a_seen_neighbour():
     # T lies on a hidden V, and Z lies 40 mm south of T. Sliding T south is as short a way off
     # V as any (about 75 mm), but it would drive T into Z: the push goes another way.
-    cell = SimCell(CFG, None, seed=0)
+    x, y = T_ON_V_XY
+    cell = t_on_v_cell(("Z", np.array([x, y - 2 * S - 0.040, S / 2])))
     try:
-        x, y = -0.05, 0.43
-        cell.world.add_piece("V", np.array([x + S + 0.0005, y, S / 2]), yaw_quat(np.pi / 2))
-        cell.world.add_piece("T", np.array([x, y, 1.5 * S + 0.0005]), yaw_quat(0.0))
-        cell.world.add_piece("Z", np.array([x, y - 2 * S - 0.040, S / 2]), yaw_quat(0.0))
-        cell.world.settle(1.0)
         scene = perceived(cell)
     finally:
         cell.close()
