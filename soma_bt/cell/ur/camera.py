@@ -138,10 +138,10 @@ class RealSenseCamera:
         except RuntimeError as exc:
             which = f"serial {real.serial}" if real.serial else "any device"
             raise CameraFault(f"camera: cannot start the RealSense ({which}, colour "
-                            f"{camera.width_px}x{camera.height_px} rgb8 and depth "
-                            f"{DEPTH_SIZE_PX[0]}x{DEPTH_SIZE_PX[1]} z16 @ {FPS} Hz; "
-                            "rs-enumerate-devices lists the modes the device has): "
-                            f"{exc}") from exc
+                              f"{camera.width_px}x{camera.height_px} rgb8 and depth "
+                              f"{DEPTH_SIZE_PX[0]}x{DEPTH_SIZE_PX[1]} z16 @ {FPS} Hz; "
+                              "rs-enumerate-devices lists the modes the device has): "
+                              f"{exc}") from exc
         self.depth_scale_m = float(profile.get_device().first_depth_sensor().get_depth_scale())
         intr = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
         self.intrinsics = np.array([[intr.fx, 0.0, intr.ppx], [0.0, intr.fy, intr.ppy],
@@ -195,8 +195,8 @@ class RealSenseCamera:
         shown = f"realsense.{control.key} = {cell_number(value)}"
         if not sensor.supports(option):
             raise CameraFault(f"camera: {shown}: this RealSense's colour sensor has no "
-                            f"{control.option} control (set {control.key} = "
-                            f"{cell_number(control.freeze)} to leave it as it is)")
+                              f"{control.option} control (set {control.key} = "
+                              f"{cell_number(control.freeze)} to leave it as it is)")
         r = sensor.get_option_range(option)
         device = value / control.per_unit
         if not r.min <= device <= r.max:
@@ -212,7 +212,7 @@ class RealSenseCamera:
             sensor.set_option(getattr(self.rs.option, option_name), value)
         except RuntimeError as exc:
             raise CameraFault(f"camera: setting the colour sensor's {option_name} to "
-                            f"{cell_number(value)} (realsense.{key}) failed: {exc}") from exc
+                              f"{cell_number(value)} (realsense.{key}) failed: {exc}") from exc
 
     def _switch_off(self, sensor: Any, auto: str, values: dict[str, float]) -> None:
         """Switch an auto control off (if the sensor has it) and set the given values it
@@ -257,7 +257,7 @@ class RealSenseCamera:
                 value = float(sensor.get_option(option)) * control.per_unit
             except RuntimeError as exc:
                 raise CameraFault(f"camera: reading the colour sensor's {control.option} "
-                                f"failed: {exc}") from exc
+                                  f"failed: {exc}") from exc
             self.colour_lock[control.key] = value
             how = "set" if control.key in values else "frozen"
             told.append(f"{control.key} = {cell_number(value)} ({how})")
@@ -317,7 +317,7 @@ class RealSenseCamera:
                          camera_to_world=np.asarray(camera_to_world, float).copy(),
                          time_s=time_s)
         raise CameraFault(f"camera: no usable frame after {self.real.retries + 1} attempts "
-                        f"({'; '.join(problems)})")
+                          f"({'; '.join(problems)})")
 
     def close(self) -> None:
         """Stop streaming."""

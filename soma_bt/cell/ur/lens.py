@@ -109,12 +109,12 @@ def undistortion(model: str, coeffs: Sequence[float], intrinsics: np.ndarray,
     if model in FISHEYE_MODELS or model not in DISTORTION_MODELS:
         kind = "a fisheye model" if model in FISHEYE_MODELS else "a model unknown to soma-bt"
         raise CameraFault(f"camera: the colour stream's lens distortion model is {model}, {kind}: "
-                        "soma-bt undoes librealsense's Brown-Conrady models only ("
-                        f"{', '.join(BROWN_CONRADY_MODELS)})")
+                          "soma-bt undoes librealsense's Brown-Conrady models only ("
+                          f"{', '.join(BROWN_CONRADY_MODELS)})")
     coeffs = tuple(float(c) for c in coeffs)
     if len(coeffs) != len(COEFF_NAMES):
         raise CameraFault(f"camera: the colour stream's lens distortion {model} has "
-                        f"{len(coeffs)} coefficients, not {len(COEFF_NAMES)}")
+                          f"{len(coeffs)} coefficients, not {len(COEFF_NAMES)}")
     if model == "none" or not any(coeffs):
         return None
     k = np.asarray(intrinsics, float)
