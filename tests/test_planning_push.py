@@ -530,10 +530,12 @@ def test_the_virtual_world_pushes_at_the_height_asked():
         t_cubes = start["T"].cubes_m
         centre = t_cubes.mean(axis=0)
         tip_above_tcp = CFG.gripper_geometry().tcp_above_tip_m
+        run_up = CFG.gripper_geometry().body_size_m[0] / 2 + 0.003
         moved = {}
         for tip in (PushOptions().push_tip_height_m, S + 0.003):
-            a = np.array([centre[0], t_cubes[:, 1].min() - S / 2 - 0.015, tip + tip_above_tcp])
-            b = a + np.array([0.0, 0.09, 0.0])
+            # a run-up: the gripper body comes down clear of T, as the planner's pushes do
+            a = np.array([centre[0], t_cubes[:, 1].min() - S / 2 - run_up, tip + tip_above_tcp])
+            b = a + np.array([0.0, 0.075 + run_up, 0.0])
             r = vw.rollout_push(Push("T", a, b, 0.08, tip))
             assert r.ok and not r.lost, r.error
             after = {pc.letter: pc for pc in r.pieces}
@@ -613,11 +615,9 @@ V..T.........
 '''
 
 
-def test_a_clean_push_is_not_blamed_for_a_piece_that_settles_onto_another():
-    """The clean-push check compares the rollout with the virtual world it starts from: a
-    piece vision placed a little off (here L, a column standing on one cube, perceived tipped
-    15 degrees towards Z) falls onto Z while that world settles, before any push; the V-T
-    push must not be refused as one that drove L and Z together."""
+def _tipped_column():
+    """The COLUMN formation's scene with L, a column standing on one cube, perceived tipped
+    15 degrees towards Z (vision placed it a little off), and the TCP."""
     cell = SimCell(CFG, parse_formation(COLUMN, "column"), seed=0)
     try:
         scene = perceived(cell)
@@ -636,7 +636,14 @@ def test_a_clean_push_is_not_blamed_for_a_piece_that_settles_onto_another():
     sp = scene.piece("L")
     scene = replace(scene, pieces=[replace(p, pose=tipped, tilted_pose=None) if p is sp else p
                                    for p in scene.pieces])
+    return scene, tcp
 
+
+def test_a_clean_push_is_not_blamed_for_a_piece_that_settles_onto_another():
+    """The clean-push check compares the rollout with the virtual world it starts from: L of
+    the tipped column falls onto Z while that world settles, before any push; the V-T push
+    must not be refused as one that drove L and Z together."""
+    scene, tcp = _tipped_column()
     pieces = perceived_pieces(scene)
     vw = VirtualWorld.from_pieces(pieces, CFG, nominal_params(CFG), tcp)
     try:
@@ -652,3 +659,52 @@ def test_a_clean_push_is_not_blamed_for_a_piece_that_settles_onto_another():
     plan = plan_push(scene, CFG, tcp, decision=decision)
     assert plan is not None and decision.kind == "clean", decision
     assert set(plan.pair) == {"V", "T"}
+
+
+def test_the_fallback_judges_progress_from_the_table_its_rollouts_start_from():
+    """The fallback's "before the push" is the settled virtual world its rollouts start from:
+    in the tipped column (above), vision sees V-T, L and Z as three groups, L and Z more than
+    the clearance apart; in the world they settle in, L has fallen against Z, two groups."""
+    from soma_bt.planning.push import plan_fallback
+
+    scene, tcp = _tipped_column()
+    by_letter = {pc.letter: pc for pc in perceived_pieces(scene)}
+    assert piece_distance(by_letter["L"].geometry(), by_letter["Z"].geometry()) > (
+        CFG.task.clearance_m)
+    decision = PushDecision()
+    plan_fallback(scene, CFG, tcp, nominal_params(CFG), PushOptions(workers=0), decision)
+    assert decision.before is not None and decision.rollouts >= 1
+    assert decision.before.groups == 2 and decision.before.isolated == 0, decision.before
+
+
+def test_a_rollout_is_outside_only_when_the_push_moved_a_piece_out():
+    """A piece resting in the workspace margin that the push leaves alone does not make the
+    rollout "outside" (as the kinematic predictions judge it); a push that moves it does."""
+    from soma_bt.planning.push import rollout_outcome
+    from soma_bt.planning.virtual_world import PerceivedPiece
+    from soma_bt.transforms import rot_z
+
+    pitch = S + 0.0005
+    lo = np.asarray(CFG.workspace.min_m)
+    opts = PushOptions()
+    v = PerceivedPiece("V", np.array([lo[0] + 0.004 - pitch / 3, 0.40, S / 2]), rot_z(0.0),
+                       S, pitch_m=pitch)                # its centre of mass in the margin
+    t = PerceivedPiece("T", np.array([0.02, 0.45, S / 2]), rot_z(0.0), S, pitch_m=pitch)
+    vw = VirtualWorld.from_pieces([v, t], CFG, nominal_params(CFG), np.array([0.0, 0.3, 0.4]))
+    try:
+        start = {pc.letter: pc for pc in vw.start_pieces}
+        assert start["V"].centroid_m[0] < lo[0] + opts.workspace_margin_m
+        tcp_z = opts.push_tip_height_m + CFG.gripper_geometry().tcp_above_tip_m
+        behind = CFG.gripper_geometry().pad_size_m[0] + opts.gap_m + S / 2
+        outcomes = {}
+        for letter in "TV":
+            c = start[letter].cubes_m[0]
+            a = np.array([c[0], c[1] - behind, tcp_z])
+            r = vw.rollout_push(Push(letter, a, a + np.array([0.0, 0.04, 0.0]), 0.08))
+            assert r.ok and r.touched == [letter] and not r.lost, r.error
+            outcomes[letter] = (rollout_outcome(r, CFG, opts, vw.start_pieces),
+                                rollout_outcome(r, CFG, opts))
+        assert outcomes["T"][0].inside and not outcomes["T"][1].inside
+        assert not outcomes["V"][0].inside
+    finally:
+        vw.close()

@@ -128,3 +128,29 @@ def test_virtual_world_predicts_the_reality_at_gap_zero():
             finally:
                 cell.close()
     assert np.mean(errors) < 0.02, f"mean predicted-vs-real position errors {errors} m"
+
+
+def test_a_push_that_starts_on_a_piece_of_the_world_is_refused():
+    # The rollout starts the arm at the push start, its descent skipped: a start whose pads
+    # cover a piece of the (settled) world is refused, naming the piece; 6 mm behind it runs.
+    from soma_bt.planning.virtual_world import PerceivedPiece, Push
+    from soma_bt.transforms import rot_z
+
+    s = CFG.task.cube_size_m
+    pitch = s + 0.0005
+    lpiece = PerceivedPiece("L", np.array([-0.03, 0.44, s / 2]), rot_z(0.0), s, pitch_m=pitch)
+    vw = VirtualWorld.from_pieces([lpiece], CFG, nominal_params(CFG), np.array([0.0, 0.3, 0.4]))
+    try:
+        cubes = vw.start_pieces[0].cubes_m
+        tcp_z = 0.003 + CFG.gripper_geometry().tcp_above_tip_m
+        pad_t = CFG.gripper_geometry().pad_size_m[0]
+        rear_y = float(cubes[:, 1].min()) - s / 2
+        x = float(cubes[:, 0].min())                     # behind the end cube (0, 0)
+        on = np.array([x, rear_y + 0.004, tcp_z])        # the pads 4 mm into L
+        r = vw.rollout_push(Push("L", on, on + np.array([0.0, 0.03, 0.0]), 0.08))
+        assert not r.ok and "come down on L" in r.error and not r.pieces, r.error
+        behind = np.array([x, rear_y - pad_t - 0.006, tcp_z])
+        r = vw.rollout_push(Push("L", behind, behind + np.array([0.0, 0.03, 0.0]), 0.08))
+        assert r.ok and r.touched == ["L"], r.error
+    finally:
+        vw.close()

@@ -92,6 +92,7 @@ from soma_bt.planning.virtual_world import (
     WorldSpec,
     clip_to_strip,
     convex_hull_xy,
+    gripper_meets,
     perceived_contacts,
     perceived_pieces,
     polygons_overlap,
@@ -331,20 +332,8 @@ def start_clear(start_xy: np.ndarray, u: np.ndarray, pieces: list[PerceivedPiece
     grow = min(margin_m, opts.body_margin_m)
     pads = rectangle_xy(start_xy, u, pad_t + margin_m, pad_w / 2 + margin_m)
     body = rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow)
-    return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, pieces)
-
-
-def _gripper_meets(pads: np.ndarray, body: np.ndarray, body_bottom_m: float,
-                   pieces: list[PerceivedPiece]) -> bool:
-    """Whether the pads' footprint overlaps any cube of `pieces`, or the gripper body's
-    footprint a cube taller than the body's bottom (2 mm tolerance)."""
-    for o in pieces:
-        for poly, top in zip(o.cube_polygons_xy(), o.cube_tops_m(), strict=True):
-            if polygons_overlap(pads, poly):
-                return True
-            if top > body_bottom_m - 0.002 and polygons_overlap(body, poly):
-                return True
-    return False
+    tip = opts.push_tip_height_m
+    return gripper_meets(pads, body, tip, tip + pad_z, pieces) is None
 
 
 # ----------------------------------------------------------------------------------------
@@ -441,7 +430,8 @@ def _sweep_clear(start_xy: np.ndarray, end_xy: np.ndarray, u: np.ndarray,
     pads = swept_xy(rectangle_xy(start_xy, u, pad_t + grow, pad_w / 2 + grow), end_xy - start_xy)
     body = swept_xy(rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow), end_xy - start_xy)
     others = [o for o in pieces if o.letter != pushed]
-    return not _gripper_meets(pads, body, opts.push_tip_height_m + pad_z, others)
+    tip = opts.push_tip_height_m
+    return gripper_meets(pads, body, tip, tip + pad_z, others) is None
 
 
 def _enveloped(start_xy: np.ndarray, end_xy: np.ndarray, tcp_z_m: float,
@@ -603,6 +593,7 @@ class PushDecision:
     rolled: list[FallbackCandidate] = field(default_factory=list)
     total_s: float = 0.0
     pool_note: str | None = None     # why the rollouts ran in this process (None: as planned)
+    before: Outcome | None = None    # the fallback's table before the push (settled poses)
 
 
 def _unit(angle_rad: float) -> np.ndarray:
@@ -812,16 +803,29 @@ def fallback_candidates(scene: Scene, pieces: list[PerceivedPiece], cfg: CellCon
     return out
 
 
-def rollout_outcome(r: PushRolloutResult, cfg: CellConfig, opts: PushOptions) -> Outcome:
+MOVED_M = 0.001   # a rolled-out piece whose centre of mass moved this far was moved by the push
+
+
+def rollout_outcome(r: PushRolloutResult, cfg: CellConfig, opts: PushOptions,
+                    start: list[PerceivedPiece] | tuple[PerceivedPiece, ...] = ()) -> Outcome:
     """The outcome the virtual world predicts (isolated at clearance + `robust_margin_m`;
-    `stuck` when a cluster it leaves has no free push start)."""
+    `stuck` when a cluster it leaves has no free push start). Inside the workspace (shrunk by
+    `workspace_margin_m`) means: nothing lost, and every piece the push moved (`MOVED_M` from
+    its pose in `start`, the poses the rollout began from; every piece when `start` is empty)
+    ends inside. The kinematic predictions judge only the pieces they move too: a piece left
+    in the margin untouched is no push's fault, and would otherwise mark every rollout
+    outside."""
     clearance = cfg.task.clearance_m
     if not r.pieces:
         return Outcome(not r.lost, 0, 0, 0.0)
     table = _Table(r.pieces, cfg)
+    before = {pc.letter: pc.centroid_m[:2] for pc in start}
+    moved = np.array([k not in before or float(np.linalg.norm(
+        table.coms[i] - before[k])) >= MOVED_M for i, k in enumerate(table.letters)])
     lo = np.asarray(cfg.workspace.min_m) + opts.workspace_margin_m
     hi = np.asarray(cfg.workspace.max_m) - opts.workspace_margin_m
-    inside = not r.lost and bool(np.all(table.coms >= lo) and np.all(table.coms <= hi))
+    coms = table.coms[moved]
+    inside = not r.lost and bool(np.all(coms >= lo) and np.all(coms <= hi))
     oc = outcome_of(table.base, clearance, clearance + opts.robust_margin_m, inside)
     return replace(oc, stuck=_stuck(table, cfg, opts))
 
@@ -883,7 +887,7 @@ def _record(pool: RolloutWorkers, spec: WorldSpec, cands: list[FallbackCandidate
     jobs = [PushJob(spec, _push_of(c, opts)) for c in cands]
     for cand, r in zip(cands, pool.run(jobs), strict=True):
         cand.rollout = r
-        cand.rolled = rollout_outcome(r, cfg, opts) if r.ok else None
+        cand.rolled = rollout_outcome(r, cfg, opts, spec.pieces) if r.ok else None
     return cands
 
 
@@ -920,12 +924,18 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
         return None
     envelope = SafetyEnvelope.from_config(cfg)
     clearance = cfg.task.clearance_m
-    now = outcome_of(_Table(pieces, cfg).base, clearance, clearance + opts.robust_margin_m)
     with pool:
         if spec is None:                         # every rollout runs in a world built from it
             settled = VirtualWorld.from_pieces(pieces, cfg, params, tcp_position_m)
             spec = settled.spec
             settled.close()
+        # Progress is judged as the rollouts judge it, from where they start: the settled
+        # poses (a piece vision placed a little off may come to rest against another), at
+        # the rollouts' isolation margin. The kinematic predictions keep the perceived poses
+        # and the wider `margin_m`: they move pieces rigidly with the pads, with no turning
+        # and no give, and rank candidates only; the rollouts decide.
+        now = decision.before = outcome_of(_Table(list(spec.pieces), cfg).base, clearance,
+                                           clearance + opts.robust_margin_m)
         order = _diverse(cands)
         rolled: list[FallbackCandidate] = []
 

@@ -30,8 +30,9 @@ Pushes (`VirtualWorld.rollout_push`) run the cell's own `motion.push` primitive 
 line at the push speed and acceleration, the same tracking and motor commands) with the arm
 starting at rest `PUSH_APPROACH_M` above the push start (default: at it) instead of after the
 transit from the scan pose and the descent; the lift after the line is as high (none by
-default: the pieces are at rest by then). The start must be clear of every piece, so the
-skipped transit and descent touch nothing.
+default: the pieces are at rest by then). The start must be clear of every piece (the closed
+pads, and the body over cubes taller than the pads), so the skipped transit and descent touch
+nothing; a push starting on a piece of the world is refused (`gripper_meets`).
 
 Every rollout ends when all pieces are at rest (checked every 4 steps after the line, twice in
 a row) or after `max_time_s`. pybullet DIRECT is deterministic: the same rollout of the same
@@ -266,6 +267,21 @@ def polygons_overlap(a: np.ndarray, b: np.ndarray) -> bool:
         if pa.max() < pb.min() - 1e-12 or pb.max() < pa.min() - 1e-12:
             return False
     return True
+
+
+def gripper_meets(pads: np.ndarray, body: np.ndarray, tip_height_m: float,
+                  body_bottom_m: float, pieces: list[PerceivedPiece]) -> str | None:
+    """The first piece (letter) with a cube that reaches the fingertips' height and that the
+    pads' footprint overlaps, or one taller than the gripper body's bottom that the body's
+    footprint overlaps (heights above the table, 2 mm tolerance); None when the gripper meets
+    none."""
+    for o in pieces:
+        for poly, top in zip(o.cube_polygons_xy(), o.cube_tops_m(), strict=True):
+            if top > tip_height_m - 0.002 and polygons_overlap(pads, poly):
+                return o.letter
+            if top > body_bottom_m - 0.002 and polygons_overlap(body, poly):
+                return o.letter
+    return None
 
 
 def _point_segment(pts: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
@@ -589,6 +605,19 @@ class VirtualWorld:
         d = end[:2] - start[:2]
         if float(np.linalg.norm(d)) < 1e-6:
             return refused("push: start and end coincide")
+        # The arm starts at the push start, its transit and descent skipped: a start on a
+        # piece of this world (settled, so not quite where the planner saw it) would put the
+        # fingers inside it, and what followed would predict nothing the cell does.
+        g = robot.gripper
+        pad_t, pad_w, pad_z = g.pad_size_m
+        u = d / float(np.linalg.norm(d))
+        on = gripper_meets(rectangle_xy(start[:2], u, pad_t, pad_w / 2),
+                           rectangle_xy(start[:2], u, g.body_size_m[0] / 2,
+                                        g.body_size_m[1] / 2),
+                           push.tip_height_m, push.tip_height_m + pad_z, list(self._start))
+        if on is not None:
+            return refused(f"push: the gripper would come down on {on} at the start "
+                           f"{np.round(start[:2], 4).tolist()}")
         tcp_z = push.tip_height_m + robot.gripper.tcp_above_tip_m
         tool = robot.fk_tcp_world(self.home_q)
         yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), tool)
