@@ -27,14 +27,17 @@ from soma_bt.planning.push import (
     PushDecision,
     PushOptions,
     fallback_candidates,
+    plan_fallback,
     plan_push,
     plan_push_off_unseen,
     plan_tilted_push,
     predict_sweep,
     push_candidates,
+    rollout_outcome,
     tilted_room_m,
 )
 from soma_bt.planning.virtual_world import (
+    PerceivedPiece,
     Push,
     VirtualWorld,
     perceived_contacts,
@@ -46,6 +49,7 @@ from soma_bt.planning.virtual_world import (
 from soma_bt.planning.workers import PushJob, RolloutWorkers
 from soma_bt.soma.distance import pairwise_distances, piece_distance
 from soma_bt.soma.formation import load_formation, parse_formation
+from soma_bt.transforms import rot_z
 
 PAIRS = {
     "seam": 'name = "seam"\nlayers = ["""\nVVLLL\nV...L\n"""]\n',
@@ -516,9 +520,6 @@ def test_the_virtual_world_pushes_at_the_height_asked():
     # T lies on V, one cube up. Rolled out with the fingertips over V (3 mm above V's top),
     # the push drives T alone; at the usual 3 mm it drives V, which carries T along. A height
     # no backend would run is refused, as the cell refuses it.
-    from soma_bt.planning.virtual_world import PerceivedPiece
-    from soma_bt.transforms import rot_z
-
     pitch = S + 0.0005
     x, y = -0.05, 0.43
     v = PerceivedPiece("V", np.array([x + pitch, y, S / 2]), rot_z(np.pi / 2), S,
@@ -665,8 +666,6 @@ def test_the_fallback_judges_progress_from_the_table_its_rollouts_start_from():
     """The fallback's "before the push" is the settled virtual world its rollouts start from:
     in the tipped column (above), vision sees V-T, L and Z as three groups, L and Z more than
     the clearance apart; in the world they settle in, L has fallen against Z, two groups."""
-    from soma_bt.planning.push import plan_fallback
-
     scene, tcp = _tipped_column()
     by_letter = {pc.letter: pc for pc in perceived_pieces(scene)}
     assert piece_distance(by_letter["L"].geometry(), by_letter["Z"].geometry()) > (
@@ -680,10 +679,6 @@ def test_the_fallback_judges_progress_from_the_table_its_rollouts_start_from():
 def test_a_rollout_is_outside_only_when_the_push_moved_a_piece_out():
     """A piece resting in the workspace margin that the push leaves alone does not make the
     rollout "outside" (as the kinematic predictions judge it); a push that moves it does."""
-    from soma_bt.planning.push import rollout_outcome
-    from soma_bt.planning.virtual_world import PerceivedPiece
-    from soma_bt.transforms import rot_z
-
     pitch = S + 0.0005
     lo = np.asarray(CFG.workspace.min_m)
     opts = PushOptions()

@@ -12,12 +12,15 @@ from soma_bt.cell.safety import SafetyEnvelope
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.scatter import ScatterOptions, plan_scatter, strike_candidates
 from soma_bt.planning.virtual_world import (
+    PerceivedPiece,
+    Push,
     Strike,
     VirtualWorld,
     check_strike_envelope,
     perceived_pieces,
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
+from soma_bt.transforms import rot_z
 
 
 def centres(blocks: list[dict]) -> dict[str, np.ndarray]:
@@ -133,9 +136,6 @@ def test_virtual_world_predicts_the_reality_at_gap_zero():
 def test_a_push_that_starts_on_a_piece_of_the_world_is_refused():
     # The rollout starts the arm at the push start, its descent skipped: a start whose pads
     # cover a piece of the (settled) world is refused, naming the piece; 6 mm behind it runs.
-    from soma_bt.planning.virtual_world import PerceivedPiece, Push
-    from soma_bt.transforms import rot_z
-
     s = CFG.task.cube_size_m
     pitch = s + 0.0005
     lpiece = PerceivedPiece("L", np.array([-0.03, 0.44, s / 2]), rot_z(0.0), s, pitch_m=pitch)

@@ -54,7 +54,10 @@ by predicted progress.
    perceived pieces, estimated parameters), in waves of
    1 + `workers` at once (`RolloutWorkers` with `inline`: this process runs one of each wave,
    `workers` worker processes the others); past `min_rollouts` they stop early once a rollout
-   has made progress and is as good as the next candidate's kinematic prediction. A rollout
+   has made progress and is as good as the next candidate's kinematic prediction. Rollouts
+   are judged as they run, from the virtual world's settled poses: progress against that
+   table (`PushDecision.before`), inside the workspace when every piece the push moved ends
+   inside (`rollout_outcome`), and a push starting on a settled piece is refused. A rollout
    leaving a cluster with no free push start (`stuck`) ranks below any that does not. The
    best rolled-out outcome wins, lengthened by `extend_m` steps (at most `max_extensions`
    waves) while its rollout falls short of the kinematic prediction and a longer one does
