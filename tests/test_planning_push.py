@@ -253,6 +253,12 @@ def test_rounds_of_pushes_singulate_a_packed_formation(name, rounds):
                 assert 1 <= decision.rollouts <= PushOptions().max_rollouts + 2
                 best = max(c.rolled.key() for c in decision.rolled if c.rolled is not None)
                 assert decision.chosen.rolled.key() == best
+                # the plan carries what the virtual world predicted, for the recording
+                assert plan.predicted_blocks == [pc.block() for pc in
+                                                 decision.chosen.rollout.pieces]
+                assert {b["piece"] for b in plan.predicted_blocks} == {
+                    p.letter for p in scene.pieces}
+                assert len(plan.candidates) == decision.rollouts - 1
             assert _start_is_clear(plan, scene), f"round {k}: the start is on a piece"
             assert any(plan.pushed in c for c in scene.clusters)
             tip = plan.start_m[2] - CFG.gripper_geometry().tcp_above_tip_m
@@ -383,6 +389,7 @@ def test_a_clean_push_is_rolled_out_and_lengthened_until_it_separates_the_pair()
                              options=replace(short, check_clean=check))
             assert plan is not None and decision.kind == "clean"
             assert (decision.rollouts >= 1) is check
+            assert bool(plan.predicted_blocks) is check     # the rollout taken, if any
             lengths[check] = float(np.linalg.norm(plan.end_m - plan.start_m))
             m = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
             assert m.run().value == "SUCCEEDED", m.error

@@ -20,6 +20,7 @@ from test_recording_helpers import log_texts, rows_per_entity
 
 from soma_bt.behaviours.context import Event, RunStats
 from soma_bt.cell.config import CellConfig
+from soma_bt.planning.plans import PushPlan
 from soma_bt.run import RunOptions, RunResult, run
 from soma_bt.telemetry.recording import Recorder
 from soma_bt.telemetry.summary import RunRecord, build_summary, write_summary
@@ -323,3 +324,34 @@ def test_the_tcp_path_grows_at_each_leg_of_a_motion(tmp_path: Path) -> None:
     paths = sorted((t, c["LineStrips3D:strips"][0]) for e, t, _, c in _rows(tmp_path / "r.rrd")
                    if e == "/world/tcp/path")
     assert paths[0][0] == 3 and np.allclose(np.asarray(paths[0][1])[:, 2], [0.40, 0.30, 0.20])
+
+
+def test_recorder_logs_a_push_with_what_the_virtual_world_predicted(tmp_path: Path) -> None:
+    """A rolled-out push shows its rest state and the other pushes tried, each labelled with
+    what it left; the next push, planned without a rollout, clears them."""
+    block = {"piece": "L", "quaternion": [0, 0, 0, 1],
+             "cubes": [[0.0, 0.4, 0.0125], [0.025, 0.4, 0.0125]]}
+    tried = [{"pushed": "T", "start_m": [0.0, 0.35, 0.018], "end_m": [0.0, 0.4, 0.018],
+              "isolated": 2, "groups": 4},
+             {"pushed": "V", "start_m": [0.1, 0.35, 0.018], "end_m": [0.1, 0.4, 0.018],
+              "isolated": None, "groups": None}]
+    rolled = PushPlan(("L", "T"), "L", np.array([0.0, 0.3, 0.018]), np.array([0.0, 0.36, 0.018]),
+                      0.08, predicted_blocks=[block], candidates=tried)
+    plain = PushPlan(("L", "T"), "L", np.array([0.0, 0.3, 0.018]), np.array([0.0, 0.36, 0.018]),
+                     0.08)
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    for tick, plan in ((1, rolled), (2, plain)):
+        rec.set_time(tick, 0.5 * tick)
+        rec.on_event(Event("push_plan", "PlanPush", "push L away from L/T", {"plan": plan}))
+    rec.close()
+    rows = rows_per_entity(tmp_path / "r.rrd")
+    assert rows["/world/push/plan"] == 2
+    assert rows["/world/push/predicted"] == 2 and rows["/world/push/candidates"] == 2
+    labels = []
+    for chunk in rrc.RrdReader(tmp_path / "r.rrd").stream():
+        if str(chunk.entity_path) == "/world/push/candidates":
+            batch = chunk.to_record_batch()
+            if "Arrows3D:labels" in batch.column_names:
+                labels += [x for row in batch.column("Arrows3D:labels").to_pylist() if row
+                           for x in row]
+    assert labels == ["T: 2 isolated, 4 groups", "V: refused"]

@@ -44,6 +44,10 @@ class PushPlan:
     speed_mps: float
     planning_time_s: float = 0.0
     tip_height_m: float = PUSH_HEIGHT_M   # fingertips above the table while pushing
+    predicted_blocks: list[dict] = field(default_factory=list)  # BLOCKs at rest after it, as
+    # the virtual world rolled it out (empty when it was not rolled out)
+    candidates: list[dict] = field(default_factory=list)  # the other pushes rolled out:
+    # {"pushed", "start_m", "end_m", "isolated", "groups"} (fallback pushes)
 
 
 @dataclass

@@ -1007,6 +1007,16 @@ def _partner(scene: Scene, cand: FallbackCandidate) -> str:
                if k in after else math.inf)
 
 
+def _candidate_record(cand: FallbackCandidate) -> dict:
+    """A rolled-out fallback candidate as the plan's (and the recording's) plain record;
+    `isolated` and `groups` are None when its rollout was refused."""
+    rolled = cand.rolled
+    return {"pushed": cand.pushed, "start_m": np.asarray(cand.start_m, float).tolist(),
+            "end_m": np.asarray(cand.end_m, float).tolist(),
+            "isolated": None if rolled is None else rolled.isolated,
+            "groups": None if rolled is None else rolled.groups}
+
+
 def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece],
                    cfg: CellConfig, opts: PushOptions, decision: PushDecision) -> PushPlan | None:
     """The clean push, or it lengthened by up to `max_extensions` x `extend_m`, whose rollout
@@ -1051,7 +1061,7 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
         table = _Table([after[k] for k in letters], cfg).base
         if np.any((table < cfg.task.clearance_m) & (table < before - 1e-3)):
             continue                                     # drove two pieces together
-        return replace(plan, end_m=end)
+        return replace(plan, end_m=end, predicted_blocks=[pc.block() for pc in r.pieces])
     return None
 
 
@@ -1109,9 +1119,13 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
             unchecked.planning_time_s = decision.total_s
         return unchecked
     decision.kind, decision.chosen = "fallback", chosen
+    assert chosen.rollout is not None                # only rolled-out candidates are chosen
     return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,
                     chosen.end_m, opts.speed_mps, decision.total_s,
-                    tip_height_m=opts.push_tip_height_m)
+                    tip_height_m=opts.push_tip_height_m,
+                    predicted_blocks=[pc.block() for pc in chosen.rollout.pieces],
+                    candidates=[_candidate_record(c) for c in decision.rolled
+                                if c is not chosen])
 
 
 # ----------------------------------------------------------------------------------------

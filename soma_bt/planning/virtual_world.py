@@ -135,6 +135,12 @@ class PerceivedPiece:
         half = self.cube_size_m / 2.0
         return self.cubes_m[:, None, :] + (CUBE_CORNERS * half) @ np.asarray(self.rotation).T
 
+    def block(self) -> dict:
+        """The piece in the run summary's BLOCK form (`SimWorld.blocks`)."""
+        return {"piece": self.letter,
+                "quaternion": [round(float(v), 6) for v in self.quaternion_xyzw()],
+                "cubes": np.round(self.cubes_m, 6).tolist()}
+
     def top_m(self) -> float:
         """Height of the piece's highest point above the table."""
         return float(self.corners_m()[..., 2].max())

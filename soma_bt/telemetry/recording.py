@@ -14,7 +14,10 @@ Timelines: `tick` (sequence) and `sim_time` (duration, the cell's clock). Entiti
 - `world/push_arrows` (each perception): push arrows in 3-D.
 - `world/scatter/strike`, `world/scatter/candidates`, `world/scatter/predicted` (each scatter
   plan): the strike, the strikes considered, the virtual world's predicted rest state.
-- `world/push/plan`, `world/pick/grasp` (each plan); `world/tcp`, `world/tcp/path` the TCP.
+- `world/push/plan`, `world/push/candidates`, `world/push/predicted` (each push plan): the
+  push, the other pushes the fallback rolled out (labelled with what each left) and the
+  virtual world's rest state after the chosen one (cleared for a push not rolled out).
+- `world/pick/grasp` (each pick plan); `world/tcp`, `world/tcp/path` the TCP.
 - `stats/counts/*`, `stats/times/*`: counters and times as scalars, when they change.
 - `log`: actions and errors (text log).
 
@@ -40,7 +43,7 @@ from soma_bt.soma.pieces import LETTERS, PIECES
 from soma_bt.trees.loader import display_name
 
 if TYPE_CHECKING:
-    from soma_bt.planning.plans import ScatterPlan
+    from soma_bt.planning.plans import PushPlan, ScatterPlan
     from soma_bt.vision.arrows import PushArrow
     from soma_bt.vision.scene import Scene, ScenePiece
 
@@ -180,10 +183,7 @@ class Recorder:
             for key in ("contact_speed_mps", "planned_speed_mps"):   # what the strike did
                 self.rec.log(f"stats/strike/{key}", rr.Scalars(float(data[key])))
         elif kind == "push_plan":
-            plan = data["plan"]
-            self.rec.log("world/push/plan", rr.Arrows3D(
-                origins=[plan.start_m], vectors=[np.asarray(plan.end_m) - plan.start_m],
-                colors=[[255, 120, 0, 255]], radii=0.003, labels=[f"push {plan.pushed}"]))
+            self.log_push_plan(data["plan"])
         elif kind == "pick_plan":
             plan = data["plan"]
             yaw = np.array([np.cos(plan.yaw_rad), np.sin(plan.yaw_rad), 0.0])
@@ -307,13 +307,41 @@ class Recorder:
                 origins=origins, vectors=vectors, colors=[[255, 160, 160, 120]] * len(cands),
                 radii=0.0015))
         if plan.predicted_blocks:
-            size = self.cfg.task.cube_size_m
-            centres, quats, letters = _box_arrays(plan.predicted_blocks)
-            self.rec.log("world/scatter/predicted", rr.Boxes3D(
-                centers=centres, half_sizes=[[size / 2] * 3] * len(centres),
-                quaternions=[rr.Quaternion(xyzw=q) for q in quats],
-                colors=[_colour(k, 90) for k in letters], labels=letters,
-                fill_mode=rr.components.FillMode.MajorWireframe))
+            self.log_predicted("world/scatter/predicted", plan.predicted_blocks)
+
+    def log_push_plan(self, plan: PushPlan) -> None:
+        """The planned push, the other pushes rolled out (labelled with the pieces isolated
+        and the groups each left) and the virtual world's rest state after the chosen one; a
+        push planned without a rollout clears the last one's."""
+        self.rec.log("world/push/plan", rr.Arrows3D(
+            origins=[plan.start_m], vectors=[np.asarray(plan.end_m) - plan.start_m],
+            colors=[[255, 120, 0, 255]], radii=0.003, labels=[f"push {plan.pushed}"]))
+        cands = plan.candidates
+        if cands:
+            starts = np.array([c["start_m"] for c in cands], float)
+            ends = np.array([c["end_m"] for c in cands], float)
+            labels = [f"{c['pushed']}: refused" if c["isolated"] is None else
+                      f"{c['pushed']}: {c['isolated']} isolated, {c['groups']} groups"
+                      for c in cands]
+            self.rec.log("world/push/candidates", rr.Arrows3D(
+                origins=starts, vectors=ends - starts, colors=[[255, 190, 120, 110]] * len(cands),
+                radii=0.0012, labels=labels))
+        else:
+            self.rec.log("world/push/candidates", rr.Clear(recursive=False))
+        if plan.predicted_blocks:
+            self.log_predicted("world/push/predicted", plan.predicted_blocks)
+        else:
+            self.rec.log("world/push/predicted", rr.Clear(recursive=False))
+
+    def log_predicted(self, path: str, blocks: list[dict]) -> None:
+        """A virtual world's rest state (BLOCKs) as wireframe boxes."""
+        size = self.cfg.task.cube_size_m
+        centres, quats, letters = _box_arrays(blocks)
+        self.rec.log(path, rr.Boxes3D(
+            centers=centres, half_sizes=[[size / 2] * 3] * len(centres),
+            quaternions=[rr.Quaternion(xyzw=q) for q in quats],
+            colors=[_colour(k, 90) for k in letters], labels=letters,
+            fill_mode=rr.components.FillMode.MajorWireframe))
 
     def close(self) -> None:
         """Flush and finish the file (idempotent)."""
