@@ -355,3 +355,33 @@ def test_recorder_logs_a_push_with_what_the_virtual_world_predicted(tmp_path: Pa
                 labels += [x for row in batch.column("Arrows3D:labels").to_pylist() if row
                            for x in row]
     assert labels == ["T: 2 isolated, 4 groups", "V: refused"]
+
+
+def test_recorder_compares_the_virtual_worlds_prediction_with_the_next_look(
+        tmp_path: Path) -> None:
+    """After a push whose rest state the virtual world predicted, the next scene is compared
+    with it (centres of mass); a push that failed, or one with no prediction, is not."""
+    seen = perceive_positions({"L": np.array([0.0, 0.4, 0.0125]),
+                               "T": np.array([0.1, 0.4, 0.0125])})
+    predicted = [dict(b, cubes=(np.asarray(b["cubes"]) + [0.003, 0.0, 0.0]).tolist())
+                 for b in (p.block() for p in seen.pieces)]
+    predicted[1]["cubes"] = (np.asarray(predicted[1]["cubes"]) + [0.0, 0.004, 0.0]).tolist()
+    plan = PushPlan(("L", "T"), "L", np.array([0.0, 0.3, 0.018]), np.array([0.0, 0.36, 0.018]),
+                    0.08, predicted_blocks=predicted)
+    rec = Recorder(tmp_path / "r.rrd", CellConfig())
+    events = [Event("action", "ExecutePush", "pushing L", {"phase": "start", "plan": plan}),
+              Event("action", "Capture", "moving to the scan pose", {"phase": "start"}),
+              Event("scene", "Perceive", "2 pieces", {"scene": seen}),
+              Event("scene", "Perceive", "2 pieces", {"scene": seen}),       # compared once
+              Event("action", "ExecutePush", "pushing L", {"phase": "start", "plan": plan}),
+              Event("error", "ExecutePush", "protective stop"),
+              Event("scene", "Perceive", "2 pieces", {"scene": seen})]
+    for tick, event in enumerate(events, start=1):
+        rec.set_time(tick, 0.5 * tick)
+        rec.on_event(event)
+    rec.close()
+    rows = rows_per_entity(tmp_path / "r.rrd")
+    assert rows["/stats/prediction/mean_m"] == 1 and rows["/stats/prediction/max_m"] == 1
+    lines = [t for t in log_texts(tmp_path / "r.rrd") if t.startswith("virtual world")]
+    assert lines == ["virtual world vs camera after pushing L: the pieces' centres 4.0 mm from "
+                     "where it predicted on average, 5.0 mm at most (T)"]

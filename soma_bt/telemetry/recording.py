@@ -18,7 +18,9 @@ Timelines: `tick` (sequence) and `sim_time` (duration, the cell's clock). Entiti
   push, the other pushes the fallback rolled out (labelled with what each left) and the
   virtual world's rest state after the chosen one (cleared for a push not rolled out).
 - `world/pick/grasp` (each pick plan); `world/tcp`, `world/tcp/path` the TCP.
-- `stats/counts/*`, `stats/times/*`: counters and times as scalars, when they change.
+- `stats/counts/*`, `stats/times/*`: counters and times as scalars, when they change;
+  `stats/prediction/mean_m`, `max_m` (the first look after a strike or push the virtual world
+  predicted): how far the pieces' centres of mass were from its prediction.
 - `log`: actions and errors (text log).
 
 `TreeLogger` is the per-tick part: a py_trees visitor collects what was ticked; after the tick
@@ -91,6 +93,7 @@ class Recorder:
         self.sim_time_s = 0.0
         self._tcp_path: list[np.ndarray] = []
         self._last_counts: dict[str, int] | None = None
+        self._predicted: tuple[str, list[dict]] | None = None   # (what ran, its rest state)
         self._closed = False
         self._log_static()
 
@@ -177,6 +180,15 @@ class Recorder:
             self.log_frame(data["frame"])
         elif kind == "scene":
             self.log_scene(data["scene"])
+            if self._predicted is not None:       # the first look after a predicted motion
+                self.log_prediction(*self._predicted, data["scene"])
+                self._predicted = None
+        if kind == "action" and data.get("phase") == "start" and "plan" in data:
+            # a strike or push started (moves to the scan pose carry no plan)
+            blocks = getattr(data["plan"], "predicted_blocks", None)
+            self._predicted = (event.message, blocks) if blocks else None
+        elif kind == "error" or (kind == "action" and data.get("phase") == "cancel"):
+            self._predicted = None                # it did not run as predicted
         elif kind == "scatter_plan":
             self.log_scatter_plan(data["plan"])
         elif kind == "scatter_done" and data.get("contact_speed_mps") is not None:
@@ -333,6 +345,22 @@ class Recorder:
         else:
             self.rec.log("world/push/predicted", rr.Clear(recursive=False))
 
+    def log_prediction(self, what: str, predicted: list[dict], scene: Scene) -> None:
+        """How far the virtual world's rest state after a strike or push (`predicted`
+        BLOCKs) was from what the camera saw next: every piece's centre-of-mass distance,
+        their mean and largest (`stats/prediction/*`, metres) and a text line. On the cell
+        this says whether the estimated physical parameters still hold."""
+        off = prediction_offsets_m(predicted, perceived_blocks(scene))
+        if not off:
+            return
+        worst = max(off, key=off.get)
+        mean = float(np.mean(list(off.values())))
+        self.rec.log("stats/prediction/mean_m", rr.Scalars(mean))
+        self.rec.log("stats/prediction/max_m", rr.Scalars(off[worst]))
+        self.text(f"virtual world vs camera after {what}: the pieces' centres "
+                  f"{mean * 1000:.1f} mm from where it predicted on average, "
+                  f"{off[worst] * 1000:.1f} mm at most ({worst})")
+
     def log_predicted(self, path: str, blocks: list[dict]) -> None:
         """A virtual world's rest state (BLOCKs) as wireframe boxes."""
         size = self.cfg.task.cube_size_m
@@ -370,6 +398,17 @@ def piece_contours(piece: ScenePiece) -> list[np.ndarray]:
 def scene_arrows(scene: Scene) -> list[PushArrow]:
     """The push arrows of a scene's contacts."""
     return [c.arrow for c in scene.contacts if c.arrow is not None]
+
+
+def prediction_offsets_m(predicted: list[dict], seen: list[dict]) -> dict[str, float]:
+    """Per piece in both BLOCK lists, the distance (m) between its predicted and its seen
+    centre of mass (the mean of its cubes)."""
+    def coms(blocks: list[dict]) -> dict[str, np.ndarray]:
+        return {b["piece"]: np.mean(np.asarray(b["cubes"], float), axis=0) for b in blocks
+                if len(b["cubes"])}
+
+    a, b = coms(predicted), coms(seen)
+    return {k: float(np.linalg.norm(a[k] - b[k])) for k in sorted(a) if k in b}
 
 
 def perceived_blocks(scene: Scene) -> list[dict]:
