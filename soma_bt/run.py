@@ -552,6 +552,9 @@ def run(options: RunOptions, out: TextIO | None = None,
             tracker = StateTracker(record, cell)
             ctx.sinks.append(tracker)
             if recorder is not None:
+                # a dry run moves nothing: its looks would only show how far a motion was
+                # predicted to move the pieces
+                recorder.compare_predictions = cell.backend != "dry-run"
                 recorder.set_time(0, _clock(cell))
                 recorder.log_blocks("true" if tracker.truth else "perceived", record.initial)
                 ctx.sinks.append(recorder)

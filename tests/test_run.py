@@ -512,7 +512,10 @@ def test_dry_run_plans_and_logs_without_moving(tmp_path) -> None:
     # and the recorded TCP path runs through its route (down to the strike, up again).
     strike_line = re.search(r"dry-run: would strike .* \(([0-9.]+) s\)", out.getvalue())
     assert strike_line and float(strike_line.group(1)) > 1.0
-    assert any(t.startswith("dry-run: would strike") for t in log_texts(result.recording_path))
+    texts = log_texts(result.recording_path)
+    assert any(t.startswith("dry-run: would strike") for t in texts)
+    # nothing moved, so the looks are not held against the virtual world's predictions
+    assert not any(t.startswith("virtual world vs camera") for t in texts)
     path = tcp_path(result.recording_path)
     assert path[:, 2].min() < 0.03 and path[:, 2].max() > 0.3
     assert s["backend"] == "dry-run" and s["counts"]["scatters"] == 1

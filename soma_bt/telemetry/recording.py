@@ -94,6 +94,7 @@ class Recorder:
         self._tcp_path: list[np.ndarray] = []
         self._last_counts: dict[str, int] | None = None
         self._predicted: tuple[str, list[dict]] | None = None   # (what ran, its rest state)
+        self.compare_predictions = True   # the looks after predicted motions (`log_prediction`)
         self._closed = False
         self._log_static()
 
@@ -186,7 +187,8 @@ class Recorder:
         if kind == "action" and data.get("phase") == "start" and "plan" in data:
             # a strike or push started (moves to the scan pose carry no plan)
             blocks = getattr(data["plan"], "predicted_blocks", None)
-            self._predicted = (event.message, blocks) if blocks else None
+            self._predicted = (event.message, blocks) if blocks and \
+                self.compare_predictions else None
         elif kind == "error" or (kind == "action" and data.get("phase") == "cancel"):
             self._predicted = None                # it did not run as predicted
         elif kind == "scatter_plan":
