@@ -181,16 +181,6 @@ class Recorder:
             self.log_frame(data["frame"])
         elif kind == "scene":
             self.log_scene(data["scene"])
-            if self._predicted is not None:       # the first look after a predicted motion
-                self.log_prediction(*self._predicted, data["scene"])
-                self._predicted = None
-        if kind == "action" and data.get("phase") == "start" and "plan" in data:
-            # a strike or push started (moves to the scan pose carry no plan)
-            blocks = getattr(data["plan"], "predicted_blocks", None)
-            self._predicted = (event.message, blocks) if blocks and \
-                self.compare_predictions else None
-        elif kind == "error" or (kind == "action" and data.get("phase") == "cancel"):
-            self._predicted = None                # it did not run as predicted
         elif kind == "scatter_plan":
             self.log_scatter_plan(data["plan"])
         elif kind == "scatter_done" and data.get("contact_speed_mps") is not None:
@@ -224,6 +214,22 @@ class Recorder:
                 for point in data["route_m"]:
                     self.log_tcp(point)
                 self.log_tcp_path()
+        self._follow_prediction(event)
+
+    def _follow_prediction(self, event: Event) -> None:
+        """Remember the rest state predicted for a strike or push that started, and compare
+        the next scene with it (`log_prediction`); a motion that failed or was cancelled
+        did not run as predicted."""
+        kind, data = event.kind, event.data
+        if kind == "scene" and self._predicted is not None:
+            self.log_prediction(*self._predicted, data["scene"])
+            self._predicted = None
+        elif kind == "action" and data.get("phase") == "start" and "plan" in data:
+            blocks = getattr(data["plan"], "predicted_blocks", None)   # moves to the scan
+            self._predicted = ((event.message, blocks)                 # pose carry no plan
+                               if blocks and self.compare_predictions else None)
+        elif kind == "error" or (kind == "action" and data.get("phase") == "cancel"):
+            self._predicted = None
 
     def log_frame(self, frame: Frame) -> None:
         """Camera pose and pinhole in 3-D; RGB and depth images (unless images are off)."""
