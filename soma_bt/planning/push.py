@@ -95,6 +95,7 @@ from soma_bt.planning.virtual_world import (
     WorldSpec,
     clip_to_strip,
     convex_hull_xy,
+    gripper_lands_on,
     gripper_meets,
     perceived_contacts,
     perceived_pieces,
@@ -329,14 +330,8 @@ def start_clear(start_xy: np.ndarray, u: np.ndarray, pieces: list[PerceivedPiece
     margin_m, and the gripper body over cubes taller than the pads' top, grown by
     `body_margin_m` at most, overlap no piece (the pushed one included): the gripper can come
     down there."""
-    g = cfg.gripper_geometry()
-    pad_t, pad_w, pad_z = g.pad_size_m
-    bx, by, _ = g.body_size_m
-    grow = min(margin_m, opts.body_margin_m)
-    pads = rectangle_xy(start_xy, u, pad_t + margin_m, pad_w / 2 + margin_m)
-    body = rectangle_xy(start_xy, u, bx / 2 + grow, by / 2 + grow)
-    tip = opts.push_tip_height_m
-    return gripper_meets(pads, body, tip, tip + pad_z, pieces) is None
+    return gripper_lands_on(start_xy, u, cfg.gripper_geometry(), opts.push_tip_height_m, pieces,
+                            margin_m, min(margin_m, opts.body_margin_m)) is None
 
 
 # ----------------------------------------------------------------------------------------

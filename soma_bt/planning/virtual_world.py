@@ -69,6 +69,7 @@ from soma_bt.cell.sim.robot import SimRobot, quat_from_matrix
 from soma_bt.cell.sim.world import SimWorld
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.robot import ur5
+from soma_bt.robot.gripper import GripperGeometry
 from soma_bt.robot.ur5 import UR5Params
 from soma_bt.soma.distance import (
     CUBE_CORNERS,
@@ -78,7 +79,7 @@ from soma_bt.soma.distance import (
     pairwise_distances,
     singletons,
 )
-from soma_bt.soma.pieces import PIECES
+from soma_bt.soma.pieces import PIECES, block
 from soma_bt.transforms import rot_z
 from soma_bt.vision.poses import PiecePose
 from soma_bt.vision.scene import Scene, ScenePiece
@@ -137,9 +138,7 @@ class PerceivedPiece:
 
     def block(self) -> dict:
         """The piece in the run summary's BLOCK form (`SimWorld.blocks`)."""
-        return {"piece": self.letter,
-                "quaternion": [round(float(v), 6) for v in self.quaternion_xyzw()],
-                "cubes": np.round(self.cubes_m, 6).tolist()}
+        return block(self.letter, self.quaternion_xyzw(), self.cubes_m)
 
     def top_m(self) -> float:
         """Height of the piece's highest point above the table."""
@@ -288,6 +287,20 @@ def gripper_meets(pads: np.ndarray, body: np.ndarray, tip_height_m: float,
             if top > body_bottom_m - 0.002 and polygons_overlap(body, poly):
                 return o.letter
     return None
+
+
+def gripper_lands_on(start_xy: np.ndarray, u: np.ndarray, gripper: GripperGeometry,
+                     tip_height_m: float, pieces: list[PerceivedPiece], pad_margin_m: float = 0.0,
+                     body_margin_m: float = 0.0) -> str | None:
+    """The first piece (letter) the closed gripper would come down on at a push start (TCP at
+    `start_xy`, pushing along `u`, fingertips `tip_height_m` above the table): its pads'
+    footprint grown by `pad_margin_m`, its body's by `body_margin_m` (`gripper_meets`); None
+    when the start is free."""
+    pad_t, pad_w, pad_z = gripper.pad_size_m
+    bx, by, _ = gripper.body_size_m
+    pads = rectangle_xy(start_xy, u, pad_t + pad_margin_m, pad_w / 2 + pad_margin_m)
+    body = rectangle_xy(start_xy, u, bx / 2 + body_margin_m, by / 2 + body_margin_m)
+    return gripper_meets(pads, body, tip_height_m, tip_height_m + pad_z, pieces)
 
 
 def _point_segment(pts: np.ndarray, s0: np.ndarray, s1: np.ndarray) -> np.ndarray:
@@ -614,13 +627,8 @@ class VirtualWorld:
         # The arm starts at the push start, its transit and descent skipped: a start on a
         # piece of this world (settled, so not quite where the planner saw it) would put the
         # fingers inside it, and what followed would predict nothing the cell does.
-        g = robot.gripper
-        pad_t, pad_w, pad_z = g.pad_size_m
-        u = d / float(np.linalg.norm(d))
-        on = gripper_meets(rectangle_xy(start[:2], u, pad_t, pad_w / 2),
-                           rectangle_xy(start[:2], u, g.body_size_m[0] / 2,
-                                        g.body_size_m[1] / 2),
-                           push.tip_height_m, push.tip_height_m + pad_z, list(self._start))
+        on = gripper_lands_on(start[:2], d / float(np.linalg.norm(d)), robot.gripper,
+                              push.tip_height_m, list(self._start))
         if on is not None:
             return refused(f"push: the gripper would come down on {on} at the start "
                            f"{np.round(start[:2], 4).tolist()}")

@@ -17,6 +17,13 @@ import numpy as np
 LETTERS: tuple[str, ...] = ("V", "L", "T", "Z", "A", "B", "P")
 
 
+def block(letter: str, quaternion_xyzw: Sequence[float], cubes_m: np.ndarray) -> dict:
+    """One piece in the run summary's BLOCK form (DESIGN §5): its letter, orientation and
+    world-frame cube centres (m), rounded to the micrometre."""
+    return {"piece": letter, "quaternion": [round(float(v), 6) for v in quaternion_xyzw],
+            "cubes": np.round(np.asarray(cubes_m, float), 6).tolist()}
+
+
 @dataclass(frozen=True)
 class Piece:
     """One Soma piece: its letter, unit cells (n, 3) ints in the canonical frame, and colour."""

@@ -23,7 +23,7 @@ import numpy as np
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
 from soma_bt.soma.distance import group, singletons
-from soma_bt.soma.pieces import LETTERS
+from soma_bt.soma.pieces import LETTERS, block
 from soma_bt.transforms import quaternion_from_matrix
 from soma_bt.vision.arrows import PushArrow, push_arrow
 from soma_bt.vision.contacts import (
@@ -112,9 +112,7 @@ class ScenePiece:
     def block(self) -> dict:
         """The perceived piece (its `fitted_pose`) in the run summary's BLOCK form."""
         pose = self.fitted_pose
-        return {"piece": self.letter,
-                "quaternion": [round(float(v), 6) for v in quaternion_xyzw(pose.rotation)],
-                "cubes": np.round(pose.cube_centres_m, 6).tolist()}
+        return block(self.letter, quaternion_xyzw(pose.rotation), pose.cube_centres_m)
 
 
 @dataclass

@@ -25,7 +25,7 @@ from soma_bt.physics.impulse import G_MPS2
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.distance import PieceGeometry
 from soma_bt.soma.formation import Formation, piece_poses_world
-from soma_bt.soma.pieces import PIECES
+from soma_bt.soma.pieces import PIECES, block
 from soma_bt.transforms import matrix_from_quaternion, quaternion_from_matrix
 
 TABLE_THICKNESS_M = 0.04
@@ -262,9 +262,7 @@ class SimWorld:
         out = []
         for k in self.pieces:
             _, rot = self.piece_pose(k)
-            quat = quaternion_from_matrix(rot)
-            out.append({"piece": k, "quaternion": [round(float(v), 6) for v in quat],
-                        "cubes": np.round(self.cube_centres(k), 6).tolist()})
+            out.append(block(k, quaternion_from_matrix(rot), self.cube_centres(k)))
         return out
 
     def velocities(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
