@@ -20,7 +20,15 @@
 # singulation_s, and each run's scatter planner already uses every core for its rollouts, so
 # concurrent runs inflate the very times we compare with the paper (measured on 2 cores: same
 # campaign wall time with 1 or 2 workers, planning 2x slower with 2).
+#
+# numpy's AVX-512 kernels (X86_V4 and up; AVX512F to AVX512_SPR before numpy 2.4) round some
+# results differently from its AVX2 ones, and on packed pieces that is enough for a strike or
+# push to come out otherwise. The campaign runs on the AVX2 paths, which every x86-64 CPU of
+# the last decade has, so that it replays (actions, ticks, robot time) on CPUs with AVX-512
+# and without; a name the CPU or numpy lacks is ignored. NPY_DISABLE_CPU_FEATURES= (empty)
+# keeps all of them.
 set -euo pipefail
+export NPY_DISABLE_CPU_FEATURES="${NPY_DISABLE_CPU_FEATURES-X86_V4 AVX512_ICL AVX512_SPR AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL}"
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-docs/results}

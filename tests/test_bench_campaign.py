@@ -541,3 +541,33 @@ def test_a_formation_is_known_by_what_its_runs_set_up_not_by_its_path(tmp_path: 
     (edited,) = plan_formations([3], [str(first)], 0, tmp_path)
     (line,) = resume_conflicts(plan_jobs(["scatter_once"], [edited], 1, [0.0]), settings, rows)
     assert "formation myf: its runs set up another formation under this name" in line
+
+
+def test_rows_record_the_host_and_the_simd_paths_numpy_takes(tmp_path: Path) -> None:
+    import numpy as np
+
+    from soma_bt.bench.campaign import make_row
+
+    job = plan_jobs(["scatter_once"], [FormationSpec("three-a", "three-a", 3, "shipped")], 1,
+                    [0.0])[0]
+    host = make_row(job, wall_s=1.0, status="ERROR")["host"]
+    assert host["numpy"] == np.__version__ and host["pybullet"] and host["opencv"]
+    assert host["cpu"] and host["machine"]
+    assert isinstance(host["numpy_simd"], list)
+    json.dumps(host)                                   # a row stays plain JSON
+
+
+def test_the_campaign_script_keeps_numpy_off_its_avx512_paths() -> None:
+    # The campaign's rows replay across CPUs only if numpy takes its AVX2 paths on CPUs with
+    # AVX-512 too: run numpy with the script's own setting and ask which it dispatches to.
+    script = (Path(__file__).parents[1] / "benchmarks" / "campaign.sh").read_text()
+    (value,) = [line.split("NPY_DISABLE_CPU_FEATURES-", 1)[1].rstrip('}"')
+                for line in script.splitlines()
+                if line.startswith("export NPY_DISABLE_CPU_FEATURES=")]
+    probe = ("import json; from soma_bt.bench.campaign import host_info; "
+             "print(json.dumps(host_info()['numpy_simd']))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, env={**os.environ, "NPY_DISABLE_CPU_FEATURES": value})
+    simd = json.loads(out.stdout.strip().splitlines()[-1])
+    assert simd is not None
+    assert not [t for t in simd if t.startswith("AVX512") or t == "X86_V4"], simd

@@ -140,3 +140,18 @@ def test_crashed_rows_never_succeed_and_count_as_errors() -> None:
     assert r["reasons"] == ["error: worker died (exit code -9)"]
     (g,) = aggregate([r])
     assert g.errors == 1 and g.runs == 1 and g.success_rate == 0.0
+
+
+def test_markdown_names_the_host_and_says_when_rows_mix_hosts() -> None:
+    one = {"cpu": "AMD EPYC", "machine": "x86_64", "numpy": "2.4.6",
+           "numpy_simd": ["X86_V3"], "pybullet": "3.2.7", "opencv": "5.1.0.95"}
+    rows = [dict(r, host=one) for r in ROWS]
+    md = render_markdown(rows, aggregate(rows))
+    assert ("Host: AMD EPYC (x86_64), numpy 2.4.6 with SIMD X86_V3, pybullet 3.2.7, "
+            "OpenCV 5.1.0.95.") in md
+    other = dict(one, numpy_simd=["X86_V3", "X86_V4", "AVX512_ICL"])
+    mixed = [dict(r, host=other if i == 0 else one) for i, r in enumerate(ROWS)]
+    md = render_markdown(mixed, aggregate(mixed))
+    assert "Hosts (the rows mix them" in md
+    assert "X86_V4+AVX512_ICL, pybullet 3.2.7, OpenCV 5.1.0.95 ×1" in md
+    assert "unrecorded" in render_markdown(ROWS, aggregate(ROWS))

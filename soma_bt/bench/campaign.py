@@ -13,11 +13,14 @@ becomes a failed row. Worker stdout/stderr (pybullet's banner, tracebacks) go to
 
 from __future__ import annotations
 
+import functools
 import importlib
+import importlib.metadata
 import json
 import math
 import multiprocessing
 import os
+import platform
 import signal
 import sys
 import time
@@ -51,6 +54,39 @@ CRASH_STATUSES = ("ERROR", "TIMEOUT")
 # With several runs in flight, multi-threaded BLAS in every run and rollout process thrashes
 # the cores (measured: 5x slower planning on 2 cores); the workers get one BLAS thread each.
 _ONE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@functools.cache
+def host_info() -> dict:
+    """What decides whether a run replays elsewhere: the CPU, and the numerical libraries with
+    the SIMD paths numpy dispatches to in this process (its AVX-512 kernels round some
+    results differently from its AVX2 ones, so on packed pieces a chaotic strike or push comes
+    out otherwise; `NPY_DISABLE_CPU_FEATURES`, which `benchmarks/campaign.sh` sets, turns them
+    off). Recorded in every row."""
+    cpu = platform.processor() or platform.machine()
+    with suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    info: dict[str, Any] = {"cpu": cpu, "machine": platform.machine(),
+                            "python": platform.python_version(), "numpy_simd": None}
+    for name, dists in (("numpy", ("numpy",)), ("pybullet", ("pybullet",)),
+                        ("opencv", ("opencv-python-headless", "opencv-python",
+                                    "opencv-contrib-python-headless",
+                                    "opencv-contrib-python"))):
+        info[name] = None
+        for dist in dists:
+            with suppress(importlib.metadata.PackageNotFoundError):
+                info[name] = importlib.metadata.version(dist)
+                break
+    for module in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):
+        with suppress(ImportError, AttributeError):
+            umath = importlib.import_module(module)
+            features = umath.__cpu_features__
+            info["numpy_simd"] = [t for t in umath.__cpu_dispatch__ if features.get(t)]
+            break
+    return info
 
 
 class BenchInputError(ValueError):
@@ -335,6 +371,7 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "summary": str(summary_path) if summary_path is not None and summary is not None
         else None,
         "recording": (summary or {}).get("recording"),
+        "host": host_info(),
     }
 
 

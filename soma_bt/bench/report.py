@@ -392,6 +392,7 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
              "errors = runs that crashed or timed out. "
              f"Runs in flight at once: {_concurrency(rows)} (compute time is wall time, so "
              "concurrent runs sharing the cores inflate it). " + _params_note(rows), "",
+             _host_note(rows), "",
              "## Results", "", *main_table(groups), "",
              "## Beside the paper", "",
              "Khan et al. 2020, Table 1 and section 6 (real UR5 cell, 2-D formations, 5 "
@@ -430,6 +431,27 @@ def _params_note(rows: Sequence[dict]) -> str:
     return (f"At reality gap > 0, {estimated} of {len(shifted)} runs plan with parameters "
             "estimated in their reality first (`soma-bt estimate`, once per seed and gap), "
             "the others with the nominal ones; at gap 0 the nominal values are the reality.")
+
+
+def host_label(host: dict | None) -> str:
+    """One line naming a row's host (`campaign.host_info`): CPU, numpy and its SIMD paths,
+    pybullet, OpenCV."""
+    if not host:
+        return "unrecorded"
+    simd = host.get("numpy_simd")
+    return (f"{host.get('cpu')} ({host.get('machine')}), numpy {host.get('numpy')} with SIMD "
+            f"{'+'.join(simd) if simd else 'baseline only'}, pybullet {host.get('pybullet')}, "
+            f"OpenCV {host.get('opencv')}")
+
+
+def _host_note(rows: Sequence[dict]) -> str:
+    """Where the runs ran: a run replays its actions exactly only on the same CPU paths."""
+    hosts = Counter(host_label(r.get("host")) for r in rows)
+    if len(hosts) == 1:
+        return (f"Host: {next(iter(hosts))}. A run replays exactly (the same actions, ticks "
+                "and robot time) where numpy takes the same SIMD paths.")
+    return ("Hosts (the rows mix them, so runs on different ones need not replay each "
+            "other): " + "; ".join(f"{h} ×{n}" for h, n in hosts.most_common()) + ".")
 
 
 def _concurrency(rows: Sequence[dict]) -> str:
