@@ -25,6 +25,7 @@ from soma_bt.behaviours.conditions import (
     AnyUncovered,
     NoneGivenUp,
     NoneMissing,
+    PickedSinceLook,
     TableClear,
 )
 from soma_bt.behaviours.context import TaskContext
@@ -133,6 +134,14 @@ def test_any_uncovered_wants_a_piece_out_of_view_and_a_pick_since_the_look(ctx) 
     ctx.placed_piece("V")
     ctx.expected = ["V", "L", "T"]                   # every needed piece is in view
     assert status_of(AnyUncovered, ctx, ["T", "V"]) == Status.FAILURE
+
+
+def test_picked_since_look_wants_a_piece_placed_since_the_last_look(ctx) -> None:
+    assert status_of(PickedSinceLook, ctx) == Status.FAILURE
+    ctx.placed_piece("T")
+    assert status_of(PickedSinceLook, ctx) == Status.SUCCESS
+    ctx.looked(["V", "L"])
+    assert status_of(PickedSinceLook, ctx) == Status.FAILURE
 
 
 def test_none_given_up_reads_the_context(ctx: TaskContext) -> None:

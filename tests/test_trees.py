@@ -154,6 +154,38 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_before_its_pick(
     assert ctx.unseen_pushes == {"T": 1} and ctx.left_on_unseen == set()
 
 
+def test_no_push_in_a_look_from_before_a_pick_looks_again(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The push planner finds nothing for V/L in the look taken before T was picked (hybrid
+    # seven-e in one reality at gap 0.2: V and Z); the tree must look again and plan in that
+    # look, not fail. Without a pick since the look, no second look: the tree fails. (pure_push:
+    # hybrid's toy strike leaves nothing to push; both run the same Singulate subtree.)
+    import soma_bt.planning.push as push_module
+
+    for picks_first, expected in ((True, Status.SUCCESS), (False, Status.FAILURE)):
+        py_trees.blackboard.Blackboard.clear()
+        cell = FakeCell(THREE_CLUSTERED if picks_first else
+                        {k: v for k, v in THREE_CLUSTERED.items() if k != "T"})
+        install_fakes(monkeypatch, cell)
+        toy_plan = push_module.plan_push
+        looks: list[object] = []                      # the scenes the planner was given
+
+        def plan_push(scene, *args, _toy=toy_plan, _looks=looks, **kwargs):
+            _looks.append(scene)
+            return None if scene is _looks[0] else _toy(scene, *args, **kwargs)
+        monkeypatch.setattr(push_module, "plan_push", plan_push)
+        ctx = TaskContext(cell, expected=sorted(cell.positions))
+        root = load_tree("pure_push", cell, context=ctx)
+        tick_until_done(root)
+        assert root.status == expected, ctx.errors
+        nothing = "PlanPush: no push found for the remaining clusters"
+        assert ctx.errors[0].endswith(nothing)
+        if picks_first:
+            assert sorted(cell.picked) == ["L", "T", "V"] and looks[-1] is not looks[0]
+        else:
+            assert cell.picked == [] and all(scene is looks[0] for scene in looks)
+
+
 def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],
                            then=None) -> list[str]:
     """Make the given places (1-based) drop their piece back onto the table, unnoticed (a

@@ -5,7 +5,7 @@
 - `actions`: Capture, Perceive, PlanScatter, ExecuteScatter, PickNearestIsolated, PlanPush,
   PlanTiltedPush, PlanPushOffUnseen, ExecutePush, MoveHome.
 - `conditions`: AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyOnUnseen, AnyTilted,
-  AnyUncovered, NoneMissing, NoneGivenUp, TableClear.
+  AnyUncovered, NoneMissing, NoneGivenUp, PickedSinceLook, TableClear.
 - `control`: the BehaviorTree.CPP control nodes py_trees' XML parser lacks.
 - `parameters`: node parameters from XML attributes: conversion and least values.
 - `registry`: tag -> node for the parser, and node descriptions for the validator.

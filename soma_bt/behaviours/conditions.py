@@ -247,6 +247,30 @@ class AnyUncovered(SomaLeaf, register=False):
         return Status.FAILURE
 
 
+class PickedSinceLook(SomaLeaf, register=False):
+    """A piece has been placed in the bin since the last look (`TaskContext.placed_since_look`):
+    the grasp reached into the table, so the scene may no longer be what is there, and a
+    planner that found nothing in it may find something in a new look. (hybrid seven-e in one
+    reality at gap 0.2: the push planner found no push for V and Z in a look taken before A
+    and T were picked, and nothing looked again.)
+
+    Reads the context's record of the pieces placed since the look (no ports). SUCCESS when
+    one has been, else FAILURE.
+    """
+
+    INPUT_PORTS: dict = {}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for picks since the look."""
+        placed = self.ctx.placed_since_look
+        if placed:
+            self.feedback_message = f"{''.join(placed)} picked since the last look"
+            return Status.SUCCESS
+        self.feedback_message = "nothing picked since the last look"
+        return Status.FAILURE
+
+
 def remaining_tilted(scene: Scene, picked: list[str], left: set[str]) -> list[str]:
     """Isolated pieces of the scene not yet picked that stand tilted (`Scene.tilted`: on an
     edge, leaning), but for those in `left` (the tilted-piece leaf is done with them)."""
@@ -305,5 +329,6 @@ class AnyOnUnseen(SomaLeaf, register=False):
 
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
     cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyOnUnseen,
-                                  AnyTilted, AnyUncovered, NoneMissing, NoneGivenUp, TableClear)
+                                  AnyTilted, AnyUncovered, NoneMissing, NoneGivenUp,
+                                  PickedSinceLook, TableClear)
 }

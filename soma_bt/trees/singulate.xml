@@ -64,7 +64,9 @@
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
        of its contact and look again; or, when a piece is still isolated (its pick failed),
        just look again; or, when a piece is out of view and one has been picked since the last
-       look (it may have lain on the other), look again. FAILURE when none of these applies. -->
+       look (it may have lain on the other), look again; or, when no push was found in a look
+       from before a pick (the grasp may have moved what it left), look again. FAILURE when
+       none of these applies. -->
   <BehaviorTree ID="PushNearestCluster" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="PushOrLook">
@@ -84,6 +86,10 @@
         <AnyUncovered scene="{scene}" picked="{picked}"/>
         <SubTree ID="PerceiveScene" name="PerceiveAfterUncovering" frame="{frame}"
                  scene="{scene}"/>
+      </Sequence>
+      <Sequence name="LookAfterPicks">
+        <PickedSinceLook/>
+        <SubTree ID="PerceiveScene" name="PerceiveAfterPicks" frame="{frame}" scene="{scene}"/>
       </Sequence>
     </Fallback>
   </BehaviorTree>
