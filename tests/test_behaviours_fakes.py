@@ -278,7 +278,7 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
                            predicted_blocks=[p.block() for p in scene.pieces],
                            predicted_groups=[[p.letter] for p in scene.pieces])
 
-    def plan_push(scene, cfg, tcp_position_m, params=None, decision=None):
+    def plan_push(scene, cfg, tcp_position_m, params=None, decision=None, unpredicted=False):
         for cluster in scene.clusters:
             if len(cluster) >= 2:
                 a, b = cluster[0], cluster[1]

@@ -37,8 +37,10 @@ from soma_bt.planning.push import (
     tilted_room_m,
 )
 from soma_bt.planning.virtual_world import (
+    START_ON_SETTLED,
     PerceivedPiece,
     Push,
+    PushRolloutResult,
     VirtualWorld,
     perceived_contacts,
     perceived_pieces,
@@ -710,3 +712,39 @@ def test_a_rollout_is_outside_only_when_the_push_moved_a_piece_out():
         assert not outcomes["V"][0].inside
     finally:
         vw.close()
+
+
+def test_a_push_no_rollout_can_predict_is_taken_only_when_asked_and_only_for_settled_starts(
+        monkeypatch):
+    """When the virtual world refuses every fallback push because its settled pieces lie under
+    the starts (pure_push seven-e in one reality at gap 0.2: T, perched on a hidden piece, fell
+    while the world settled), the planner finds no push; asked for an unpredicted one, it
+    takes the best-ranked candidate, whose start is clear of every perceived piece. A refusal
+    of another kind (an unreachable start) gives no unpredicted push."""
+    from soma_bt.planning import push as push_module
+
+    monkeypatch.setattr(push_module, "RolloutWorkers",
+                        lambda n_workers=None, *, inline=False: RolloutWorkers(0, inline=True))
+    cell = formation_cell("seven-b")               # its first look needs the fallback
+    try:
+        scene, tcp = perceived(cell), cell.tcp_position()
+    finally:
+        cell.close()
+    for why, expected in ((f"{START_ON_SETTLED} B at the start [0.0, 0.4]", True),
+                          ("push: start [0.0, 0.4, 0.1] is unreachable", False)):
+        def refuse(self, push, max_time_s=3.0, _why=why):
+            return PushRolloutResult(push, [], 0.0, [], [], error=_why)
+        monkeypatch.setattr(VirtualWorld, "rollout_push", refuse)
+        decision = PushDecision()
+        assert plan_push(scene, CFG, tcp, decision=decision) is None
+        assert decision.kind == "none" and 1 < decision.rollouts <= decision.candidates
+        decision = PushDecision()
+        plan = plan_push(scene, CFG, tcp, decision=decision, unpredicted=True)
+        assert (plan is not None) == expected, why
+        if expected:
+            first = decision.rolled[0]
+            assert decision.kind == "unpredicted" and decision.chosen is first
+            assert plan.pushed == first.pushed and np.allclose(plan.start_m, first.start_m)
+            assert plan.predicted_blocks == [] and len(plan.candidates) == len(
+                decision.rolled) - 1
+            assert _start_is_clear(plan, scene)

@@ -186,6 +186,29 @@ def test_no_push_in_a_look_from_before_a_pick_looks_again(
             assert cell.picked == [] and all(scene is looks[0] for scene in looks)
 
 
+def test_a_push_the_virtual_world_cannot_predict_is_taken_before_giving_up(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # The push planner predicts no push for V/L (the virtual world's settled pieces lie under
+    # every start: pure_push seven-e in one reality at gap 0.2), in a fresh look: the tree asks
+    # for the unpredicted push the kinematic model ranks best, and goes on.
+    import soma_bt.planning.push as push_module
+
+    cell = FakeCell({k: v for k, v in THREE_CLUSTERED.items() if k != "T"})
+    install_fakes(monkeypatch, cell)
+    toy_plan = push_module.plan_push
+    asked: list[bool] = []
+
+    def plan_push(scene, *args, unpredicted=False, **kwargs):
+        asked.append(unpredicted)
+        return toy_plan(scene, *args, **kwargs) if unpredicted else None
+    monkeypatch.setattr(push_module, "plan_push", plan_push)
+    ctx = TaskContext(cell, expected=["L", "V"])
+    root = load_tree("pure_push", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS, ctx.errors
+    assert sorted(cell.picked) == ["L", "V"] and asked[:2] == [False, True]
+
+
 def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],
                            then=None) -> list[str]:
     """Make the given places (1-based) drop their piece back onto the table, unnoticed (a

@@ -499,10 +499,18 @@ class PlanPush(SomaLeaf, register=False):
 
     Reads `scene` and `picked` (pieces already picked are left out of the scene); writes
     `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found.
+    Parameter `unpredicted` (default false): when the virtual world can predict none of the
+    pushes (its settled pieces lie under every start), take the one the kinematic model ranks
+    best (`plan_push`'s `unpredicted`), and say so.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
     OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
+
+    def __init__(self, name: str, ctx: TaskContext, unpredicted: bool = False,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.unpredicted = parameter(unpredicted, bool)
 
     def update(self) -> Status:
         """Call the push planner."""
@@ -512,7 +520,8 @@ class PlanPush(SomaLeaf, register=False):
         decision = PushDecision()
         with self.ctx.timed("planning"):
             plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
-                             params=self.ctx.params, decision=decision)
+                             params=self.ctx.params, decision=decision,
+                             unpredicted=self.unpredicted)
         if decision.pool_note is not None:    # same decision, slower: say why
             self.ctx.emit("note", self.name, f"push rollouts ran in this process, one at a "
                                              f"time: {decision.pool_note}")
@@ -520,6 +529,9 @@ class PlanPush(SomaLeaf, register=False):
             return self.fail("no push found for the remaining clusters")
         self._set_output(bb.PUSH_PLAN, plan)
         self.feedback_message = f"push {plan.pushed} away from {'/'.join(plan.pair)}"
+        if decision.kind == "unpredicted":
+            self.feedback_message += (" (unpredicted: the virtual world's settled pieces lie "
+                                      "under every push start)")
         self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
         return Status.SUCCESS
 

@@ -87,6 +87,7 @@ from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
 from soma_bt.planning.plans import PushPlan
 from soma_bt.planning.virtual_world import (
+    START_ON_SETTLED,
     PerceivedContact,
     PerceivedPiece,
     Push,
@@ -584,7 +585,7 @@ class FallbackCandidate:
 class PushDecision:
     """How `plan_push` decided (for telemetry and tests)."""
 
-    kind: str = "none"               # "clean", "fallback" or "none"
+    kind: str = "none"               # "clean", "fallback", "unpredicted" or "none"
     candidates: int = 0              # fallback candidates generated
     rollouts: int = 0
     chosen: FallbackCandidate | None = None
@@ -956,6 +957,7 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
         best = best_of(rolled)
         if best is None:
             pool.raise_if_all_crashed(since)
+            decision.rolled, decision.rollouts = rolled, len(rolled)
             return None                      # no candidate could be executed
         for _ in range(opts.max_extensions):
             if best.rolled.progress() >= best.predicted.progress():
@@ -983,6 +985,23 @@ def plan_fallback(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray,
     decision.rolled = rolled
     decision.rollouts = len(rolled)
     return best
+
+
+def unpredicted_push(scene: Scene, decision: PushDecision, opts: PushOptions
+                     ) -> PushPlan | None:
+    """After a fallback that rolled out no push: the best-ranked candidate (kinematic model)
+    whose rollout was refused only because a piece of the settled virtual world lay under its
+    start (the planner checked that start clear of the pieces the camera saw), as a plan with
+    no prediction; None when there is none. Sets `decision.kind` to "unpredicted"."""
+    for cand in decision.rolled:                 # in rank order
+        if cand.rollout is not None and (cand.rollout.error or "").startswith(START_ON_SETTLED):
+            decision.kind, decision.chosen = "unpredicted", cand
+            return PushPlan((cand.pushed, _partner(scene, cand)), cand.pushed, cand.start_m,
+                            cand.end_m, opts.speed_mps, decision.total_s,
+                            tip_height_m=opts.push_tip_height_m,
+                            candidates=[_candidate_record(c) for c in decision.rolled
+                                        if c is not cand])
+    return None
 
 
 def _partner(scene: Scene, cand: FallbackCandidate) -> str:
@@ -1062,12 +1081,18 @@ def _checked_clean(vw: VirtualWorld, plan: PushPlan, pieces: list[PerceivedPiece
 
 def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
               options: PushOptions | None = None, params: PhysicalParams | None = None,
-              decision: PushDecision | None = None) -> PushPlan | None:
+              decision: PushDecision | None = None, unpredicted: bool = False
+              ) -> PushPlan | None:
     """The clean push for the contact nearest the end effector (the next ones when its pushes
     are all blocked); when no contact has one, the executable push with the best outcome the
     virtual world predicts (module doc). None only when no push can be executed at all.
     `params`: the virtual world's physical parameters (default: the cell file's nominal
-    values); `decision`, when given, is filled in with how the push was chosen."""
+    values); `decision`, when given, is filled in with how the push was chosen.
+
+    `unpredicted`: when the virtual world could roll out none of the fallback's pushes because
+    its settled pieces lie under every start (a piece that rests on something the camera does
+    not see falls in it, and lands where the camera saw none), the push the kinematic model
+    ranks best, whose start is clear of every piece the camera saw (`unpredicted_push`)."""
     opts = options or PushOptions()
     decision = decision if decision is not None else PushDecision()
     start = time.perf_counter()
@@ -1112,7 +1137,8 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
         if unchecked is not None:                # better than nothing: the paper's push
             decision.kind = "clean"
             unchecked.planning_time_s = decision.total_s
-        return unchecked
+            return unchecked
+        return unpredicted_push(scene, decision, opts) if unpredicted else None
     decision.kind, decision.chosen = "fallback", chosen
     assert chosen.rollout is not None                # only rolled-out candidates are chosen
     return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,

@@ -84,6 +84,7 @@ from soma_bt.transforms import rot_z
 from soma_bt.vision.poses import PiecePose
 from soma_bt.vision.scene import Scene, ScenePiece
 
+START_ON_SETTLED = "push: the gripper would come down on"    # a refused start's error
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
 PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
@@ -630,7 +631,7 @@ class VirtualWorld:
         on = gripper_lands_on(start[:2], d / float(np.linalg.norm(d)), robot.gripper,
                               push.tip_height_m, list(self._start))
         if on is not None:
-            return refused(f"push: the gripper would come down on {on} at the start "
+            return refused(f"{START_ON_SETTLED} {on} at the start "
                            f"{np.round(start[:2], 4).tolist()}")
         tcp_z = push.tip_height_m + robot.gripper.tcp_above_tip_m
         tool = robot.fk_tcp_world(self.home_q)

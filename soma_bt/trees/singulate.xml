@@ -65,8 +65,10 @@
        of its contact and look again; or, when a piece is still isolated (its pick failed),
        just look again; or, when a piece is out of view and one has been picked since the last
        look (it may have lain on the other), look again; or, when no push was found in a look
-       from before a pick (the grasp may have moved what it left), look again. FAILURE when
-       none of these applies. -->
+       from before a pick (the grasp may have moved what it left), look again; or, when the
+       virtual world could predict no push (its settled pieces lie under every start), take
+       the push the kinematic model ranks best and look again. FAILURE when none of these
+       applies. -->
   <BehaviorTree ID="PushNearestCluster" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="PushOrLook">
@@ -90,6 +92,14 @@
       <Sequence name="LookAfterPicks">
         <PickedSinceLook/>
         <SubTree ID="PerceiveScene" name="PerceiveAfterPicks" frame="{frame}" scene="{scene}"/>
+      </Sequence>
+      <Sequence name="PushUnpredicted">
+        <AnyCluster scene="{scene}" picked="{picked}"/>
+        <PlanPush name="PlanUnpredictedPush" scene="{scene}" picked="{picked}"
+                  push_plan="{push_plan}" unpredicted="true"/>
+        <ExecutePush push_plan="{push_plan}"/>
+        <SubTree ID="PerceiveScene" name="PerceiveAfterUnpredictedPush" frame="{frame}"
+                 scene="{scene}"/>
       </Sequence>
     </Fallback>
   </BehaviorTree>
