@@ -4,15 +4,17 @@
 #   benchmarks/campaign.sh            # resumes if interrupted: just run it again
 #   JOBS=2 OUT=/tmp/res benchmarks/campaign.sh
 #
-# The campaign, on the simulated cell, one reality seed per formation (at reality gap 0 a
-# shipped formation's run does not depend on the seed):
+# The campaign, on the simulated cell (at reality gap 0 the reality is the nominal one, so one
+# seed; at gap 0.2 a seed draws the reality's physical parameters, estimated first):
 #   hybrid and pure_push, 7 pieces:  the 5 shipped and 100 seeded random formations
-#                                    (alternately flat and mixed rest poses) at gap 0, the 5
-#                                    shipped and the first 10 random ones at gap 0.2
-#   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2
+#                                    (alternately flat and mixed rest poses) at gap 0; the 5
+#                                    shipped and the first 20 random ones in 5 realities
+#                                    (seeds 0-4) at gap 0.2
+#   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2, seed 0
 #   scatter_once:                    every shipped formation and 10 seeded random ones per
-#                                    piece count (3, 4, 7), gaps 0 and 0.2
-# 346 runs (210 + 30 + 24 + 82), about 2.5 h on the 2-core AMD EPYC. Rows already in
+#                                    piece count (3, 4, 7), gaps 0 and 0.2, seed 0
+# 566 runs (210 + 250 + 24 + 82), about 85 minutes on the 2-core AVX-512 AMD EPYC (about
+# 3.5 h on the AVX2 one of the campaigns before 79b58d1). Rows already in
 # $OUT/results.jsonl are skipped, so a stopped campaign resumes; use a fresh OUT after
 # changing the planners, or the old rows are kept.
 #
@@ -32,10 +34,10 @@ export NPY_DISABLE_CPU_FEATURES="${NPY_DISABLE_CPU_FEATURES-X86_V4 AVX512_ICL AV
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-docs/results}
-common=(--seeds 1 --jobs "${JOBS:-1}" --out "$OUT")
+common=(--jobs "${JOBS:-1}" --out "$OUT")
 
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 "${common[@]}"
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 10 --gap 0.2 "${common[@]}"
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 "${common[@]}"
-"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 10 --gap 0,0.2 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 --seeds 1 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 20 --gap 0.2 --seeds 5 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 --seeds 1 "${common[@]}"
+"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 10 --gap 0,0.2 --seeds 1 "${common[@]}"
 echo "results: $OUT/table.md"
