@@ -37,7 +37,6 @@ from soma_bt.planning.push import (
     tilted_room_m,
 )
 from soma_bt.planning.virtual_world import (
-    START_ON_SETTLED,
     PerceivedPiece,
     Push,
     PushRolloutResult,
@@ -730,10 +729,10 @@ def test_a_push_no_rollout_can_predict_is_taken_only_when_asked_and_only_for_set
         scene, tcp = perceived(cell), cell.tcp_position()
     finally:
         cell.close()
-    for why, expected in ((f"{START_ON_SETTLED} B at the start [0.0, 0.4]", True),
-                          ("push: start [0.0, 0.4, 0.1] is unreachable", False)):
-        def refuse(self, push, max_time_s=3.0, _why=why):
-            return PushRolloutResult(push, [], 0.0, [], [], error=_why)
+    for why, on, expected in (("the gripper would come down on B", "B", True),
+                              ("push: start [0.0, 0.4, 0.1] is unreachable", None, False)):
+        def refuse(self, push, max_time_s=3.0, _why=why, _on=on):
+            return PushRolloutResult(push, [], 0.0, [], [], error=_why, start_on=_on)
         monkeypatch.setattr(VirtualWorld, "rollout_push", refuse)
         decision = PushDecision()
         assert plan_push(scene, CFG, tcp, decision=decision) is None

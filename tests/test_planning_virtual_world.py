@@ -149,8 +149,10 @@ def test_a_push_that_starts_on_a_piece_of_the_world_is_refused():
         on = np.array([x, rear_y + 0.004, tcp_z])        # the pads 4 mm into L
         r = vw.rollout_push(Push("L", on, on + np.array([0.0, 0.03, 0.0]), 0.08))
         assert not r.ok and "come down on L" in r.error and not r.pieces, r.error
+        assert r.start_on == "L"
         behind = np.array([x, rear_y - pad_t - 0.006, tcp_z])
         r = vw.rollout_push(Push("L", behind, behind + np.array([0.0, 0.03, 0.0]), 0.08))
         assert r.ok and r.touched == ["L"], r.error
+        assert r.start_on is None
     finally:
         vw.close()

@@ -87,7 +87,6 @@ from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
 from soma_bt.planning.plans import PushPlan
 from soma_bt.planning.virtual_world import (
-    START_ON_SETTLED,
     PerceivedContact,
     PerceivedPiece,
     Push,
@@ -994,7 +993,7 @@ def unpredicted_push(scene: Scene, decision: PushDecision, opts: PushOptions
     start (the planner checked that start clear of the pieces the camera saw), as a plan with
     no prediction; None when there is none. Sets `decision.kind` to "unpredicted"."""
     for cand in decision.rolled:                 # in rank order
-        if cand.rollout is not None and (cand.rollout.error or "").startswith(START_ON_SETTLED):
+        if cand.rollout is not None and cand.rollout.start_on is not None:
             decision.kind, decision.chosen = "unpredicted", cand
             return PushPlan((cand.pushed, _partner(scene, cand)), cand.pushed, cand.start_m,
                             cand.end_m, opts.speed_mps, decision.total_s,

@@ -84,7 +84,6 @@ from soma_bt.transforms import rot_z
 from soma_bt.vision.poses import PiecePose
 from soma_bt.vision.scene import Scene, ScenePiece
 
-START_ON_SETTLED = "push: the gripper would come down on"    # a refused start's error
 NEAR_START_M = 0.01              # "near" rollouts start this far before the contact point
 PUSH_APPROACH_M = 0.0            # push rollouts start with the TCP this far above the start
 REST_SPEED_MPS = 0.02            # a piece this slow slides < 0.1 mm more (v^2 / 2 mu g)
@@ -435,6 +434,7 @@ class PushRolloutResult:
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     error: str | None = None             # the push was refused or failed (nothing predicted)
+    start_on: str | None = None          # refused: the gripper would start on this piece
 
     @property
     def ok(self) -> bool:
@@ -612,8 +612,8 @@ class VirtualWorld:
         world, robot = self.world, self.robot
         t0 = world.sim_time_s
 
-        def refused(why: str) -> PushRolloutResult:
-            return PushRolloutResult(push, [], 0.0, [], [], error=why,
+        def refused(why: str, start_on: str | None = None) -> PushRolloutResult:
+            return PushRolloutResult(push, [], 0.0, [], [], error=why, start_on=start_on,
                                      wall_s=time.perf_counter() - t_wall)
 
         try:
@@ -631,8 +631,8 @@ class VirtualWorld:
         on = gripper_lands_on(start[:2], d / float(np.linalg.norm(d)), robot.gripper,
                               push.tip_height_m, list(self._start))
         if on is not None:
-            return refused(f"{START_ON_SETTLED} {on} at the start "
-                           f"{np.round(start[:2], 4).tolist()}")
+            return refused(f"push: the gripper would come down on {on} at the start "
+                           f"{np.round(start[:2], 4).tolist()}", start_on=on)
         tcp_z = push.tip_height_m + robot.gripper.tcp_above_tip_m
         tool = robot.fk_tcp_world(self.home_q)
         yaw = nearest_symmetric_yaw(math.atan2(d[1], d[0]), tool)
