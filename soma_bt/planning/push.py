@@ -995,12 +995,21 @@ def unpredicted_push(scene: Scene, decision: PushDecision, opts: PushOptions
     for cand in decision.rolled:                 # in rank order
         if cand.rollout is not None and cand.rollout.start_on is not None:
             decision.kind, decision.chosen = "unpredicted", cand
-            return PushPlan((cand.pushed, _partner(scene, cand)), cand.pushed, cand.start_m,
-                            cand.end_m, opts.speed_mps, decision.total_s,
-                            tip_height_m=opts.push_tip_height_m,
-                            candidates=[_candidate_record(c) for c in decision.rolled
-                                        if c is not cand])
+            return _fallback_plan(scene, cand, decision, opts)
     return None
+
+
+def _fallback_plan(scene: Scene, cand: FallbackCandidate, decision: PushDecision,
+                   opts: PushOptions) -> PushPlan:
+    """A fallback candidate as the plan: the rest state its rollout predicted (none when the
+    rollout was refused), and the decision's other rolled-out candidates."""
+    rollout = cand.rollout
+    return PushPlan((cand.pushed, _partner(scene, cand)), cand.pushed, cand.start_m,
+                    cand.end_m, opts.speed_mps, decision.total_s,
+                    tip_height_m=opts.push_tip_height_m,
+                    predicted_blocks=[pc.block() for pc in rollout.pieces]
+                    if rollout is not None and rollout.ok else [],
+                    candidates=[_candidate_record(c) for c in decision.rolled if c is not cand])
 
 
 def _partner(scene: Scene, cand: FallbackCandidate) -> str:
@@ -1139,13 +1148,8 @@ def plan_push(scene: Scene, cfg: CellConfig, tcp_position_m: np.ndarray, *,
             return unchecked
         return unpredicted_push(scene, decision, opts) if unpredicted else None
     decision.kind, decision.chosen = "fallback", chosen
-    assert chosen.rollout is not None                # only rolled-out candidates are chosen
-    return PushPlan((chosen.pushed, _partner(scene, chosen)), chosen.pushed, chosen.start_m,
-                    chosen.end_m, opts.speed_mps, decision.total_s,
-                    tip_height_m=opts.push_tip_height_m,
-                    predicted_blocks=[pc.block() for pc in chosen.rollout.pieces],
-                    candidates=[_candidate_record(c) for c in decision.rolled
-                                if c is not chosen])
+    assert chosen.rollout is not None and chosen.rollout.ok  # only rolled-out ones are chosen
+    return _fallback_plan(scene, chosen, decision, opts)
 
 
 # ----------------------------------------------------------------------------------------
