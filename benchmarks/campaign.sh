@@ -10,11 +10,13 @@
 #                                    (alternately flat and mixed rest poses) at gap 0; the 5
 #                                    shipped and the first 20 random ones in 5 realities
 #                                    (seeds 0-4) at gap 0.2
-#   hybrid and pure_push, 3-4 pieces: the 6 shipped formations, gaps 0 and 0.2, seed 0
-#   scatter_once:                    every shipped formation and 10 seeded random ones per
-#                                    piece count (3, 4, 7), gaps 0 and 0.2, seed 0
-# 566 runs (210 + 250 + 24 + 82), about 85 minutes on the 2-core AVX-512 AMD EPYC (about
-# 3.5 h on the AVX2 one of the campaigns before 79b58d1). Rows already in
+#   hybrid and pure_push, 3-4 pieces: the 6 shipped formations at gap 0, and in 5 realities
+#                                    at gap 0.2
+#   scatter_once:                    every shipped formation and 30 seeded random ones per
+#                                    piece count (3, 4, 7) at gap 0; the shipped and the first
+#                                    10 random ones in 5 realities at gap 0.2
+# 838 runs (210 + 250 + 72 + 101 + 205), about 110 minutes on the 2-core AVX-512 AMD EPYC.
+# Rows already in
 # $OUT/results.jsonl are skipped, so a stopped campaign resumes; use a fresh OUT after
 # changing the planners, or the old rows are kept.
 #
@@ -38,6 +40,7 @@ common=(--jobs "${JOBS:-1}" --out "$OUT")
 
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 --seeds 1 "${common[@]}"
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 20 --gap 0.2 --seeds 5 "${common[@]}"
-"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 --seeds 1 "${common[@]}"
-"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 10 --gap 0,0.2 --seeds 1 "${common[@]}"
+"$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 3,4 --gap 0,0.2 --seeds 5 "${common[@]}"
+"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 30 --gap 0 "${common[@]}"
+"$PY" -m soma_bt.bench --trees scatter_once --pieces 3,4,7 --random 10 --gap 0.2 --seeds 5 "${common[@]}"
 echo "results: $OUT/table.md"
