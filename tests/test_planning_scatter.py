@@ -2,6 +2,8 @@
 reachable strikes, and strikes planned from rendered frames that, executed in the simulated
 reality, lose no piece and singulate formations in one strike (judged with the true state)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from test_planning_helpers import CFG, formation_cell, perceived, true_outcome
@@ -280,3 +282,50 @@ def test_strike_lines_do_not_depend_on_the_order_of_the_pieces():
                             for c in cands))
     assert found[0] == found[1]
     assert ("T", 0) in found[0] and ("L", -180) in found[0]   # each struck along the row
+
+
+def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatch):
+    """A small formation's singulating strikes are re-checked with the cell's full primitive
+    (transit, settle, line) in the scene's world, best-ranked first: the first that also
+    singulates there is struck, and its full rollout is the plan's prediction. Here the full
+    rollout of the first is made to leave every piece together (on random-4-s19 and -s21 at
+    reality gap 0 the cell did so); when every check fails, the best strike on the line is
+    still planned (the tree strikes once). Rollouts run in this process, so that the test's
+    stand-in for the full rollout is the one the planner calls."""
+    original = VirtualWorld.rollout
+    cell = formation_cell("three-a")
+    try:
+        scene, tcp = perceived(cell), cell.tcp_position()
+    finally:
+        cell.close()
+    opts = ScatterOptions(rollouts=40, iterations=4, verify=4)
+    for clustered_checks in (1, 4):
+        full: list[Strike] = []
+
+        def rollout(self, strike, mode="line", max_time_s=4.0, tag="", _n=clustered_checks,
+                    _full=full):
+            r = original(self, strike, mode, max_time_s, tag)
+            if mode != "full":
+                return r
+            _full.append(strike)
+            if len(_full) > _n:
+                return r
+            return replace(r, groups=[sorted(k for g in r.groups for k in g)])
+
+        monkeypatch.setattr(VirtualWorld, "rollout", rollout)
+        with RolloutWorkers(0, inline=True) as pool:
+            plan = plan_scatter(scene, CFG, nominal_params(CFG), tcp, options=opts,
+                                workers=pool)
+        assert plan is not None and full
+        planned = Strike(plan.piece, plan.contact_point_m, plan.direction, plan.speed_mps)
+
+        def same(a: Strike, b: Strike) -> bool:
+            return (a.piece == b.piece and a.speed_mps == b.speed_mps
+                    and np.allclose(a.contact_point_m, b.contact_point_m))
+        assert 2 <= len(full) <= opts.verify           # one batch, best-ranked first
+        if clustered_checks == 1:
+            assert same(planned, full[1]) and not same(planned, full[0])
+        else:                                          # every check left a cluster
+            assert same(planned, full[0])              # the best on the line
+        # the prediction is a singulating one either way: the full rollout, or the line's
+        assert sorted(plan.predicted_isolated) == sorted(p.letter for p in scene.pieces)

@@ -117,6 +117,8 @@ class ScatterOptions:
     lattice: LatticeOptions | None = field(default_factory=LatticeOptions)
                                       # snap packed groups onto their cube lattice before
                                       # planning (see planning.lattice; None: off)
+    verify: int = 0                   # up to this many singulating strikes re-checked with
+                                      # the cell's full primitive (`effective_options`)
     seed: int = 0
 
 
@@ -577,6 +579,10 @@ SINGULATING_KEPT = 6
 SMALL_FORMATION = 4
 """Formations of up to this many pieces get the long search of `effective_options`."""
 
+VERIFIED = 4
+"""Singulating strikes of a small formation's search re-checked with the cell's full
+primitive (`_verified`); one batch of rollouts on 2 cores is 2 rounds."""
+
 
 def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
     """The options a decision on `n_pieces` runs with, unless the caller set `rollouts`.
@@ -597,7 +603,7 @@ def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
         return opts
     if n_pieces <= SMALL_FORMATION:
         return replace(opts, rollouts=100, iterations=6, search_share=0.7,
-                       step_range=(1.06, 1.35))
+                       step_range=(1.06, 1.35), verify=VERIFIED)
     if n_pieces >= 6:
         return replace(opts, rollouts=36, search_share=0.75)
     return replace(opts, rollouts=int(160 / max(n_pieces, 1)))
@@ -643,6 +649,31 @@ class _Arm:
         safe = (self.losses == 0 and self.result.strike.speed_mps
                 <= LOSS_SPEED_MARGIN * self.search.v_lost_seen)
         return (safe, self.nominal_done, self.mean, len(self.values))
+
+
+def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
+              pool: RolloutWorkers, n_pieces: int
+              ) -> tuple[tuple[_Arm, RolloutResult] | None, int]:
+    """The best-ranked of the first `opts.verify` safe strikes that singulate in the scene's
+    world which also singulates, losing nothing, when the scene's world runs the cell's full
+    primitive (transit from where the arm is, settle, line, retract) instead of the planning
+    line: that arm and its full rollout, or None; and the rollouts run.
+
+    Why: the planning line starts the arm at rest on the strike line, the cell's primitive
+    after its transit and a 0.3 s settle, and on a packed formation that residue moves the
+    outcome. Measured with `benchmarks/strike_truth.py` on the 66 shipped and random-3/4-s0
+    to s29 formations at reality gap 0: of 15 strikes that singulated on the line and not in
+    the cell, the full primitive in the same perceived world predicted the cell's clusters for
+    6; of the 51 that singulated in the cell, it predicted a cluster for 1."""
+    todo = [a for a in ranked if a.nominal_done and a.key()[0]][:opts.verify]
+    if not todo:
+        return None, 0
+    results = pool.run([RolloutJob(spec, a.result.strike, "full", tag="verify")
+                        for a in todo])
+    for a, r in zip(todo, results, strict=True):
+        if r.ok and not r.lost and len(r.isolated) == n_pieces:
+            return (a, r), len(results)
+    return None, len(results)
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
@@ -711,6 +742,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                                                 - b.result.strike.speed_mps) < 0.03
                    for b in pool_arms):
             pool_arms.append(a)
+    eliminated: list[_Arm] = []           # arms the halving dropped, first dropped first
     left = budget - used
     width = max(1, min(len(pool_arms), left // max(1, (len(samples) + 1) // 2)))
     pool_arms = pool_arms[:width]
@@ -735,11 +767,25 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         if len(pool_arms) == 1:
             break
         pool_arms.sort(key=lambda a: a.key(), reverse=True)
-        pool_arms = pool_arms[:max(1, len(pool_arms) // 2)]
+        keep = max(1, len(pool_arms) // 2)
+        eliminated.extend(pool_arms[keep:][::-1])   # the last eliminated ranks first
+        pool_arms = pool_arms[:keep]
     chosen = max(pool_arms or arms, key=lambda a: a.key())
     # The prediction reported with the plan: the strike in the virtual world of the scene
-    # (every arm's first rollout ran there).
+    # (every arm's first rollout ran there), with the full primitive when it was verified.
     best = chosen.result
+    key = chosen.key()
+    if opts.verify > 0 and chosen.nominal_done:
+        # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
+        ranked = list(dict.fromkeys([chosen, *eliminated[::-1],
+                                     *sorted(arms, key=lambda a: a.key(), reverse=True)]))
+        verified, checked = _verified(ranked, samples[0], opts, pool, n)
+        used += checked
+        if verified is not None:
+            chosen, best = verified
+            key = chosen.key()
+        else:                  # singulates on the planning line only: not a found strike
+            key = (key[0], False, *key[2:])
     described = []
     for s in searches:
         d = s.cand.describe()
@@ -757,4 +803,4 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        list(best.groups))
     others = [a.result for a in sorted(arms, key=lambda a: a.key(), reverse=True)
               if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
-    return plan, chosen.key(), others
+    return plan, key, others
