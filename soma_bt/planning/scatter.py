@@ -33,9 +33,14 @@
    The winner: no piece lost in any sample (nor within 10 % of a speed that lost one), then
    singulating every piece in the scene's world, then the best mean outcome — isolated
    pieces, a bonus for all of them, the minimum gap up to the desired one.
-5. The plan reports the rollout of the chosen strike in the scene's virtual world as its
-   prediction.
-6. Hidden parts (up to SMALL_FORMATION pieces). When vision cannot tell between poses of a
+5. Up to SMALL_FORMATION pieces, the best-ranked safe strikes that singulate in the scene's
+   world (at most VERIFIED) are rolled out again there with the cell's full strike primitive
+   (transit from where the arm is, settle, line) instead of the planning line, which starts
+   the arm at rest on the line; the first that singulates that way too is struck (`_verified`).
+   When none does, the search counts as finding no singulating strike (and is widened).
+6. The plan reports the rollout of the chosen strike in the scene's virtual world as its
+   prediction (the full primitive's, when it was verified).
+7. Hidden parts (up to SMALL_FORMATION pieces). When vision cannot tell between poses of a
    piece that explain the frame equally well (`PiecePose.alternative_poses`: a cube the
    camera cannot see, as V's lower cube under an overhang), each alternative is a hypothesis
    of its own (at most MAX_HYPOTHESES worlds in all): the strike is planned in each, every
@@ -474,7 +479,7 @@ def plan_scatter(scene: Scene, cfg: CellConfig, params: PhysicalParams,
     virtual world, built from what it saw, would drop them and predict nothing of the cell;
     measured on seven-e, the assembled cube, whose top view shows 4 of its 7 pieces: the
     strike planned for those 4 threw T and Z off the table), or when no strike is possible.
-    Hidden parts vision could not decide are planned for as hypotheses (module doc, 6.).
+    Hidden parts vision could not decide are planned for as hypotheses (module doc, 7.).
     `workers`: a pool to reuse (default: one for this call)."""
     opts = options or ScatterOptions()
     start = time.perf_counter()
@@ -662,9 +667,10 @@ def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
     outcome. Measured with `benchmarks/strike_truth.py` on the 66 shipped and random-3/4-s0
-    to s29 formations at reality gap 0: of 15 strikes that singulated on the line and not in
-    the cell, the full primitive in the same perceived world predicted the cell's clusters for
-    6; of the 51 that singulated in the cell, it predicted a cluster for 1."""
+    to s29 formations at reality gap 0: of the 11 planned strikes that singulated on the line
+    and not in the cell, the full primitive in the same perceived world predicted the cell's
+    clusters for 6; of the 53 that singulated on the line and in the cell, it predicted a
+    cluster for 1."""
     todo = [a for a in ranked if a.nominal_done and a.key()[0]][:opts.verify]
     if not todo:
         return None, 0
