@@ -774,7 +774,8 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
             break
         pool_arms.sort(key=lambda a: a.key(), reverse=True)
         keep = max(1, len(pool_arms) // 2)
-        eliminated.extend(pool_arms[keep:][::-1])   # the last eliminated ranks first
+        eliminated.extend(pool_arms[keep:][::-1])   # worst first: reversed, the last
+                                                    # dropped rank first
         pool_arms = pool_arms[:keep]
     chosen = max(pool_arms or arms, key=lambda a: a.key())
     # The prediction reported with the plan: the strike in the virtual world of the scene
