@@ -164,7 +164,9 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
     plan.tick_once()
     assert plan.status == Status.SUCCESS and isinstance(get("plan"), ScatterPlan)
     letters = " ".join(p.letter for p in scene_of(cell).pieces)
-    assert plan.feedback_message.endswith(f"4 rollouts, predicted to leave {letters}")
+    assert plan.feedback_message.endswith(
+        f"4 rollouts, predicted to leave {letters}; checked with the full strike: number 1 of 2 "
+        "singulates")
     strike = wired(ExecuteScatter, ctx, scatter_plan="plan")
     strike.tick_once()
     assert strike.status == Status.RUNNING

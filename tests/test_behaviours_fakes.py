@@ -276,7 +276,8 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
                            direction=np.array([0.0, 1.0, 0.0]), speed_mps=0.8,
                            predicted_min_gap_m=0.03, rollouts=4,
                            predicted_blocks=[p.block() for p in scene.pieces],
-                           predicted_groups=[[p.letter] for p in scene.pieces])
+                           predicted_groups=[[p.letter] for p in scene.pieces],
+                           checked="checked with the full strike: number 1 of 2 singulates")
 
     def plan_push(scene, cfg, tcp_position_m, params=None, decision=None, unpredicted=False):
         for cluster in scene.clusters:

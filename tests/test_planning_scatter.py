@@ -325,7 +325,11 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
         assert 2 <= len(full) <= opts.verify           # one batch, best-ranked first
         if clustered_checks == 1:
             assert same(planned, full[1]) and not same(planned, full[0])
+            assert plan.checked == (f"checked with the full strike: number 2 of {len(full)} "
+                                    "singulates")
         else:                                          # every check left a cluster
             assert same(planned, full[0])              # the best on the line
+            assert plan.checked == (f"checked with the full strike: none of {len(full)} "
+                                    "singulates")
         # the prediction is a singulating one either way: the full rollout, or the line's
         assert sorted(plan.predicted_isolated) == sorted(p.letter for p in scene.pieces)

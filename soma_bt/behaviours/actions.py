@@ -262,7 +262,8 @@ class PlanScatter(SomaLeaf, register=False):
         predicted = " ".join("+".join(g) for g in plan.predicted_groups)
         self.feedback_message = (f"strike {plan.piece} at {plan.speed_mps:.2f} m/s, "
                                  f"{plan.rollouts} rollouts"
-                                 + (f", predicted to leave {predicted}" if predicted else ""))
+                                 + (f", predicted to leave {predicted}" if predicted else "")
+                                 + (f"; {plan.checked}" if plan.checked else ""))
         self.ctx.emit("scatter_plan", self.name, self.feedback_message, plan=plan, scene=scene)
         return Status.SUCCESS
 

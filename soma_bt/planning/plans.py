@@ -26,6 +26,8 @@ class ScatterPlan:
     candidates: list[dict] = field(default_factory=list)        # other strikes considered
     predicted_groups: list[list[str]] = field(default_factory=list)  # clusters at rest, the
     # isolated pieces as groups of one (what the planner valued on 6-7 pieces)
+    checked: str = ""               # how the strike fared with the cell's full primitive
+    # ("" when not checked; see planning.scatter, 5.)
 
     @property
     def predicted_isolated(self) -> list[str]:

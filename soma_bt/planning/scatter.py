@@ -658,11 +658,12 @@ class _Arm:
 
 def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
               pool: RolloutWorkers, n_pieces: int
-              ) -> tuple[tuple[_Arm, RolloutResult] | None, int]:
+              ) -> tuple[tuple[_Arm, RolloutResult] | None, int, str]:
     """The best-ranked of the first `opts.verify` safe strikes that singulate in the scene's
     world which also singulates, losing nothing, when the scene's world runs the cell's full
     primitive (transit from where the arm is, settle, line, retract) instead of the planning
-    line: that arm and its full rollout, or None; and the rollouts run.
+    line: that arm and its full rollout, or None; the rollouts run; and what the check found,
+    for the plan's `checked`.
 
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
@@ -673,13 +674,14 @@ def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     cluster for 1."""
     todo = [a for a in ranked if a.nominal_done and a.key()[0]][:opts.verify]
     if not todo:
-        return None, 0
+        return None, 0, ""
     results = pool.run([RolloutJob(spec, a.result.strike, "full", tag="verify")
                         for a in todo])
-    for a, r in zip(todo, results, strict=True):
+    for k, (a, r) in enumerate(zip(todo, results, strict=True)):
         if r.ok and not r.lost and len(r.isolated) == n_pieces:
-            return (a, r), len(results)
-    return None, len(results)
+            return (a, r), len(results), (f"checked with the full strike: number {k + 1} of "
+                                          f"{len(todo)} singulates")
+    return None, len(results), f"checked with the full strike: none of {len(todo)} singulates"
 
 
 def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: ScatterOptions,
@@ -782,12 +784,13 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     # (every arm's first rollout ran there), with the full primitive when it was verified.
     best = chosen.result
     key = chosen.key()
+    checked = ""
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
         ranked = list(dict.fromkeys([chosen, *eliminated[::-1],
                                      *sorted(arms, key=lambda a: a.key(), reverse=True)]))
-        verified, checked = _verified(ranked, samples[0], opts, pool, n)
-        used += checked
+        verified, ran, checked = _verified(ranked, samples[0], opts, pool, n)
+        used += ran
         if verified is not None:
             chosen, best = verified
             key = chosen.key()
@@ -807,7 +810,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        np.asarray(best.strike.direction, float), float(best.strike.speed_mps),
                        float(best.min_gap_m), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described,
-                       list(best.groups))
+                       list(best.groups), checked)
     others = [a.result for a in sorted(arms, key=lambda a: a.key(), reverse=True)
               if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
     return plan, key, others
