@@ -1,6 +1,7 @@
 """Is a one-strike miss perception or physics? The planned strike, replayed from the truth.
 
-For each formation the simulated cell is built at reality gap 0, one frame is perceived and
+For each formation the simulated cell is built at reality gap 0, the arm moves to the scan
+pose (as the trees' first `Capture` does), one frame is perceived and
 the scatter planner plans as the tree does (nominal parameters). The planned strike is then
 rolled out in two virtual worlds, in the planning mode ("line") and with the cell's full
 primitive ("full"): the one the planner built (lattice-refined perceived poses) and one built
@@ -44,6 +45,7 @@ def replay(name: str, cfg: CellConfig, pool: RolloutWorkers, jitter: int,
     params = nominal_params(cfg)
     cell = SimCell(cfg, formation_of(name), seed=0)
     try:
+        cell.move_to_scan().run()          # as the tree's Capture: the look it plans on
         scene = perceive(cell.capture(), cfg)
         tcp = cell.tcp_position()
         plan = plan_scatter(scene, cfg, params, tcp, workers=pool)

@@ -668,7 +668,7 @@ def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
     outcome. Measured with `benchmarks/strike_truth.py` on the 66 shipped and random-3/4-s0
-    to s29 formations at reality gap 0: of the 11 planned strikes that singulated on the line
+    to s29 formations at reality gap 0: of the 12 planned strikes that singulated on the line
     and not in the cell, the full primitive in the same perceived world predicted the cell's
     clusters for 6; of the 53 that singulated on the line and in the cell, it predicted a
     cluster for 1."""
