@@ -750,7 +750,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                                                 - b.result.strike.speed_mps) < 0.03
                    for b in pool_arms):
             pool_arms.append(a)
-    eliminated: list[_Arm] = []           # arms the halving dropped, first dropped first
+    eliminated: list[_Arm] = []           # arms the halving dropped, the last dropped first
     left = budget - used
     width = max(1, min(len(pool_arms), left // max(1, (len(samples) + 1) // 2)))
     pool_arms = pool_arms[:width]
@@ -776,19 +776,18 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
             break
         pool_arms.sort(key=lambda a: a.key(), reverse=True)
         keep = max(1, len(pool_arms) // 2)
-        eliminated.extend(pool_arms[keep:][::-1])   # worst first: reversed, the last
-                                                    # dropped rank first
+        eliminated = pool_arms[keep:] + eliminated
         pool_arms = pool_arms[:keep]
     chosen = max(pool_arms or arms, key=lambda a: a.key())
     # The prediction reported with the plan: the strike in the virtual world of the scene
     # (every arm's first rollout ran there), with the full primitive when it was verified.
     best = chosen.result
     key = chosen.key()
+    by_key = sorted(arms, key=lambda a: a.key(), reverse=True)
     checked = ""
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
-        ranked = list(dict.fromkeys([chosen, *eliminated[::-1],
-                                     *sorted(arms, key=lambda a: a.key(), reverse=True)]))
+        ranked = list(dict.fromkeys([chosen, *eliminated, *by_key]))
         verified, ran, checked = _verified(ranked, samples[0], opts, pool, n)
         used += ran
         if verified is not None:
@@ -811,6 +810,5 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        float(best.min_gap_m), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described,
                        list(best.groups), checked)
-    others = [a.result for a in sorted(arms, key=lambda a: a.key(), reverse=True)
-              if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
+    others = [a.result for a in by_key if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
     return plan, key, others
