@@ -1,9 +1,10 @@
 """Scatter planning: decision time, rollout throughput, prediction error, real outcome.
 
-For every (formation, yaw, reality gap, seed) the simulated cell is built, one frame is
-rendered and perceived, the scatter planner plans from that scene with the *nominal*
-parameters as its estimate (at reality gap 0.2 the true values differ by up to 20 %), the
-strike is executed in the cell and the true outcome is judged from the simulator's state.
+For every (formation, yaw, reality gap, seed) the simulated cell is built, the arm moves to the
+scan pose (as the trees' first `Capture` does), one frame is rendered and perceived, the
+scatter planner plans from that scene with the *nominal* parameters as its estimate (at reality
+gap 0.2 the true values differ by up to 20 %), the strike is executed in the cell and the true
+outcome is judged from the simulator's state.
 
 Prints per piece count and reality gap: median (and max) wall time per scatter decision with
 the number of rollouts, rollouts per second of the pool, the mean absolute error between
@@ -50,6 +51,7 @@ def one_case(cfg: CellConfig, name: str, yaw_deg: float, seed: int, pool: Rollou
     formation = dataclasses.replace(load_formation(name), yaw_deg=yaw_deg)
     cell = SimCell(cfg, formation, seed=seed)
     try:
+        cell.move_to_scan().run()          # as the tree's Capture: the look it plans on
         scene = perceive(cell.capture(), cfg)
         estimate = nominal_params(cfg)
         t0 = time.perf_counter()
@@ -84,6 +86,7 @@ def one_case(cfg: CellConfig, name: str, yaw_deg: float, seed: int, pool: Rollou
 def throughput(cfg: CellConfig, pool: RolloutWorkers, n_jobs: int = 16) -> tuple[float, float]:
     """Rollouts per second of a 7-piece scene: serially in this process, and in the pool."""
     cell = SimCell(cfg, load_formation("seven-a"), seed=0)
+    cell.move_to_scan().run()
     scene = perceive(cell.capture(), cfg)
     tcp = cell.tcp_position()
     cell.close()

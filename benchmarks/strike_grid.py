@@ -1,12 +1,13 @@
 """How good can one strike be? Every strike line and speed, rolled out in the virtual world.
 
-For each formation the simulated cell is built, one frame is rendered and perceived, and the
-virtual world is built from that scene as the scatter planner builds it (nominal parameters,
-lattice-refined poses). Then every strike the fingers can deliver (`strike_candidates` along
-`--directions` directions and the sideways `--offsets` of each piece's line) is rolled out at
-every speed of `--speeds` the arm and the envelope accept. Prints per formation the number of
-pieces the strikes isolate (a histogram, and "lost" for strikes that lose a piece), the best
-one, the share that singulate every piece, and what the planner itself chose with its budget.
+For each formation the simulated cell is built, the arm moves to the scan pose (as the trees'
+first `Capture` does), one frame is rendered and perceived, and the virtual world is built from
+that scene as the scatter planner builds it (nominal parameters, lattice-refined poses). Then
+every strike the fingers can deliver (`strike_candidates` along `--directions` directions and
+the sideways `--offsets` of each piece's line) is rolled out at every speed of `--speeds` the
+arm and the envelope accept. Prints per formation the number of pieces the strikes isolate (a
+histogram, and "lost" for strikes that lose a piece), the best one, the share that singulate
+every piece, and what the planner itself chose with its budget.
 
 This is the measurement behind the README's "why" of the missed one-strike targets: on seven
 packed pieces the best of ~6,000 strikes isolates 5 of 7 (0.03-0.2 % of them), and a typical
@@ -75,6 +76,7 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
     """One formation's line of the report."""
     cell = SimCell(cfg, formation_of(name), seed=0)
     try:
+        cell.move_to_scan().run()          # as the tree's Capture: the look it plans on
         scene = perceive(cell.capture(), cfg)
         tcp = cell.tcp_position()
     finally:
@@ -140,6 +142,7 @@ def band(name: str, cfg: CellConfig, lines: list[int], results: list, n: int) ->
     strike = longest[len(longest) // 2]
     cell = SimCell(cfg, formation_of(name), seed=0)
     try:
+        cell.move_to_scan().run()          # the strike starts where the tree's would
         status = cell.strike(np.asarray(strike.contact_point_m), np.asarray(strike.direction),
                              strike.speed_mps).run()
         cell.world.settle(3.0)

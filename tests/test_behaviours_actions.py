@@ -174,6 +174,20 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
     assert strike.status == Status.SUCCESS
     assert ctx.stats.scatters == 1
     assert "scatter_plan" in events and "scatter_done" in events
+    assert [o.singulate_first for o in cell.scatter_options] == [False]
+
+
+def test_plan_scatter_singulate_first_reaches_the_planner(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    # scatter_once's PlanScatter sets it in the tree file, as a string.
+    cell = FakeCell(THREE_CLUSTERED)
+    install_fakes(monkeypatch, cell)
+    put("scene", scene_of(cell))
+    plan = PlanScatter(name="PlanScatter", ctx=TaskContext(cell), singulate_first="true")
+    plan.setup_ports({"scene": "/scene", "scatter_plan": "/plan"})
+    plan.tick_once()
+    assert plan.status == Status.SUCCESS
+    assert [o.singulate_first for o in cell.scatter_options] == [True]
 
 
 @pytest.mark.parametrize("leaf, kind", [(ExecuteScatter, "strike"), (ExecutePush, "push")])

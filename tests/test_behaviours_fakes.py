@@ -172,6 +172,7 @@ class FakeCell:
         self.picked: list[str] = []
         self.cancelled: list[str] = []
         self.calls: list[str] = []
+        self.scatter_options: list = []      # the ScatterOptions each plan_scatter call got
         self.interrupt_on: str | None = None
         self.closed = False
 
@@ -270,7 +271,8 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
         return PushPlan(pair=(letter, "?"), pushed=letter, start_m=at,
                         end_m=at + np.array([0.08, 0.0, 0.0]), speed_mps=0.1)
 
-    def plan_scatter(scene, cfg, params, tcp_position_m):
+    def plan_scatter(scene, cfg, params, tcp_position_m, options=None):
+        cell.scatter_options.append(options)
         centre = np.mean([p.position_m for p in scene.pieces], axis=0)
         return ScatterPlan(piece=scene.pieces[0].letter, contact_point_m=centre,
                            direction=np.array([0.0, 1.0, 0.0]), speed_mps=0.8,

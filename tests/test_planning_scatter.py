@@ -333,3 +333,44 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
                                     "singulates")
         # the prediction is a singulating one either way: the full rollout, or the line's
         assert sorted(plan.predicted_isolated) == sorted(p.letter for p in scene.pieces)
+
+
+def test_singulate_first_strikes_a_risky_singulating_strike_over_a_safe_cluster(monkeypatch):
+    """Every strike that singulates is made to lose a piece on the uncertainty samples (not
+    in the scene's own world): by default the search then strikes a safe one that leaves a
+    cluster (hybrid pushes a cluster but fails on a lost piece); with `singulate_first`
+    (scatter_once, which fails on either) it strikes one that singulates, checked with the
+    full primitive, and says it is risky. Rollouts run in this process, so that the test's
+    stand-in is the one the planner calls."""
+    original = VirtualWorld.rollout
+    singulating: set[tuple] = set()         # strikes that singulate in the scene's world
+
+    def rollout(self, strike, mode="line", max_time_s=4.0, tag=""):
+        r = original(self, strike, mode, max_time_s, tag)
+        which = (strike.piece, strike.speed_mps, *np.round(strike.contact_point_m, 6))
+        if tag == "sample0" and r.ok and not r.lost and len(r.isolated) == len(r.blocks):
+            singulating.add(which)
+        elif tag.startswith("sample") and tag != "sample0" and which in singulating:
+            return replace(r, lost=[strike.piece])
+        return r
+
+    monkeypatch.setattr(VirtualWorld, "rollout", rollout)
+    cell = formation_cell("three-a")
+    try:
+        scene, tcp = perceived(cell), cell.tcp_position()
+    finally:
+        cell.close()
+    letters = sorted(p.letter for p in scene.pieces)
+    plans = {}
+    for first in (False, True):
+        opts = ScatterOptions(rollouts=60, search_share=0.34, iterations=4, verify=4,
+                              singulate_first=first)
+        with RolloutWorkers(0, inline=True) as pool:
+            plans[first] = plan_scatter(scene, CFG, nominal_params(CFG), tcp, options=opts,
+                                        workers=pool)
+    safe, risky = plans[False], plans[True]
+    assert safe is not None and risky is not None
+    assert sorted(safe.predicted_isolated) != letters and "risky" not in safe.checked
+    assert sorted(risky.predicted_isolated) == letters
+    assert risky.checked.startswith("checked with the full strike: number ")
+    assert "; risky: lost a piece in " in risky.checked

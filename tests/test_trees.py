@@ -73,6 +73,8 @@ def test_singulation_trees_pick_every_piece(monkeypatch: pytest.MonkeyPatch, nam
     stats = ctx.stats
     assert stats.picks == 3
     assert stats.scatters == (1 if name == "hybrid" else 0)
+    assert [o.singulate_first for o in cell.scatter_options] == ([False] if name == "hybrid"
+                                                                  else [])
     assert stats.pushes == (0 if name == "hybrid" else 1)
     assert stats.perceptions >= 2
     assert cell.calls[-1] == "home"
@@ -104,6 +106,8 @@ def test_scatter_once_strikes_and_picks_nothing(monkeypatch: pytest.MonkeyPatch)
     tick_until_done(root)
     assert root.status == Status.SUCCESS
     assert ctx.stats.scatters == 1 and ctx.stats.picks == 0 and cell.picked == []
+    # it fails on a cluster as on a lost piece, so it plans singulating first (hybrid does not)
+    assert [o.singulate_first for o in cell.scatter_options] == [True]
 
 
 def test_a_lost_piece_makes_the_tree_fail(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -27,7 +27,8 @@ class ScatterPlan:
     predicted_groups: list[list[str]] = field(default_factory=list)  # clusters at rest, the
     # isolated pieces as groups of one (what the planner valued on 6-7 pieces)
     checked: str = ""               # how the strike fared with the cell's full primitive
-    # ("" when not checked; see planning.scatter, 5.)
+    # ("" when not checked; see planning.scatter, 5.), and "risky: ..." when it lost a piece
+    # in an uncertainty sample (struck when no strike was safe, or with `singulate_first`)
 
     @property
     def predicted_isolated(self) -> list[str]:

@@ -32,11 +32,14 @@
    the modelled piece has a `cube_joint_m` joint between its cubes, as the cell's pieces).
    The winner: no piece lost in any sample (nor within 10 % of a speed that lost one), then
    singulating every piece in the scene's world, then the best mean outcome — isolated
-   pieces, a bonus for all of them, the minimum gap up to the desired one.
+   pieces, a bonus for all of them, the minimum gap up to the desired one. With
+   `singulate_first` (a tree that fails on a cluster as on a lost piece: `scatter_once`) the
+   first two swap: a strike that singulates outranks a safe one that leaves a cluster.
 5. Up to SMALL_FORMATION pieces, the best-ranked safe strikes that singulate in the scene's
-   world (at most VERIFIED) are rolled out again there with the cell's full strike primitive
-   (transit from where the arm is, settle, line) instead of the planning line, which starts
-   the arm at rest on the line; the first that singulates that way too is struck (`_verified`).
+   world (at most VERIFIED; with `singulate_first` risky ones too) are rolled out again there
+   with the cell's full strike primitive (transit from where the arm is, settle, line)
+   instead of the planning line, which starts the arm at rest on the line; the first that
+   singulates that way too is struck (`_verified`).
    When none does, the search counts as finding no singulating strike (and is widened).
 6. The plan reports the rollout of the chosen strike in the scene's virtual world as its
    prediction (the full primitive's, when it was verified).
@@ -124,6 +127,8 @@ class ScatterOptions:
                                       # planning (see planning.lattice; None: off)
     verify: int = 0                   # up to this many singulating strikes re-checked with
                                       # the cell's full primitive (`effective_options`)
+    singulate_first: bool = False     # rank singulating above safe (`_Arm.rank`): for a
+                                      # tree that fails on a cluster as on a lost piece
     seed: int = 0
 
 
@@ -524,7 +529,9 @@ def _decide(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Sca
     if n_pieces <= SMALL_FORMATION and not opts.rollouts and not safe_and_singulating:
         # No safe singulating strike on the central lines: widen the search.
         wide = _plan(vw, cfg, params, widened_options(opts), pool, start)
-        if wide is not None and (found is None or wide[1] > found[1]):
+        first = opts.singulate_first
+        if wide is not None and (found is None
+                                 or rank_order(wide[1], first) > rank_order(found[1], first)):
             used = found[0].rollouts if found is not None else 0
             found = (replace(wide[0], rollouts=wide[0].rollouts + used), wide[1],
                      wide[2] + (found[2] if found is not None else []))
@@ -655,15 +662,32 @@ class _Arm:
                 <= LOSS_SPEED_MARGIN * self.search.v_lost_seen)
         return (safe, self.nominal_done, self.mean, len(self.values))
 
+    def rank(self, singulate_first: bool) -> tuple[bool, bool, float, int]:
+        """The order the search picks by: `key`, or with `singulate_first` singulating in the
+        scene's world before safe (see `rank_order`)."""
+        return rank_order(self.key(), singulate_first)
 
-def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
+
+def rank_order(key: tuple, singulate_first: bool) -> tuple:
+    """A ranking key (`_Arm.key`) in the order a search compares them: as it is (safe, then
+    singulating), or with `singulate_first` singulating, then safe.
+
+    Why a tree may want the swap: the hybrid tree pushes what a strike leaves clustered, but
+    fails on a lost piece, so it strikes safe. `scatter_once` fails on either, and a safe strike
+    predicted to leave a cluster leaves one: on the shipped and random 3-4-piece formations at
+    reality gap 0, 4 of its 11 misses had only risky singulating strikes, and 4 singulated
+    struck that way (docs/experiments.md)."""
+    return (key[1], key[0], *key[2:]) if singulate_first else key
+
+
+def _verified(order: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
               pool: RolloutWorkers, n_pieces: int
               ) -> tuple[tuple[_Arm, RolloutResult] | None, int, str]:
-    """The best-ranked of the first `opts.verify` safe strikes that singulate in the scene's
-    world which also singulates, losing nothing, when the scene's world runs the cell's full
-    primitive (transit from where the arm is, settle, line, retract) instead of the planning
-    line: that arm and its full rollout, or None; the rollouts run; and what the check found,
-    for the plan's `checked`.
+    """The best-ranked of the first `opts.verify` safe strikes (any, with
+    `opts.singulate_first`) that singulate in the scene's world which also singulates, losing
+    nothing, when the scene's world runs the cell's full primitive (transit from where the arm
+    is, settle, line, retract) instead of the planning line: that arm and its full rollout, or
+    None; the rollouts run; and what the check found, for the plan's `checked`.
 
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
@@ -672,7 +696,8 @@ def _verified(ranked: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     and not in the cell, the full primitive in the same perceived world predicted the cell's
     clusters for 6; of the 53 that singulated on the line and in the cell, it predicted a
     cluster for 1."""
-    todo = [a for a in ranked if a.nominal_done and a.key()[0]][:opts.verify]
+    todo = [a for a in order if a.nominal_done and (opts.singulate_first or a.key()[0])
+            ][:opts.verify]
     if not todo:
         return None, 0, ""
     results = pool.run([RolloutJob(spec, a.result.strike, "full", tag="verify")
@@ -743,7 +768,8 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     if not arms:
         return None
     # Phase 2: successive halving of the best strikes on further samples.
-    arms.sort(key=lambda a: a.key(), reverse=True)
+    first = opts.singulate_first
+    arms.sort(key=lambda a: a.rank(first), reverse=True)
     pool_arms: list[_Arm] = []
     for a in arms:
         if not any(a.search is b.search and abs(a.result.strike.speed_mps
@@ -774,27 +800,31 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         left = budget - used
         if len(pool_arms) == 1:
             break
-        pool_arms.sort(key=lambda a: a.key(), reverse=True)
+        pool_arms.sort(key=lambda a: a.rank(first), reverse=True)
         keep = max(1, len(pool_arms) // 2)
         eliminated = pool_arms[keep:] + eliminated
         pool_arms = pool_arms[:keep]
-    chosen = max(pool_arms or arms, key=lambda a: a.key())
+    chosen = max(pool_arms or arms, key=lambda a: a.rank(first))
     # The prediction reported with the plan: the strike in the virtual world of the scene
     # (every arm's first rollout ran there), with the full primitive when it was verified.
     best = chosen.result
     key = chosen.key()
-    by_key = sorted(arms, key=lambda a: a.key(), reverse=True)
+    by_key = sorted(arms, key=lambda a: a.rank(first), reverse=True)
     checked = ""
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
-        ranked = list(dict.fromkeys([chosen, *eliminated, *by_key]))
-        verified, ran, checked = _verified(ranked, samples[0], opts, pool, n)
+        order = list(dict.fromkeys([chosen, *eliminated, *by_key]))
+        verified, ran, checked = _verified(order, samples[0], opts, pool, n)
         used += ran
         if verified is not None:
             chosen, best = verified
             key = chosen.key()
         else:                  # singulates on the planning line only: not a found strike
             key = (key[0], False, *key[2:])
+    if not key[0]:         # struck although risky (no safe strike, or `singulate_first`): say why
+        why = (f"lost a piece in {chosen.losses} of {len(chosen.values)} samples"
+               if chosen.losses else "within 10 % of a speed that lost a piece")
+        checked = "; ".join(t for t in (checked, f"risky: {why}") if t)
     described = []
     for s in searches:
         d = s.cand.describe()
