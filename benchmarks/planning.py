@@ -12,7 +12,8 @@ predicted and real minimum gap (gaps capped at 0.1 m), the mean per-piece positi
 the predicted rest poses, and the share of strikes that singulated every piece / lost a piece.
 Also a rollout-throughput measurement: the same rollouts serially in-process and in the pool.
 Aim: <= 2 s per decision for 7 pieces on 2 cores; the 36-rollout budget of
-`planning.scatter.effective_options` takes about 3 s on the AMD EPYC (README, Benchmarks).
+`planning.scatter.effective_options` takes 1.8 s median (max 2.2 s) on the AMD EPYC (README,
+Benchmarks).
 
     .venv/bin/python benchmarks/planning.py [--formations seven-a,seven-b,...] [--yaws 0,45]
         [--gaps 0,0.2] [--seeds 0] [--workers N]

@@ -54,7 +54,7 @@
    singulated only in its own world, and not in the cell.
 
 All rollouts of a step run in parallel in `RolloutWorkers` (one process per core); the
-rollout budget (`effective_options`: 36 for 6-7 pieces) keeps a 7-piece decision near 3 s on
+rollout budget (`effective_options`: 36 for 6-7 pieces) keeps a 7-piece decision at 2-3 s on
 2 cores (benchmarks/planning.py). Up to four pieces the search is longer, and a second,
 wider one follows when the first finds no safe singulating strike (`widened_options`). The
 outcome of a strike on a packed formation is chaotic (sub-millimetre differences change which
@@ -95,8 +95,8 @@ LOSS_SPEED_MARGIN = 0.9  # a strike within 10 % of a speed that lost a piece cou
 
 @dataclass
 class ScatterOptions:
-    """Knobs of the scatter planner (the budgets of `effective_options`: about 3 s per 7-piece
-    decision on 2 cores, 4-5 s per 3-4-piece one)."""
+    """Knobs of the scatter planner (the budgets of `effective_options`: 2-3 s per 7-piece
+    decision on 2 cores, 3-7 s per 3-4-piece one)."""
 
     margin_m: float = 0.01            # desired gap = clearance + margin
     directions: int = 16              # strike directions tried around the formation
@@ -674,9 +674,9 @@ def rank_order(key: tuple, singulate_first: bool) -> tuple:
 
     Why a tree may want the swap: the hybrid tree pushes what a strike leaves clustered, but
     fails on a lost piece, so it strikes safe. `scatter_once` fails on either, and a safe strike
-    predicted to leave a cluster leaves one: on the shipped and random 3-4-piece formations at
-    reality gap 0, 4 of its 11 misses had only risky singulating strikes, and 4 singulated
-    struck that way (docs/experiments.md)."""
+    predicted to leave a cluster leaves one. Measured on its 196 runs of the campaign on 3-4
+    pieces (reality gaps 0 and 0.2): 11 more singulated with the swap and 2 fewer
+    (docs/experiments.md, "scatter_once plans singulating first")."""
     return (key[1], key[0], *key[2:]) if singulate_first else key
 
 
