@@ -548,6 +548,47 @@ def test_push_plan_says_when_its_rollouts_ran_in_this_process(monkeypatch) -> No
                      "cannot start (test)"]
 
 
+def test_the_unpredicted_push_comes_from_the_failed_decision(monkeypatch) -> None:
+    """`PlanPush unpredicted="true"` right after a `PlanPush` that found no push, on the same
+    scene and picks, takes its push from that decision's candidates (`unpredicted_push`)
+    instead of rolling them all out again; on a new look it plans again."""
+    from soma_bt.planning import push as push_module
+
+    cell = FakeCell(THREE_CLUSTERED, polls=1)
+    install_fakes(monkeypatch, cell)
+    planned: list[object] = []
+    taken: list[object] = []
+    toy = push_module.plan_push
+
+    def nothing_predicted(scene, *args, decision=None, unpredicted=False, **kwargs):
+        planned.append(decision)
+        return toy(scene, *args, **kwargs) if unpredicted else None
+
+    def from_the_decision(scene, decision, opts):
+        taken.append(decision)
+        decision.kind = "unpredicted"
+        return toy(scene, cell.config, cell.tcp)
+
+    monkeypatch.setattr(push_module, "plan_push", nothing_predicted)
+    monkeypatch.setattr(push_module, "unpredicted_push", from_the_decision)
+    ctx = TaskContext(cell)
+    put("scene", scene_of(cell))
+    put("picked", [])
+    first = wired(PlanPush, ctx, scene="scene", picked="picked", push_plan="push")
+    second = PlanPush(name="PlanUnpredictedPush", ctx=ctx, unpredicted="true")
+    second.setup_ports({"scene": "/scene", "picked": "/picked", "push_plan": "/push"})
+    first.tick_once()
+    assert first.status == Status.FAILURE and len(planned) == 1
+    second.tick_once()
+    assert second.status == Status.SUCCESS and "unpredicted" in second.feedback_message
+    assert len(planned) == 1 and taken == planned         # the same decision, not planned again
+    assert ctx.failed_push is None
+    first.tick_once()                                     # fails again on the same look ...
+    put("scene", scene_of(cell))                          # ... then a new look
+    second.tick_once()
+    assert second.status == Status.SUCCESS and len(planned) == 3 and len(taken) == 1
+
+
 def test_tilted_push_for_a_crowded_piece_up_to_max_pushes(monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
     cell = FakeCell({"V": (0.0, 0.45), "T": (0.08, 0.45)}, tilted={"T"})

@@ -194,23 +194,31 @@ def test_a_push_the_virtual_world_cannot_predict_is_taken_before_giving_up(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # The push planner predicts no push for V/L (the virtual world's settled pieces lie under
     # every start: pure_push seven-e in one reality at gap 0.2), in a fresh look: the tree asks
-    # for the unpredicted push the kinematic model ranks best, and goes on.
+    # for the unpredicted push the kinematic model ranks best, from that failed decision, and
+    # goes on.
     import soma_bt.planning.push as push_module
 
     cell = FakeCell({k: v for k, v in THREE_CLUSTERED.items() if k != "T"})
     install_fakes(monkeypatch, cell)
     toy_plan = push_module.plan_push
-    asked: list[bool] = []
+    decisions: list[object] = []
+    taken: list[object] = []
 
-    def plan_push(scene, *args, unpredicted=False, **kwargs):
-        asked.append(unpredicted)
-        return toy_plan(scene, *args, **kwargs) if unpredicted else None
+    def plan_push(scene, *args, decision=None, unpredicted=False, **kwargs):
+        decisions.append(decision)
+        return None
+
+    def unpredicted_push(scene, decision, opts):
+        taken.append(decision)
+        decision.kind = "unpredicted"
+        return toy_plan(scene, cell.config, cell.tcp)
     monkeypatch.setattr(push_module, "plan_push", plan_push)
+    monkeypatch.setattr(push_module, "unpredicted_push", unpredicted_push)
     ctx = TaskContext(cell, expected=["L", "V"])
     root = load_tree("pure_push", cell, context=ctx)
     tick_until_done(root)
     assert root.status == Status.SUCCESS, ctx.errors
-    assert sorted(cell.picked) == ["L", "V"] and asked[:2] == [False, True]
+    assert sorted(cell.picked) == ["L", "V"] and taken[:1] == decisions[:1]
 
 
 def drop_silently_on_place(monkeypatch: pytest.MonkeyPatch, cell: FakeCell, places: set[int],

@@ -512,7 +512,9 @@ class PlanPush(SomaLeaf, register=False):
     `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found.
     Parameter `unpredicted` (default false): when the virtual world can predict none of the
     pushes (its settled pieces lie under every start), take the one the kinematic model ranks
-    best (`plan_push`'s `unpredicted`), and say so.
+    best (`plan_push`'s `unpredicted`), and say so. Right after a `PlanPush` that found no
+    push on the same scene and picks (`TaskContext.failed_push`), it takes that push from the
+    failed decision's candidates (`unpredicted_push`) instead of planning again.
     """
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
@@ -525,15 +527,30 @@ class PlanPush(SomaLeaf, register=False):
 
     def update(self) -> Status:
         """Call the push planner."""
-        from soma_bt.planning.push import PushDecision, plan_push  # planners load when run
+        from soma_bt.planning.push import (  # planners load when run
+            PushDecision,
+            PushOptions,
+            plan_push,
+            unpredicted_push,
+        )
 
-        scene = without_picked(self.get_input(bb.SCENE), self.picked_input())
-        decision = PushDecision()
-        with self.ctx.timed("planning"):
-            plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
-                             params=self.ctx.params, decision=decision,
-                             unpredicted=self.unpredicted)
-        if decision.pool_note is not None:    # same decision, slower: say why
+        seen, picked = self.get_input(bb.SCENE), tuple(self.picked_input())
+        scene = without_picked(seen, list(picked))
+        failed = self.ctx.failed_push
+        again = (self.unpredicted and failed is not None and failed[0] is seen
+                 and failed[1] == picked)
+        if again:
+            decision = failed[2]             # its candidates were ranked and rolled out
+            with self.ctx.timed("planning"):
+                plan = unpredicted_push(scene, decision, PushOptions())
+        else:
+            decision = PushDecision()
+            with self.ctx.timed("planning"):
+                plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
+                                 params=self.ctx.params, decision=decision,
+                                 unpredicted=self.unpredicted)
+        self.ctx.failed_push = (seen, picked, decision) if plan is None else None
+        if decision.pool_note is not None and not again:  # same decision, slower: say why
             self.ctx.emit("note", self.name, f"push rollouts ran in this process, one at a "
                                              f"time: {decision.pool_note}")
         if plan is None:

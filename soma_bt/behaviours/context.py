@@ -14,7 +14,7 @@ import time
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import MISSING, dataclass, field, fields
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from py_trees.ports_utils import strip_trailing_uuid4
@@ -23,6 +23,10 @@ from soma_bt.cell.base import Cell
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import MAX_PUSH_LENGTH_M
 from soma_bt.physics.params import PhysicalParams, nominal_params
+
+if TYPE_CHECKING:                      # the planners and vision load only when a leaf runs
+    from soma_bt.planning.push import PushDecision
+    from soma_bt.vision.scene import Scene
 
 LOGGER = logging.getLogger("soma_bt.behaviours")
 HIDING_REACH_M = MAX_PUSH_LENGTH_M  # how far from its last seen spot a pushed piece may hide
@@ -122,6 +126,10 @@ class TaskContext:
     pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
     with (pushes used up, or none found): they are picked as they lie. Likewise for pieces
     resting on something unseen (`PlanPushOffUnseen`): `unseen_pushes` and `left_on_unseen`.
+
+    What the push leaf keeps (`PlanPush`): `failed_push`, the last push decision that found
+    nothing, as (scene, picked letters, `PushDecision`), so that `PlanPush unpredicted="true"`
+    on the same scene and picks takes its push from that decision instead of planning again.
     """
 
     cell: Cell
@@ -145,6 +153,9 @@ class TaskContext:
     left_tilted: set[str] = field(default_factory=set)
     unseen_pushes: dict[str, int] = field(default_factory=dict)
     left_on_unseen: set[str] = field(default_factory=set)
+    # a factory, so that `new_run` forgets it too
+    failed_push: tuple[Scene, tuple[str, ...], PushDecision] | None = field(
+        default_factory=lambda: None)
 
     def __post_init__(self) -> None:
         if self.params is None:
