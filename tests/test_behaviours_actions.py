@@ -16,6 +16,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     clean_blackboard,
     install_fakes,
     perceive_positions,
+    predict_no_push,
 )
 
 from soma_bt.behaviours.actions import (
@@ -552,25 +553,9 @@ def test_the_unpredicted_push_comes_from_the_failed_decision(monkeypatch) -> Non
     """`PlanPush unpredicted="true"` right after a `PlanPush` that found no push, on the same
     scene and picks, takes its push from that decision's candidates (`unpredicted_push`)
     instead of rolling them all out again; on a new look it plans again."""
-    from soma_bt.planning import push as push_module
-
     cell = FakeCell(THREE_CLUSTERED, polls=1)
     install_fakes(monkeypatch, cell)
-    planned: list[object] = []
-    taken: list[object] = []
-    toy = push_module.plan_push
-
-    def nothing_predicted(scene, *args, decision=None, unpredicted=False, **kwargs):
-        planned.append(decision)
-        return toy(scene, *args, **kwargs) if unpredicted else None
-
-    def from_the_decision(scene, decision, opts):
-        taken.append(decision)
-        decision.kind = "unpredicted"
-        return toy(scene, cell.config, cell.tcp)
-
-    monkeypatch.setattr(push_module, "plan_push", nothing_predicted)
-    monkeypatch.setattr(push_module, "unpredicted_push", from_the_decision)
+    planned, taken = predict_no_push(monkeypatch, cell)
     ctx = TaskContext(cell)
     put("scene", scene_of(cell))
     put("picked", [])

@@ -318,6 +318,31 @@ def install_fakes(monkeypatch: pytest.MonkeyPatch, cell: FakeCell) -> None:
         monkeypatch.setattr(importlib.import_module(module), name, fn)
 
 
+def predict_no_push(monkeypatch: pytest.MonkeyPatch, cell: FakeCell
+                    ) -> tuple[list[object], list[object]]:
+    """After `install_fakes`: the push planner predicts no push (the virtual world's settled
+    pieces under every start), unless asked for the unpredicted one, and `unpredicted_push`
+    takes the toy push from a failed decision. Returns the decisions `plan_push` filled and
+    those `unpredicted_push` took, as the calls come."""
+    push = importlib.import_module("soma_bt.planning.push")
+    toy = push.plan_push
+    planned: list[object] = []
+    taken: list[object] = []
+
+    def plan_push(scene, *args, decision=None, unpredicted=False, **kwargs):
+        planned.append(decision)
+        return toy(scene, *args, **kwargs) if unpredicted else None
+
+    def unpredicted_push(scene, decision, opts):
+        taken.append(decision)
+        decision.kind = "unpredicted"
+        return toy(scene, cell.config, cell.tcp)
+
+    monkeypatch.setattr(push, "plan_push", plan_push)
+    monkeypatch.setattr(push, "unpredicted_push", unpredicted_push)
+    return planned, taken
+
+
 THREE_CLUSTERED = {"V": (0.0, 0.45), "L": (0.052, 0.45), "T": (0.2, 0.35)}
 
 

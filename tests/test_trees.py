@@ -16,6 +16,7 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     FakeCell,
     clean_blackboard,
     install_fakes,
+    predict_no_push,
 )
 
 from soma_bt.behaviours.actions import SomaLeaf
@@ -196,24 +197,9 @@ def test_a_push_the_virtual_world_cannot_predict_is_taken_before_giving_up(
     # every start: pure_push seven-e in one reality at gap 0.2), in a fresh look: the tree asks
     # for the unpredicted push the kinematic model ranks best, from that failed decision, and
     # goes on.
-    import soma_bt.planning.push as push_module
-
     cell = FakeCell({k: v for k, v in THREE_CLUSTERED.items() if k != "T"})
     install_fakes(monkeypatch, cell)
-    toy_plan = push_module.plan_push
-    decisions: list[object] = []
-    taken: list[object] = []
-
-    def plan_push(scene, *args, decision=None, unpredicted=False, **kwargs):
-        decisions.append(decision)
-        return None
-
-    def unpredicted_push(scene, decision, opts):
-        taken.append(decision)
-        decision.kind = "unpredicted"
-        return toy_plan(scene, cell.config, cell.tcp)
-    monkeypatch.setattr(push_module, "plan_push", plan_push)
-    monkeypatch.setattr(push_module, "unpredicted_push", unpredicted_push)
+    decisions, taken = predict_no_push(monkeypatch, cell)
     ctx = TaskContext(cell, expected=["L", "V"])
     root = load_tree("pure_push", cell, context=ctx)
     tick_until_done(root)
