@@ -26,6 +26,7 @@ import argparse
 import json
 
 from strike_grid import formation_of
+from strike_truth import shown
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.cell import SimCell
@@ -33,11 +34,6 @@ from soma_bt.physics.params import load_params, nominal_params
 from soma_bt.planning.scatter import ScatterOptions, plan_scatter
 from soma_bt.planning.workers import RolloutWorkers
 from soma_bt.vision.scene import perceive
-
-
-def shown(groups: list[list[str]]) -> str:
-    """Groups as text: 'A+L V'."""
-    return " ".join("+".join(g) for g in groups)
 
 
 def replan(row: dict, pool: RolloutWorkers) -> str:
