@@ -539,13 +539,12 @@ class PlanPush(SomaLeaf, register=False):
         failed = self.ctx.failed_push
         again = (self.unpredicted and failed is not None and failed[0] is seen
                  and failed[1] == picked)
-        if again:
-            decision = failed[2]             # its candidates were ranked and rolled out
-            with self.ctx.timed("planning"):
+        # a failed decision's candidates were ranked and rolled out already
+        decision = failed[2] if again else PushDecision()
+        with self.ctx.timed("planning"):
+            if again:
                 plan = unpredicted_push(scene, decision, PushOptions())
-        else:
-            decision = PushDecision()
-            with self.ctx.timed("planning"):
+            else:
                 plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
                                  params=self.ctx.params, decision=decision,
                                  unpredicted=self.unpredicted)

@@ -809,11 +809,11 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     # (every arm's first rollout ran there), with the full primitive when it was verified.
     best = chosen.result
     key = chosen.key()
-    by_key = sorted(arms, key=lambda a: a.rank(first), reverse=True)
+    by_rank = sorted(arms, key=lambda a: a.rank(first), reverse=True)
     checked = ""
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
-        order = list(dict.fromkeys([chosen, *eliminated, *by_key]))
+        order = list(dict.fromkeys([chosen, *eliminated, *by_rank]))
         verified, ran, checked = _verified(order, samples[0], opts, pool, n)
         used += ran
         if verified is not None:
@@ -840,5 +840,5 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
                        float(best.min_gap_m), list(best.lost), used,
                        time.perf_counter() - start, best.blocks, described,
                        list(best.groups), checked)
-    others = [a.result for a in by_key if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
+    others = [a.result for a in by_rank if a.nominal_done and a is not chosen][:SINGULATING_KEPT]
     return plan, key, others
