@@ -180,12 +180,14 @@ def test_scatter_plan_then_strike(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_plan_scatter_singulate_first_reaches_the_planner(monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
-    # scatter_once's PlanScatter sets it in the tree file, as a string.
+    # An input port (scatter_once's tree gives it a value, test_trees); unwired, it is false
+    # (the test above).
     cell = FakeCell(THREE_CLUSTERED)
     install_fakes(monkeypatch, cell)
     put("scene", scene_of(cell))
-    plan = PlanScatter(name="PlanScatter", ctx=TaskContext(cell), singulate_first="true")
-    plan.setup_ports({"scene": "/scene", "scatter_plan": "/plan"})
+    put("first", True)
+    plan = wired(PlanScatter, TaskContext(cell), scene="scene", scatter_plan="plan",
+                 singulate_first="first")
     plan.tick_once()
     assert plan.status == Status.SUCCESS
     assert [o.singulate_first for o in cell.scatter_options] == [True]

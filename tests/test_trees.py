@@ -54,12 +54,16 @@ def test_render_shows_nodes_and_wiring() -> None:
     from soma_bt.trees.loader import build_tree, tree_path
 
     text = render_tree(build_tree(tree_path("hybrid"), None))
-    assert "PlanScatter  scene=/scene scatter_plan=/scatter_plan" in text
+    # a port given a value (scatter.xml's default for the ScatterOnce subtree) shows it
+    assert "PlanScatter  scene=/scene singulate_first=false scatter_plan=/scatter_plan" in text
     assert "PickNearestIsolated" in text and "KeepRunningUntilFailure" in text
     # and the parameters each soma_bt node was built with, as a tree file writes them
     assert "PickNearestIsolated  scene=/scene picked=/picked max_attempts=3" in text
     assert "NoneLost (NoneMissing)  picked=/picked looks=2" in text
     assert "AllPicked  scene=/scene picked=/picked report=true" in text
+    # scatter_once sets it on its ScatterOnce instance
+    once = render_tree(build_tree(tree_path("scatter_once"), None))
+    assert "PlanScatter  scene=/scene singulate_first=true scatter_plan=/scatter_plan" in once
 
 
 @pytest.mark.parametrize("name", ["hybrid", "pure_push"])
@@ -359,6 +363,14 @@ HEAD = '<?xml version="1.0"?>\n<root BTCPP_format="4">\n'
      "unknown port 'colour' of subtree 's'"),
     ('  <BehaviorTree ID="t">\n    <Inverter/>\n  </BehaviorTree>\n</root>\n', 4,
      "decorator: it takes exactly one child"),
+    # a value a SubTree gives is checked against the port it reaches, and refused where the
+    # user wrote it (not in scatter.xml, where the port is)
+    ('  <Include file="scatter.xml"/>\n  <BehaviorTree ID="t">\n'
+     '    <SubTree ID="ScatterOnce" frame="{frame}" scene="{scene}" picked="{picked}"\n'
+     '             scatter_plan="{plan}" singulate_first="maybe"/>\n'
+     '  </BehaviorTree>\n</root>\n', 5,
+     "{singulate_first} is the value 'maybe', but it reaches port 'singulate_first' of "
+     "<PlanScatter> at "),
     ('  <BehaviorTree ID="t">\n    <PickNearestIsolated scene="{scene}" max_attempts="twice"/>'
      '\n  </BehaviorTree>\n</root>\n', 4,
      "parameter 'max_attempts' of <PickNearestIsolated> takes int"),

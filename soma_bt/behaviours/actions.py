@@ -239,19 +239,20 @@ class PlanScatter(SomaLeaf, register=False):
     Reads `scene`; writes `scatter_plan` (ScatterPlan). SUCCESS with a plan; FAILURE when no
     strike is found, or when perceived pieces rest on pieces the camera cannot see (the
     virtual world cannot be built: the tree pushes instead). Its wall time counts as planning.
-    Parameter `singulate_first` (default false): rank a strike that singulates every piece in
-    the virtual world above a safe one that leaves a cluster, for a tree that fails on a
-    cluster as on a lost piece (`scatter_once`; `ScatterOptions.singulate_first`). The
-    default suits a tree that pushes what the strike leaves.
+    Input port `singulate_first` (bool, default false): rank a strike that singulates every
+    piece in the virtual world above a safe one that leaves a cluster, for a tree that fails
+    on a cluster as on a lost piece (`scatter_once`; `ScatterOptions.singulate_first`). The
+    default suits a tree that pushes what the strike leaves. A port, not a parameter, so a
+    SubTree instance can set it (`<SubTree ID="ScatterOnce" singulate_first="true"/>`).
     """
 
-    INPUT_PORTS = {bb.SCENE: bb.scene_port()}
+    SINGULATE_FIRST = "singulate_first"
+    INPUT_PORTS = {
+        bb.SCENE: bb.scene_port(),
+        SINGULATE_FIRST: PortInformation(bool, False, "rank singulating strikes above safe ones",
+                                         default_value=False),
+    }
     OUTPUT_PORTS = {bb.SCATTER_PLAN: PortInformation(ScatterPlan, True, "the planned strike")}
-
-    def __init__(self, name: str, ctx: TaskContext, singulate_first: bool = False,
-                 **kwargs: Any) -> None:
-        super().__init__(name=name, ctx=ctx, **kwargs)
-        self.singulate_first = parameter(singulate_first, bool)
 
     def update(self) -> Status:
         """Call the scatter planner."""
@@ -259,7 +260,7 @@ class PlanScatter(SomaLeaf, register=False):
 
         scene = self.get_input(bb.SCENE)
         tcp = self.ctx.cell.tcp_position()
-        opts = ScatterOptions(singulate_first=self.singulate_first)
+        opts = ScatterOptions(singulate_first=self.get_input(self.SINGULATE_FIRST))
         with self.ctx.timed("planning"):
             plan = plan_scatter(scene, self.ctx.cfg, self.ctx.params, tcp, options=opts)
         if plan is None:

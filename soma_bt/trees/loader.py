@@ -183,6 +183,15 @@ class _Use:
     elem: ET.Element
 
 
+@dataclass(frozen=True)
+class _Value:
+    """A value (not a blackboard key) a SubTree gives one of its template's keys, and the
+    element that gives it (the instance, or the template's default)."""
+
+    text: str
+    source: ET.Element
+
+
 class _Checker:
     """Validates one tree file and the files it includes (see the module docstring)."""
 
@@ -495,16 +504,20 @@ class _Checker:
             if not sid or sid not in self.trees or sid in stack:
                 return
             bt = self.trees[sid]
-            attrs = {**bt.attrib, **elem.attrib}
             new: dict[str, Any] = {}
-            for attr, value in attrs.items():
+            # a value the instance gives (or the template's default) is checked against the
+            # ports it reaches, and a wrong one reported where it was written
+            for attr, value, source in [*((a, v, bt) for a, v in bt.attrib.items()
+                                          if a not in elem.attrib),
+                                        *((a, v, elem) for a, v in elem.attrib.items())]:
                 if attr in ("ID", "name"):
                     continue
                 try:
                     key = _key_name(value)
                 except ValueError:
                     continue
-                new[attr] = self._resolve(key, table, ns) if key is not None else ("const", value)
+                new[attr] = self._resolve(key, table, ns) if key is not None else \
+                    _Value(value, source)
             self._counter += 1
             name = elem.get("name") or f"{sid}_{self._counter}"
             for kid in bt:
@@ -523,11 +536,13 @@ class _Checker:
                     continue
                 target = self._resolve(key, table, ns)
                 port = spec.ports[attr]
-                if isinstance(target, tuple):
-                    if not _convertible(target[1], port.data_type):
-                        self.problem(elem, f"wrong port type: port '{attr}' of <{tag}> takes "
-                                           f"{_type_name(port.data_type)}, but {{{key}}} is the "
-                                           f"value '{target[1]}'")
+                if isinstance(target, _Value):
+                    if not _convertible(target.text, port.data_type):
+                        self.problem(target.source, f"wrong port type: {{{key}}} is the value "
+                                                    f"'{_shown_value(target.text)}', but it "
+                                                    f"reaches port '{attr}' of <{tag}> at "
+                                                    f"{self.at(elem)}, which takes "
+                                                    f"{_type_name(port.data_type)}")
                     continue
                 self.uses.setdefault(target, []).append(_Use(port.data_type, tag, attr, elem))
         for kid in elem:
@@ -729,14 +744,15 @@ def display_name(node: py_trees.behaviour.Behaviour) -> str:
 
 
 def port_keys(node: py_trees.behaviour.Behaviour) -> dict[str, str]:
-    """Port name -> blackboard key of a ports node (empty for other nodes)."""
+    """Port name -> blackboard key of a ports node (empty for other nodes); an input port
+    given a value in the tree file (`singulate_first="true"`) shows that value."""
     if not isinstance(node, PortsMixin) or node._blackboard_client is None:
         return {}
     ports = {**node.input_ports(), **node.output_ports()}
     out = {}
     for port in ports:
         key = node._get_blackboard_key(port)
-        out[port] = "(value)" if "__const" in key else key
+        out[port] = _shown(node.get_input(port)) if "__const" in key else key
     return out
 
 
