@@ -84,7 +84,8 @@ def _print_table(rows: list[dict]) -> None:
 def main() -> None:
     """Run the benchmark and print the table (optionally write it as JSON)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=int, default=216, help="number of scenes (>= 200)")
+    ap.add_argument("--scenes", type=int, default=216,
+                    help="number of scenes (the vision targets are measured on 200 or more)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-noise", action="store_true", help="clean frames only")
     ap.add_argument("--sensor", action="store_true",
