@@ -451,6 +451,39 @@ def test_calibrate_estimates_the_reality_of_a_seed_and_gap_once(tmp_path: Path) 
     assert campaign.calibrate(tmp_path, 0, 0.2) == path and path.stat().st_mtime_ns == stamp
 
 
+def test_true_params_script_writes_the_files_a_campaign_plans_with(tmp_path: Path) -> None:
+    """benchmarks/true_params.py (a diagnostic) writes each reality's true values where the
+    bench keeps a reality's estimate, so the bench plans with them and calibrates nothing;
+    it prints each estimate beside the truth."""
+    from soma_bt.cell.config import CellConfig
+    from soma_bt.physics.params import draw_true_params, load_params, nominal_params
+
+    est_dir = tmp_path / "est"
+    est = campaign.params_path(est_dir, 1, 0.2)
+    est.parent.mkdir(parents=True)
+    est.write_text("friction_piece_piece = 0.3\n")
+    script = Path(__file__).parents[1] / "benchmarks" / "true_params.py"
+    out = subprocess.run([sys.executable, str(script), "--out", str(tmp_path / "camp"),
+                          "--seeds", "2", "--estimates", str(est_dir)],
+                         capture_output=True, text=True, check=True).stdout
+    cfg = CellConfig()
+    cfg.reality.gap = 0.2
+    for seed in (0, 1):
+        path = campaign.params_path(tmp_path / "camp", seed, 0.2)
+        true = draw_true_params(cfg, seed)
+        back = load_params(path, nominal_params(cfg))
+        assert back.friction_piece_piece == true.friction_piece_piece
+        assert back.mass_kg == true.mass_kg
+        assert back.friction_piece_table == true.friction_piece_table
+        stamp = path.stat().st_mtime_ns
+        assert campaign.calibrate(tmp_path / "camp", seed, 0.2) == path     # kept, not run
+        assert path.stat().st_mtime_ns == stamp
+    true1 = draw_true_params(cfg, 1).friction_piece_piece
+    assert (f"friction_piece_piece: true {true1:.4g}, estimate 0.3 "
+            f"({100 * (0.3 / true1 - 1):+.1f} %)") in out
+    assert out.count("friction_piece_piece:") == 1          # seed 0 has no estimate there
+
+
 def test_a_torn_last_line_is_dropped_so_the_resumed_row_is_kept(tmp_path: Path) -> None:
     """A campaign killed while writing a row leaves a line without its newline; the next row
     appended must not be glued to it (and lost from the table)."""
