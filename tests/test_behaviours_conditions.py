@@ -242,6 +242,31 @@ def test_none_missing_fails_for_a_vanished_piece_but_not_for_a_covered_one(ctx):
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE
 
 
+def test_none_missing_fails_for_a_piece_seen_outside_the_workspace(ctx):
+    # The run summary counts a piece whose centre left the workspace rectangle as lost,
+    # though the camera still sees it (scatter_once random-4-s9, reality seed 4, gap 0.2:
+    # the strike put B there and the tree said SUCCESS).
+    s = ctx.cfg.task.cube_size_m
+    lo, hi = ctx.cfg.workspace.min_m, ctx.cfg.workspace.max_m
+    inside = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2]])
+    # B's centre 5 mm beyond the far (+y) edge, one cube of it still inside
+    beyond = np.array([[0.05, hi[1] - 0.0075, s / 2], [0.05, hi[1] + 0.0175, s / 2]])
+    ctx.expected = ["V", "B"]
+    ctx.looked(["V", "B"], {"V": inside, "B": beyond})
+    assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+    assert ctx.errors[-1].endswith(f"lost: B at (0.0500, {hi[1] + 0.005:.4f}) m, outside the "
+                                   f"workspace (x {lo[0]:g}..{hi[0]:g}, y {lo[1]:g}..{hi[1]:g} m)")
+    # picked, it is no longer the task's concern
+    assert status_of(NoneMissing, ctx, ["B"]) is Status.SUCCESS
+    # 5 mm inside the edge it is on the table the task covers
+    ctx.looked(["V", "B"], {"V": inside, "B": beyond - [0.0, 0.01, 0.0]})
+    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+    # missed by the last look, it is judged by the looks rule alone (not lost after one)
+    ctx.looked(["V", "B"], {"V": inside, "B": beyond})
+    ctx.looked(["V"], {"V": inside})
+    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+
+
 def test_none_missing_waits_while_a_seen_cube_rests_on_nothing_seen_nearby(ctx):
     s = ctx.cfg.task.cube_size_m
     a = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2]])

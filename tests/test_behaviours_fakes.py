@@ -204,9 +204,15 @@ class FakeCell:
         self.envelope.check_strike([np.asarray(contact_point_m, float)], speed_mps, 1.0)
 
         def spread() -> None:
+            # apart, and kept 3 cm inside the workspace, as a planned strike keeps its pieces
+            # (a piece outside it is lost: NoneMissing)
             centre = np.mean(list(self.positions.values()), axis=0)
+            lo = np.asarray(self.config.workspace.min_m) + 0.03
+            hi = np.asarray(self.config.workspace.max_m) - 0.03
             for k, p in self.positions.items():
-                self.positions[k] = centre + (p - centre) * 4.0
+                q = centre + (p - centre) * 4.0
+                q[:2] = np.clip(q[:2], lo, hi)
+                self.positions[k] = q
         return self._motion("strike", spread)
 
     def push(self, start_m, end_m, speed_mps, tip_height_m=PUSH_HEIGHT_M) -> FakeMotion:

@@ -74,17 +74,19 @@ class AllPicked(SomaLeaf, register=False):
         if letter in self.ctx.seen:
             looks = self.ctx.unseen_looks.get(letter, 0)
             return (f"{letter} lost: missing from view for the last {looks} look(s) (off the "
-                    "table or out of the workspace)")
+                    "table or out of the camera's view)")
         return f"{letter} was never seen"
 
 
 class NoneMissing(SomaLeaf, register=False):
-    """No piece the task still needs has gone missing from view. A piece seen before, not
-    picked, and missed by the last `looks` looks in a row (parameter, default 2) is lost: off
-    the table or out of the camera's view — unless a piece seen now stands above where it was
-    last seen (it may lie under that piece: `TaskContext.covered`).
+    """No piece the task still needs has been lost. A piece seen before, not picked, and
+    missed by the last `looks` looks in a row (parameter, default 2) is lost: off the table
+    or out of the camera's view — unless a piece seen now stands above where it was last seen
+    (it may lie under that piece: `TaskContext.covered`). So is a piece the last look saw
+    with its centre outside the workspace rectangle (`TaskContext.outside_workspace`): the run
+    summary counts it lost, and no motion may reach it.
 
-    Reads `picked` (and the context's record of the looks). SUCCESS when none is missing;
+    Reads `picked` (and the context's record of the looks). SUCCESS when none is lost;
     FAILURE, recorded as the run's error naming the pieces, when one is.
     """
 
@@ -98,12 +100,22 @@ class NoneMissing(SomaLeaf, register=False):
 
     def update(self) -> Status:
         """Look for required pieces missing from the recent looks."""
-        missing = self.ctx.missing(self.picked_input(), self.looks)
-        if not missing:
+        picked = self.picked_input()
+        missing = self.ctx.missing(picked, self.looks)
+        outside = self.ctx.outside_workspace(picked)
+        if not missing and not outside:
             self.feedback_message = "none missing"
             return Status.SUCCESS
-        return self.fail(f"lost: {', '.join(missing)} missing from view for the last "
-                         f"{self.looks} look(s) (off the table or out of the workspace)")
+        why = []
+        if missing:
+            why.append(f"{', '.join(missing)} missing from view for the last {self.looks} "
+                       "look(s) (off the table or out of the camera's view)")
+        if outside:
+            ws = self.ctx.cfg.workspace
+            at = ", ".join(f"{k} at ({c[0]:.4f}, {c[1]:.4f})" for k, c in outside.items())
+            why.append(f"{at} m, outside the workspace (x {ws.min_m[0]:g}..{ws.max_m[0]:g}, "
+                       f"y {ws.min_m[1]:g}..{ws.max_m[1]:g} m)")
+        return self.fail("lost: " + "; ".join(why))
 
 
 class NoneGivenUp(SomaLeaf, register=False):

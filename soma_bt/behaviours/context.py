@@ -271,6 +271,24 @@ class TaskContext:
         return sorted(k for k in left if self.unseen_looks.get(k, 0) >= max(1, looks)
                       and not self.covered(k))
 
+    def outside_workspace(self, picked: Iterable[str]) -> dict[str, np.ndarray]:
+        """Pieces the task needs, not picked, that the last look saw with their centre (the
+        mean of their perceived cubes) outside the cell's workspace rectangle: lost, as the run
+        summary's `lost` counts a piece whose centre of mass left it (DESIGN §5), though the
+        camera still sees it. Letter -> perceived centre (x, y), m."""
+        lo = np.asarray(self.cfg.workspace.min_m, float)
+        hi = np.asarray(self.cfg.workspace.max_m, float)
+        left = self.required_letters() - set(self.confirmed(picked))
+        out = {}
+        for k in sorted(left):
+            cubes = self.last_cubes.get(k)
+            if cubes is None or self.unseen_looks.get(k, 0) != 0:
+                continue
+            centre = cubes[:, :2].mean(axis=0)
+            if np.any(centre < lo) or np.any(centre > hi):
+                out[k] = centre
+        return out
+
     @contextmanager
     def timed(self, what: str) -> Iterator[None]:
         """Add the wall time of the block to `perception_s` or `planning_s`."""
