@@ -242,10 +242,18 @@ def test_none_missing_fails_for_a_vanished_piece_but_not_for_a_covered_one(ctx):
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE
 
 
-def test_none_missing_fails_for_a_piece_seen_outside_the_workspace(ctx):
-    # The run summary counts a piece whose centre left the workspace rectangle as lost,
-    # though the camera still sees it (scatter_once random-4-s9, reality seed 4, gap 0.2:
-    # the strike put B there and the tree said SUCCESS).
+def none_missing_in_workspace(ctx: TaskContext, picked: list[str]) -> Status:
+    py_trees.blackboard.Blackboard.set("/picked", picked)
+    node = NoneMissing(name="NoneMissing", ctx=ctx, in_workspace="true")   # as a tree file
+    node.setup_ports({"picked": "/picked"})
+    node.tick_once()
+    return node.status
+
+
+def test_none_missing_in_workspace_fails_for_a_piece_seen_outside_the_workspace(ctx):
+    # For a tree that picks nothing (scatter_once) a piece whose centre left the workspace
+    # rectangle is lost, though the camera still sees it (random-4-s9, reality seed 4, gap
+    # 0.2: the strike put B there and the tree said SUCCESS). A picking tree picks it.
     s = ctx.cfg.task.cube_size_m
     lo, hi = ctx.cfg.workspace.min_m, ctx.cfg.workspace.max_m
     inside = np.array([[0.0, 0.45, s / 2], [s, 0.45, s / 2]])
@@ -253,18 +261,19 @@ def test_none_missing_fails_for_a_piece_seen_outside_the_workspace(ctx):
     beyond = np.array([[0.05, hi[1] - 0.0075, s / 2], [0.05, hi[1] + 0.0175, s / 2]])
     ctx.expected = ["V", "B"]
     ctx.looked(["V", "B"], {"V": inside, "B": beyond})
-    assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS     # the default: picked there
+    assert none_missing_in_workspace(ctx, []) is Status.FAILURE
     assert ctx.errors[-1].endswith(f"lost: B at (0.0500, {hi[1] + 0.005:.4f}) m, outside the "
                                    f"workspace (x {lo[0]:g}..{hi[0]:g}, y {lo[1]:g}..{hi[1]:g} m)")
     # picked, it is no longer the task's concern
-    assert status_of(NoneMissing, ctx, ["B"]) is Status.SUCCESS
+    assert none_missing_in_workspace(ctx, ["B"]) is Status.SUCCESS
     # 5 mm inside the edge it is on the table the task covers
     ctx.looked(["V", "B"], {"V": inside, "B": beyond - [0.0, 0.01, 0.0]})
-    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+    assert none_missing_in_workspace(ctx, []) is Status.SUCCESS
     # missed by the last look, it is judged by the looks rule alone (not lost after one)
     ctx.looked(["V", "B"], {"V": inside, "B": beyond})
     ctx.looked(["V"], {"V": inside})
-    assert status_of(NoneMissing, ctx, []) is Status.SUCCESS
+    assert none_missing_in_workspace(ctx, []) is Status.SUCCESS
 
 
 def test_none_missing_waits_while_a_seen_cube_rests_on_nothing_seen_nearby(ctx):

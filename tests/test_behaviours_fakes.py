@@ -205,7 +205,7 @@ class FakeCell:
 
         def spread() -> None:
             # apart, and kept 3 cm inside the workspace, as a planned strike keeps its pieces
-            # (a piece outside it is lost: NoneMissing)
+            # (scatter_once counts a piece outside it lost: NoneMissing in_workspace)
             centre = np.mean(list(self.positions.values()), axis=0)
             lo = np.asarray(self.config.workspace.min_m) + 0.03
             hi = np.asarray(self.config.workspace.max_m) - 0.03

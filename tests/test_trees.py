@@ -59,11 +59,13 @@ def test_render_shows_nodes_and_wiring() -> None:
     assert "PickNearestIsolated" in text and "KeepRunningUntilFailure" in text
     # and the parameters each soma_bt node was built with, as a tree file writes them
     assert "PickNearestIsolated  scene=/scene picked=/picked max_attempts=3" in text
-    assert "NoneLost (NoneMissing)  picked=/picked looks=2" in text
     assert "AllPicked  scene=/scene picked=/picked report=true" in text
     # scatter_once sets it on its ScatterOnce instance
     once = render_tree(build_tree(tree_path("scatter_once"), None))
     assert "PlanScatter  scene=/scene singulate_first=true scatter_plan=/scatter_plan" in once
+    # it picks nothing, so a piece outside the workspace is lost there (hybrid picks it)
+    assert "NoneLost (NoneMissing)  picked=/picked looks=1 in_workspace=true" in once
+    assert "NoneLost (NoneMissing)  picked=/picked looks=2 in_workspace=false" in text
 
 
 @pytest.mark.parametrize("name", ["hybrid", "pure_push"])

@@ -82,9 +82,12 @@ class NoneMissing(SomaLeaf, register=False):
     """No piece the task still needs has been lost. A piece seen before, not picked, and
     missed by the last `looks` looks in a row (parameter, default 2) is lost: off the table
     or out of the camera's view — unless a piece seen now stands above where it was last seen
-    (it may lie under that piece: `TaskContext.covered`). So is a piece the last look saw
-    with its centre outside the workspace rectangle (`TaskContext.outside_workspace`): the run
-    summary counts it lost, and no motion may reach it.
+    (it may lie under that piece: `TaskContext.covered`).
+
+    Parameter `in_workspace` (default false): a piece the last look saw with its centre
+    outside the workspace rectangle is lost too (`TaskContext.outside_workspace`), for a tree
+    that picks nothing (`scatter_once`): the run summary counts such a piece lost unless it
+    is picked later. A picking tree leaves it false and picks the piece where it lies.
 
     Reads `picked` (and the context's record of the looks). SUCCESS when none is lost;
     FAILURE, recorded as the run's error naming the pieces, when one is.
@@ -94,15 +97,17 @@ class NoneMissing(SomaLeaf, register=False):
     OUTPUT_PORTS: dict = {}
     PARAMETER_MINIMUMS = {"looks": Minimum(1)}
 
-    def __init__(self, name: str, ctx: TaskContext, looks: int = 2, **kwargs: Any) -> None:
+    def __init__(self, name: str, ctx: TaskContext, looks: int = 2, in_workspace: bool = False,
+                 **kwargs: Any) -> None:
         super().__init__(name=name, ctx=ctx, **kwargs)
         self.looks = max(1, parameter(looks, int))
+        self.in_workspace = parameter(in_workspace, bool)
 
     def update(self) -> Status:
         """Look for required pieces missing from the recent looks."""
         picked = self.picked_input()
         missing = self.ctx.missing(picked, self.looks)
-        outside = self.ctx.outside_workspace(picked)
+        outside = self.ctx.outside_workspace(picked) if self.in_workspace else {}
         if not missing and not outside:
             self.feedback_message = "none missing"
             return Status.SUCCESS

@@ -273,8 +273,8 @@ class TaskContext:
 
     def outside_workspace(self, picked: Iterable[str]) -> dict[str, np.ndarray]:
         """Pieces the task needs, not picked, that the last look saw with their centre (the
-        mean of their perceived cubes) outside the cell's workspace rectangle: lost, as the run
-        summary's `lost` counts a piece whose centre of mass left it (DESIGN §5), though the
+        mean of their perceived cubes) outside the cell's workspace rectangle, where the run
+        summary's `lost` counts a piece (DESIGN §5) unless it is picked later, though the
         camera still sees it. Letter -> perceived centre (x, y), m."""
         lo = np.asarray(self.cfg.workspace.min_m, float)
         hi = np.asarray(self.cfg.workspace.max_m, float)

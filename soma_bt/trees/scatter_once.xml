@@ -3,8 +3,9 @@
   <Include file="perceive.xml"/>
   <Include file="scatter.xml"/>
 
-  <!-- One strike and a look: SUCCESS when every piece is then isolated and none has gone
-       missing from view (off the table). Picks nothing. This tree fails on a cluster as on
+  <!-- One strike and a look: SUCCESS when every piece is then isolated, none has gone
+       missing from view (off the table) and none lies outside the workspace (nothing brings
+       it back: this tree picks nothing). Picks nothing. This tree fails on a cluster as on
        a lost piece, so its strike is planned singulate_first: a strike that singulates in
        the virtual world outranks a safe one predicted to leave a cluster (hybrid pushes a
        cluster, and strikes safe). -->
@@ -13,7 +14,7 @@
       <SubTree ID="PerceiveScene" name="PerceiveFirst" frame="{frame}" scene="{scene}"/>
       <SubTree ID="ScatterOnce" name="ScatterOnce" frame="{frame}" scene="{scene}"
                picked="{picked}" scatter_plan="{scatter_plan}" singulate_first="true"/>
-      <NoneMissing name="NoneLost" picked="{picked}" looks="1"/>
+      <NoneMissing name="NoneLost" picked="{picked}" looks="1" in_workspace="true"/>
       <AllIsolated name="AllIsolated" scene="{scene}" picked="{picked}"/>
     </Sequence>
   </BehaviorTree>
