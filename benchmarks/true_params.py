@@ -22,6 +22,7 @@ from pathlib import Path
 
 from soma_bt.bench.campaign import params_path
 from soma_bt.cell.config import CellConfig
+from soma_bt.physics.estimation import ParameterError, compare_params
 from soma_bt.physics.params import (
     PhysicalParams,
     draw_true_params,
@@ -32,17 +33,13 @@ from soma_bt.physics.params import (
 
 
 def differences(truth: PhysicalParams, est: PhysicalParams) -> list[str]:
-    """One line per parameter: the estimate against the truth, in per cent."""
-    pairs = [("friction_piece_piece", truth.friction_piece_piece, est.friction_piece_piece),
-             ("restitution_piece_piece", truth.restitution_piece_piece,
-              est.restitution_piece_piece),
-             ("restitution_piece_gripper", truth.restitution_piece_gripper,
-              est.restitution_piece_gripper)]
-    pairs += [(f"mass_kg.{k}", v, est.mass_kg[k]) for k, v in truth.mass_kg.items()]
-    pairs += [(f"friction_piece_table.{k}", v, est.friction_piece_table[k])
-              for k, v in truth.friction_piece_table.items()]
-    return [f"{name}: true {t:.4g}, estimate {e:.4g} ({100 * (e / t - 1):+.1f} %)"
-            for name, t, e in pairs]
+    """One line per parameter, the estimate against the truth in per cent: those the
+    estimation compares (`compare_params`), then the piece-piece friction, which it does not
+    identify and keeps at its default."""
+    errors = [ParameterError("friction_piece_piece", est.friction_piece_piece,
+                             truth.friction_piece_piece), *compare_params(est, truth)]
+    return [f"{e.name}: true {e.true:.4g}, estimate {e.estimated:.4g} "
+            f"({100 * e.relative_error:+.1f} %)" for e in errors]
 
 
 def main() -> None:
