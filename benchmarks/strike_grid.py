@@ -7,11 +7,15 @@ every strike the fingers can deliver (`strike_candidates` along `--directions` d
 the sideways `--offsets` of each piece's line) is rolled out at every speed of `--speeds` the
 arm and the envelope accept. Prints per formation the number of pieces the strikes isolate (a
 histogram, and "lost" for strikes that lose a piece), the best one, the share that singulate
-every piece, and what the planner itself chose with its budget.
+every piece, how many pieces the strikes that lose one would leave apart were the workspace
+unbounded (the lost pieces counted as apart), and what the planner itself chose with its
+budget.
 
 This is the measurement behind the README's "why" of the missed one-strike targets: on seven
 packed pieces the best of ~6,000 strikes isolates 5 of 7 (0.03-0.2 % of them), and a typical
-best of ~200 isolates 3; on 3-4 pieces 1-8 % singulate, in bands a few 0.04 m/s wide.
+best of ~200 isolates 3; at `bdce3c0` one of 10,426 strikes on three formations singulated all
+7 in the virtual world, and not in the cell; on 3-4 pieces 1-8 % singulate, in bands a few
+0.04 m/s wide (docs/experiments.md).
 
 `--band` then takes, of every strike line, the longest run of consecutive grid speeds that
 singulate in the virtual world, and strikes the centre of the longest run of all in the
@@ -20,9 +24,12 @@ speed on both sides singulate the cell?
 
     .venv/bin/python benchmarks/strike_grid.py [--formations seven-a,random-7-s1,...]
         [--directions 16] [--offsets=-0.5,0,0.5] [--speeds 0.3:1.5:0.15] [--no-plan] [--band]
+        [--cell FILE]
 
 A formation is a shipped name, a file, or `random-N-sK` (the bench's seeded random
-formation: flat for even K).
+formation: flat for even K). `--cell` takes a cell file (`soma-bt cell init -o FILE`): its
+`[physics]` values are then both the virtual world's and the cell's (reality gap 0), so the
+grid says how far the one-strike figures depend on the nominal physics.
 """
 
 from __future__ import annotations
@@ -30,12 +37,13 @@ from __future__ import annotations
 import argparse
 import collections
 import re
+import sys
 import time
 
 import numpy as np
 
 from soma_bt.cell.base import MotionStatus
-from soma_bt.cell.config import CellConfig
+from soma_bt.cell.config import CellConfig, CellConfigError, load_cell_config
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.scatter import (
@@ -118,9 +126,16 @@ def grid(name: str, cfg: CellConfig, pool: RolloutWorkers, args: argparse.Namesp
     shown = ", ".join(f"{k}: {v}" for k, v in sorted(hist.items(), key=lambda kv: str(kv[0])))
     best_text = ("none" if best is None else
                  f"{len(best.isolated)} ({best.strike.piece} at {best.strike.speed_mps:.2f} m/s)")
+    # Were the workspace unbounded: a strike that loses a piece has thrown it clear, so count
+    # its lost pieces as apart with the isolated ones (does the workspace bound the figures?)
+    losing = [r for r in results if r.lost]
+    apart = max((len(r.isolated) + len(r.lost) for r in losing), default=0)
+    all_apart = sum(1 for r in losing if len(r.isolated) + len(r.lost) == n)
     parts = [f"{name} ({n} pieces): {len(cands)} strike lines, {len(results)} rollouts in "
              f"{wall:.0f} s", f"isolated {{{shown}}}", f"best {best_text}",
-             f"singulating {done} ({100.0 * done / max(len(results), 1):.2f} %)"]
+             f"singulating {done} ({100.0 * done / max(len(results), 1):.2f} %)",
+             f"of the strikes that lose a piece, lost ones counted as apart: best {apart}, "
+             f"all {n} apart {all_apart}"]
     parts += [planned] if planned else []
     parts += [band(name, cfg, lines, every, n)] if args.band else []
     return "; ".join(parts)
@@ -171,8 +186,14 @@ def main() -> None:
     ap.add_argument("--band", action="store_true", help="strike the centre of the widest "
                     "singulating speed band in the simulated cell")
     ap.add_argument("--workers", type=int, default=None, help="rollout workers (default: cores)")
+    ap.add_argument("--cell", default=None, help="cell file (default: the built-in simulated "
+                    "cell): its [physics] values are the virtual world's and the reality's")
     args = ap.parse_args()
-    cfg = CellConfig()
+    try:
+        cfg = load_cell_config(args.cell)
+    except CellConfigError as exc:     # bad input: refused before anything runs, as the CLI
+        print(f"strike_grid.py: {exc}", file=sys.stderr)
+        raise SystemExit(2) from exc
     with RolloutWorkers(args.workers) as pool:
         for name in args.formations.split(","):
             print(grid(name, cfg, pool, args), flush=True)
