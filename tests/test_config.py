@@ -71,6 +71,10 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
     ({"bin": {"centre_m": [0.6, 0.3]}}, "bin.centre_m", "bin must lie on the table"),
     ({"workspace": {"max_m": [0.22, 0.85]}}, "workspace", "workspace must lie on the table"),
     ({"bin": {"centre_m": [0.2, 0.4]}}, "bin.centre_m", "bin overlaps the workspace"),
+    # clear of the workspace, but not of the open pads of a grasp at its edge
+    ({"bin": {"centre_m": [0.35, 0.3]}}, "bin.centre_m",
+     "the bin's wall stands 0.045 m from the workspace, within the 0.052 m an open gripper's "
+     "pads reach past a grasp at the workspace's edge"),
     ({"safety": {"tcp_max_m": [0.3, 0.75, 0.7]}}, "bin.centre_m",
      "bin centre outside the safety box"),
     ({"safety": {"tcp_min_m": [0.0, 0.05, 0.004]}}, "safety.tcp_min_m",

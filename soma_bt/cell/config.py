@@ -108,6 +108,9 @@ class ScanConfig:
                                     lo=-360, hi=360, length=3)
 
 
+BIN_WALL_M = 0.005   # thickness of the bin's walls (the simulated tray's), outside its inner size
+
+
 @dataclass
 class BinConfig:
     """The open tray beside the workspace that picked pieces are placed in."""
@@ -445,6 +448,21 @@ def _cross_checks(cfg: CellConfig) -> list[ConfigProblem]:
     b_hi = np.asarray(cfg.bin.centre_m) + np.asarray(cfg.bin.size_m) / 2
     if np.all(b_hi > lo) and np.all(b_lo < hi):
         out.append(ConfigProblem(src, "bin.centre_m", "bin overlaps the workspace"))
+    else:
+        # A piece at the workspace's edge is grasped there with the fingers open: the pads
+        # reach past the grasp by half the stroke and a pad's thickness, and half a pad's
+        # width across. A bin wall within that reach is where the pads land (hybrid
+        # random-7-s32-flat on a workspace 5 mm from the wall: three grasps failed on it).
+        g = cfg.gripper_geometry()
+        reach = math.hypot(g.stroke_m / 2 + g.pad_size_m[0], g.pad_size_m[1] / 2)
+        apart = np.maximum(0.0, np.maximum(b_lo - BIN_WALL_M - hi, lo - b_hi - BIN_WALL_M))
+        gap = float(np.hypot(*apart))
+        if gap < reach:
+            out.append(ConfigProblem(
+                src, "bin.centre_m", f"the bin's wall stands {gap:.3f} m from the workspace, "
+                f"within the {reach:.3f} m an open gripper's pads reach past a grasp at the "
+                "workspace's edge: such a grasp would land on the wall (move the bin or "
+                "shrink the workspace)"))
     if np.any(b_lo < t_lo) or np.any(b_hi > t_hi):
         out.append(ConfigProblem(src, "bin.centre_m", "bin must lie on the table"))
     # Every push and pick is over the workspace, every place over the bin, every capture at

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from soma_bt.cell.config import CellConfig
+from soma_bt.cell.config import BIN_WALL_M, CellConfig
 from soma_bt.physics.impulse import G_MPS2
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.soma.distance import PieceGeometry
@@ -112,7 +112,7 @@ class SimWorld:
     def _make_bin(self) -> int:
         b = self.cfg.bin
         (cx, cy), (sx, sy), h = b.centre_m, b.size_m, b.wall_height_m
-        wall = 0.005
+        wall = BIN_WALL_M
         halves = [[sx / 2 + wall, sy / 2 + wall, wall / 2],
                   [wall / 2, sy / 2 + wall, h / 2], [wall / 2, sy / 2 + wall, h / 2],
                   [sx / 2 + wall, wall / 2, h / 2], [sx / 2 + wall, wall / 2, h / 2]]
