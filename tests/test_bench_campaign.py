@@ -391,7 +391,8 @@ def test_runs_at_a_reality_gap_plan_with_parameters_estimated_once_per_reality(
         tmp_path: Path, monkeypatch) -> None:
     calibrated: list[tuple[int, float]] = []
 
-    def fake_calibrate(out_dir: Path, seed: int, gap: float) -> Path:
+    def fake_calibrate(out_dir: Path, seed: int, gap: float, cell: Path | None = None) -> Path:
+        assert cell is None           # the built-in cell
         calibrated.append((seed, gap))
         path = campaign.params_path(out_dir, seed, gap)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -604,3 +605,71 @@ def test_the_campaign_script_keeps_numpy_off_its_avx512_paths() -> None:
     simd = json.loads(out.stdout.strip().splitlines()[-1])
     assert simd is not None
     assert not [t for t in simd if t.startswith("AVX512") or t == "X86_V4"], simd
+
+
+# docs/results-wide's workspace, with the bin moved clear of a grasp at its edge
+WIDE_CELL = ("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
+             "[bin]\ncentre_m = [0.43, 0.30]\n")
+
+
+def test_a_campaign_on_a_cell_file_runs_on_that_cell(tmp_path: Path, capsys) -> None:
+    """`--cell`: every run sets up that cell (its summary's workspace is the file's), the rows
+    and the report say which cell, and a resume on another cell is refused."""
+    cell = tmp_path / "wide.toml"
+    cell.write_text(WIDE_CELL)
+    out = tmp_path / "campaign"
+    argv = ["--trees", "scatter_once", "--formations", "three-a", "--gap", "0", "--jobs", "1",
+            "--out", str(out)]
+    assert bench([*argv, "--cell", str(cell)]) == 0
+    (row,) = load_rows(out / "results.jsonl").values()
+    assert row["status"] not in ("ERROR", "TIMEOUT"), row["error"]
+    assert row["cell"] == str(cell.resolve()) and row["cell_digest"] == campaign.cell_digest(cell)
+    summary = json.loads(Path(row["summary"]).read_text())
+    assert summary["workspace"] == {"min": [-0.29, 0.245], "max": [0.29, 0.655]}
+    assert f"1 runs on the simulated cell of `{cell.resolve()}`" in (out / "table.md").read_text()
+    capsys.readouterr()
+    assert bench(argv) == 2                       # the built-in cell: not the same campaign
+    assert "its runs ran on another cell" in capsys.readouterr().err
+    moved = tmp_path / "moved.toml"               # the same cell elsewhere, with a comment
+    moved.write_text("# the wide cell\n" + WIDE_CELL)
+    assert bench([*argv, "--cell", str(moved)]) == 0
+    assert "1 already done, 0 run now" in capsys.readouterr().out
+
+
+def test_a_file_of_the_defaults_is_the_built_in_cell_for_rows_from_before_cell(
+        tmp_path: Path) -> None:
+    """Rows without a cell (campaigns from before `--cell`, as docs/results) ran on the
+    built-in cell: a file of its defaults resumes them, another cell does not."""
+    from soma_bt.bench.campaign import make_row, resume_conflicts
+    from soma_bt.cell.config import CellConfig, config_to_toml
+
+    rows = {JOB.key: {k: v for k, v in make_row(JOB, wall_s=1.0, status="SUCCESS",
+                                                 max_ticks=20000).items()
+                      if k not in ("cell", "cell_digest")}}
+    defaults = tmp_path / "defaults.toml"
+    defaults.write_text(config_to_toml(CellConfig()))
+    assert resume_conflicts([JOB], Settings(tmp_path), rows) == []
+    assert resume_conflicts([JOB], Settings(tmp_path, cell=defaults), rows) == []
+    wide = tmp_path / "wide.toml"
+    wide.write_text(WIDE_CELL)
+    (line,) = resume_conflicts([JOB], Settings(tmp_path, cell=wide), rows)
+    assert f"its runs ran on another cell (built-in), this campaign on {wide}" in line
+
+
+def test_a_bad_cell_file_exits_2_naming_the_file_and_key(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[physics]\nfriction_piece_table = 5\n")
+    assert bench(["--trees", "scatter_once", "--formations", "three-a", "--gap", "0",
+                  "--cell", str(bad), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert f"--cell {bad}: physics.friction_piece_table: must be <= 2.0, got 5" in err
+    assert err.count("friction_piece_table") == 1      # named once, not again by formations
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_formation_outside_the_cells_workspace_is_refused(tmp_path: Path) -> None:
+    small = tmp_path / "small.toml"
+    small.write_text("[workspace]\nmin_m = [-0.22, 0.28]\nmax_m = [-0.1, 0.4]\n")
+    assert plan_formations([3], ["three-a"], 0, tmp_path)             # the built-in cell
+    with pytest.raises(BenchInputError, match="outside the workspace"):
+        plan_formations([3], ["three-a"], 0, tmp_path, small)

@@ -142,6 +142,27 @@ class Settings:
     kill_grace_s: float = KILL_GRACE_S  # past timeout_s + this, the parent kills the worker
     calibrate: bool = False  # at reality gap > 0, plan with parameters estimated in that
                              # reality (see `calibrate`) instead of the nominal ones
+    cell: Path | None = None  # the cell file every run (and calibration) uses; None: the
+                              # built-in simulated cell
+    cell_key: str = ""        # `cell_digest(cell)`, filled in when not given
+
+    def __post_init__(self) -> None:
+        if not self.cell_key:
+            object.__setattr__(self, "cell_key", cell_digest(self.cell))   # frozen
+
+
+BUILT_IN_CELL = "built-in"
+
+
+def cell_digest(cell: Path | None) -> str:
+    """What a cell file sets up, as a digest of its validated values (not of its text, so
+    comments and key order do not count, and a file of the defaults is the built-in cell).
+    Raises CellConfigError."""
+    import hashlib
+
+    from soma_bt.cell.config import config_to_toml, load_cell_config
+
+    return hashlib.sha256(config_to_toml(load_cell_config(cell)).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -198,14 +219,18 @@ def check_trees(trees: Sequence[str]) -> list[str]:
 
 
 def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_random: int,
-                    out_dir: Path) -> list[FormationSpec]:
+                    out_dir: Path, cell_file: Path | None = None) -> list[FormationSpec]:
     """The campaign's formations: the given ones (default: the shipped ones with a piece count
     in `pieces`), plus `n_random` seeded random ones per piece count, alternately flat
     (flattest rest poses) and mixed (random rest poses), saved under `out_dir/formations/`.
+    A given formation must lie in the workspace of `cell_file` (default: the built-in cell).
     Raises BenchInputError."""
-    from soma_bt.cell.config import CellConfig
+    from soma_bt.cell.config import CellConfigError, load_cell_config
 
-    cell = CellConfig()
+    try:
+        cell = load_cell_config(cell_file)
+    except CellConfigError as exc:
+        raise BenchInputError("\n".join(f"--cell {p}" for p in exc.problems)) from exc
     problems: list[str] = []
     specs: list[FormationSpec] = []
     if formations is None:
@@ -224,7 +249,7 @@ def plan_formations(pieces: Sequence[int], formations: Sequence[str] | None, n_r
                              for p in exc.problems]
                 continue
             misplaced = placement_problems(f, cell.task.cube_size_m, cell.workspace.min_m,
-                                           cell.workspace.max_m)   # the runs' default cell
+                                           cell.workspace.max_m)   # the runs' cell
             if misplaced:   # else every run of it would be refused, one by one
                 problems += [str(p) for p in misplaced]
                 continue
@@ -325,7 +350,8 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
              summary_path: Path | None = None, planning_s: float | None = None,
              perception_s: float | None = None, status: str | None = None,
              error: str | None = None, params: Path | None = None,
-             max_ticks: int | None = None) -> dict:
+             max_ticks: int | None = None, cell: Path | None = None,
+             cell_key: str | None = None) -> dict:
     """The row of one run: key figures, the judged success and the summary path.
 
     `status` overrides the tree status (ERROR, TIMEOUT); such a row never succeeds.
@@ -360,6 +386,8 @@ def make_row(job: Job, *, wall_s: float, concurrency: int = 1, summary: dict | N
         "decisions": decisions, "planning_per_decision_s": _r(per_decision),
         "concurrency": concurrency,
         "params": str(params) if params is not None else "nominal",
+        "cell": str(cell) if cell is not None else BUILT_IN_CELL,
+        "cell_digest": cell_key,
         "max_ticks": max_ticks,
         "picked": verdict.picked if verdict else [],
         "unsafe_picks": verdict.unsafe_picks if verdict else [],
@@ -402,6 +430,12 @@ def resume_conflicts(jobs: Sequence[Job], settings: Settings,
             + ("the nominal parameters (--no-calibrate), this campaign calibrates"
                if settings.calibrate else
                "parameters estimated in their reality, this campaign has --no-calibrate"))
+    builtin = cell_digest(None)    # rows from before --cell ran on the built-in cell
+    other_cells = sorted({r.get("cell", BUILT_IN_CELL) for r in rows.values()
+                          if (r.get("cell_digest") or builtin) != settings.cell_key})
+    if other_cells:   # what the cell sets up decides, not where its file is
+        problems.append(f"its runs ran on another cell ({', '.join(other_cells)}), this "
+                        f"campaign on {settings.cell or BUILT_IN_CELL}")
     ran: dict[str, tuple[str, str, str]] = {}
     for r in rows.values():
         ran.setdefault(r["formation"], (r.get("formation_kind", ""),
@@ -433,14 +467,15 @@ def params_path(out_dir: Path, seed: int, gap: float) -> Path:
 
 
 def calibrate(out_dir: Path, seed: int, gap: float,
-              plan: CalibrationPlan | None = None) -> Path:
+              plan: CalibrationPlan | None = None, cell: Path | None = None) -> Path:
     """What a user of the cell does before running at an unknown reality: the paper's §4
     calibration (`soma-bt estimate`: strike and pair experiments filmed and tracked in the
     simulated cell of this seed and reality gap, estimated, and corrected by replay in the
     virtual world, as the command does by default). `plan`: which experiments (default:
-    every piece, as the command's default). Writes and returns `params_path`; an existing
-    file is kept (a resumed campaign plans with the same values)."""
-    from soma_bt.cell.config import CellConfig
+    every piece, as the command's default); `cell`: the cell file (default: the built-in
+    cell). Writes and returns `params_path`; an existing file is kept (a resumed campaign
+    plans with the same values)."""
+    from soma_bt.cell.config import load_cell_config
     from soma_bt.physics.calibration import plan_for_events, replay_corrected, run_calibration
     from soma_bt.physics.estimation import estimate
     from soma_bt.physics.params import nominal_params, params_to_toml
@@ -448,7 +483,7 @@ def calibrate(out_dir: Path, seed: int, gap: float,
     path = params_path(out_dir, seed, gap)
     if path.is_file():
         return path
-    cfg = CellConfig()
+    cfg = load_cell_config(cell)
     cfg.reality.gap = float(gap)
     rec = run_calibration(cfg, seed, plan=plan)
     raw = estimate(rec.tracks, rec.events, nominal_params(cfg))
@@ -510,7 +545,8 @@ def execute_job(job: Job, settings: Settings,
     recording = (settings.out_dir / "recordings" / job.tree / f"{job.slug}.rrd"
                  if settings.recordings else None)
     options = RunOptions(tree=job.tree_source, formation=job.formation.source, seed=job.seed,
-                         gap=job.gap, backend="sim", params=job_params(job, settings),
+                         gap=job.gap, backend="sim", cell=settings.cell,
+                         params=job_params(job, settings),
                          summary=summary_path, recording=recording,
                          record=settings.recordings, max_ticks=settings.max_ticks,
                          log_dir=settings.out_dir / "logs", progress=False,
@@ -518,7 +554,7 @@ def execute_job(job: Job, settings: Settings,
     summary_path.unlink(missing_ok=True)
     base = {"concurrency": settings.concurrency, "summary_path": summary_path,
             "max_ticks": settings.max_ticks,
-            "params": options.params}
+            "params": options.params, "cell": settings.cell, "cell_key": settings.cell_key}
     try:
         run = runner or resolve_runner(settings.runner)
         with _deadline(settings.timeout_s):
@@ -719,7 +755,7 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
             stream.write(f"bench: calibrating the reality of seed {seed}, gap {gap:g} "
                          "(soma-bt estimate in the simulated cell, about 90 s)\n")
             stream.flush()
-            calibrate(settings.out_dir, seed, gap)
+            calibrate(settings.out_dir, seed, gap, cell=settings.cell)
     n_workers = max(1, min(n_workers or default_jobs(), len(todo)))
     settings = replace(settings, concurrency=n_workers)
     mp = multiprocessing.get_context("spawn")
@@ -791,8 +827,9 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                             w.process.join(5)
                             code = w.process.exitcode
                             row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
-                                           max_ticks=settings.max_ticks,
-                                           status="ERROR", error=f"worker died (exit code {code})")
+                                           max_ticks=settings.max_ticks, cell=settings.cell,
+                                           cell_key=settings.cell_key, status="ERROR",
+                                           error=f"worker died (exit code {code})")
                             retire(w)
                             if pending:
                                 spawn()
@@ -801,8 +838,8 @@ def run_campaign(jobs: Sequence[Job], settings: Settings, n_workers: int | None 
                         record(row)
                     elif elapsed > settings.timeout_s + settings.kill_grace_s:
                         row = make_row(w.job, wall_s=elapsed, concurrency=n_workers,
-                                       max_ticks=settings.max_ticks,
-                                       status="TIMEOUT",
+                                       max_ticks=settings.max_ticks, cell=settings.cell,
+                                       cell_key=settings.cell_key, status="TIMEOUT",
                                        error=f"worker killed after {elapsed:.0f} s")
                         retire(w)
                         record(row)

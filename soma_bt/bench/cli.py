@@ -24,6 +24,7 @@ from soma_bt.bench.campaign import (
     resume_conflicts,
     run_campaign,
 )
+from soma_bt.cell.config import CellConfigError, load_cell_config
 from soma_bt.telemetry.summary import blocked_directory
 
 DEFAULT_OUT = Path("logs/bench")
@@ -83,6 +84,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="at reality gap > 0, plan with the nominal parameters (default: first "
                         "estimate them in that reality, as `soma-bt estimate` does, once per "
                         "seed and gap, kept in DIR/params/)")
+    p.add_argument("--cell", type=Path, default=None, metavar="FILE",
+                   help="cell file of the simulated cell every run and calibration uses "
+                        "(default: the built-in one): its geometry, workspace, camera, "
+                        "safety envelope and nominal physics")
     p.add_argument("--retry-errors", action="store_true",
                    help="also rerun rows that crashed (ERROR) or timed out (TIMEOUT)")
     p.add_argument("--report-only", action="store_true",
@@ -111,6 +116,11 @@ def _problems(args: argparse.Namespace) -> list[str]:
         twice = sorted({v for v in values if values.count(v) > 1})
         if twice:   # else the same runs would be planned twice
             out.append(f"{flag} {','.join(values)}: {', '.join(twice)} given twice")
+    if args.cell is not None:
+        try:
+            load_cell_config(args.cell)
+        except CellConfigError as exc:     # each line names the file, the key and the reason
+            out += [f"--cell {p}" for p in exc.problems]
     return out + _out_problems(args.out) + check_trees(args.trees)
 
 
@@ -146,14 +156,15 @@ def bench_command(args: argparse.Namespace) -> int:
         # the formations' problems too, at once (with --random, planning writes the random
         # formations into DIR: not before the rest is known good)
         try:
-            plan_formations(args.pieces, args.formations, 0, out_dir)
-        except BenchInputError as exc:
-            problems += str(exc).splitlines()
+            plan_formations(args.pieces, args.formations, 0, out_dir, args.cell)
+        except BenchInputError as exc:     # a bad --cell is already among the problems
+            problems += [p for p in str(exc).splitlines() if p not in problems]
     if problems:
         print("\n".join(problems), file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        formations = plan_formations(args.pieces, args.formations, args.random, out_dir)
+        formations = plan_formations(args.pieces, args.formations, args.random, out_dir,
+                                     args.cell)
     except BenchInputError as exc:
         print(exc, file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -163,7 +174,8 @@ def bench_command(args: argparse.Namespace) -> int:
               "--formations)", file=sys.stderr)
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
-                        recordings=args.recordings, calibrate=args.calibrate)
+                        recordings=args.recordings, calibrate=args.calibrate,
+                        cell=None if args.cell is None else args.cell.resolve())
     try:
         conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
     except BenchInputError as exc:

@@ -23,6 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from soma_bt.behaviours.context import clean_name
+from soma_bt.bench.campaign import BUILT_IN_CELL
 from soma_bt.bench.judge import reason_kind
 
 TREE_ORDER = ("hybrid", "pure_push", "scatter_once")
@@ -383,7 +384,7 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
     n_forms = len({(r["formation"], r["pieces"]) for r in rows})
     seeds = sorted({int(r["seed"]) for r in rows})
     parts = [f"# {title}", "",
-             f"{len(rows)} runs on the simulated cell, {n_forms} formations, seeds "
+             f"{len(rows)} runs on {_cell_label(rows)}, {n_forms} formations, seeds "
              f"{','.join(map(str, seeds))}. Success is judged from each run's true state "
              "(`soma_bt.bench.judge`: every piece picked while isolated and none lost; "
              "scatter_once: every piece isolated after the strike). Times are over successful "
@@ -420,6 +421,19 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
         parts += ["## Failures", "", *failures, ""]
     parts += ["## Plots", "", *(f"![{p[:-4]}]({p})" for p in PLOTS), ""]
     return "\n".join(parts)
+
+
+def _cell_label(rows: Sequence[dict]) -> str:
+    """The simulated cell the runs used (`soma-bt bench --cell`; rows from before it: the
+    built-in one)."""
+    cells = {r.get("cell", BUILT_IN_CELL) for r in rows}
+    files = sorted(cells - {BUILT_IN_CELL})
+    if not files:
+        return "the simulated cell"
+    named = ", ".join(f"`{f}`" for f in files)
+    if BUILT_IN_CELL not in cells:
+        return f"the simulated cell of {named}" if len(files) == 1 else f"simulated cells: {named}"
+    return f"simulated cells: {named} and the built-in one"
 
 
 def _params_note(rows: Sequence[dict]) -> str:
