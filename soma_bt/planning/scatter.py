@@ -320,11 +320,12 @@ def outcome_value(r: RolloutResult, n_pieces: int, desired_gap_m: float,
 
     - up to SMALL_FORMATION pieces, where one strike can singulate them: the isolated
       pieces, a bonus for all of them and the minimum gap up to the desired one;
-    - on more, where it cannot (the best of 5,500-6,700 strikes on a 7-piece formation
-      isolates 5) and pushes part what it leaves, one push per piece beyond one in each
-      group: the groups it leaves (isolated pieces count as groups of one), so the fewest
-      pushes, with a tenth per isolated piece to break ties. This is the paper's "scatter
-      the initial cluster of seven blocks into several small groups"."""
+    - on more, where it cannot (of ~10,000 strikes on three 7-piece formations one
+      singulates in the virtual world, and not in the cell) and pushes part what it
+      leaves, one push per piece beyond one in each group: the groups it leaves (isolated
+      pieces count as groups of one), so the fewest pushes, with a tenth per isolated
+      piece to break ties. This is the paper's "scatter the initial cluster of seven
+      blocks into several small groups"."""
     if not r.ok:
         return -math.inf
     done = not r.lost and len(r.isolated) == n_pieces
