@@ -623,10 +623,10 @@ def test_a_campaign_on_a_cell_file_runs_on_that_cell(tmp_path: Path, capsys) -> 
     assert bench([*argv, "--cell", str(cell)]) == 0
     (row,) = load_rows(out / "results.jsonl").values()
     assert row["status"] not in ("ERROR", "TIMEOUT"), row["error"]
-    assert row["cell"] == str(cell.resolve()) and row["cell_digest"] == campaign.cell_digest(cell)
+    assert row["cell"] == str(cell) and row["cell_digest"] == campaign.cell_digest(cell)
     summary = json.loads(Path(row["summary"]).read_text())
     assert summary["workspace"] == {"min": [-0.29, 0.245], "max": [0.29, 0.655]}
-    assert f"1 runs on the simulated cell of `{cell.resolve()}`" in (out / "table.md").read_text()
+    assert f"1 runs on the simulated cell of `{cell}`" in (out / "table.md").read_text()
     capsys.readouterr()
     assert bench(argv) == 2                       # the built-in cell: not the same campaign
     assert "its runs ran on another cell" in capsys.readouterr().err

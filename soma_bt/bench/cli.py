@@ -175,7 +175,7 @@ def bench_command(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     settings = Settings(out_dir=out_dir, max_ticks=args.max_ticks, timeout_s=args.timeout,
                         recordings=args.recordings, calibrate=args.calibrate,
-                        cell=None if args.cell is None else args.cell.resolve())
+                        cell=args.cell)   # as given: the rows name it so, as its formations
     try:
         conflicts = resume_conflicts(jobs, settings, load_rows(out_dir / RESULTS_FILE))
     except BenchInputError as exc:
