@@ -12,11 +12,13 @@ a factor 2; segmentation + contacts + arrows <= 15 ms per frame (median); poses 
 7-piece scene (median).
 
     .venv/bin/python benchmarks/vision.py [--scenes 216] [--seed 0] [--no-noise] [--sensor]
-                                             [--json F]
+                                             [--json F] [--cell FILE]
 
 `--sensor` adds one row per degradation of `soma_bt.vision.degrade.SENSOR_CONDITIONS`: depth
 noise, colour/depth misregistration, flying pixels, edge holes, blur, colour noise and casts,
-and two SR305-like chains of them.
+and two SR305-like chains of them. `--cell` takes a cell file (`soma-bt cell init -o FILE`):
+its camera, lighting and workspace, over which the scattered scenes spread to within 3 cm of
+its edges (a wider workspace is seen nearer the edge of the image).
 """
 
 from __future__ import annotations
@@ -24,11 +26,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 
 import numpy as np
 
-from soma_bt.cell.config import CellConfig
+from soma_bt.cell.config import CellConfigError, load_cell_config
 from soma_bt.vision.degrade import SENSOR_CONDITIONS, add_noise
 from soma_bt.vision.evaluate import (
     SceneResult,
@@ -94,6 +97,8 @@ def main() -> None:
     ap.add_argument("--condition", metavar="NAME", action="append",
                     help="with --sensor: only this one of SENSOR_CONDITIONS (repeatable)")
     ap.add_argument("--json", metavar="FILE", help="also write rows and disagreements here")
+    ap.add_argument("--cell", metavar="FILE", default=None,
+                    help="cell file (default: the built-in simulated cell)")
     args = ap.parse_args()
     conditions = SENSOR_CONDITIONS if args.sensor else {}
     if args.condition:
@@ -103,14 +108,20 @@ def main() -> None:
             ap.error(f"--condition needs --sensor and a name from: "
                      f"{', '.join(SENSOR_CONDITIONS)} (unknown: {', '.join(unknown) or '-'})")
         conditions = {n: SENSOR_CONDITIONS[n] for n in names}
-    cfg = CellConfig()
+    try:
+        cfg = load_cell_config(args.cell)
+    except CellConfigError as exc:     # bad input: refused before anything renders
+        print(f"vision.py: {exc}", file=sys.stderr)
+        raise SystemExit(2) from exc
     clearance = cfg.task.clearance_m
     clean: list[SceneResult] = []
     noisy: list[SceneResult] = []
     sensor: dict[str, list[SceneResult]] = {name: [] for name in conditions}
     t0 = time.perf_counter()
+    spread = []   # the true piece centres (x, y) of every scene: how near the edges it looked
     for i, (kind, kwargs) in enumerate(scene_specs(args.scenes, args.seed)):
         es = build_scene(cfg, kind, kwargs)
+        spread += [t.centres_m.mean(axis=0)[:2] for t in es.truth.values()]
         clean.append(compare(es, perceive(es.frame, cfg, params=RAW), cfg))
         if not args.no_noise:
             rng = np.random.default_rng([args.seed, i, 99])
@@ -144,6 +155,11 @@ def main() -> None:
     print(f"{len(clean)} scenes, {wall:.0f} s wall (sca_ms = segmentation + contacts + arrows "
           "per frame, pose7_ms = poses per 7-piece scene; medians; frame_p90_ms = a whole "
           "perception, 90th percentile)")
+    lo, hi = np.min(spread, axis=0), np.max(spread, axis=0)
+    w_lo, w_hi = cfg.workspace.min_m, cfg.workspace.max_m
+    print(f"piece centres over x [{lo[0]:.3f}, {hi[0]:.3f}] m, y [{lo[1]:.3f}, {hi[1]:.3f}] m "
+          f"of the workspace x [{w_lo[0]:.3f}, {w_hi[0]:.3f}] m, y [{w_lo[1]:.3f}, "
+          f"{w_hi[1]:.3f}] m")
     _print_table(rows)
     for label, results in (("clean", clean), ("noisy", noisy), *sensor.items()):
         for r in results:

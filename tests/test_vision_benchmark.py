@@ -1,0 +1,46 @@
+"""benchmarks/vision.py (issue #3's measurement): a cell file's workspace is where its
+scattered scenes spread, and a bad cell file is refused before anything renders."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).parents[1] / "benchmarks" / "vision.py"
+SMALL = ["--scenes", "12", "--no-noise"]   # 6 scattered scenes of 3 and 4 pieces, seconds
+WIDE = ("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
+        "[bin]\ncentre_m = [0.43, 0.30]\n")
+
+
+def spread(*args: str) -> tuple[float, float, float, float]:
+    """(x lo, x hi, y lo, y hi) of the true piece centres the benchmark printed."""
+    out = subprocess.run([sys.executable, str(SCRIPT), *SMALL, *args], capture_output=True,
+                         text=True, check=True).stdout
+    assert "clean all" in out
+    m = re.search(r"piece centres over x \[(\S+), (\S+)\] m, y \[(\S+), (\S+)\] m", out)
+    assert m, out
+    return tuple(float(v) for v in m.groups())
+
+
+def test_scenes_spread_over_the_cell_files_workspace(tmp_path: Path) -> None:
+    """On the built-in workspace (x within +-0.22 m) every centre stays 3 cm inside it; on a
+    cell file's wider one the same seeds reach past the built-in edge, and stay inside."""
+    x_lo, x_hi, y_lo, y_hi = spread()
+    assert -0.19 <= x_lo and x_hi <= 0.19 and 0.31 <= y_lo and y_hi <= 0.59
+    wide = tmp_path / "wide.toml"
+    wide.write_text(WIDE)
+    x_lo, x_hi, y_lo, y_hi = spread("--cell", str(wide))
+    assert max(-x_lo, x_hi) > 0.22
+    assert -0.26 <= x_lo and x_hi <= 0.26 and 0.275 <= y_lo and y_hi <= 0.625
+
+
+def test_a_bad_cell_file_is_refused_naming_the_file_and_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[workspace]\nmin_m = [0.3, 0.245]\n")
+    proc = subprocess.run([sys.executable, str(SCRIPT), *SMALL, "--cell", str(bad)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert str(bad) in proc.stderr and "workspace" in proc.stderr
+    assert "scenes" not in proc.stdout         # nothing rendered
