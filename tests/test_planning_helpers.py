@@ -1,5 +1,5 @@
 """Shared set-up for the planning tests (scenes come from rendered frames through `perceive`)
-and the planners' 2-D footprint geometry."""
+and the perceived pieces the planners read."""
 
 import math
 
@@ -10,13 +10,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
-    clip_to_strip,
-    convex_hull_xy,
     perceived_pieces,
-    polygon_distance,
-    polygons_overlap,
-    rectangle_xy,
-    swept_xy,
 )
 from soma_bt.soma.distance import CUBE_CORNERS, isolated, pairwise_distances
 from soma_bt.soma.formation import load_formation
@@ -86,29 +80,6 @@ def true_outcome(cell: SimCell, cfg: CellConfig = CFG) -> tuple[float, list[str]
     d = pairwise_distances([g for g in geoms if g.letter not in lost])
     return (min(d.values()) if d else math.inf,
             isolated([g for g in geoms if g.letter not in lost], cfg.task.clearance_m), lost)
-
-
-# --- geometry ------------------------------------------------------------------------------
-
-def test_hull_rectangle_and_distance():
-    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float)
-    hull = convex_hull_xy(pts)
-    assert len(hull) == 4
-    a = rectangle_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.5, 0.25)
-    b = rectangle_xy(np.array([2.0, 0.0]), np.array([0.0, 1.0]), 0.5, 0.5)
-    assert polygon_distance(a, b) == pytest.approx(1.0)
-    assert not polygons_overlap(a, b)
-    c = rectangle_xy(np.array([0.9, 0.2]), np.array([1.0, 1.0]), 0.5, 0.5)
-    assert polygons_overlap(a, c) and polygon_distance(a, c) == 0.0
-
-
-def test_sweep_and_strip_clipping():
-    sq = rectangle_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.5, 0.5)
-    swept = swept_xy(sq, np.array([3.0, 0.0]))
-    assert np.ptp(swept[:, 0]) == pytest.approx(4.0)
-    part = clip_to_strip(sq, np.array([0.0, 1.0]), 0.25, 1.0)
-    assert part[:, 1].min() == pytest.approx(0.25) and part[:, 1].max() == pytest.approx(0.5)
-    assert len(clip_to_strip(sq, np.array([0.0, 1.0]), 0.6, 1.0)) == 0
 
 
 def test_perceived_piece_geometry_follows_its_pose():

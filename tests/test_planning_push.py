@@ -20,6 +20,11 @@ from test_planning_helpers import (
 
 from soma_bt.cell.base import MotionStatus
 from soma_bt.cell.sim.cell import SimCell
+from soma_bt.footprints import (
+    polygons_overlap,
+    rectangle_xy,
+    swept_xy,
+)
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.pick import plan_pick
 from soma_bt.planning.push import (
@@ -43,9 +48,6 @@ from soma_bt.planning.virtual_world import (
     VirtualWorld,
     perceived_contacts,
     perceived_pieces,
-    polygons_overlap,
-    rectangle_xy,
-    swept_xy,
 )
 from soma_bt.planning.workers import PushJob, RolloutWorkers
 from soma_bt.soma.distance import pairwise_distances, piece_distance

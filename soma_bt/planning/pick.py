@@ -33,13 +33,15 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import down_rotation
+from soma_bt.footprints import (
+    polygon_distance,
+    rectangle_xy,
+)
 from soma_bt.planning.plans import PickPlan
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
     perceived_piece,
     perceived_pieces,
-    polygon_distance,
-    rectangle_xy,
 )
 from soma_bt.robot import ur5
 from soma_bt.robot.ur5 import UR5Params

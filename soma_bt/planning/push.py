@@ -83,6 +83,13 @@ from soma_bt.cell.paths import (
     checked_push,
 )
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
+from soma_bt.footprints import (
+    clip_to_strip,
+    convex_hull_xy,
+    polygons_overlap,
+    rectangle_xy,
+    swept_xy,
+)
 from soma_bt.physics.params import PhysicalParams, nominal_params
 from soma_bt.planning.lattice import formation_yaw
 from soma_bt.planning.plans import PushPlan
@@ -93,15 +100,10 @@ from soma_bt.planning.virtual_world import (
     PushRolloutResult,
     VirtualWorld,
     WorldSpec,
-    clip_to_strip,
-    convex_hull_xy,
     gripper_lands_on,
     gripper_meets,
     perceived_contacts,
     perceived_pieces,
-    polygons_overlap,
-    rectangle_xy,
-    swept_xy,
 )
 from soma_bt.planning.workers import PushJob, RolloutWorkers
 from soma_bt.soma.distance import group, piece_distance

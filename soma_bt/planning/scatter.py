@@ -71,6 +71,9 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.sim import motion
+from soma_bt.footprints import (
+    clip_to_strip,
+)
 from soma_bt.physics.impulse import strike_speed_for_distance
 from soma_bt.physics.params import PhysicalParams
 from soma_bt.planning.lattice import LatticeOptions, formation_yaw, snap_to_lattice
@@ -82,7 +85,6 @@ from soma_bt.planning.virtual_world import (
     VirtualWorld,
     WorldSpec,
     check_strike_envelope,
-    clip_to_strip,
     perceived_pieces,
 )
 from soma_bt.planning.workers import RolloutJob, RolloutWorkers
