@@ -16,6 +16,7 @@ from test_planning_helpers import (
     perceived,
 )
 
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.planning.pick import (
     edge_grasp_candidates,
     finger_clearance,
@@ -115,6 +116,35 @@ def test_close_neighbour_steers_the_grasp_and_the_fingers_stay_clear():
                 abs(math.sin(c.yaw_rad - plan.yaw_rad)) > 0.5
         m = cell.pick("V", plan.grasp_m, plan.yaw_rad, plan.opening_m)
         assert m.run().value == "SUCCEEDED", m.error     # no neighbour touched on descent
+    finally:
+        cell.close()
+
+
+def test_a_piece_beside_the_bin_is_grasped_with_the_pads_clear_of_its_wall():
+    """V 3.5 cm from the bin's wall (x 0.295 m), outside the workspace where a push may leave
+    a piece: the grasps across its best axis would put a pad on the wall (the planner chose
+    one before the envelope kept the fingers out of the bin); the one planned is clear of it
+    and holds."""
+    cell = cell_with(CFG, [("V", 0.26, 0.30, 0.4)])
+    env = SafetyEnvelope.from_config(CFG)
+    try:
+        scene = perceived(cell)
+        refused = 0
+        for c in grasp_candidates(perceived_pieces(scene)[0], CFG):
+            tcp = np.array([*c.centre_xy, c.fingertip_z_m + CFG.gripper_geometry().tcp_above_tip_m])
+            try:
+                env.check_grasp_clear(tcp, c.axis_xy, c.width_m + 0.01, "pick V")
+            except SafetyError:
+                refused += 1
+        assert refused >= 1
+        plan = plan_pick(scene, "V", CFG)
+        assert plan is not None
+        env.check_grasp_clear(plan.grasp_m, np.array([math.cos(plan.yaw_rad),
+                                                      math.sin(plan.yaw_rad)]),
+                              plan.opening_m, "pick V")
+        m = cell.pick("V", plan.grasp_m, plan.yaw_rad, plan.opening_m)
+        assert m.run().value == "SUCCEEDED", m.error
+        assert cell.place().run().value == "SUCCEEDED"
     finally:
         cell.close()
 

@@ -417,8 +417,9 @@ def strike_kinematics_problem(path: StrikePath, rotation: np.ndarray, base_inv: 
 def checked_strike(envelope: SafetyEnvelope, contact_m: np.ndarray, direction: np.ndarray,
                    speed_mps: float) -> StrikePath:
     """The strike at the envelope's strike acceleration cap; raises SafetyError when any of it
-    is out of the envelope, or when `direction` is not a finite horizontal vector (a strike
-    line of no length, or a slanted one, is no strike)."""
+    is out of the envelope, when its line would take the closed fingers into a keep-out region
+    (the bin), or when `direction` is not a finite horizontal vector (a strike line of no
+    length, or a slanted one, is no strike)."""
     d = np.asarray(direction, float).reshape(-1)
     horizontal = float(np.linalg.norm(d[:2])) if d.shape in ((2,), (3,)) else 0.0
     if (not np.all(np.isfinite(d)) or horizontal < 1e-9
@@ -427,16 +428,20 @@ def checked_strike(envelope: SafetyEnvelope, contact_m: np.ndarray, direction: n
                                               "finite horizontal vector")
     path = strike_path(contact_m, direction, speed_mps, envelope.max_strike_accel_mps2)
     envelope.check_strike(path.waypoints, speed_mps, path.accel_mps2)
+    start, _, stop, _ = path.waypoints
+    envelope.check_line_clear(start, stop, "strike")
     return path
 
 
 def checked_push(envelope: SafetyEnvelope, start_m: np.ndarray, end_m: np.ndarray,
                  speed_mps: float) -> list[np.ndarray]:
-    """[above start, start, end, above end] of a push; raises SafetyError when refused."""
+    """[above start, start, end, above end] of a push (the closed fingers along it clear of the
+    keep-out regions); raises SafetyError when refused."""
     start, end = np.asarray(start_m, float), np.asarray(end_m, float)
     lift = np.array([0.0, 0.0, PUSH_LIFT_M])
     points = [start + lift, start, end, end + lift]
     envelope.check_move(points, speed_mps, PUSH_ACCEL_MPS2, "push")
+    envelope.check_line_clear(start, end, "push")
     return points
 
 
@@ -520,6 +525,7 @@ def push_route(envelope: SafetyEnvelope, here_world: np.ndarray, start_m: np.nda
     a, b = push_tcp_points(start, end, geometry, tip_height_m)
     if np.linalg.norm(b - a) < 1e-6:
         raise SafetyError("push_length", "push: start and end coincide")
+    envelope.check_line_clear(a, b, "push")        # where the fingers really run
     legs = push_legs(here_world, a, b, speed_mps)
     check_route(envelope, legs, "push", geometry.stroke_m)
     return start, end, legs
@@ -530,13 +536,16 @@ def pick_route(envelope: SafetyEnvelope, here_world: np.ndarray, piece: str,
                geometry: GripperGeometry) -> tuple[np.ndarray, list[Leg]]:
     """A pick every backend makes from `here_world`: the checked grasp point (`checked_pick`)
     and its legs (`check_route`); the fingers must open, to at most their stroke, at a finite
-    yaw. Raises SafetyError when refused."""
+    yaw, and their open pads come down clear of the keep-out regions (the bin). Raises
+    SafetyError when refused."""
     _, grasp = checked_pick(envelope, grasp_m)
     if not (math.isfinite(opening_m) and 0.0 < opening_m <= geometry.stroke_m):
         raise SafetyError("gripper_opening", f"pick {piece}: opening {opening_m} m outside "
                                              f"(0, {geometry.stroke_m:.3f}] m")
     if not math.isfinite(yaw_rad):
         raise SafetyError("tcp_box", f"pick {piece}: yaw {yaw_rad} is not finite")
+    envelope.check_grasp_clear(grasp, np.array([math.cos(yaw_rad), math.sin(yaw_rad)]),
+                               opening_m, f"pick {piece}")
     legs = pick_legs(here_world, piece, grasp, yaw_rad, opening_m)
     check_route(envelope, legs, f"pick {piece}", geometry.stroke_m)
     return grasp, legs

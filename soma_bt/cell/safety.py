@@ -5,12 +5,14 @@ A refused motion raises `SafetyError` naming the limit it broke; nothing has mov
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
-from soma_bt.cell.config import CellConfig
+from soma_bt.cell.config import BIN_WALL_M, CellConfig
+from soma_bt.footprints import polygons_overlap, rectangle_xy, swept_xy
 
 
 class SafetyError(RuntimeError):
@@ -22,9 +24,31 @@ class SafetyError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class KeepOut:
+    """A region no finger may enter with its tips lower than `top_m` above the table: its
+    footprint, a convex polygon (k, 2) in world x, y (m). The bin is one: the TCP box must
+    hold it (pieces are placed there, from above), but a pick, push or strike that reached
+    into it low would land the fingers on its wall."""
+
+    name: str
+    footprint_xy: np.ndarray
+    top_m: float
+
+
+def bin_keep_out(cfg: CellConfig) -> KeepOut:
+    """The bin's outer footprint (walls included) up to its walls' height."""
+    b = cfg.bin
+    half = np.asarray(b.size_m, float) / 2 + BIN_WALL_M
+    return KeepOut("bin", rectangle_xy(np.asarray(b.centre_m, float), np.array([1.0, 0.0]),
+                                       half[0], half[1]), b.wall_height_m)
+
+
+@dataclass(frozen=True)
 class SafetyEnvelope:
-    """Workspace box for the TCP, speed/acceleration caps for moves and for strikes, and the
-    TCP speed cap of joint moves (slowed to it, not refused: `paths.checked_joint_move`)."""
+    """Workspace box for the TCP, speed/acceleration caps for moves and for strikes, the TCP
+    speed cap of joint moves (slowed to it, not refused: `paths.checked_joint_move`), and the
+    regions the fingers keep out of (`keep_out`, measured with the fingers' pads: `pad_m`,
+    thickness and width, and the TCP's height above the fingertips)."""
 
     tcp_min_m: np.ndarray
     tcp_max_m: np.ndarray
@@ -33,14 +57,58 @@ class SafetyEnvelope:
     max_strike_speed_mps: float
     max_strike_accel_mps2: float
     max_joint_tcp_speed_mps: float = 1.5
+    keep_out: tuple[KeepOut, ...] = ()
+    pad_m: tuple[float, float] = (0.008, 0.022)
+    tcp_above_tip_m: float = 0.015
 
     @classmethod
     def from_config(cls, cfg: CellConfig) -> SafetyEnvelope:
-        """The envelope of a cell file's [safety] section."""
+        """The envelope of a cell file's [safety] section, keeping the fingers out of its bin."""
         s = cfg.safety
+        g = cfg.gripper_geometry()
         return cls(np.asarray(s.tcp_min_m, float), np.asarray(s.tcp_max_m, float),
                    s.max_speed_mps, s.max_accel_mps2, s.max_strike_speed_mps,
-                   s.max_strike_accel_mps2, s.max_joint_tcp_speed_mps)
+                   s.max_strike_accel_mps2, s.max_joint_tcp_speed_mps,
+                   keep_out=(bin_keep_out(cfg),), pad_m=(g.pad_size_m[0], g.pad_size_m[1]),
+                   tcp_above_tip_m=g.tcp_above_tip_m)
+
+    def check_line_clear(self, start_m: np.ndarray, end_m: np.ndarray, what: str) -> None:
+        """Refuse closed fingers pointing along a low straight line (a push or a strike, TCP
+        positions) whose pads' sweep would enter a keep-out region (`SafetyError`
+        "keep_out")."""
+        a, b = np.asarray(start_m, float), np.asarray(end_m, float)
+        u = b[:2] - a[:2]
+        if float(np.linalg.norm(u)) < 1e-9:
+            u = np.array([1.0, 0.0])
+            half = math.hypot(self.pad_m[0], self.pad_m[1] / 2)   # any yaw: the pads' disc
+            pads = rectangle_xy(a[:2], u, half, half)
+        else:
+            pads = rectangle_xy(a[:2], u, self.pad_m[0], self.pad_m[1] / 2)
+        self._check_clear([swept_xy(pads, b[:2] - a[:2])],
+                          min(a[2], b[2]) - self.tcp_above_tip_m, what)
+
+    def check_grasp_clear(self, grasp_m: np.ndarray, axis_xy: np.ndarray, opening_m: float,
+                          what: str) -> None:
+        """Refuse a grasp (TCP position, the fingers' axis, their opening) whose open pads
+        would come down into a keep-out region (`SafetyError` "keep_out")."""
+        g = np.asarray(grasp_m, float)
+        a = np.asarray(axis_xy, float)[:2]
+        a = a / max(float(np.linalg.norm(a)), 1e-12)
+        t, w = self.pad_m
+        pads = [rectangle_xy(g[:2] + sign * (opening_m / 2 + t / 2) * a, a, t / 2, w / 2)
+                for sign in (1.0, -1.0)]
+        self._check_clear(pads, g[2] - self.tcp_above_tip_m, what)
+
+    def _check_clear(self, footprints_xy: list[np.ndarray], tip_z_m: float, what: str) -> None:
+        for k in self.keep_out:
+            if tip_z_m >= k.top_m:
+                continue
+            if any(polygons_overlap(f, k.footprint_xy) for f in footprints_xy):
+                lo, hi = k.footprint_xy.min(axis=0), k.footprint_xy.max(axis=0)
+                raise SafetyError(
+                    "keep_out", f"{what}: the fingers would enter the {k.name} (x "
+                    f"{lo[0]:.3f}..{hi[0]:.3f} m, y {lo[1]:.3f}..{hi[1]:.3f} m, up to "
+                    f"{k.top_m:.3f} m) with their tips {tip_z_m:.3f} m above the table")
 
     def check_points(self, points_m: Iterable[np.ndarray], what: str) -> None:
         """Refuse when any TCP waypoint lies outside the box (the box is convex, so the

@@ -33,6 +33,7 @@ import numpy as np
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import down_rotation
+from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.footprints import (
     polygon_distance,
     rectangle_xy,
@@ -273,8 +274,10 @@ def plan_pick(scene: Scene, letter: str, cfg: CellConfig, *,
 def _valid_grasps(piece: PerceivedPiece, others: list[PerceivedPiece], cfg: CellConfig,
                   margin_m: float) -> list[tuple[float, int, GraspCandidate, float]]:
     """(score, index, candidate, opening) of every grasp that clears the neighbours by
-    `margin_m` and is reachable, with the widest slack that does; lower scores are better."""
+    `margin_m`, keeps its pads out of the bin and is reachable, with the widest slack that
+    does; lower scores are better."""
     tcp_above_tip = cfg.gripper_geometry().tcp_above_tip_m
+    envelope = SafetyEnvelope.from_config(cfg)
     valid: list[tuple[float, int, GraspCandidate, float]] = []
     for i, c in enumerate(grasp_candidates(piece, cfg)):
         for slack in SLACKS_M:
@@ -285,6 +288,10 @@ def _valid_grasps(piece: PerceivedPiece, others: list[PerceivedPiece], cfg: Cell
             if clear < margin_m:
                 continue
             grasp = np.array([*c.centre_xy, c.fingertip_z_m + tcp_above_tip])
+            try:       # the pads of a piece beside the bin would come down on its wall
+                envelope.check_grasp_clear(grasp, c.axis_xy, opening, "pick")
+            except SafetyError:
+                continue
             if not reachable(cfg, grasp, c.yaw_rad):
                 break
             # Narrow, centred grasps first; then more slack and more clearance.
