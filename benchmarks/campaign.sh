@@ -3,6 +3,8 @@
 #
 #   benchmarks/campaign.sh            # resumes if interrupted: just run it again
 #   JOBS=2 OUT=/tmp/res benchmarks/campaign.sh
+#   CELL=docs/results-wide/cell.toml OUT=docs/results-wide benchmarks/campaign.sh
+#                                     # the same campaign on another simulated cell (--cell)
 #
 # The campaign, on the simulated cell (at reality gap 0 the reality is the nominal one, so one
 # seed; at gap 0.2 a seed draws the reality's physical parameters, estimated first):
@@ -36,7 +38,7 @@ export NPY_DISABLE_CPU_FEATURES="${NPY_DISABLE_CPU_FEATURES-X86_V4 AVX512_ICL AV
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-docs/results}
-common=(--jobs "${JOBS:-1}" --out "$OUT")
+common=(--jobs "${JOBS:-1}" --out "$OUT" ${CELL:+--cell "$CELL"})
 
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 100 --gap 0 --seeds 1 "${common[@]}"
 "$PY" -m soma_bt.bench --trees hybrid,pure_push --pieces 7 --random 20 --gap 0.2 --seeds 5 "${common[@]}"

@@ -607,6 +607,25 @@ def test_the_campaign_script_keeps_numpy_off_its_avx512_paths() -> None:
     assert not [t for t in simd if t.startswith("AVX512") or t == "X86_V4"], simd
 
 
+def test_the_campaign_script_passes_cell_to_every_bench_command(tmp_path: Path) -> None:
+    """`CELL=FILE benchmarks/campaign.sh` runs the whole campaign on that cell; without CELL,
+    on the built-in one. (PY is a stand-in that writes down its arguments.)"""
+    script = Path(__file__).parents[1] / "benchmarks" / "campaign.sh"
+    log = tmp_path / "calls"
+    fake = tmp_path / "py"
+    fake.write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
+    fake.chmod(0o755)
+    for cell in ("docs/results-wide/cell.toml", None):
+        log.unlink(missing_ok=True)
+        env = {**os.environ, "PY": str(fake), "OUT": str(tmp_path / "out")}
+        if cell:
+            env["CELL"] = cell
+        subprocess.run(["bash", str(script)], env=env, check=True, capture_output=True)
+        calls = log.read_text().splitlines()
+        assert len(calls) == 5 and all(c.startswith("-m soma_bt.bench") for c in calls)
+        assert all((f"--cell {cell}" in c) if cell else ("--cell" not in c) for c in calls)
+
+
 # docs/results-wide's workspace, with the bin moved clear of a grasp at its edge
 WIDE_CELL = ("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
              "[bin]\ncentre_m = [0.43, 0.30]\n")
