@@ -576,6 +576,30 @@ def test_the_unpredicted_push_comes_from_the_failed_decision(monkeypatch) -> Non
     assert second.status == Status.SUCCESS and len(planned) == 3 and len(taken) == 1
 
 
+def test_the_last_push_gives_a_tilted_piece_of_a_stuck_cluster_room(monkeypatch) -> None:
+    """When no push line of a cluster has a free start (pieces leaning on each other), only
+    `PlanPush unpredicted="true"`, the tree's last resort, pushes one of its tilted pieces
+    (`tilted_cluster_push`); the first `PlanPush` fails as before."""
+    import importlib
+
+    cell = FakeCell(THREE_CLUSTERED, tilted={"L"})
+    install_fakes(monkeypatch, cell)
+    push = importlib.import_module("soma_bt.planning.push")
+    monkeypatch.setattr(push, "plan_push", lambda *a, **k: None)
+    monkeypatch.setattr(push, "unpredicted_push", lambda *a, **k: None)
+    ctx = TaskContext(cell)
+    put("scene", perceive_positions(dict(cell.positions), tilted={"L"}))
+    put("picked", [])
+    first = wired(PlanPush, ctx, scene="scene", picked="picked", push_plan="push")
+    last = PlanPush(name="PlanUnpredictedPush", ctx=ctx, unpredicted="true")
+    last.setup_ports({"scene": "/scene", "picked": "/picked", "push_plan": "/push"})
+    first.tick_once()
+    assert first.status == Status.FAILURE
+    last.tick_once()
+    assert last.status == Status.SUCCESS and get("push").pushed == "L"
+    assert "room for a tilted piece" in last.feedback_message and ctx.failed_push is None
+
+
 def test_tilted_push_for_a_crowded_piece_up_to_max_pushes(monkeypatch: pytest.MonkeyPatch
                                                           ) -> None:
     cell = FakeCell({"V": (0.0, 0.45), "T": (0.08, 0.45)}, tilted={"T"})

@@ -39,6 +39,7 @@ from soma_bt.planning.push import (
     predict_sweep,
     push_candidates,
     rollout_outcome,
+    tilted_cluster_push,
     tilted_room_m,
 )
 from soma_bt.planning.virtual_world import (
@@ -749,3 +750,51 @@ def test_a_push_no_rollout_can_predict_is_taken_only_when_asked_and_only_for_set
             assert plan.predicted_blocks == [] and len(plan.candidates) == len(
                 decision.rolled) - 1
             assert _start_is_clear(plan, scene)
+
+
+# Hybrid random-7-s69 on docs/results-wide's cell (gap 0): what was left after four pushes and
+# five picks, V leaning on P at the far side of that workspace (true quaternion, cube centres).
+LEANING_PAIR = {
+    "V": ([0.911716, 0.204131, -0.30108, -0.19093],
+          [[-0.1169, 0.62459, 0.0331], [-0.09814, 0.63701, 0.02109], [-0.11034, 0.60307, 0.02109]]),
+    "P": ([-0.477577, 0.748592, -0.448992, -0.099678],
+          [[-0.14244, 0.63291, 0.02161], [-0.1558, 0.61696, 0.03635], [-0.17631, 0.62054, 0.02164],
+           [-0.14867, 0.59739, 0.02164]]),
+}
+
+
+def test_a_leaning_pair_no_push_line_can_start_at_gets_a_room_push(tmp_path):
+    """Leaning on each other, both pieces are tall all over: wherever the pads could meet one,
+    the gripper body would come down on the other, so `plan_push` finds nothing, even as the
+    last resort. `tilted_cluster_push` slides a tilted one off (a room push, planned on what
+    the camera saw of it), and in the cell that parts the pair."""
+    from soma_bt.cell.config import load_cell_config
+    from soma_bt.soma.pieces import PIECES
+    from soma_bt.transforms import matrix_from_quaternion
+
+    wide = tmp_path / "wide.toml"      # docs/results-wide/cell.toml's workspace and bin
+    wide.write_text("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
+                    "[bin]\ncentre_m = [0.43, 0.30]\n")
+    cfg = load_cell_config(wide)
+    cell = SimCell(cfg, None, seed=0)
+    try:
+        for letter, (quat, cubes) in LEANING_PAIR.items():
+            c, q = np.array(cubes), np.array(quat)
+            d = np.linalg.norm(c[:, None] - c[None], axis=2)
+            pitch = float(d[d > 1e-6].min())
+            origin = c.mean(axis=0) - matrix_from_quaternion(q) @ (PIECES[letter].cells
+                                                                  * pitch).mean(axis=0)
+            cell.world.add_piece(letter, origin, q, pitch)
+        cell.world.settle(0.5)
+        scene = perceived(cell, cfg)
+        assert scene.clusters == [["P", "V"]] and set(scene.tilted) == {"P", "V"}
+        assert plan_push(scene, cfg, cell.tcp_position(), unpredicted=True) is None
+        decision = PushDecision()
+        plan = tilted_cluster_push(scene, cfg, decision=decision)
+        assert plan is not None and decision.kind == "tilted" and plan.pushed in ("P", "V")
+        m = cell.push(plan.start_m, plan.end_m, plan.speed_mps)
+        assert m.run() == MotionStatus.SUCCEEDED, m.error
+        _, isolated, lost = true_outcome(cell, cfg)
+        assert sorted(isolated) == ["P", "V"] and lost == []
+    finally:
+        cell.close()

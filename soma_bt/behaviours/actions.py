@@ -513,7 +513,9 @@ class PlanPush(SomaLeaf, register=False):
     `push_plan` (PushPlan). SUCCESS with a plan; FAILURE when no push is found.
     Parameter `unpredicted` (default false): when the virtual world can predict none of the
     pushes (its settled pieces lie under every start), take the one the kinematic model ranks
-    best (`plan_push`'s `unpredicted`), and say so. Right after a `PlanPush` that found no
+    best (`plan_push`'s `unpredicted`), and say so; when no push line has a free start at all
+    (pieces leaning on each other), give a tilted piece of a cluster room
+    (`tilted_cluster_push`). Right after a `PlanPush` that found no
     push on the same scene and picks (`TaskContext.failed_push`), it takes that push from the
     failed decision's candidates (`unpredicted_push`) instead of planning again.
     """
@@ -532,6 +534,7 @@ class PlanPush(SomaLeaf, register=False):
             PushDecision,
             PushOptions,
             plan_push,
+            tilted_cluster_push,
             unpredicted_push,
         )
 
@@ -549,6 +552,8 @@ class PlanPush(SomaLeaf, register=False):
                 plan = plan_push(scene, self.ctx.cfg, self.ctx.cell.tcp_position(),
                                  params=self.ctx.params, decision=decision,
                                  unpredicted=self.unpredicted)
+            if plan is None and self.unpredicted:    # the last resort: a leaning pair
+                plan = tilted_cluster_push(scene, self.ctx.cfg, decision=decision)
         self.ctx.failed_push = (seen, picked, decision) if plan is None else None
         if decision.pool_note is not None and not again:  # same decision, slower: say why
             self.ctx.emit("note", self.name, f"push rollouts ran in this process, one at a "
@@ -560,6 +565,9 @@ class PlanPush(SomaLeaf, register=False):
         if decision.kind == "unpredicted":
             self.feedback_message += (" (unpredicted: the virtual world's settled pieces lie "
                                       "under every push start)")
+        elif decision.kind == "tilted":
+            self.feedback_message += (" (room for a tilted piece: no push line of its cluster "
+                                      "has a free start)")
         self.ctx.emit("push_plan", self.name, self.feedback_message, plan=plan, scene=scene)
         return Status.SUCCESS
 

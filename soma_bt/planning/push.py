@@ -1267,6 +1267,26 @@ def plan_tilted_push(scene: Scene, letter: str, cfg: CellConfig, *,
     return None
 
 
+def tilted_cluster_push(scene: Scene, cfg: CellConfig, *, options: PushOptions | None = None,
+                        decision: PushDecision | None = None) -> PushPlan | None:
+    """The last push for clusters that no push line has a free start for: room for one of
+    their tilted pieces (`plan_tilted_push`), clusters and their pieces in the scene's order.
+    Pieces leaning on each other are tall all over, so the gripper body would come down on one
+    wherever the pads could meet the other (hybrid random-7-s69 on docs/results-wide's cell:
+    V leaning on P, none of 280 lines free); a room push plans on what the camera saw of the
+    piece and slid V off P, flat. Sets `decision.kind` to "tilted"; None when no cluster has a
+    tilted piece with such a push."""
+    tilted = set(scene.tilted)
+    for cluster in scene.clusters:
+        for letter in (k for k in cluster if k in tilted):
+            plan = plan_tilted_push(scene, letter, cfg, options=options)
+            if plan is not None:
+                if decision is not None:
+                    decision.kind = "tilted"
+                return plan
+    return None
+
+
 UNSEEN = "?"              # the partner of a push off something the camera does not see
 
 

@@ -67,8 +67,9 @@
        look (it may have lain on the other), look again; or, when no push was found in a look
        from before a pick (the grasp may have moved what it left), look again; or, when the
        virtual world could predict no push (its settled pieces lie under every start), take
-       the push the kinematic model ranks best and look again. FAILURE when none of these
-       applies. -->
+       the push the kinematic model ranks best, or when no push line has a free start at all
+       (pieces leaning on each other), give a tilted piece of the cluster room, and look again.
+       FAILURE when none of these applies. -->
   <BehaviorTree ID="PushNearestCluster" frame="{frame}" scene="{scene}" picked="{picked}"
                 push_plan="{push_plan}">
     <Fallback name="PushOrLook">
