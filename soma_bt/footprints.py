@@ -43,6 +43,19 @@ def rectangle_xy(centre_xy: np.ndarray, axis_xy: np.ndarray, half_along_m: float
                      c - half_along_m * a + half_across_m * b])
 
 
+def open_pads_xy(centre_xy: np.ndarray, axis_xy: np.ndarray, opening_m: float,
+                 pad_thickness_m: float, pad_width_m: float, grow_m: float = 0.0
+                 ) -> list[np.ndarray]:
+    """Footprints of a parallel gripper's two pads opened `opening_m` apart about `centre_xy`
+    along the finger axis `axis_xy` (a unit vector), each grown by `grow_m`."""
+    out = []
+    for sign in (1.0, -1.0):
+        centre = centre_xy + sign * (opening_m / 2 + pad_thickness_m / 2) * axis_xy
+        out.append(rectangle_xy(centre, axis_xy, pad_thickness_m / 2 + grow_m,
+                                pad_width_m / 2 + grow_m))
+    return out
+
+
 def swept_xy(polygon: np.ndarray, delta_xy: np.ndarray) -> np.ndarray:
     """Region (convex polygon) a convex polygon covers while translated by `delta_xy`."""
     poly = np.asarray(polygon, float)

@@ -6,6 +6,7 @@ import pytest
 from soma_bt.footprints import (
     clip_to_strip,
     convex_hull_xy,
+    open_pads_xy,
     polygon_distance,
     polygons_overlap,
     rectangle_xy,
@@ -32,3 +33,12 @@ def test_sweep_and_strip_clipping():
     part = clip_to_strip(sq, np.array([0.0, 1.0]), 0.25, 1.0)
     assert part[:, 1].min() == pytest.approx(0.25) and part[:, 1].max() == pytest.approx(0.5)
     assert len(clip_to_strip(sq, np.array([0.0, 1.0]), 0.6, 1.0)) == 0
+
+
+def test_open_pads_sit_either_side_of_the_opening():
+    pads = open_pads_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.04, 0.008, 0.022)
+    xs = sorted((p[:, 0].min(), p[:, 0].max()) for p in pads)
+    assert xs[0] == pytest.approx((-0.028, -0.02)) and xs[1] == pytest.approx((0.02, 0.028))
+    assert all(np.ptp(p[:, 1]) == pytest.approx(0.022) for p in pads)
+    grown = open_pads_xy(np.array([0.0, 0.0]), np.array([1.0, 0.0]), 0.04, 0.008, 0.022, 0.001)
+    assert np.ptp(grown[0][:, 1]) == pytest.approx(0.024)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soma_bt.cell.config import BIN_WALL_M, CellConfig
-from soma_bt.footprints import polygons_overlap, rectangle_xy, swept_xy
+from soma_bt.footprints import open_pads_xy, polygons_overlap, rectangle_xy, swept_xy
 
 
 class SafetyError(RuntimeError):
@@ -94,9 +94,7 @@ class SafetyEnvelope:
         g = np.asarray(grasp_m, float)
         a = np.asarray(axis_xy, float)[:2]
         a = a / max(float(np.linalg.norm(a)), 1e-12)
-        t, w = self.pad_m
-        pads = [rectangle_xy(g[:2] + sign * (opening_m / 2 + t / 2) * a, a, t / 2, w / 2)
-                for sign in (1.0, -1.0)]
+        pads = open_pads_xy(g[:2], a, opening_m, *self.pad_m)
         self._check_clear(pads, g[2] - self.tcp_above_tip_m, what)
 
     def _check_clear(self, footprints_xy: list[np.ndarray], tip_z_m: float, what: str) -> None:

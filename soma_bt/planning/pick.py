@@ -35,6 +35,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.paths import down_rotation
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.footprints import (
+    open_pads_xy,
     polygon_distance,
     rectangle_xy,
 )
@@ -175,11 +176,7 @@ def _pad_rects(c: GraspCandidate, opening_m: float, cfg: CellConfig,
                grow_m: float = 0.0) -> list[np.ndarray]:
     """Footprints of the two open finger pads (grown by `grow_m`)."""
     pad_t, pad_w, _ = cfg.gripper_geometry().pad_size_m
-    out = []
-    for sign in (1.0, -1.0):
-        centre = c.centre_xy + sign * (opening_m / 2 + pad_t / 2) * c.axis_xy
-        out.append(rectangle_xy(centre, c.axis_xy, pad_t / 2 + grow_m, pad_w / 2 + grow_m))
-    return out
+    return open_pads_xy(c.centre_xy, c.axis_xy, opening_m, pad_t, pad_w, grow_m)
 
 
 def _body_rect(c: GraspCandidate, cfg: CellConfig, grow_m: float = 0.0) -> np.ndarray:
