@@ -57,6 +57,21 @@ def test_strike_reaches_the_commanded_speed_at_contact(cell, speed, direction):
     assert robot.tcp_pose()[0][2] > contact[2] + 0.07  # retracted upward
 
 
+def test_a_strike_reaching_two_pieces_in_one_step_names_the_one_it_reached_first(cell):
+    """At 1.2 m/s the fingers cover 5 mm per step: here they reach V and, 0.1 mm further on,
+    L within one step (V 0.22 mm deep, L 0.12 mm), and the contact is V's, the deeper, not the
+    first by letter."""
+    world, robot = cell
+    world.add_piece("V", np.array([0.0125, 0.463, S / 2]), IDENTITY)   # -x face at x 0.0
+    world.add_piece("L", np.array([0.0126, 0.412, S / 2]), IDENTITY)   # at x 0.0001
+    world.settle(0.3)
+    m = mo.strike(world, robot, np.array([-0.03, 0.45, 0.022]), np.array([1.0, 0.0, 0.0]),
+                  1.2, accel_mps2=10.0, approach_m=0.15, follow_through_m=0.08,
+                  retract_m=0.08)
+    assert m.run() is mo.MotionStatus.SUCCEEDED, m.error
+    assert m.result["contact_piece"] == "V"
+
+
 def test_strike_too_fast_for_the_joints_is_refused_before_moving(cell):
     world, robot = cell
     q0 = robot.joint_positions()

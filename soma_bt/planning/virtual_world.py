@@ -610,10 +610,9 @@ class VirtualWorld:
             q_ref = track(plan.start_m + plan.profile.at(k * dt)[0] * plan.direction, q_ref)
             world.step(1)
             if not contact:
-                hits = sorted({pieces[c[2]] for c in p.getContactPoints(
-                    bodyA=robot.body_id, physicsClientId=world.client) if c[2] in pieces})
-                if hits:
-                    contact.update(piece=hits[0], speed=speed_before)
+                hit = motion.first_piece_touched(world.client, robot.body_id, pieces)
+                if hit:
+                    contact.update(piece=hit, speed=speed_before)
         up = motion.Trapezoid(path.retract_m, motion.DEFAULT_TRANSIT.speed_mps,
                               motion.DEFAULT_TRANSIT.accel_mps2)
         for k in range(1, math.ceil(up.duration / dt) + 1):

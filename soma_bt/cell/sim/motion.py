@@ -587,6 +587,7 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
         yield from settle_arm(m, 0.3, 0.005)
         m.step = line.label
         ref = m.ref
+        pieces = {b: k for k, b in world.piece_ids.items()}
         goal = pose_of(plan.start_m, plan.rotation)
         n = math.ceil(plan.profile.duration / ref.dt)
         speed_before = float(np.linalg.norm(m.tcp_vel))
@@ -596,9 +597,9 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
             speed_before = float(np.linalg.norm(m.tcp_vel))
             yield
             if not m.result["contact"]:
-                touched = m.piece_contacts()
+                touched = first_piece_touched(world.client, robot.body_id, pieces)
                 if touched:
-                    m.result.update(contact=True, contact_piece=sorted(touched)[0],
+                    m.result.update(contact=True, contact_piece=touched,
                                     contact_speed_mps=speed_before,
                                     contact_speed_after_mps=float(np.linalg.norm(m.tcp_vel)),
                                     contact_time_s=world.sim_time_s,
@@ -608,6 +609,18 @@ def strike(world: World, robot: SimRobot, contact_point: np.ndarray, direction: 
         yield from settle_arm(m, 0.2)
 
     return SimMotion(world, robot, "strike", body, accel_mps2)
+
+
+def first_piece_touched(client: int, robot_body: int, pieces: dict[int, str]) -> str | None:
+    """The piece (letter, by body id in `pieces`) the robot touches deepest now, or None. On the
+    step of a strike's first contact the deepest was reached first: a fast strike (1 m/s is
+    4 mm per 240 Hz step) can reach two pieces within one step."""
+    depth: dict[str, float] = {}
+    for c in p.getContactPoints(bodyA=robot_body, physicsClientId=client):
+        letter = pieces.get(c[2])
+        if letter is not None:
+            depth[letter] = min(depth.get(letter, math.inf), float(c[8]))
+    return min(depth, key=lambda k: (depth[k], k)) if depth else None
 
 
 def _reachable(m: SimMotion, target_world: np.ndarray) -> None:
