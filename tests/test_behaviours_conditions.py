@@ -29,6 +29,7 @@ from soma_bt.behaviours.conditions import (
     TableClear,
 )
 from soma_bt.behaviours.context import TaskContext
+from soma_bt.vision.scene import resting_on_unseen
 
 
 def status_of(cls: type, ctx: TaskContext, picked: list[str] | None = None) -> Status:
@@ -294,3 +295,33 @@ def test_none_missing_waits_while_a_seen_cube_rests_on_nothing_seen_nearby(ctx):
     far = np.array([[0.25, 0.45, 1.5 * s], [0.25 + s, 0.45, 1.5 * s]])
     ctx.looked(["P"], {"P": far})
     assert status_of(NoneMissing, ctx, []) is Status.FAILURE
+
+
+def test_none_missing_waits_while_a_seen_cube_overhangs_room_for_it(ctx):
+    """pure_push seven-e, reality seed 1, gap 0.2, on the wider workspace: pushes drove A under
+    the bar of T, which stands on its stem on B. T holds its bar up by itself (so it rests on
+    nothing unseen), but its bar's far end overhangs a piece's height of room 3 cm from where
+    A was last seen."""
+    s = ctx.cfg.task.cube_size_m
+    ctx.expected = ["A", "B", "T"]
+    a = np.array([[-0.095, 0.441, s / 2], [-0.108, 0.42, s / 2], [-0.087, 0.407, s / 2],
+                  [-0.087, 0.407, 1.5 * s]])
+    b = np.array([[-0.059, 0.424, s / 2], [-0.054, 0.448, s / 2], [-0.054, 0.448, 1.5 * s],
+                  [-0.078, 0.454, 1.5 * s]])            # the perceived cubes of that look
+    t_on_stem = np.array([[-0.048, 0.394, 2.5 * s], [-0.055, 0.418, 2.5 * s],
+                          [-0.063, 0.442, 2.5 * s], [-0.055, 0.418, 1.5 * s]])
+    ctx.looked(["A", "B", "T"], {"A": a, "B": b + [0.1, 0, 0], "T": t_on_stem + [0.2, 0, 0]})
+
+    def hidden_twice(**moved: np.ndarray) -> Status:
+        for _ in range(2):
+            ctx.looked(["B", "T"], {"B": moved.get("b", b), "T": moved.get("t", t_on_stem)})
+        return status_of(NoneMissing, ctx, [])
+
+    assert not resting_on_unseen({"B": b, "T": t_on_stem}, s)   # each holds itself up
+    assert hidden_twice() is Status.SUCCESS
+    # the same pair a push's reach away: A cannot be under them
+    assert hidden_twice(b=b + [0.25, 0, 0], t=t_on_stem + [0.25, 0, 0]) is Status.FAILURE
+    # lying flat they hide nothing
+    flat = [1, 1, 0]
+    assert hidden_twice(b=b * flat + [0, 0, s / 2],
+                        t=t_on_stem * flat + [0, 0, s / 2]) is Status.FAILURE

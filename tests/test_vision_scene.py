@@ -14,7 +14,13 @@ from soma_bt.physics.params import nominal_params
 from soma_bt.transforms import matrix_from_quaternion, quaternion_from_matrix, rot_z
 from soma_bt.vision import evaluate as ev
 from soma_bt.vision.degrade import add_noise
-from soma_bt.vision.scene import SCENE_SCHEMA, perceive, quaternion_xyzw, resting_on_unseen
+from soma_bt.vision.scene import (
+    SCENE_SCHEMA,
+    overhangs,
+    perceive,
+    quaternion_xyzw,
+    resting_on_unseen,
+)
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
@@ -180,6 +186,19 @@ def test_pieces_resting_on_hidden_ones_are_named(results):
     assert resting_on_unseen({"T": lifted}, S) == ["T"]
     # ... unless the cube under its stem is seen
     assert resting_on_unseen({"T": lifted, "V": np.array([[0.0, 0.4, S / 2]])}, S) == []
+
+
+
+def test_overhangs_are_raised_cubes_with_room_for_a_piece_under_them():
+    on_stem = np.array([[0.0, 0.4, S / 2], [0.0, 0.4, 1.5 * S], [-S, 0.4, 1.5 * S],
+                        [S, 0.4, 1.5 * S]])
+    room = overhangs({"T": on_stem}, S)        # the bar's ends; its middle is on the stem
+    assert sorted(room[:, 0].round(4).tolist()) == [-S, S]
+    v_under = np.array([[S, 0.4, S / 2]])
+    assert overhangs({"T": on_stem, "V": v_under}, S)[:, 0].round(4).tolist() == [-S]
+    flat = on_stem * [1, 1, 0] + [0, 0, S / 2]
+    assert len(overhangs({"T": flat}, S)) == 0
+    assert len(overhangs({}, S)) == 0
 
 
 ARCH_QUAT = np.array([-0.284829, -0.64714, 0.65911, -0.256236])

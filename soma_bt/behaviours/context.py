@@ -243,9 +243,12 @@ class TaskContext:
         """Whether a piece the last look missed may lie hidden under the pieces it saw:
         a cube seen now stands above the spot of one of its last seen cubes (within 0.6 cube
         across, at least half a cube higher), as when a push tips a piece onto another; or a
-        piece seen now rests on something unseen (`vision.scene.resting_on_unseen`) within
+        piece seen now rests on something unseen (`vision.scene.resting_on_unseen`), or a
+        cube seen now overhangs room for a piece (`vision.scene.overhangs`), within
         HIDING_REACH_M of its last seen cubes (a push moves a piece at most that far): a push
-        can drive a piece under others, as A under P, T and B in pure_push seven-e."""
+        can drive a piece under others, as A under P, T and B in pure_push seven-e, or under
+        the bar of a T standing on its stem (the same in the reality of seed 1 at gap 0.2 on
+        the wider workspace)."""
         last = self.last_cubes.get(letter)
         seen_now = {k: c for k, c in self.last_cubes.items() if self.unseen_looks.get(k) == 0}
         if last is None or not seen_now:
@@ -258,10 +261,13 @@ class TaskContext:
         now = np.vstack(list(seen_now.values()))
         if np.any((across(now) < 0.6 * size) & (now[None, :, 2] > last[:, None, 2] + 0.5 * size)):
             return True
-        from soma_bt.vision.scene import resting_on_unseen  # vision loads only when a tree runs
+        from soma_bt.vision.scene import overhangs, resting_on_unseen  # loaded when a tree runs
 
-        return any(np.any(across(seen_now[k]) < HIDING_REACH_M)
-                   for k in resting_on_unseen(seen_now, size))
+        if any(np.any(across(seen_now[k]) < HIDING_REACH_M)
+               for k in resting_on_unseen(seen_now, size)):
+            return True
+        room = overhangs(seen_now, size)
+        return bool(len(room)) and bool(np.any(across(room) < HIDING_REACH_M))
 
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:
         """Pieces the task needs, not picked, seen before and missed by the last `looks` looks

@@ -277,6 +277,25 @@ def unseen_support(cubes_m: Mapping[str, np.ndarray], size_m: float) -> dict[str
     return held
 
 
+def overhangs(cubes_m: Mapping[str, np.ndarray], size_m: float) -> np.ndarray:
+    """The cubes (world cube centres (N, 3) per piece, table top z = 0), as (K, 3), whose
+    bottom is a cube's height or more above the table with none of these cubes right under
+    them: room for a piece the camera cannot see. Unlike `unseen_support`, a piece that holds
+    such a cube up by itself counts too: a T on its stem overhangs with its bar's ends, and a
+    push can drive a flat piece under one."""
+    arrays = [np.asarray(c, float).reshape(-1, 3) for c in cubes_m.values()]
+    if not arrays or size_m <= 0.0:
+        return np.zeros((0, 3))
+    allc = np.vstack(arrays)
+    high = allc[allc[:, 2] >= 1.4 * size_m]
+    if not len(high):
+        return high
+    d_xy = np.linalg.norm(high[:, None, :2] - allc[None, :, :2], axis=2)
+    drop = high[:, None, 2] - allc[None, :, 2]
+    under = np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m), axis=1)
+    return high[~under]
+
+
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
     """Unit quaternion [x, y, z, w] (w >= 0) of a rotation matrix, as the scene JSON and the
     perceived BLOCKs hold it. (Vision's earlier formula took the signs of x, y and z from the
