@@ -20,6 +20,7 @@ from soma_bt.cell.paths import (
     TRANSIT_SPEED_MPS,
     TRANSIT_Z_M,
     Trapezoid,
+    checked_joint_move,
     checked_strike,
     down_rotation,
     linear_profile,
@@ -29,6 +30,8 @@ from soma_bt.cell.paths import (
     push_legs,
     push_route,
     rotation_along,
+    scan_joints,
+    scan_route,
     strike_joint_speed_ratio,
     strike_kinematics_problem,
     strike_legs,
@@ -36,6 +39,7 @@ from soma_bt.cell.paths import (
 )
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.sim.cell import SimCell
+from soma_bt.robot import ur5
 from soma_bt.transforms import pose_of
 
 
@@ -217,3 +221,40 @@ def test_the_strike_joint_speed_check_agrees_with_the_simulated_arm() -> None:
             assert sim.move_to_scan().run() is MotionStatus.SUCCEEDED
     finally:
         sim.close()
+
+
+# The arm after a push at the far edge of the workspace, elbow down (hybrid seven-e, reality
+# seed 2, gap 0.2): its TCP at (-0.250, 0.653, 0.150) m.
+ELBOW_DOWN_Q = np.array([-1.361855365715582, 0.20212424700149598, -1.2958899938807584,
+                         -0.47703057992102865, -1.5707963267946057, 1.5616323325768222])
+
+
+def test_the_way_to_the_scan_pose_lifts_first_where_a_joint_move_would_leave_the_box() -> None:
+    cfg = CellConfig()
+    env = SafetyEnvelope.from_config(cfg)
+    base, tool = cfg.robot_base_pose(), cfg.gripper_geometry().tcp_transform()
+    q_scan = scan_joints(cfg)
+    with pytest.raises(SafetyError, match="tcp_box: scan .joint move.: TCP waypoint"):
+        checked_joint_move(env, ELBOW_DOWN_Q, q_scan, base, tool, "scan")
+    lift, over = scan_route(env, ELBOW_DOWN_Q, q_scan, base, tool, "scan")
+    assert (lift.label, over.label) == ("scan: lift", "scan: joint move")
+    here = (base @ ur5.fk(ELBOW_DOWN_Q, tool_offset=tool))[:3, 3]
+    up = (base @ ur5.fk(lift.q, tool_offset=tool))[:3, 3]
+    assert np.allclose(up[:2], here[:2], atol=1e-6)
+    assert up[2] == pytest.approx(cfg.scan.tcp_position_m[2], abs=1e-6)
+    assert np.array_equal(over.q, q_scan)
+    # where the direct joint move keeps in the box, it is the one move
+    (direct,) = scan_route(env, q_scan + 0.1, q_scan, base, tool, "home")
+    assert direct.label == "home: joint move"
+
+
+def test_the_simulated_arm_goes_to_the_scan_pose_from_elbow_down() -> None:
+    cell = SimCell(CellConfig())
+    try:
+        cell.robot.reset_joints(ELBOW_DOWN_Q)
+        m = cell.move_to_scan()
+        assert m.run() is MotionStatus.SUCCEEDED, m.error
+        assert np.allclose(cell.tcp_position(), cell.config.scan.tcp_position_m, atol=0.005)
+        assert max(p[1] for p in cell.tcp_path) <= cell.config.safety.tcp_max_m[1]
+    finally:
+        cell.close()

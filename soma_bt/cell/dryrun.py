@@ -34,7 +34,6 @@ from soma_bt.cell.paths import (
     PUSH_HEIGHT_M,
     Leg,
     Trapezoid,
-    checked_joint_move,
     follow_ik,
     into_the_table,
     linear_profile,
@@ -42,6 +41,7 @@ from soma_bt.cell.paths import (
     place_route,
     push_route,
     scan_joints,
+    scan_route,
     strike_kinematics_problem,
     strike_route,
 )
@@ -278,11 +278,14 @@ class DryRunCell:
         check_idle(self._running, kind)
         scan = self.config.scan_tcp_pose()
         self.envelope.check_points([scan[:3, 3]], kind)
-        speed, accel = checked_joint_move(self.envelope, self._q, self._scan_q,
-                                          self.config.robot_base_pose(), self._tcp_offset, kind)
-        span = float(np.max(np.abs(self._scan_q - self._q)))
+        legs = scan_route(self.envelope, self._q, self._scan_q, self.config.robot_base_pose(),
+                          self._tcp_offset, kind)
         t = MoveTime(scan, self._opening_m)
-        t.wait(Trapezoid(span, speed, accel).duration)
+        q = self._q
+        for leg in legs:
+            t.wait(Trapezoid(float(np.max(np.abs(leg.q - q))), leg.speed_rad_s,
+                             leg.accel_rad_s2).duration)
+            q = leg.q
         return self._motion(kind, what, t, end_q=self._scan_q)
 
     def _motion(self, kind: str, description: str, t: MoveTime, piece: str | None = None,

@@ -573,6 +573,54 @@ def scan_joints(cfg: CellConfig) -> np.ndarray | None:
     return None if seed is None else ur5.ik(target, seed, tool_offset=tool)
 
 
+@dataclass(frozen=True)
+class JointLeg:
+    """One joint move of a route: the joint target (rad) and the joint speed and acceleration
+    it runs at (`checked_joint_move`), and the step's name."""
+
+    q: np.ndarray
+    speed_rad_s: float
+    accel_rad_s2: float
+    label: str
+
+
+def scan_route(envelope: SafetyEnvelope, q_from: np.ndarray, q_scan: np.ndarray,
+               base_pose: np.ndarray, tool_offset: np.ndarray, kind: str) -> list[JointLeg]:
+    """The joint moves from `q_from` to the scan pose `q_scan` (`kind`: "scan" or "home").
+    One when its TCP keeps in the box. When it would not, and the arm stands in another
+    configuration (elbow down, after a push at the far edge of the workspace, whose joint move
+    to the elbow-up scan pose swung the TCP 0.2 mm past the box: hybrid seven-e, reality seed
+    2 at gap 0.2), first the TCP is lifted straight up to the scan pose's height in the
+    configuration it is in, then the joint move runs from there. Raises SafetyError (the
+    direct move's) when neither keeps in the box."""
+    q0 = np.asarray(q_from, float)
+    try:
+        return [JointLeg(np.asarray(q_scan, float),
+                         *checked_joint_move(envelope, q0, q_scan, base_pose, tool_offset, kind),
+                         f"{kind}: joint move")]
+    except SafetyError as direct:
+        if direct.limit != "tcp_box" or q0.shape != (6,) or not np.all(np.isfinite(q0)):
+            raise
+        here = base_pose @ ur5.fk(q0, tool_offset=tool_offset)
+        scan_z = float((base_pose @ ur5.fk(np.asarray(q_scan, float),
+                                           tool_offset=tool_offset))[2, 3])
+        if here[2, 3] >= scan_z - 1e-3:
+            raise
+        raised = here.copy()
+        raised[2, 3] = scan_z
+        q_up = ur5.ik(np.linalg.inv(base_pose) @ raised, q0, tool_offset=tool_offset)
+        if q_up is None:
+            raise
+        try:
+            up = checked_joint_move(envelope, q0, q_up, base_pose, tool_offset,
+                                    f"{kind}: lift")
+            over = checked_joint_move(envelope, q_up, q_scan, base_pose, tool_offset, kind)
+        except SafetyError:
+            raise direct from None
+        return [JointLeg(q_up, *up, f"{kind}: lift"),
+                JointLeg(np.asarray(q_scan, float), *over, f"{kind}: joint move")]
+
+
 def checked_joint_move(envelope: SafetyEnvelope, q_from: np.ndarray, q_to: np.ndarray,
                        base_pose: np.ndarray, tool_offset: np.ndarray, what: str,
                        step_rad: float = 0.01) -> tuple[float, float]:

@@ -35,10 +35,10 @@ from soma_bt.cell.paths import (
     PUSH_ACCEL_MPS2,
     PUSH_HEIGHT_M,
     STRIKE_RETRACT_M,
-    checked_joint_move,
     pick_route,
     place_route,
     push_route,
+    scan_route,
     strike_route,
 )
 from soma_bt.cell.safety import SafetyEnvelope
@@ -233,10 +233,9 @@ class SimCell:
     def _joint_move(self, q: np.ndarray, kind: str) -> SimCellMotion:
         check_idle(self._running, kind)
         self.envelope.check_points([self.config.scan_tcp_pose()[:3, 3]], kind)
-        speed, accel = checked_joint_move(self.envelope, self.robot.commanded_q, q,
-                                          self.robot.base_pose, self.robot.tcp_offset, kind)
-        return self._start(primitives.move_joints(self.world, self.robot, q, speed, accel,
-                                                  label=f"{kind}: joint move"), kind)
+        legs = scan_route(self.envelope, self.robot.commanded_q, q, self.robot.base_pose,
+                          self.robot.tcp_offset, kind)
+        return self._start(primitives.move_joint_legs(self.world, self.robot, legs), kind)
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> SimCellMotion:

@@ -46,6 +46,7 @@ from soma_bt.cell.paths import (
     JOINT_ACCEL_RAD_S2,
     JOINT_SPEED_RAD_S,
     PICK_APPROACH_M,
+    JointLeg,
     Leg,
     StrikePath,
     Transit,
@@ -466,16 +467,25 @@ def move_joints(world: World, robot: SimRobot, q: np.ndarray,
                 accel_rad_s2: float = JOINT_ACCEL_RAD_S2,
                 label: str = "joint move") -> SimMotion:
     """Synchronised joint-space move (home / scan poses); `label` names its one step."""
-    q_goal = np.asarray(q, float)
+    return move_joint_legs(world, robot, [JointLeg(np.asarray(q, float), speed_rad_s,
+                                                   accel_rad_s2, label)])
 
+
+def move_joint_legs(world: World, robot: SimRobot, legs: list[JointLeg]) -> SimMotion:
+    """Synchronised joint-space moves one after the other (`paths.scan_route`), each its own
+    step; the arm settles at the end."""
     def body(m: SimMotion) -> Body:
         lo, hi = m.ref.lo, m.ref.hi
-        if q_goal.shape != (6,) or np.any(q_goal < lo) or np.any(q_goal > hi):
-            raise MotionFailed(f"move_joints: target {np.round(q_goal, 3).tolist()} is outside "
-                               "the joint limits")
-        m.step = label
-        yield from joint_move(m, q_goal, min(speed_rad_s, float(np.min(m.ref.qd_max))),
-                              accel_rad_s2)
+        for leg in legs:
+            q_goal = np.asarray(leg.q, float)
+            if q_goal.shape != (6,) or np.any(q_goal < lo) or np.any(q_goal > hi):
+                raise MotionFailed(f"move_joints: target {np.round(q_goal, 3).tolist()} is "
+                                   "outside the joint limits")
+        for leg in legs:
+            m.step = leg.label
+            yield from joint_move(m, np.asarray(leg.q, float),
+                                  min(leg.speed_rad_s, float(np.min(m.ref.qd_max))),
+                                  leg.accel_rad_s2)
         yield from settle_arm(m, 0.2)
 
     return SimMotion(world, robot, "move_joints", body, 2.0)

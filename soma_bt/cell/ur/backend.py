@@ -52,13 +52,13 @@ from soma_bt.cell.frame import Frame
 from soma_bt.cell.paths import (
     PUSH_HEIGHT_M,
     Leg,
-    checked_joint_move,
     follow_ik,
     into_the_table,
     pick_route,
     place_route,
     push_route,
     scan_joints,
+    scan_route,
     strike_kinematics_problem,
     strike_route,
 )
@@ -639,10 +639,10 @@ class UrCell:
         if q is None:
             return self._new(_Plan(kind, [], refused=f"{kind}: the scan pose "
                                         f"{self.config.scan.tcp_position_m} is out of reach"))
-        speed, accel = checked_joint_move(self.envelope, np.asarray(snap.q, float), q,
-                                          self.base_pose, self.tcp_offset, kind)
-        move = _Move("joint", q, speed, accel, f"{kind}: joint move")
-        return self._new(_Plan(kind, [move]))
+        legs = scan_route(self.envelope, np.asarray(snap.q, float), q, self.base_pose,
+                          self.tcp_offset, kind)
+        return self._new(_Plan(kind, [_Move("joint", leg.q, leg.speed_rad_s, leg.accel_rad_s2,
+                                            leg.label) for leg in legs]))
 
     def strike(self, contact_point_m: np.ndarray, direction: np.ndarray,
                speed_mps: float) -> UrMotion:
