@@ -615,7 +615,7 @@ def test_the_campaign_script_passes_cell_to_every_bench_command(tmp_path: Path) 
     fake = tmp_path / "py"
     fake.write_text(f'#!/bin/sh\necho "$*" >> {log}\n')
     fake.chmod(0o755)
-    for cell in ("docs/results-wide/cell.toml", None):
+    for cell in ("docs/results-narrow/cell.toml", None):
         log.unlink(missing_ok=True)
         env = {**os.environ, "PY": str(fake), "OUT": str(tmp_path / "out")}
         if cell:
@@ -626,16 +626,15 @@ def test_the_campaign_script_passes_cell_to_every_bench_command(tmp_path: Path) 
         assert all((f"--cell {cell}" in c) if cell else ("--cell" not in c) for c in calls)
 
 
-# docs/results-wide's workspace, with the bin moved clear of a grasp at its edge
-WIDE_CELL = ("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
-             "[bin]\ncentre_m = [0.43, 0.30]\n")
+# the built-in cell before the wider workspace
+NARROW_CELL = (Path(__file__).parents[1] / campaign.LEGACY_CELL).read_text()
 
 
 def test_a_campaign_on_a_cell_file_runs_on_that_cell(tmp_path: Path, capsys) -> None:
     """`--cell`: every run sets up that cell (its summary's workspace is the file's), the rows
     and the report say which cell, and a resume on another cell is refused."""
-    cell = tmp_path / "wide.toml"
-    cell.write_text(WIDE_CELL)
+    cell = tmp_path / "narrow.toml"
+    cell.write_text(NARROW_CELL)
     out = tmp_path / "campaign"
     argv = ["--trees", "scatter_once", "--formations", "three-a", "--gap", "0", "--jobs", "1",
             "--out", str(out)]
@@ -644,35 +643,41 @@ def test_a_campaign_on_a_cell_file_runs_on_that_cell(tmp_path: Path, capsys) -> 
     assert row["status"] not in ("ERROR", "TIMEOUT"), row["error"]
     assert row["cell"] == str(cell) and row["cell_digest"] == campaign.cell_digest(cell)
     summary = json.loads(Path(row["summary"]).read_text())
-    assert summary["workspace"] == {"min": [-0.29, 0.245], "max": [0.29, 0.655]}
+    assert summary["workspace"] == {"min": [-0.22, 0.28], "max": [0.22, 0.62]}
     assert f"1 runs on the simulated cell of `{cell}`" in (out / "table.md").read_text()
     capsys.readouterr()
     assert bench(argv) == 2                       # the built-in cell: not the same campaign
     assert "its runs ran on another cell" in capsys.readouterr().err
     moved = tmp_path / "moved.toml"               # the same cell elsewhere, with a comment
-    moved.write_text("# the wide cell\n" + WIDE_CELL)
+    moved.write_text("# the narrow cell\n" + NARROW_CELL)
     assert bench([*argv, "--cell", str(moved)]) == 0
     assert "1 already done, 0 run now" in capsys.readouterr().out
 
 
-def test_a_file_of_the_defaults_is_the_built_in_cell_for_rows_from_before_cell(
-        tmp_path: Path) -> None:
-    """Rows without a cell (campaigns from before `--cell`, as docs/results) ran on the
-    built-in cell: a file of its defaults resumes them, another cell does not."""
-    from soma_bt.bench.campaign import make_row, resume_conflicts
+def test_rows_from_before_cell_ran_on_the_former_built_in_cell(tmp_path: Path) -> None:
+    """Rows without a cell (campaigns from before `--cell`, as docs/results-narrow) ran on the
+    built-in cell of their time, the narrow workspace: its file resumes them, the built-in
+    cell of now does not; rows of a file of today's defaults count as the built-in cell's."""
+    from soma_bt.bench.campaign import LEGACY_CELL, make_row, resume_conflicts, row_cell
+    from soma_bt.bench.report import aggregate, render_markdown
     from soma_bt.cell.config import CellConfig, config_to_toml
 
-    rows = {JOB.key: {k: v for k, v in make_row(JOB, wall_s=1.0, status="SUCCESS",
-                                                 max_ticks=20000).items()
-                      if k not in ("cell", "cell_digest")}}
+    row = make_row(JOB, wall_s=1.0, status="SUCCESS", max_ticks=20000)
+    legacy = {JOB.key: {k: v for k, v in row.items() if k not in ("cell", "cell_digest")}}
+    narrow = tmp_path / "narrow.toml"               # docs/results-narrow/cell.toml, copied
+    narrow.write_text(NARROW_CELL)
+    assert campaign.cell_digest(narrow) == campaign.LEGACY_CELL_DIGEST
+    assert resume_conflicts([JOB], Settings(tmp_path, cell=narrow), legacy) == []
+    (line,) = resume_conflicts([JOB], Settings(tmp_path), legacy)
+    assert f"its runs ran on another cell ({LEGACY_CELL}), this campaign on built-in" in line
     defaults = tmp_path / "defaults.toml"
     defaults.write_text(config_to_toml(CellConfig()))
-    assert resume_conflicts([JOB], Settings(tmp_path), rows) == []
-    assert resume_conflicts([JOB], Settings(tmp_path, cell=defaults), rows) == []
-    wide = tmp_path / "wide.toml"
-    wide.write_text(WIDE_CELL)
-    (line,) = resume_conflicts([JOB], Settings(tmp_path, cell=wide), rows)
-    assert f"its runs ran on another cell (built-in), this campaign on {wide}" in line
+    from_file = {JOB.key: {**row, "cell": str(defaults),
+                           "cell_digest": campaign.cell_digest(defaults)}}
+    assert row_cell(from_file[JOB.key])[0] == "built-in"
+    assert resume_conflicts([JOB], Settings(tmp_path), from_file) == []
+    rows = list(from_file.values())
+    assert "1 runs on the simulated cell, " in render_markdown(rows, aggregate(rows))
 
 
 def test_a_bad_cell_file_exits_2_naming_the_file_and_key(tmp_path: Path, capsys) -> None:

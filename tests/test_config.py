@@ -72,7 +72,7 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
     ({"workspace": {"max_m": [0.22, 0.85]}}, "workspace", "workspace must lie on the table"),
     ({"bin": {"centre_m": [0.2, 0.4]}}, "bin.centre_m", "bin overlaps the workspace"),
     # clear of the workspace, but not of the open pads of a grasp at its edge
-    ({"bin": {"centre_m": [0.35, 0.3]}}, "bin.centre_m",
+    ({"bin": {"centre_m": [0.42, 0.3]}}, "bin.centre_m",
      "the bin's wall stands 0.045 m from the workspace, within the 0.052 m an open gripper's "
      "pads reach past a grasp at the workspace's edge"),
     ({"safety": {"tcp_max_m": [0.3, 0.75, 0.7]}}, "bin.centre_m",
@@ -85,9 +85,9 @@ def test_written_default_file_round_trips_and_documents_every_key(tmp_path):
       "table": {"size_m": [5.0, 5.0]}, "safety": {"tcp_max_m": [3.0, 0.75, 0.7]}},
      "scan.tcp_position_m", "out of the UR5's reach"),
     ({"scan": {"tcp_rpy_deg": [0.0, 0.0, 0.0]}}, "scan",
-     "the camera does not see the whole workspace: workspace corner [-0.22, 0.28] is at depth"),
+     "the camera does not see the whole workspace: workspace corner [-0.29, 0.245] is at depth"),
     ({"scan": {"tcp_position_m": [0.0, 0.535, 0.2]}}, "scan",
-     "the camera does not see the whole workspace: workspace corner [-0.22, 0.28] is at pixel"),
+     "the camera does not see the whole workspace: workspace corner [-0.29, 0.245] is at pixel"),
 ])
 def test_bad_values_are_refused_naming_key_and_reason(data, key, words):
     with pytest.raises(CellConfigError) as err:

@@ -2,11 +2,13 @@
 and the perceived pieces the planners read."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from soma_bt.cell.config import CellConfig
+from soma_bt.bench.campaign import LEGACY_CELL
+from soma_bt.cell.config import CellConfig, load_cell_config
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.planning.virtual_world import (
     PerceivedPiece,
@@ -20,6 +22,9 @@ from soma_bt.vision.scene import perceive
 
 CFG = CellConfig()
 S = CFG.task.cube_size_m
+# The built-in cell before the wider workspace: its bin stands in the camera's view, 7.5 cm
+# from a workspace that keeps 11 cm from the view's edge.
+NARROW_CFG = load_cell_config(Path(__file__).parents[1] / LEGACY_CELL)
 
 
 def yaw_quat(yaw_rad: float) -> np.ndarray:

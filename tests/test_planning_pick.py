@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from test_planning_helpers import (
     CFG,
+    NARROW_CFG,
     ON_EDGES_QUAT,
     S,
     cell_with,
@@ -124,20 +125,22 @@ def test_a_piece_beside_the_bin_is_grasped_with_the_pads_clear_of_its_wall():
     """V 3.5 cm from the bin's wall (x 0.295 m), outside the workspace where a push may leave
     a piece: the grasps across its best axis would put a pad on the wall (the planner chose
     one before the envelope kept the fingers out of the bin); the one planned is clear of it
-    and holds."""
-    cell = cell_with(CFG, [("V", 0.26, 0.30, 0.4)])
-    env = SafetyEnvelope.from_config(CFG)
+    and holds. (On the former built-in cell, whose bin stands 7.5 cm from the workspace; the
+    default's bin wall is 5 cm from the edge of the camera's view.)"""
+    cfg = NARROW_CFG
+    cell = cell_with(cfg, [("V", 0.26, 0.30, 0.4)])
+    env = SafetyEnvelope.from_config(cfg)
     try:
-        scene = perceived(cell)
+        scene = perceived(cell, cfg)
         refused = 0
-        for c in grasp_candidates(perceived_pieces(scene)[0], CFG):
-            tcp = np.array([*c.centre_xy, c.fingertip_z_m + CFG.gripper_geometry().tcp_above_tip_m])
+        for c in grasp_candidates(perceived_pieces(scene)[0], cfg):
+            tcp = np.array([*c.centre_xy, c.fingertip_z_m + cfg.gripper_geometry().tcp_above_tip_m])
             try:
                 env.check_grasp_clear(tcp, c.axis_xy, c.width_m + 0.01, "pick V")
             except SafetyError:
                 refused += 1
         assert refused >= 1
-        plan = plan_pick(scene, "V", CFG)
+        plan = plan_pick(scene, "V", cfg)
         assert plan is not None
         env.check_grasp_clear(plan.grasp_m, np.array([math.cos(plan.yaw_rad),
                                                       math.sin(plan.yaw_rad)]),

@@ -752,8 +752,9 @@ def test_a_push_no_rollout_can_predict_is_taken_only_when_asked_and_only_for_set
             assert _start_is_clear(plan, scene)
 
 
-# Hybrid random-7-s69 on docs/results-wide's cell (gap 0): what was left after four pushes and
-# five picks, V leaning on P at the far side of that workspace (true quaternion, cube centres).
+# Hybrid random-7-s69 on the built-in cell (gap 0; run when its wider workspace was the cell
+# file of docs/results-wide): what was left after four pushes and five picks, V leaning on P
+# at the far side of the workspace (true quaternion, cube centres).
 LEANING_PAIR = {
     "V": ([0.911716, 0.204131, -0.30108, -0.19093],
           [[-0.1169, 0.62459, 0.0331], [-0.09814, 0.63701, 0.02109], [-0.11034, 0.60307, 0.02109]]),
@@ -763,19 +764,15 @@ LEANING_PAIR = {
 }
 
 
-def test_a_leaning_pair_no_push_line_can_start_at_gets_a_room_push(tmp_path):
+def test_a_leaning_pair_no_push_line_can_start_at_gets_a_room_push():
     """Leaning on each other, both pieces are tall all over: wherever the pads could meet one,
     the gripper body would come down on the other, so `plan_push` finds nothing, even as the
     last resort. `tilted_cluster_push` slides a tilted one off (a room push, planned on what
     the camera saw of it), and in the cell that parts the pair."""
-    from soma_bt.cell.config import load_cell_config
     from soma_bt.soma.pieces import PIECES
     from soma_bt.transforms import matrix_from_quaternion
 
-    wide = tmp_path / "wide.toml"      # docs/results-wide/cell.toml's workspace and bin
-    wide.write_text("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
-                    "[bin]\ncentre_m = [0.43, 0.30]\n")
-    cfg = load_cell_config(wide)
+    cfg = CFG
     cell = SimCell(cfg, None, seed=0)
     try:
         for letter, (quat, cubes) in LEANING_PAIR.items():

@@ -35,9 +35,9 @@ def test_out_of_envelope_is_refused(call, limit):
     assert limit in str(err.value)
 
 
-# The built-in bin's outer wall faces the workspace at x = 0.295 m (y 0.215..0.385 m), 0.03 m
+# The built-in bin's outer wall faces the workspace at x = 0.345 m (y 0.215..0.385 m), 0.03 m
 # high; the pads are 8 mm thick, 22 mm wide, their tips 15 mm below the TCP.
-BESIDE_BIN = np.array([0.27, 0.30, 0.019])      # a grasp 2.5 cm from the wall, tips 4 mm up
+BESIDE_BIN = np.array([0.32, 0.30, 0.019])      # a grasp 2.5 cm from the wall, tips 4 mm up
 
 
 def test_the_fingers_keep_out_of_the_bin():
@@ -46,21 +46,21 @@ def test_the_fingers_keep_out_of_the_bin():
     with pytest.raises(SafetyError) as err:     # fingers open along x: the outer pad's on it
         ENV.check_grasp_clear(BESIDE_BIN, np.array([1.0, 0.0]), 0.045, "pick V")
     assert err.value.limit == "keep_out"
-    assert "pick V: the fingers would enter the bin (x 0.295..0.465 m" in str(err.value)
+    assert "pick V: the fingers would enter the bin (x 0.345..0.515 m" in str(err.value)
     ENV.check_grasp_clear(BESIDE_BIN, np.array([0.0, 1.0]), 0.045, "pick V")   # along y
     ENV.check_grasp_clear(BESIDE_BIN + [0, 0, 0.03], np.array([1.0, 0.0]), 0.045, "pick V")
     # closed fingers along a push: their front pad reaches 8 mm past the TCP
     with pytest.raises(SafetyError, match="keep_out: push: the fingers would enter the bin"):
-        checked_push(ENV, np.array([0.25, 0.30, 0.018]), np.array([0.29, 0.30, 0.018]), 0.05)
-    checked_push(ENV, np.array([0.25, 0.30, 0.018]), np.array([0.285, 0.30, 0.018]), 0.05)
-    checked_push(ENV, np.array([0.25, 0.40, 0.018]), np.array([0.35, 0.40, 0.018]), 0.05)
+        checked_push(ENV, np.array([0.30, 0.30, 0.018]), np.array([0.34, 0.30, 0.018]), 0.05)
+    checked_push(ENV, np.array([0.30, 0.30, 0.018]), np.array([0.335, 0.30, 0.018]), 0.05)
+    checked_push(ENV, np.array([0.30, 0.40, 0.018]), np.array([0.40, 0.40, 0.018]), 0.05)
     # a strike's line runs from its run-up (4.4 cm at 0.5 m/s) past its contact point by its
     # follow-through and braking (3.0 cm)
     with pytest.raises(SafetyError, match="keep_out: strike"):
-        checked_strike(ENV, np.array([0.26, 0.30, 0.019]), np.array([1.0, 0.0, 0.0]), 0.5)
+        checked_strike(ENV, np.array([0.31, 0.30, 0.019]), np.array([1.0, 0.0, 0.0]), 0.5)
     with pytest.raises(SafetyError, match="keep_out: strike"):
-        checked_strike(ENV, np.array([0.26, 0.30, 0.019]), np.array([-1.0, 0.0, 0.0]), 0.5)
-    checked_strike(ENV, np.array([0.22, 0.30, 0.019]), np.array([1.0, 0.0, 0.0]), 0.5)
+        checked_strike(ENV, np.array([0.31, 0.30, 0.019]), np.array([-1.0, 0.0, 0.0]), 0.5)
+    checked_strike(ENV, np.array([0.27, 0.30, 0.019]), np.array([1.0, 0.0, 0.0]), 0.5)
 
 
 def test_a_joint_move_is_checked_along_its_path_not_only_at_its_end():

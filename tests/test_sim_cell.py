@@ -67,10 +67,10 @@ def test_a_pick_or_push_into_the_bin_is_refused_and_nothing_moves(cell):
     q0 = cell.robot.joint_positions().copy()
     blocks0 = cell.true_blocks()
     with pytest.raises(SafetyError) as err:     # open fingers along x beside the bin's wall
-        cell.pick("V", np.array([0.27, 0.30, 0.019]), 0.0, 0.045)
+        cell.pick("V", np.array([0.32, 0.30, 0.019]), 0.0, 0.045)
     assert err.value.limit == "keep_out"
     with pytest.raises(SafetyError) as err:     # a push whose line ends in the wall
-        cell.push(np.array([0.25, 0.30, 0.05]), np.array([0.30, 0.30, 0.05]), 0.05)
+        cell.push(np.array([0.30, 0.30, 0.05]), np.array([0.35, 0.30, 0.05]), 0.05)
     assert err.value.limit == "keep_out"        # checked at push height, not the plan's z
     assert np.allclose(cell.robot.joint_positions(), q0)
     assert cell.true_blocks() == blocks0

@@ -20,17 +20,18 @@ def grid_line(*args: str) -> str:
 
 
 def test_a_cell_files_physics_are_the_grids(tmp_path: Path) -> None:
-    """On a slicker table with bouncier pieces the same two strikes throw a piece out of the
-    workspace; on the built-in cell's physics neither does."""
+    """On a slicker table with bouncier pieces one of the same two strikes throws a piece out of
+    the workspace (both did on the former, narrower one); on the built-in cell's physics
+    neither does."""
     slick = tmp_path / "slick.toml"
     slick.write_text("[physics]\nfriction_piece_table = 0.15\nfriction_piece_piece = 0.15\n"
                      "restitution_piece_piece = 0.8\nrestitution_piece_gripper = 0.8\n")
     default = grid_line()
     assert "2 rollouts" in default and "lost" not in default.split("; ")[1]
     slick_line = grid_line("--cell", str(slick))
-    assert "isolated {lost: 2}" in slick_line
+    assert "isolated {3: 1, lost: 1}" in slick_line
     # the strikes that lose a piece, counted as if the workspace were unbounded
-    assert "lost ones counted as apart: best 3, all 3 apart 2" in slick_line
+    assert "lost ones counted as apart: best 3, all 3 apart 1" in slick_line
 
 
 def test_a_bad_cell_file_is_refused_naming_the_file_and_key(tmp_path: Path) -> None:

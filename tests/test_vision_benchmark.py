@@ -8,10 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-SCRIPT = Path(__file__).parents[1] / "benchmarks" / "vision.py"
+ROOT = Path(__file__).parents[1]
+SCRIPT = ROOT / "benchmarks" / "vision.py"
 SMALL = ["--scenes", "12", "--no-noise"]   # 6 scattered scenes of 3 and 4 pieces, seconds
-WIDE = ("[workspace]\nmin_m = [-0.29, 0.245]\nmax_m = [0.29, 0.655]\n"
-        "[bin]\ncentre_m = [0.43, 0.30]\n")
 
 
 def spread(*args: str) -> tuple[float, float, float, float]:
@@ -24,16 +23,17 @@ def spread(*args: str) -> tuple[float, float, float, float]:
     return tuple(float(v) for v in m.groups())
 
 
-def test_scenes_spread_over_the_cell_files_workspace(tmp_path: Path) -> None:
-    """On the built-in workspace (x within +-0.22 m) every centre stays 3 cm inside it; on a
-    cell file's wider one the same seeds reach past the built-in edge, and stay inside."""
+def test_scenes_spread_over_the_cell_files_workspace() -> None:
+    """On the built-in workspace (x within +-0.29 m) every centre stays 3 cm inside it, and
+    past the former one's edge (x +-0.22 m); on that former cell's file the same seeds stay 3
+    cm inside its narrower workspace."""
+    from soma_bt.bench.campaign import LEGACY_CELL
+
     x_lo, x_hi, y_lo, y_hi = spread()
-    assert -0.19 <= x_lo and x_hi <= 0.19 and 0.31 <= y_lo and y_hi <= 0.59
-    wide = tmp_path / "wide.toml"
-    wide.write_text(WIDE)
-    x_lo, x_hi, y_lo, y_hi = spread("--cell", str(wide))
     assert max(-x_lo, x_hi) > 0.22
     assert -0.26 <= x_lo and x_hi <= 0.26 and 0.275 <= y_lo and y_hi <= 0.625
+    x_lo, x_hi, y_lo, y_hi = spread("--cell", str(ROOT / LEGACY_CELL))
+    assert -0.19 <= x_lo and x_hi <= 0.19 and 0.31 <= y_lo and y_hi <= 0.59
 
 
 def test_a_bad_cell_file_is_refused_naming_the_file_and_key(tmp_path: Path) -> None:

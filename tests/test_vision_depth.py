@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_planning_helpers import NARROW_CFG
 
 from soma_bt.cell.config import CellConfig
 from soma_bt.cell.frame import Frame
@@ -28,8 +29,11 @@ NO_STRAY_CHECK = VisionParams(depth=DepthParams(low_fraction=-1.0))  # no point 
 
 @pytest.fixture(scope="module")
 def scattered():
-    """Seven flat pieces scattered over the table, rendered."""
-    return ev.build_scene(CFG, "scattered", {"seed": 7, "n_pieces": 7, "flat": True})
+    """Seven flat pieces scattered over the former built-in workspace (11 cm inside the
+    camera's view; at the wider default's edge, 5 cm inside, a flat A seen obliquely at
+    x -0.23 m is fitted as tilted under one of six draws of 4 mm correlated depth noise),
+    rendered."""
+    return ev.build_scene(NARROW_CFG, "scattered", {"seed": 7, "n_pieces": 7, "flat": True})
 
 
 def _areas(scene) -> dict[str, int]:

@@ -8,6 +8,7 @@ import tomllib
 import cv2
 import numpy as np
 import pytest
+from test_planning_helpers import NARROW_CFG
 from test_realsense_fakes import SETTLED, FakeFrameSet, H, W, fake_rs
 
 from soma_bt.cell.config import CellConfig
@@ -323,8 +324,9 @@ def _found(frame, params: SegmentationParams | None = None) -> set[str]:
 
 def test_colour_noise_on_dark_greys_is_no_piece():
     # four-a shows V, L, T, Z; noise of 15 on the robot's dark grey (chroma ~25, saturation
-    # over 120) made a P of it while grey pixels counted by saturation alone.
-    es = ev.build_scene(CFG, "formation", {"formation_name": "four-a", "seed": 0})
+    # over 120) made a P of it while grey pixels counted by saturation alone. (In the former
+    # built-in cell, whose bin stands at the view's edge; the default's is out of view.)
+    es = ev.build_scene(NARROW_CFG, "formation", {"formation_name": "four-a", "seed": 0})
     frame = rgb_noise(es.frame, np.random.default_rng([0, 0, 5]), 15.0)
     assert _found(frame) == set(es.truth)
     assert _found(frame, SegmentationParams(min_chroma=0)) - set(es.truth) == {"P"}

@@ -152,6 +152,12 @@ class Settings:
 
 
 BUILT_IN_CELL = "built-in"
+# Rows from before `--cell` (no "cell" key: docs/results-narrow and the older docs/results-*)
+# ran on the built-in cell of their time, with the workspace of 0.44 x 0.34 m, which the file
+# below sets up; its `cell_digest`, fixed so that those rows keep naming it whatever the
+# built-in cell becomes.
+LEGACY_CELL = "docs/results-narrow/cell.toml"
+LEGACY_CELL_DIGEST = "81b028137bebd8e7"
 
 
 def cell_digest(cell: Path | None) -> str:
@@ -163,6 +169,23 @@ def cell_digest(cell: Path | None) -> str:
     from soma_bt.cell.config import config_to_toml, load_cell_config
 
     return hashlib.sha256(config_to_toml(load_cell_config(cell)).encode()).hexdigest()[:16]
+
+
+def row_cell(row: dict) -> tuple[str, str]:
+    """The cell a result row ran on: (name, `cell_digest`). The name is "built-in" when the
+    row's cell sets up what the built-in cell does now, whatever file it was read from (what
+    the cell sets up decides, not where its file is); rows from before `--cell` name
+    LEGACY_CELL."""
+    if "cell" not in row:
+        return LEGACY_CELL, LEGACY_CELL_DIGEST
+    name = row["cell"]
+    digest = row.get("cell_digest") or (_built_in_digest() if name == BUILT_IN_CELL else "")
+    return (BUILT_IN_CELL if digest == _built_in_digest() else name), digest
+
+
+@functools.cache
+def _built_in_digest() -> str:
+    return cell_digest(None)
 
 
 @dataclass
@@ -430,9 +453,8 @@ def resume_conflicts(jobs: Sequence[Job], settings: Settings,
             + ("the nominal parameters (--no-calibrate), this campaign calibrates"
                if settings.calibrate else
                "parameters estimated in their reality, this campaign has --no-calibrate"))
-    builtin = cell_digest(None)    # rows from before --cell ran on the built-in cell
-    other_cells = sorted({r.get("cell", BUILT_IN_CELL) for r in rows.values()
-                          if (r.get("cell_digest") or builtin) != settings.cell_key})
+    other_cells = sorted({row_cell(r)[0] for r in rows.values()
+                          if row_cell(r)[1] != settings.cell_key})
     if other_cells:   # what the cell sets up decides, not where its file is
         problems.append(f"its runs ran on another cell ({', '.join(other_cells)}), this "
                         f"campaign on {settings.cell or BUILT_IN_CELL}")

@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from soma_bt.behaviours.context import clean_name
-from soma_bt.bench.campaign import BUILT_IN_CELL
+from soma_bt.bench.campaign import BUILT_IN_CELL, row_cell
 from soma_bt.bench.judge import reason_kind
 
 TREE_ORDER = ("hybrid", "pure_push", "scatter_once")
@@ -424,9 +424,8 @@ def render_markdown(rows: Sequence[dict], groups: Sequence[GroupStats],
 
 
 def _cell_label(rows: Sequence[dict]) -> str:
-    """The simulated cell the runs used (`soma-bt bench --cell`; rows from before it: the
-    built-in one)."""
-    cells = {r.get("cell", BUILT_IN_CELL) for r in rows}
+    """The simulated cell the runs used (`soma-bt bench --cell`; `campaign.row_cell`)."""
+    cells = {row_cell(r)[0] for r in rows}
     files = sorted(cells - {BUILT_IN_CELL})
     if not files:
         return "the simulated cell"

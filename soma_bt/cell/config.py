@@ -48,9 +48,15 @@ class TableConfig:
 class WorkspaceConfig:
     """The rectangle on the table where the pieces must stay; leaving it counts as lost."""
 
-    min_m: list[float] = _key([-0.22, 0.28], "workspace corner [x, y] with the smallest values",
+    # The default, 0.58 x 0.41 m, keeps 5 cm (about half a piece's length) inside what the
+    # camera sees from the scan pose (0.67 x 0.51 m), so that a strike may spread the pieces
+    # that far: fewer pushes after it than on the former 0.44 x 0.34 m (docs/results-narrow;
+    # docs/experiments.md, "The wider workspace made the default"). The section docstrings
+    # and key docs are written into cell files and count in `bench.campaign.cell_digest`.
+
+    min_m: list[float] = _key([-0.29, 0.245], "workspace corner [x, y] with the smallest values",
                               length=2)
-    max_m: list[float] = _key([0.22, 0.62], "workspace corner [x, y] with the largest values",
+    max_m: list[float] = _key([0.29, 0.655], "workspace corner [x, y] with the largest values",
                               length=2)
 
 
@@ -115,7 +121,10 @@ BIN_WALL_M = 0.005   # thickness of the bin's walls (the simulated tray's), outs
 class BinConfig:
     """The open tray beside the workspace that picked pieces are placed in."""
 
-    centre_m: list[float] = _key([0.38, 0.30], "bin centre [x, y] on the table", length=2)
+    # By default the bin's inner wall stands 5.5 cm from the workspace's edge, beyond what an
+    # open gripper's pads reach past a grasp there (`soma-bt cell check` refuses less).
+
+    centre_m: list[float] = _key([0.43, 0.30], "bin centre [x, y] on the table", length=2)
     size_m: list[float] = _key([0.16, 0.16], "bin inner size [x, y]", lo=0.05, length=2)
     wall_height_m: float = _key(0.03, "bin wall height", lo=0.005, hi=0.2)
 
