@@ -3,8 +3,9 @@
 #
 #   benchmarks/campaign.sh            # resumes if interrupted: just run it again
 #   JOBS=2 OUT=/tmp/res benchmarks/campaign.sh
-#   CELL=docs/results-wide/cell.toml OUT=docs/results-wide benchmarks/campaign.sh
-#                                     # the same campaign on another simulated cell (--cell)
+#   CELL=docs/results-narrow/cell.toml OUT=docs/results-narrow benchmarks/campaign.sh
+#                                     # the same campaign on another simulated cell (--cell):
+#                                     # here the former built-in one
 #
 # The campaign, on the simulated cell (at reality gap 0 the reality is the nominal one, so one
 # seed; at gap 0.2 a seed draws the reality's physical parameters, estimated first):
