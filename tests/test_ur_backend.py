@@ -85,6 +85,27 @@ def test_the_scan_move_goes_to_the_one_scan_configuration_from_a_wound_wrist() -
             cell.close()
 
 
+def test_the_scan_move_lifts_first_from_elbow_down_at_the_far_edge() -> None:
+    # (Before `rig`: it needs the standard ports.) The direct moveJ from there would swing the
+    # TCP out of the box (hybrid seven-e, reality seed 2, gap 0.2, in the simulated cell): the
+    # controller is sent the lift and then the joint move, and the arm ends at the scan pose.
+    from test_cell_paths import ELBOW_DOWN_Q
+
+    from soma_bt.cell.paths import scan_joints
+
+    cfg = ur_config()
+    with start_fake(initial_q=[float(v) for v in ELBOW_DOWN_Q]) as fake:
+        cell = UrCell(cfg, camera=SimulatedCamera(cfg, load_formation("three-a")))
+        try:
+            sent = int(fake_state(fake)["commands"])
+            m = cell.move_to_scan()
+            assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+            assert int(fake_state(fake)["commands"]) - sent == 2          # lift, joint move
+            assert np.allclose(fake_joints(fake), scan_joints(cfg), atol=2e-3)
+        finally:
+            cell.close()
+
+
 def test_the_scan_move_is_held_to_the_joint_moves_tcp_speed_cap() -> None:
     # (Before `rig`: it needs the standard ports.) The moveJ to the scan pose went at 1.5
     # rad/s whatever its TCP did (0.38 m/s from over the bin here, up to 0.8 m/s in a run)
