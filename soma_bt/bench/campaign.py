@@ -453,8 +453,8 @@ def resume_conflicts(jobs: Sequence[Job], settings: Settings,
             + ("the nominal parameters (--no-calibrate), this campaign calibrates"
                if settings.calibrate else
                "parameters estimated in their reality, this campaign has --no-calibrate"))
-    other_cells = sorted({row_cell(r)[0] for r in rows.values()
-                          if row_cell(r)[1] != settings.cell_key})
+    other_cells = sorted({name for name, digest in map(row_cell, rows.values())
+                          if digest != settings.cell_key})
     if other_cells:   # what the cell sets up decides, not where its file is
         problems.append(f"its runs ran on another cell ({', '.join(other_cells)}), this "
                         f"campaign on {settings.cell or BUILT_IN_CELL}")

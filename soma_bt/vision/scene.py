@@ -252,20 +252,14 @@ def unseen_support(cubes_m: Mapping[str, np.ndarray], size_m: float) -> dict[str
         return {}
     arrays = {k: np.asarray(cubes_m[k], float).reshape(-1, 3) for k in letters}
 
-    def right_under(c: np.ndarray, others: np.ndarray) -> np.ndarray:
-        d_xy = np.linalg.norm(c[:, None, :2] - others[None, :, :2], axis=2)
-        drop = c[:, None, 2] - others[None, :, 2]
-        return np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m),
-                      axis=1)
-
     held: dict[str, np.ndarray] = {}
     for k in letters:
         c = arrays[k]
         others = [arrays[j] for j in letters if j != k]
-        on_other = (right_under(c, np.vstack(others)) if others
+        on_other = (_cube_right_under(c, np.vstack(others), size_m) if others
                     else np.zeros(len(c), bool))
         raised = c[:, 2] >= size_m
-        unheld = raised & ~on_other & ~right_under(c, c)
+        unheld = raised & ~on_other & ~_cube_right_under(c, c, size_m)
         if not np.any(unheld):
             continue
         feet = c[~raised | on_other]
@@ -290,10 +284,16 @@ def overhangs(cubes_m: Mapping[str, np.ndarray], size_m: float) -> np.ndarray:
     high = allc[allc[:, 2] >= 1.4 * size_m]
     if not len(high):
         return high
-    d_xy = np.linalg.norm(high[:, None, :2] - allc[None, :, :2], axis=2)
-    drop = high[:, None, 2] - allc[None, :, 2]
-    under = np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m), axis=1)
-    return high[~under]
+    return high[~_cube_right_under(high, allc, size_m)]
+
+
+def _cube_right_under(cubes: np.ndarray, others: np.ndarray, size_m: float) -> np.ndarray:
+    """For each cube (N, 3): whether one of `others` (M, 3) sits right under it, a cube lower
+    within 0.6 cube across (the stack of two cubes of `unseen_support` and `overhangs`)."""
+    d_xy = np.linalg.norm(cubes[:, None, :2] - others[None, :, :2], axis=2)
+    drop = cubes[:, None, 2] - others[None, :, 2]
+    return np.any((d_xy < 0.6 * size_m) & (drop > 0.5 * size_m) & (drop < 1.5 * size_m),
+                  axis=1)
 
 
 def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:

@@ -476,15 +476,14 @@ def move_joint_legs(world: World, robot: SimRobot, legs: list[JointLeg]) -> SimM
     step; the arm settles at the end."""
     def body(m: SimMotion) -> Body:
         lo, hi = m.ref.lo, m.ref.hi
-        for leg in legs:
-            q_goal = np.asarray(leg.q, float)
+        goals = [np.asarray(leg.q, float) for leg in legs]
+        for q_goal in goals:
             if q_goal.shape != (6,) or np.any(q_goal < lo) or np.any(q_goal > hi):
                 raise MotionFailed(f"move_joints: target {np.round(q_goal, 3).tolist()} is "
                                    "outside the joint limits")
-        for leg in legs:
+        for leg, q_goal in zip(legs, goals, strict=True):
             m.step = leg.label
-            yield from joint_move(m, np.asarray(leg.q, float),
-                                  min(leg.speed_rad_s, float(np.min(m.ref.qd_max))),
+            yield from joint_move(m, q_goal, min(leg.speed_rad_s, float(np.min(m.ref.qd_max))),
                                   leg.accel_rad_s2)
         yield from settle_arm(m, 0.2)
 
