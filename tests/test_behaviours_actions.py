@@ -27,6 +27,7 @@ from soma_bt.behaviours.actions import (
     Perceive,
     PickNearestIsolated,
     PlanPush,
+    PlanPushFromHidden,
     PlanPushOffUnseen,
     PlanScatter,
     PlanTiltedPush,
@@ -664,6 +665,43 @@ def test_no_push_off_unseen_for_pieces_on_the_table(monkeypatch: pytest.MonkeyPa
     node.tick_once()
     assert node.status == Status.FAILURE
     assert ctx.unseen_pushes == {} and ctx.left_on_unseen == set() and ctx.errors == []
+
+
+def test_push_from_hidden_spots_or_a_wait_for_the_next_push() -> None:
+    """pure_push seven-e (`HIDDEN_A`): P and Z lie beside where the A the last look missed may
+    hide. P, nearest the gripper, has no push away (boxed in) and waits for the next push, as
+    T and B are a cluster to push; Z gets one. With no push made since, P is picked as it lies
+    next time; Z, its pushes used up, waits."""
+    from test_planning_helpers import CFG, HIDDEN_A, HIDDEN_A_LAST, blocks_cell, perceived
+
+    cell = blocks_cell(CFG, HIDDEN_A)
+    try:
+        scene = perceived(cell)
+        notes: list[str] = []
+        ctx = TaskContext(cell, sinks=[SimpleNamespace(
+            on_event=lambda e: notes.append(e.message) if e.kind == "note" else None)])
+        ctx.looked("ABPTZ", {"A": HIDDEN_A_LAST})
+        ctx.looked([p.letter for p in scene.pieces],
+                   {p.letter: p.pose.cube_centres_m for p in scene.pieces})
+        put("scene", scene)
+        put("picked", [])
+        node = wired(PlanPushFromHidden, ctx, scene="scene", picked="picked",
+                     push_plan="push_plan")
+        node.tick_once()
+        assert node.status == Status.SUCCESS and get("push_plan").pushed == "Z"
+        assert ctx.hidden_pushes == {"Z": 1} and ctx.waiting_by_hidden == {"P": 0}
+        assert ctx.pick_waits("P") and notes == [
+            "P lies beside spots a missing piece may hide in and no push slides it away: its "
+            "pick waits for the next push"]
+        node.tick_once()                        # no push made since P waited: as it lies
+        assert node.status == Status.SUCCESS and ctx.hidden_pushes == {"Z": 2}
+        assert ctx.left_by_hidden == {"P"} and notes[-1].endswith("picking it as it lies")
+        node.tick_once()                        # Z's pushes used up: it waits
+        assert node.status == Status.FAILURE and ctx.waiting_by_hidden == {"P": 0, "Z": 0}
+        assert notes[-1] == ("Z still lies beside spots a missing piece may hide in after 2 "
+                             "pushes: its pick waits for the next push") and ctx.errors == []
+    finally:
+        cell.close()
 
 
 def test_pick_place_robot_time_is_booked_once(monkeypatch: pytest.MonkeyPatch) -> None:

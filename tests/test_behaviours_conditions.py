@@ -13,11 +13,13 @@ from test_behaviours_fakes import (  # noqa: F401 - fixture
     clean_blackboard,
     perceive_positions,
 )
+from test_planning_helpers import CFG, HIDDEN_A, HIDDEN_A_LAST, blocks_cell, perceived
 
 from soma_bt.behaviours import control
 from soma_bt.behaviours.conditions import (
     AllIsolated,
     AllPicked,
+    AnyByHidden,
     AnyCluster,
     AnyIsolated,
     AnyOnUnseen,
@@ -27,6 +29,7 @@ from soma_bt.behaviours.conditions import (
     NoneMissing,
     PickedSinceLook,
     TableClear,
+    remaining_by_hidden,
 )
 from soma_bt.behaviours.context import TaskContext
 from soma_bt.vision.scene import resting_on_unseen
@@ -325,3 +328,50 @@ def test_none_missing_waits_while_a_seen_cube_overhangs_room_for_it(ctx):
     flat = [1, 1, 0]
     assert hidden_twice(b=b * flat + [0, 0, s / 2],
                         t=t_on_stem * flat + [0, 0, s / 2]) is Status.FAILURE
+
+
+def _hidden_a_scene() -> tuple[object, TaskContext]:
+    """`HIDDEN_A` perceived, and a context whose looks saw A (at `HIDDEN_A_LAST`), then missed
+    it."""
+    cell = blocks_cell(CFG, HIDDEN_A)
+    scene = perceived(cell)
+    cell.close()
+    ctx = TaskContext(cell)
+    ctx.looked("ABPTZ", {"A": HIDDEN_A_LAST})
+    ctx.looked([p.letter for p in scene.pieces],
+               {p.letter: p.pose.cube_centres_m for p in scene.pieces})
+    py_trees.blackboard.Blackboard.set("/scene", scene)
+    return scene, ctx
+
+
+def test_any_by_hidden_sees_isolated_pieces_beside_where_a_missing_one_may_hide() -> None:
+    """pure_push seven-e: P and Z, isolated by what the camera sees, lie 19.7 and 15.5 mm from
+    the A it misses under T."""
+    scene, ctx = _hidden_a_scene()
+    assert scene.isolated == ["P", "Z"] and ctx.unseen_looks["A"] == 1
+    assert remaining_by_hidden(scene, [], ctx) == ["P", "Z"]
+    assert status_of(AnyByHidden, ctx, []) == Status.SUCCESS
+    assert status_of(AnyByHidden, ctx, ["P", "Z"]) == Status.FAILURE       # picked
+    ctx.left_by_hidden |= {"P", "Z"}                                       # picked as they lie
+    assert status_of(AnyByHidden, ctx, []) == Status.FAILURE
+    fresh = TaskContext(ctx.cell)                     # A never seen: nothing is missing
+    fresh.looked([p.letter for p in scene.pieces])
+    assert status_of(AnyByHidden, fresh, []) == Status.FAILURE
+
+
+def test_any_isolated_passes_over_a_pick_that_waits_for_a_push_unless_told() -> None:
+    scene, ctx = _hidden_a_scene()
+    py_trees.blackboard.Blackboard.set("/picked", [])
+
+    def isolated(**params: object) -> Status:
+        node = AnyIsolated(name="AnyIsolated", ctx=ctx, **params)
+        node.setup_ports({"scene": "/scene", "picked": "/picked"})
+        node.tick_once()
+        return node.status
+
+    ctx.waiting_by_hidden["P"] = ctx.stats.pushes
+    assert ctx.pick_waits("P") and isolated() == Status.SUCCESS            # Z is pickable
+    ctx.waiting_by_hidden["Z"] = ctx.stats.pushes
+    assert isolated() == Status.FAILURE and isolated(waiting=True) == Status.SUCCESS
+    ctx.stats.pushes += 1                                                  # the push came
+    assert not ctx.pick_waits("P") and isolated() == Status.SUCCESS

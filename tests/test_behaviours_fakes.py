@@ -174,6 +174,7 @@ class FakeCell:
         self.calls: list[str] = []
         self.scatter_options: list = []      # the ScatterOptions each plan_scatter call got
         self.interrupt_on: str | None = None
+        self.no_push_from_hidden = False     # the toy planner finds no push away from hidden
         self.closed = False
 
     @property
@@ -277,6 +278,28 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
         return PushPlan(pair=(letter, "?"), pushed=letter, start_m=at,
                         end_m=at + np.array([0.08, 0.0, 0.0]), speed_mps=0.1)
 
+    def hidden_spots(frame, cubes_m, size_m, near_xy_m, reach_m, **kwargs):
+        # the toy pieces the last toy look hid (under a higher one) near those points
+        near = np.asarray(near_xy_m, float).reshape(-1, 2)
+        spots = [np.asarray(p, float) for k, p in cell.positions.items() if k not in cubes_m
+                 and np.linalg.norm(near - np.asarray(p)[:2], axis=1).min() <= reach_m]
+        return np.array(spots).reshape(-1, 3)
+
+    def hidden_room_m(scene, letter, spots_m):
+        at = next(p.position_m for p in scene.pieces if p.letter == letter)
+        return min((float(np.linalg.norm(s[:2] - at[:2])) - PIECE_SIZE_M for s in spots_m),
+                   default=np.inf)
+
+    def plan_push_from_hidden(scene, letter, spots_m, cfg, options=None):
+        at = next(p.position_m for p in scene.pieces if p.letter == letter)
+        if cell.no_push_from_hidden:
+            return None
+        spot = min(spots_m, key=lambda s: np.linalg.norm(s[:2] - at[:2]))
+        d = np.array([*(at[:2] - spot[:2]), 0.0])
+        d = d / max(np.linalg.norm(d), 1e-9)
+        return PushPlan(pair=(letter, "?"), pushed=letter, start_m=at, end_m=at + d * 0.08,
+                        speed_mps=0.1)
+
     def plan_scatter(scene, cfg, params, tcp_position_m, options=None):
         cell.scatter_options.append(options)
         centre = np.mean([p.position_m for p in scene.pieces], axis=0)
@@ -313,6 +336,9 @@ def toy_functions(cell: FakeCell) -> dict[tuple[str, str], object]:
             ("soma_bt.planning.push", "plan_tilted_push"): plan_tilted_push,
             ("soma_bt.planning.push", "plan_push_off_unseen"): plan_push_off_unseen,
             ("soma_bt.planning.push", "tilted_room_m"): tilted_room_m,
+            ("soma_bt.vision.scene", "hidden_spots"): hidden_spots,
+            ("soma_bt.planning.push", "hidden_room_m"): hidden_room_m,
+            ("soma_bt.planning.push", "plan_push_from_hidden"): plan_push_from_hidden,
             ("soma_bt.planning.pick", "order_picks"): order_picks,
             ("soma_bt.planning.pick", "plan_pick"): plan_pick}
 

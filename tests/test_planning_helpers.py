@@ -68,6 +68,48 @@ def on_edges_cell(cfg: CellConfig, letter: str, quat_xyzw: np.ndarray, xy: tuple
     return cell
 
 
+def blocks_cell(cfg: CellConfig, blocks: dict[str, tuple[list[float], list[list[float]]]],
+                seed: int = 0, settle_s: float = 0.5) -> SimCell:
+    """A simulated cell with pieces placed as a run summary's true BLOCKs left them: letter ->
+    (quaternion [x, y, z, w], cube centres), the cube pitch taken from the centres; settled
+    (set-up only)."""
+    cell = SimCell(cfg, None, seed=seed)
+    for letter, (quat, cubes) in blocks.items():
+        c, q = np.array(cubes, float), np.array(quat, float)
+        d = np.linalg.norm(c[:, None] - c[None], axis=2)
+        pitch = float(d[d > 1e-6].min())
+        origin = c.mean(axis=0) - matrix_from_quaternion(q) @ (PIECES[letter].cells
+                                                              * pitch).mean(axis=0)
+        cell.world.add_piece(letter, origin, q, pitch)
+    cell.world.settle(settle_s)
+    return cell
+
+
+# pure_push seven-e on the wider workspace (gap 0, numpy on its AVX-512 paths, at 1f77e43):
+# the true state as the gripper closed on P. A lies hidden under T, which stands on its stem
+# on B; P and Z, isolated by what the camera sees, lie 19.7 and 15.5 mm from A. A's last seen
+# cubes (perceived four looks earlier, before pushes drove it under T) are HIDDEN_A_LAST.
+HIDDEN_A = {
+    "T": ([-0.594847, -0.382405, 0.38225, 0.594818],
+          [[-0.11202, 0.35678, 0.06297], [-0.10143, 0.37997, 0.06297],
+           [-0.09084, 0.40317, 0.06298], [-0.10143, 0.37998, 0.03747]]),
+    "Z": ([0.0, 0.0, -0.024713, 0.999695],
+          [[-0.23154, 0.34036, 0.01249], [-0.20607, 0.3391, 0.01249],
+           [-0.20481, 0.36457, 0.01249], [-0.17934, 0.36331, 0.01249]]),
+    "A": ([-0.000318, 9e-06, -0.806912, 0.590672],
+          [[-0.12831, 0.38714, 0.01248], [-0.13601, 0.36284, 0.01249],
+           [-0.11171, 0.35513, 0.01248], [-0.11169, 0.35514, 0.03798]]),
+    "B": ([0.685771, -0.172455, -0.685697, -0.172617],
+          [[-0.08995, 0.40306, 0.03799], [-0.08994, 0.40307, 0.01249],
+           [-0.10201, 0.3806, 0.01248], [-0.11241, 0.41513, 0.03799]]),
+    "P": ([0.673508, 0.215372, -0.673487, 0.215447],
+          [[-0.13728, 0.31105, 0.03799], [-0.13727, 0.31104, 0.01249],
+           [-0.12248, 0.29028, 0.01249], [-0.15804, 0.29624, 0.01249]]),
+}
+HIDDEN_A_LAST = np.array([[-0.097, 0.442, 0.012], [-0.11, 0.42, 0.012], [-0.088, 0.408, 0.013],
+                          [-0.088, 0.408, 0.038]])
+
+
 def formation_cell(name: str, cfg: CellConfig = CFG, seed: int = 0) -> SimCell:
     """A simulated cell with a shipped formation."""
     return SimCell(cfg, load_formation(name), seed=seed)

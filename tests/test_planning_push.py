@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 from test_planning_helpers import (
     CFG,
+    HIDDEN_A,
+    HIDDEN_A_LAST,
     S,
+    blocks_cell,
     cell_with,
     formation_cell,
     perceived,
@@ -32,8 +35,11 @@ from soma_bt.planning.push import (
     PushDecision,
     PushOptions,
     fallback_candidates,
+    hidden_room_m,
+    hidden_room_needed_m,
     plan_fallback,
     plan_push,
+    plan_push_from_hidden,
     plan_push_off_unseen,
     plan_tilted_push,
     predict_sweep,
@@ -769,20 +775,9 @@ def test_a_leaning_pair_no_push_line_can_start_at_gets_a_room_push():
     the gripper body would come down on the other, so `plan_push` finds nothing, even as the
     last resort. `tilted_cluster_push` slides a tilted one off (a room push, planned on what
     the camera saw of it), and in the cell that parts the pair."""
-    from soma_bt.soma.pieces import PIECES
-    from soma_bt.transforms import matrix_from_quaternion
-
     cfg = CFG
-    cell = SimCell(cfg, None, seed=0)
+    cell = blocks_cell(cfg, LEANING_PAIR)
     try:
-        for letter, (quat, cubes) in LEANING_PAIR.items():
-            c, q = np.array(cubes), np.array(quat)
-            d = np.linalg.norm(c[:, None] - c[None], axis=2)
-            pitch = float(d[d > 1e-6].min())
-            origin = c.mean(axis=0) - matrix_from_quaternion(q) @ (PIECES[letter].cells
-                                                                  * pitch).mean(axis=0)
-            cell.world.add_piece(letter, origin, q, pitch)
-        cell.world.settle(0.5)
         scene = perceived(cell, cfg)
         assert scene.clusters == [["P", "V"]] and set(scene.tilted) == {"P", "V"}
         assert plan_push(scene, cfg, cell.tcp_position(), unpredicted=True) is None
@@ -793,5 +788,37 @@ def test_a_leaning_pair_no_push_line_can_start_at_gets_a_room_push():
         assert m.run() == MotionStatus.SUCCEEDED, m.error
         _, isolated, lost = true_outcome(cell, cfg)
         assert sorted(isolated) == ["P", "V"] and lost == []
+    finally:
+        cell.close()
+
+
+def test_a_piece_beside_where_a_hidden_piece_may_lie_is_pushed_clear_of_it():
+    """pure_push seven-e (`HIDDEN_A`): the camera sees nothing of A under T, and P and Z,
+    isolated by what it sees, lie 19.7 and 15.5 mm from A. Both lie closer to the spots
+    where a piece could hide unseen than a hidden cube's room; Z has a push that slides it
+    clear, and in the cell it leaves Z the clearance from A. P has none: the workspace's near
+    edge, T and B over the spots, and Z beside it box it in."""
+    from soma_bt.behaviours.context import HIDING_REACH_M
+
+    cell = blocks_cell(CFG, HIDDEN_A)
+    try:
+        scene = perceived(cell)
+        assert scene.piece("A") is None and sorted(scene.isolated) == ["P", "Z"]
+        spots = scene.hidden_spots(HIDDEN_A_LAST[:, :2], HIDING_REACH_M)
+        need = hidden_room_needed_m(CFG)
+        assert hidden_room_m(scene, "Z", spots) < need and hidden_room_m(scene, "P", spots) < need
+        assert plan_push_from_hidden(scene, "Z", np.zeros((0, 3)), CFG) is None
+        assert plan_push_from_hidden(scene, "P", spots, CFG) is None
+        plan = plan_push_from_hidden(scene, "Z", spots, CFG)
+        assert plan is not None and plan.pair == ("Z", UNSEEN) and plan.pushed == "Z"
+        truth = {g.letter: g for g in cell.world.geometries()}
+        assert piece_distance(truth["Z"], truth["A"]) < CFG.task.clearance_m
+        m = cell.push(plan.start_m, plan.end_m, plan.speed_mps, plan.tip_height_m)
+        assert m.run() == MotionStatus.SUCCEEDED, m.error
+        truth = {g.letter: g for g in cell.world.geometries()}
+        assert piece_distance(truth["Z"], truth["A"]) >= CFG.task.clearance_m
+        assert cell.move_to_scan().run() == MotionStatus.SUCCEEDED
+        after = perceived(cell)
+        assert "Z" in after.isolated and hidden_room_m(after, "Z", spots) >= need
     finally:
         cell.close()

@@ -165,6 +165,55 @@ def test_a_piece_perched_on_a_hidden_one_is_pushed_off_before_its_pick(
     assert ctx.unseen_pushes == {"T": 1} and ctx.left_on_unseen == set()
 
 
+# L, seen before, hidden under T, which B holds up, so T is in a cluster: V lies 3 cm from both
+# T and L (isolated by what the camera sees, but closer to the hidden L than a hidden piece's
+# room, `hidden_room_needed_m`). pure_push seven-e on the wider workspace: P and Z were picked
+# 19.7 and 15.5 mm from an A that a T perched on B hid.
+_HIDDEN_L = {"B": (0.255, 0.35), "T": (0.2, 0.35, 1.5 * CUBE_M), "L": (0.2, 0.35),
+             "V": (0.2, 0.43)}
+
+
+def _hidden_l_context(cell: FakeCell) -> TaskContext:
+    ctx = TaskContext(cell, expected=["B", "L", "T", "V"])
+    ctx.seen.add("L")                                    # seen by a look before this run's
+    ctx.last_cubes["L"] = np.array([[0.2, 0.35, CUBE_M / 2]])
+    return ctx
+
+
+@pytest.mark.parametrize("name", ["hybrid", "pure_push"])
+def test_a_piece_beside_where_a_missing_one_may_hide_is_pushed_away_before_its_pick(
+        monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    from soma_bt.planning.push import hidden_room_needed_m
+
+    cell = FakeCell(dict(_HIDDEN_L))
+    install_fakes(monkeypatch, cell)
+    ctx = _hidden_l_context(cell)
+    if name == "hybrid":        # the toy strike would spread the pieces: the same look after it
+        monkeypatch.setattr(cell, "strike", lambda *a: cell._motion("strike"))
+    root = load_tree(name, cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS, ctx.errors
+    assert sorted(cell.picked) == ["B", "L", "T", "V"] and cell.picked[0] == "V"
+    assert ctx.hidden_pushes == {"V": 1} and ctx.left_by_hidden == set()
+    gap = np.linalg.norm(cell.held_at["V"][:2] - [0.2, 0.35]) - 0.05      # toy discs, 5 cm
+    assert gap >= hidden_room_needed_m(cell.config)
+
+
+def test_a_piece_no_push_slides_away_from_where_a_missing_one_may_hide_waits_for_a_push(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    cell = FakeCell(dict(_HIDDEN_L))
+    install_fakes(monkeypatch, cell)
+    cell.no_push_from_hidden = True
+    ctx = _hidden_l_context(cell)
+    root = load_tree("pure_push", cell, context=ctx)
+    tick_until_done(root)
+    assert root.status == Status.SUCCESS, ctx.errors
+    # the cluster's push (T off L) came before V's pick, and uncovered L
+    assert cell.calls.index("push") < cell.calls.index("pick")
+    assert ctx.waiting_by_hidden == {"V": 0} and ctx.hidden_pushes == {}
+    assert ctx.left_by_hidden == set() and sorted(cell.picked) == ["B", "L", "T", "V"]
+
+
 def test_no_push_in_a_look_from_before_a_pick_looks_again(
         monkeypatch: pytest.MonkeyPatch) -> None:
     # The push planner finds nothing for V/L in the look taken before T was picked (hybrid

@@ -397,7 +397,7 @@ class PickNearestIsolated(MotionLeaf, register=False):
             return None
         with self.ctx.timed("planning"):
             order = order_picks(scene, self.ctx.cell.tcp_position())
-            for letter in (k for k in order if k not in picked):
+            for letter in (k for k in order if k not in picked and not self.ctx.pick_waits(k)):
                 # a retry takes the next-best grasp, not the one that just failed
                 self.plan = plan_pick(scene, letter, self.ctx.cfg,
                                       rank=self.ctx.pick_attempts.get(letter, 0))
@@ -574,9 +574,10 @@ class PlanPush(SomaLeaf, register=False):
 
 class PushBeforePick(SomaLeaf, register=False):
     """What the leaves that push an isolated piece before its pick share (`PlanTiltedPush`,
-    `PlanPushOffUnseen`): their ports, the `max_pushes` parameter (default 2), pieces taken
-    nearest the gripper first, the per-letter push counts, and the pieces they are done with,
-    left to be picked as they lie (with a "note" event saying why). Not a node itself."""
+    `PlanPushOffUnseen`, `PlanPushFromHidden`): their ports, the `max_pushes` parameter
+    (default 2), pieces taken nearest the gripper first, the per-letter push counts, and the
+    pieces they are done with, left to be picked as they lie (with a "note" event saying
+    why). Not a node itself."""
 
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
     OUTPUT_PORTS = {bb.PUSH_PLAN: PortInformation(PushPlan, True, "the planned push")}
@@ -696,6 +697,58 @@ class PlanPushOffUnseen(PushBeforePick, register=False):
         return Status.FAILURE
 
 
+class PlanPushFromHidden(PushBeforePick, register=False):
+    """Plan a push that slides an isolated piece away from spots where a piece the last look
+    missed may lie hidden (`TaskContext.hidden_spots`: under an overhang, in a tall stack's
+    shadow) before it is picked (`planning.push.plan_push_from_hidden`): picked beside them,
+    it may not be isolated from the hidden piece.
+
+    Pieces are taken nearest the gripper first, each pushed at most `max_pushes` times this
+    run (parameter, default 2; a push that failed counts). One with no such push (boxed in by
+    the workspace's edge and the pieces that hide the spots: P in pure_push seven-e) or with
+    its pushes used up waits, while the scene has a cluster left to push, for the next push
+    (`TaskContext.waiting_by_hidden`: `AnyIsolated` and `PickNearestIsolated` pass it over
+    until then), since pushing the cluster may uncover the hidden piece. With no cluster left,
+    or no push made since it last waited, it is left to be picked as it lies
+    (`TaskContext.left_by_hidden`, with a "note" event saying why).
+
+    Reads `scene`, `picked`; writes `push_plan`. SUCCESS with a plan; FAILURE, recording no
+    error, when no such piece is left to push (the tree then picks).
+    """
+
+    def update(self) -> Status:
+        """Plan the push of the nearest piece beside hidden spots that has one left."""
+        from soma_bt.behaviours.conditions import remaining_by_hidden
+        from soma_bt.planning.push import plan_push_from_hidden
+
+        full = self.get_input(bb.SCENE)
+        picked = self.picked_input()
+        spots = self.ctx.hidden_spots(full, picked)
+        scene = without_picked(full, picked)
+        left = self.ctx.left_by_hidden
+        for letter in self.nearest_first(scene, remaining_by_hidden(full, picked, self.ctx)):
+            if self.ctx.hidden_pushes.get(letter, 0) < self.max_pushes:
+                with self.ctx.timed("planning"):
+                    plan = plan_push_from_hidden(scene, letter, spots, self.ctx.cfg)
+                if plan is not None:
+                    n = self.counted(self.ctx.hidden_pushes, letter)
+                    return self.planned(plan, scene, f"push {letter} away from where a missing "
+                                        f"piece may lie hidden (push {n} of {self.max_pushes})")
+                why = f"{letter} lies beside spots a missing piece may hide in and no push " \
+                      "slides it away"
+            else:
+                why = f"{letter} still lies beside spots a missing piece may hide in after " \
+                      f"{self.max_pushes} pushes"
+            if scene.clusters and self.ctx.waiting_by_hidden.get(letter, -1) < \
+                    self.ctx.stats.pushes:
+                self.ctx.waiting_by_hidden[letter] = self.ctx.stats.pushes
+                self.ctx.emit("note", self.name, f"{why}: its pick waits for the next push")
+            else:
+                self.leave(left, letter, why)
+        self.feedback_message = "no piece beside hidden spots left to push"
+        return Status.FAILURE
+
+
 class ExecutePush(MotionLeaf, register=False):
     """Push as planned, with the closed gripper.
 
@@ -744,5 +797,5 @@ def without_picked(scene: Scene, picked: list[str]) -> Scene:
 ACTIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
     cls.__name__: cls for cls in (Capture, Perceive, PlanScatter, ExecuteScatter,
                                   PickNearestIsolated, PlanPush, PlanTiltedPush,
-                                  PlanPushOffUnseen, ExecutePush, MoveHome)
+                                  PlanPushOffUnseen, PlanPushFromHidden, ExecutePush, MoveHome)
 }

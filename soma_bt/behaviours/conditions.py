@@ -220,7 +220,9 @@ class AllIsolated(SomaLeaf, register=False):
 
 
 class AnyIsolated(SomaLeaf, register=False):
-    """Some piece not yet picked is isolated (graspable).
+    """Some piece not yet picked is isolated (graspable), and its pick does not wait for a push
+    (`TaskContext.pick_waits`: a piece beside where a missing one may hide, that no push could
+    slide away) unless parameter `waiting` (default false) counts such pieces too.
 
     Reads `scene`, `picked`. SUCCESS when there is one, else FAILURE.
     """
@@ -228,9 +230,15 @@ class AnyIsolated(SomaLeaf, register=False):
     INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
     OUTPUT_PORTS: dict = {}
 
+    def __init__(self, name: str, ctx: TaskContext, waiting: bool = False,
+                 **kwargs: Any) -> None:
+        super().__init__(name=name, ctx=ctx, **kwargs)
+        self.waiting = parameter(waiting, bool)
+
     def update(self) -> Status:
         """Look for an isolated unpicked piece."""
-        left = remaining_isolated(self.get_input(bb.SCENE), self.picked_input())
+        left = [k for k in remaining_isolated(self.get_input(bb.SCENE), self.picked_input())
+                if self.waiting or not self.ctx.pick_waits(k)]
         self.feedback_message = f"isolated: {''.join(left)}" if left else "none isolated"
         return Status.SUCCESS if left else Status.FAILURE
 
@@ -344,8 +352,44 @@ class AnyOnUnseen(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
+def remaining_by_hidden(scene: Scene, picked: list[str], ctx: TaskContext) -> list[str]:
+    """Isolated pieces of the scene not yet picked that lie closer than
+    `planning.push.hidden_room_needed_m` (by what the camera saw of them) to a spot where a
+    missing piece may lie hidden (`TaskContext.hidden_spots`): they may not be isolated from
+    it. Those the leaf pushing them away is done with (`TaskContext.left_by_hidden`) are left
+    out."""
+    spots = ctx.hidden_spots(scene, picked)
+    if not len(spots):
+        return []
+    from soma_bt.planning.push import hidden_room_m, hidden_room_needed_m
+
+    need = hidden_room_needed_m(ctx.cfg)
+    rest = without_picked(scene, picked)
+    return [k for k in rest.isolated
+            if k not in ctx.left_by_hidden and hidden_room_m(rest, k, spots) < need]
+
+
+class AnyByHidden(SomaLeaf, register=False):
+    """Some isolated piece not yet picked lies beside a spot where a piece the last look missed
+    may lie hidden (`remaining_by_hidden`), and the leaf pushing such pieces away is not done
+    with it (`TaskContext.left_by_hidden`).
+
+    Reads `scene`, `picked`. SUCCESS when there is one, else FAILURE.
+    """
+
+    INPUT_PORTS = {bb.SCENE: bb.scene_port(), bb.PICKED: bb.picked_port()}
+    OUTPUT_PORTS: dict = {}
+
+    def update(self) -> Status:
+        """Look for an isolated unpicked piece beside hidden spots."""
+        near = remaining_by_hidden(self.get_input(bb.SCENE), self.picked_input(), self.ctx)
+        self.feedback_message = (f"beside hidden spots: {''.join(near)}" if near
+                                 else "none beside hidden spots")
+        return Status.SUCCESS if near else Status.FAILURE
+
+
 CONDITIONS: dict[str, type[py_trees.behaviour.Behaviour]] = {
-    cls.__name__: cls for cls in (AllPicked, AnyCluster, AllIsolated, AnyIsolated, AnyOnUnseen,
-                                  AnyTilted, AnyUncovered, NoneMissing, NoneGivenUp,
-                                  PickedSinceLook, TableClear)
+    cls.__name__: cls for cls in (AllPicked, AnyByHidden, AnyCluster, AllIsolated, AnyIsolated,
+                                  AnyOnUnseen, AnyTilted, AnyUncovered, NoneMissing,
+                                  NoneGivenUp, PickedSinceLook, TableClear)
 }

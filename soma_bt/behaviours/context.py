@@ -125,7 +125,10 @@ class TaskContext:
     What the tilted-piece leaf keeps (`PlanTiltedPush`): `tilted_pushes`, per letter, how many
     pushes it has planned to give that tilted piece room; `left_tilted`, the letters it is done
     with (pushes used up, or none found): they are picked as they lie. Likewise for pieces
-    resting on something unseen (`PlanPushOffUnseen`): `unseen_pushes` and `left_on_unseen`.
+    resting on something unseen (`PlanPushOffUnseen`): `unseen_pushes` and `left_on_unseen`;
+    and for pieces beside spots where a missing piece may hide (`PlanPushFromHidden`):
+    `hidden_pushes` and `left_by_hidden`, and `waiting_by_hidden`, those whose pick it put off
+    until the next push, each with the number of pushes made then (`pick_waits`).
 
     What the push leaf keeps (`PlanPush`): `failed_push`, the last push decision that found
     nothing, as (scene, picked letters, `PushDecision`), so that `PlanPush unpredicted="true"`
@@ -153,6 +156,9 @@ class TaskContext:
     left_tilted: set[str] = field(default_factory=set)
     unseen_pushes: dict[str, int] = field(default_factory=dict)
     left_on_unseen: set[str] = field(default_factory=set)
+    hidden_pushes: dict[str, int] = field(default_factory=dict)
+    left_by_hidden: set[str] = field(default_factory=set)
+    waiting_by_hidden: dict[str, int] = field(default_factory=dict)
     # a factory, so that `new_run` forgets it too
     failed_push: tuple[Scene, tuple[str, ...], PushDecision] | None = field(
         default_factory=lambda: None)
@@ -268,6 +274,26 @@ class TaskContext:
             return True
         room = overhangs(seen_now, size)
         return bool(len(room)) and bool(np.any(across(room) < HIDING_REACH_M))
+
+    def hidden_spots(self, scene: Scene, picked: Iterable[str]) -> np.ndarray:
+        """Where the pieces the task still needs that the last look missed (seen before, not
+        picked) may lie hidden: the spots of `scene`, that look's, within HIDING_REACH_M of
+        their last seen cubes where a cube could lie that its frame shows nothing of
+        (`Scene.hidden_spots`; `scene` with every piece it saw, picked ones too: nothing hides
+        inside them). Cube centres (K, 3); none when no such piece is missing. Its time counts
+        as perception."""
+        left = self.required_letters() - set(self.confirmed(picked))
+        near = [self.last_cubes[k][:, :2] for k in sorted(left)
+                if self.unseen_looks.get(k, 0) >= 1 and k in self.last_cubes]
+        if not near:
+            return np.zeros((0, 3))
+        with self.timed("perception"):                  # it reads the frame's depth
+            return scene.hidden_spots(np.vstack(near), HIDING_REACH_M)
+
+    def pick_waits(self, letter: str) -> bool:
+        """Whether the pick of `letter` waits for a push: `PlanPushFromHidden` put it off and
+        no push has been made since (`waiting_by_hidden`)."""
+        return self.waiting_by_hidden.get(letter) == self.stats.pushes
 
     def missing(self, picked: Iterable[str], looks: int) -> list[str]:
         """Pieces the task needs, not picked, seen before and missed by the last `looks` looks

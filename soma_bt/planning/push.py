@@ -152,6 +152,8 @@ class PushOptions:
     robust_margin_m: float = 0.006   # a rolled-out piece counts as isolated from clearance + this
     direction_tolerance_deg: float = 6.0  # candidate directions closer than this are merged
     tilted_margin_m: float = 0.025   # a tilted piece is picked this far beyond the clearance
+    hidden_margin_m: float = 0.005   # a push from hidden spots aims this far beyond the room
+                                     # they need (`hidden_room_needed_m`): pushes slide short
                                      # from the others (its pose can be a cube off)
 
 
@@ -1323,8 +1325,53 @@ def plan_push_off_unseen(scene: Scene, letter: str, cfg: CellConfig, *,
     return _room_push(seen, UNSEEN, cfg.task.clearance_m, cfg, raised)
 
 
+def hidden_room_needed_m(cfg: CellConfig) -> float:
+    """The room a piece beside spots where a missing piece may lie hidden
+    (`Scene.hidden_spots`) is given before its pick: the clearance from a cube at any of those
+    spots whatever its yaw, so the clearance plus half a cube's diagonal from the spots'
+    centres."""
+    return cfg.task.clearance_m + cfg.task.cube_size_m * math.sqrt(0.5)
+
+
+def _seen_from_hidden(scene: Scene, letter: str, spots_m: np.ndarray) -> _Seen | None:
+    """`_Seen` of a piece with the hidden spots' centres as the other piece `UNSEEN`."""
+    seen = _Seen.of(scene, letter)
+    spots = np.asarray(spots_m, float).reshape(-1, 3)
+    if seen is None or not len(spots):
+        return None
+    seen.others[UNSEEN] = (None, cKDTree(spots[:, :2]))
+    return seen
+
+
+def hidden_room_m(scene: Scene, letter: str, spots_m: np.ndarray) -> float:
+    """How far a piece is, by what the camera saw of it (its footprint's points), from the
+    centres of hidden spots (K, 3). inf when it is not in the scene or there are none."""
+    seen = _seen_from_hidden(scene, letter, spots_m)
+    return math.inf if seen is None else seen.distance_m(UNSEEN)
+
+
+def plan_push_from_hidden(scene: Scene, letter: str, spots_m: np.ndarray, cfg: CellConfig, *,
+                          options: PushOptions | None = None) -> PushPlan | None:
+    """A push that slides a piece away from spots where a missing piece may lie hidden
+    (`Scene.hidden_spots`, (K, 3) centres) until it is `hidden_room_needed_m` from them,
+    before it is picked: picked beside them, it may not be isolated from the hidden piece
+    (pure_push seven-e on the wider workspace: P and Z picked 19.7 and 15.5 mm from an A that
+    a T perched on B hid). The push (`_room_push`, on what the camera saw of the piece) keeps
+    it from every other piece as a room push does, but keeps it isolated: no closer to any
+    than vision's clearance (`Scene.clearance_m`) unless it already is. It aims
+    `hidden_margin_m` beyond the room needed, since the piece may slide short or turn. The
+    pair of the plan is (letter, `UNSEEN`). None when the piece is not in the scene, there
+    are no spots, or it has no such push."""
+    opts = options or PushOptions()
+    seen = _seen_from_hidden(scene, letter, spots_m)
+    if seen is None:
+        return None
+    return _room_push(seen, UNSEEN, hidden_room_needed_m(cfg) + opts.hidden_margin_m, cfg,
+                      opts, keep_m=scene.clearance_m + 2 * _SEEN_TOL_M)
+
+
 def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellConfig,
-               opts: PushOptions) -> PushPlan | None:
+               opts: PushOptions, keep_m: float | None = None) -> PushPlan | None:
     """The shortest push sliding the piece `seen` until it is `target_m` from `away_from` (from
     every other piece when None), planned on what the camera saw of it: its footprint's world
     points. For each of `TILTED_DIRECTIONS` directions the closed pads come down behind
@@ -1332,10 +1379,11 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
     gripper body would come down on a part taller than the pads) at push height, and drive
     the piece the shortest length (`step_m` steps, `min_travel_m` to `max_length_m`) that
     does it, without the piece coming closer on the way to any other piece than it is now or
-    the clearance (less `_SEEN_TOL_M`). The gripper must come down clear of every piece, its
-    sweep touch no other piece, the piece stay inside the workspace less its margin (or go
-    no further out than it already is) and the path inside the safety envelope. The
-    shortest push wins (ties: the one leaving most room, then the first direction)."""
+    `keep_m` (default the clearance), less `_SEEN_TOL_M`. The gripper must come down clear of
+    every piece, its sweep touch no other piece, the piece stay inside the workspace less its
+    margin (or go no further out than it already is) and the path inside the safety
+    envelope. The shortest push wins (ties: the one leaving most room, then the first
+    direction)."""
     mover = seen.letter
     pts = seen.points_m
     xy = pts[:, :2]
@@ -1343,7 +1391,8 @@ def _room_push(seen: _Seen, away_from: str | None, target_m: float, cfg: CellCon
     # The piece pushed away from (`away_from`, the unseen support included) is not a
     # neighbour to keep: counted, it would set the floor at ~0 and let the push drive the
     # piece into any other.
-    floor = min(seen.nearest_m(besides=away_from), cfg.task.clearance_m) - _SEEN_TOL_M
+    keep = cfg.task.clearance_m if keep_m is None else keep_m
+    floor = min(seen.nearest_m(besides=away_from), keep) - _SEEN_TOL_M
     others = [pose for pose, _ in seen.others.values() if pose is not None]
     g = cfg.gripper_geometry()
     pad_t, pad_w, pad_z = g.pad_size_m

@@ -61,9 +61,31 @@
     </ForceSuccess>
   </BehaviorTree>
 
+  <!-- Before picking: while a piece seen before is missing from the last look, it may lie
+       hidden where the camera sees nothing (under an overhang, in a tall stack's shadow), and a
+       piece seen beside such a spot may not be isolated from it. Such a piece is pushed away
+       from those spots and looked at again, each piece at most max_pushes times; then it is
+       picked as it lies. One that no push can slide away waits for the next cluster push
+       (it may uncover the hidden piece) before it is picked. Always SUCCESS. -->
+  <BehaviorTree ID="AwayFromHidden" frame="{frame}" scene="{scene}" picked="{picked}"
+                push_plan="{push_plan}">
+    <ForceSuccess name="PushWhileAnyByHidden">
+      <KeepRunningUntilFailure name="EachByHidden">
+        <Sequence name="PushFromHidden">
+          <AnyByHidden scene="{scene}" picked="{picked}"/>
+          <PlanPushFromHidden scene="{scene}" picked="{picked}" push_plan="{push_plan}"
+                              max_pushes="2"/>
+          <ExecutePush push_plan="{push_plan}"/>
+          <SubTree ID="PerceiveScene" name="PerceiveAfterPushFromHidden" frame="{frame}"
+                   scene="{scene}"/>
+        </Sequence>
+      </KeepRunningUntilFailure>
+    </ForceSuccess>
+  </BehaviorTree>
+
   <!-- Unless every piece is picked: push the cluster nearest the gripper along the PCA axis
-       of its contact and look again; or, when a piece is still isolated (its pick failed),
-       just look again; or, when a piece is out of view and one has been picked since the last
+       of its contact and look again; or, when a piece is still isolated (its pick failed, or
+       waited for this push), just look again; or, when a piece is out of view and one has been picked since the last
        look (it may have lain on the other), look again; or, when no push was found in a look
        from before a pick (the grasp may have moved what it left), look again; or, when the
        virtual world could predict no push (its settled pieces lie under every start), take
@@ -81,7 +103,7 @@
         <SubTree ID="PerceiveScene" name="PerceiveAfterPush" frame="{frame}" scene="{scene}"/>
       </Sequence>
       <Sequence name="LookAgain">
-        <AnyIsolated scene="{scene}" picked="{picked}"/>
+        <AnyIsolated scene="{scene}" picked="{picked}" waiting="true"/>
         <SubTree ID="PerceiveScene" name="PerceiveAfterFailedPick" frame="{frame}"
                  scene="{scene}"/>
       </Sequence>
@@ -106,8 +128,8 @@
   </BehaviorTree>
 
   <!-- Rounds of picking and pushing until every piece has been picked (paper, Figure 2); a piece
-       resting on an unseen one is pushed off it, and a tilted piece given room, before the
-       picks of a round.
+       resting on an unseen one is pushed off it, one beside where a missing piece may hide
+       pushed away, and a tilted piece given room, before the picks of a round.
        Once every piece seems picked, one last look at the table: a grasp that slipped without
        the gripper noticing leaves its piece in view, that piece counts as not picked, and the
        rounds go on to pick it again. Done only when every piece is picked and that last look
@@ -124,6 +146,8 @@
           </Inverter>
           <NoneMissing name="NoneLost" picked="{picked}"/>
           <SubTree ID="OffUnseen" name="OffUnseen" frame="{frame}" scene="{scene}"
+                   picked="{picked}" push_plan="{push_plan}"/>
+          <SubTree ID="AwayFromHidden" name="AwayFromHidden" frame="{frame}" scene="{scene}"
                    picked="{picked}" push_plan="{push_plan}"/>
           <SubTree ID="RoomForTilted" name="RoomForTilted" frame="{frame}" scene="{scene}"
                    picked="{picked}" push_plan="{push_plan}"/>

@@ -33,6 +33,7 @@ from soma_bt.vision.contacts import (
     raster_pitch_for,
 )
 from soma_bt.vision.depth import DepthParams, depth_noise_m, drop_stray_depth
+from soma_bt.vision.occlusion import hidden_spots
 from soma_bt.vision.overlay import draw_overlays
 from soma_bt.vision.poses import TILTED_EXPLAINED, PiecePose, PoseParams, estimate_pose
 from soma_bt.vision.raster import Footprint, TableGrid, build_footprints, complete_footprint
@@ -185,6 +186,14 @@ class Scene:
         function `unseen_support`): the hidden pieces lie under them."""
         size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
         return unseen_support({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
+
+    def hidden_spots(self, near_xy_m: np.ndarray, reach_m: float) -> np.ndarray:
+        """Spots on the table within `reach_m` of the points `near_xy_m` (N, 2) where a cube
+        could lie that this frame shows nothing of (`vision.occlusion.hidden_spots`): cube
+        centres (K, 3)."""
+        size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
+        return hidden_spots(self.frame, {p.letter: p.pose.cube_centres_m for p in self.pieces},
+                            size, near_xy_m, reach_m, depth_noise_m=self.depth_noise_m)
 
     def to_json(self) -> dict:
         """JSON-ready summary: pieces with their pose (and, for a tilted piece, `tilted_fit`:
