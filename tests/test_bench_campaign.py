@@ -680,6 +680,30 @@ def test_rows_from_before_cell_ran_on_the_former_built_in_cell(tmp_path: Path) -
     assert "1 runs on the simulated cell, " in render_markdown(rows, aggregate(rows))
 
 
+def test_the_cell_digest_is_of_the_values_not_their_documentation(tmp_path: Path) -> None:
+    """Rewording a key's documentation in a cell file (as `config_to_toml` writes it) names
+    no other cell; another value does. Rows holding a digest of the former kind, which
+    hashed the documentation too, resume as the cell they ran on."""
+    from soma_bt.bench.campaign import FORMER_DIGESTS, make_row, resume_conflicts, row_cell
+    from soma_bt.cell.config import CellConfig, config_to_toml
+
+    text = config_to_toml(CellConfig())
+    reworded = tmp_path / "reworded.toml"
+    reworded.write_text(text.replace("# workspace corner [x, y] with the smallest values",
+                                     "# the near left corner"))
+    other = tmp_path / "other.toml"
+    other.write_text(text.replace("min_m = [-0.29, 0.245]", "min_m = [-0.28, 0.245]"))
+    assert reworded.read_text() != text and other.read_text() != text
+    assert campaign.cell_digest(reworded) == campaign.cell_digest(None)
+    assert campaign.cell_digest(other) != campaign.cell_digest(None)
+    assert set(FORMER_DIGESTS.values()) == {campaign.cell_digest(None),
+                                            campaign.LEGACY_CELL_DIGEST}
+    row = make_row(JOB, wall_s=1.0, status="SUCCESS", max_ticks=20000)
+    built_in_then = {JOB.key: {**row, "cell": "built-in", "cell_digest": "aa3b35460d39a4fb"}}
+    assert row_cell(built_in_then[JOB.key]) == ("built-in", campaign.cell_digest(None))
+    assert resume_conflicts([JOB], Settings(tmp_path), built_in_then) == []
+
+
 def test_a_bad_cell_file_exits_2_naming_the_file_and_key(tmp_path: Path, capsys) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[physics]\nfriction_piece_table = 5\n")

@@ -157,29 +157,37 @@ BUILT_IN_CELL = "built-in"
 # below sets up; its `cell_digest`, fixed so that those rows keep naming it whatever the
 # built-in cell becomes.
 LEGACY_CELL = "docs/results-narrow/cell.toml"
-LEGACY_CELL_DIGEST = "81b028137bebd8e7"
+LEGACY_CELL_DIGEST = "557132de5662a593"
+# `cell_digest` hashed the cell files' documentation too until 2026-12-25: those digests of
+# the two cells campaigns ran on (the built-in one and LEGACY_CELL), as rows written then hold
+# them, and the digests of the same values now.
+FORMER_DIGESTS = {"aa3b35460d39a4fb": "da494940cd8150bc", "81b028137bebd8e7": LEGACY_CELL_DIGEST}
 
 
 def cell_digest(cell: Path | None) -> str:
     """What a cell file sets up, as a digest of its validated values (not of its text, so
-    comments and key order do not count, and a file of the defaults is the built-in cell).
-    Raises CellConfigError."""
+    comments and key order do not count, and a file of the defaults is the built-in cell):
+    the sections and `key = value` lines of `config_to_toml`, without its comment lines, so
+    that rewording a key's documentation names no other cell. Raises CellConfigError."""
     import hashlib
 
     from soma_bt.cell.config import config_to_toml, load_cell_config
 
-    return hashlib.sha256(config_to_toml(load_cell_config(cell)).encode()).hexdigest()[:16]
+    values = [line for line in config_to_toml(load_cell_config(cell)).splitlines()
+              if line and not line.startswith("#")]
+    return hashlib.sha256("\n".join(values).encode()).hexdigest()[:16]
 
 
 def row_cell(row: dict) -> tuple[str, str]:
     """The cell a result row ran on: (name, `cell_digest`). The name is "built-in" when the
     row's cell sets up what the built-in cell does now, whatever file it was read from (what
     the cell sets up decides, not where its file is); rows from before `--cell` name
-    LEGACY_CELL."""
+    LEGACY_CELL. A digest of the former kind (`FORMER_DIGESTS`) counts as today's."""
     if "cell" not in row:
         return LEGACY_CELL, LEGACY_CELL_DIGEST
     name = row["cell"]
     digest = row.get("cell_digest") or (_built_in_digest() if name == BUILT_IN_CELL else "")
+    digest = FORMER_DIGESTS.get(digest, digest)
     return (BUILT_IN_CELL if digest == _built_in_digest() else name), digest
 
 

@@ -51,8 +51,7 @@ class WorkspaceConfig:
     # The default, 0.58 x 0.41 m, keeps 5 cm (about half a piece's length) inside what the
     # camera sees from the scan pose (0.67 x 0.51 m), so that a strike may spread the pieces
     # that far: fewer pushes after it than on the former 0.44 x 0.34 m (docs/results-narrow;
-    # docs/experiments.md, "The wider workspace made the default"). The section docstrings
-    # and key docs are written into cell files and count in `bench.campaign.cell_digest`.
+    # docs/experiments.md, "The wider workspace made the default").
 
     min_m: list[float] = _key([-0.29, 0.245], "workspace corner [x, y] with the smallest values",
                               length=2)
