@@ -726,7 +726,8 @@ class PlanPushFromHidden(PushBeforePick, register=False):
         spots = self.ctx.hidden_spots(full, picked)
         scene = without_picked(full, picked)
         left = self.ctx.left_by_hidden
-        for letter in self.nearest_first(scene, remaining_by_hidden(full, picked, self.ctx)):
+        near = remaining_by_hidden(full, picked, self.ctx, spots)
+        for letter in self.nearest_first(scene, near):
             if self.ctx.hidden_pushes.get(letter, 0) < self.max_pushes:
                 with self.ctx.timed("planning"):
                     plan = plan_push_from_hidden(scene, letter, spots, self.ctx.cfg)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import py_trees
 from py_trees.common import Status
 
@@ -352,13 +353,14 @@ class AnyOnUnseen(SomaLeaf, register=False):
         return Status.SUCCESS if left else Status.FAILURE
 
 
-def remaining_by_hidden(scene: Scene, picked: list[str], ctx: TaskContext) -> list[str]:
+def remaining_by_hidden(scene: Scene, picked: list[str], ctx: TaskContext,
+                        spots_m: np.ndarray | None = None) -> list[str]:
     """Isolated pieces of the scene not yet picked that lie closer than
     `planning.push.hidden_room_needed_m` (by what the camera saw of them) to a spot where a
-    missing piece may lie hidden (`TaskContext.hidden_spots`): they may not be isolated from
-    it. Those the leaf pushing them away is done with (`TaskContext.left_by_hidden`) are left
-    out."""
-    spots = ctx.hidden_spots(scene, picked)
+    missing piece may lie hidden (`TaskContext.hidden_spots`, unless the caller has them:
+    `spots_m`): they may not be isolated from it. Those the leaf pushing them away is done
+    with (`TaskContext.left_by_hidden`) are left out."""
+    spots = ctx.hidden_spots(scene, picked) if spots_m is None else spots_m
     if not len(spots):
         return []
     from soma_bt.planning.push import hidden_room_m, hidden_room_needed_m

@@ -152,9 +152,9 @@ class PushOptions:
     robust_margin_m: float = 0.006   # a rolled-out piece counts as isolated from clearance + this
     direction_tolerance_deg: float = 6.0  # candidate directions closer than this are merged
     tilted_margin_m: float = 0.025   # a tilted piece is picked this far beyond the clearance
+                                     # from the others (its pose can be a cube off)
     hidden_margin_m: float = 0.005   # a push from hidden spots aims this far beyond the room
                                      # they need (`hidden_room_needed_m`): pushes slide short
-                                     # from the others (its pose can be a cube off)
 
 
 @dataclass

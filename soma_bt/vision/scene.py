@@ -184,16 +184,20 @@ class Scene:
     def unseen_support(self) -> dict[str, np.ndarray]:
         """Those pieces, each with its cubes (K, 3) that nothing seen holds up (the module
         function `unseen_support`): the hidden pieces lie under them."""
+        return unseen_support(*self._cubes())
+
+    def _cubes(self) -> tuple[dict[str, np.ndarray], float]:
+        """The perceived pieces' cube centres by letter, and their cube edge (0 when none)."""
         size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
-        return unseen_support({p.letter: p.pose.cube_centres_m for p in self.pieces}, size)
+        return {p.letter: p.pose.cube_centres_m for p in self.pieces}, size
 
     def hidden_spots(self, near_xy_m: np.ndarray, reach_m: float) -> np.ndarray:
         """Spots on the table within `reach_m` of the points `near_xy_m` (N, 2) where a cube
         could lie that this frame shows nothing of (`vision.occlusion.hidden_spots`): cube
         centres (K, 3)."""
-        size = min((p.pose.cube_size_m for p in self.pieces), default=0.0)
-        return hidden_spots(self.frame, {p.letter: p.pose.cube_centres_m for p in self.pieces},
-                            size, near_xy_m, reach_m, depth_noise_m=self.depth_noise_m)
+        cubes, size = self._cubes()
+        return hidden_spots(self.frame, cubes, size, near_xy_m, reach_m,
+                            depth_noise_m=self.depth_noise_m)
 
     def to_json(self) -> dict:
         """JSON-ready summary: pieces with their pose (and, for a tilted piece, `tilted_fit`:
