@@ -320,7 +320,9 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
         scene, tcp = perceived(cell), cell.tcp_position()
     finally:
         cell.close()
-    opts = ScatterOptions(rollouts=40, iterations=4, verify=4)
+    # the border margin off: this is about the check, and three-a's singulating strikes slide
+    # far enough that it leaves one of them safe in a 40-rollout search
+    opts = ScatterOptions(rollouts=40, iterations=4, verify=4, border_per_slide=0.0)
     for clustered_checks in (1, 4):
         full: list[Strike] = []
 

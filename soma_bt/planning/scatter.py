@@ -119,8 +119,9 @@ class ScatterOptions:
     pitch_spread_m: float = 0.001     # the samples' pitch spread around that (full width)
     border_m: float = 0.03            # a predicted rest this close to the workspace border
                                       # counts as half lost, and the strike as risky
-    border_per_slide: float = 0.25    # ... plus this share of how far the piece slid in the
-                                      # rollout (`BorderRule`)
+    border_per_slide: float = 0.1     # ... plus this share of how far the piece slid in the
+                                      # rollout (`BorderRule`): the slide's error under a
+                                      # friction error of `param_spread`
     tip_height_m: float = 0.004       # fingertips above the table while striking
     min_speed_mps: float = 0.15
     spread_per_piece: float = 2.0     # seed: the struck piece slides this many desired gaps
@@ -311,10 +312,12 @@ class BorderRule:
     rollout (from `start_xy_m`, its perceived centre of mass) of the workspace border.
 
     Why the slide: a piece's slide scales with the strike's energy over its friction, so the
-    error of the estimated parameters moves a far-sliding piece the furthest. Measured at
-    reality gap 0.2 in the two campaign runs that lost a piece to a strike (hybrid
-    random-7-s0-flat seed 1, three-c seed 0): P was predicted to slide 9.2 cm and rest
-    3.2 cm inside the border and slid 16.3 cm; L, 25.2 cm and 1.3 cm, slid 44 cm."""
+    error of the estimated parameters moves a far-sliding piece the furthest (a relative
+    friction error e moves it by about e times its slide). Measured at reality gap 0.2 in the
+    two campaign runs that lost a piece to a strike (hybrid random-7-s0-flat seed 1, three-c
+    seed 0): P was predicted to slide 9.2 cm and rest 3.2 cm inside the border and slid
+    16.3 cm; L, 25.2 cm and 1.3 cm, slid 44 cm. A quarter of the slide instead of a tenth
+    also gave up four-a's singulating strike at gap 0 (T: 23 cm to 6.2 cm inside)."""
 
     lo_m: np.ndarray                  # (2,) workspace corner, smallest x, y
     hi_m: np.ndarray                  # (2,) largest
