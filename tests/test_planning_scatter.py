@@ -10,7 +10,6 @@ from test_planning_helpers import CFG, formation_cell, perceived, true_outcome
 
 from soma_bt.physics.params import nominal_params
 from soma_bt.planning.scatter import (
-    BorderRule,
     ScatterOptions,
     hypothesis_scenes,
     outcome_value,
@@ -82,27 +81,6 @@ def test_outcome_value_prefers_isolation_and_punishes_losses():
     b = outcome_value(result(["A"], [], 0.001), 3, 0.03)
     c = outcome_value(result(["A", "B"], ["C"], 0.05), 3, 0.03)
     assert a > b > c
-
-
-def test_the_border_margin_grows_with_the_slide():
-    # a piece resting 5 cm inside the border: safe after a 4 cm slide (3 cm + 1 cm margin),
-    # next to be lost after a 12 cm one (3 cm + 3 cm); a lost piece is not counted twice
-    lo, hi = np.asarray(CFG.workspace.min_m), np.asarray(CFG.workspace.max_m)
-    rest = np.array([lo[0] + 0.05, 0.5 * (lo[1] + hi[1]), 0.0125])
-
-    def rule(slide_m: float) -> BorderRule:
-        return BorderRule(lo, hi, 0.03, 0.25, {"L": rest[:2] + [slide_m, 0.0]})
-
-    def result(lost: list[str] = ()) -> RolloutResult:
-        return RolloutResult(None, [{"piece": "L", "cubes": [rest.tolist()]}], 0.0, list(lost),
-                             groups=[["L"]])
-
-    assert rule(0.04).risk(result()) == 0
-    assert rule(0.12).risk(result()) == 1
-    assert rule(0.12).risk(result(["L"])) == 0
-    assert BorderRule(lo, hi, 0.06).risk(result()) == 1      # no start known: the margin alone
-    assert (outcome_value(result(), 3, 0.03, rule(0.12))
-            < outcome_value(result(), 3, 0.03, rule(0.04)))
 
 
 def test_a_seven_piece_strike_is_valued_by_the_groups_it_leaves():
@@ -320,9 +298,7 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
         scene, tcp = perceived(cell), cell.tcp_position()
     finally:
         cell.close()
-    # the border margin off: this is about the check, and three-a's singulating strikes slide
-    # far enough that it leaves one of them safe in a 40-rollout search
-    opts = ScatterOptions(rollouts=40, iterations=4, verify=4, border_per_slide=0.0)
+    opts = ScatterOptions(rollouts=40, iterations=4, verify=4)
     for clustered_checks in (1, 4):
         full: list[Strike] = []
 
@@ -359,13 +335,10 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
         assert sorted(plan.predicted_isolated) == sorted(p.letter for p in scene.pieces)
 
 
-@pytest.mark.parametrize("fault", ["lost", "border"])
-def test_singulate_first_strikes_a_risky_singulating_strike_over_a_safe_cluster(monkeypatch,
-                                                                                fault):
+def test_singulate_first_strikes_a_risky_singulating_strike_over_a_safe_cluster(monkeypatch):
     """Every strike that singulates is made to lose a piece on the uncertainty samples (not
-    in the scene's own world), or to leave it 1 cm from the workspace border: by default the
-    search then strikes a safe one that leaves a cluster (hybrid pushes a cluster but fails
-    on a lost piece); with `singulate_first`
+    in the scene's own world): by default the search then strikes a safe one that leaves a
+    cluster (hybrid pushes a cluster but fails on a lost piece); with `singulate_first`
     (scatter_once, which fails on either) it strikes one that singulates, checked with the
     full primitive, and says it is risky. Rollouts run in this process, so that the test's
     stand-in is the one the planner calls."""
@@ -378,15 +351,7 @@ def test_singulate_first_strikes_a_risky_singulating_strike_over_a_safe_cluster(
         if tag == "sample0" and r.ok and not r.lost and len(r.isolated) == len(r.blocks):
             singulating.add(which)
         elif tag.startswith("sample") and tag != "sample0" and which in singulating:
-            if fault == "lost":
-                return replace(r, lost=[strike.piece])
-            blocks = [dict(b) for b in r.blocks]
-            for b in blocks:
-                if b["piece"] == strike.piece:
-                    cubes = np.asarray(b["cubes"], float)
-                    cubes[:, 0] += CFG.workspace.min_m[0] + 0.01 - cubes[:, 0].mean()
-                    b["cubes"] = cubes.tolist()
-            return replace(r, blocks=blocks)
+            return replace(r, lost=[strike.piece])
         return r
 
     monkeypatch.setattr(VirtualWorld, "rollout", rollout)
@@ -408,4 +373,4 @@ def test_singulate_first_strikes_a_risky_singulating_strike_over_a_safe_cluster(
     assert sorted(safe.predicted_isolated) != letters and "risky" not in safe.checked
     assert sorted(risky.predicted_isolated) == letters
     assert risky.checked.startswith("checked with the full strike: number ")
-    assert "; risky: lost a piece, or left one near the border, in " in risky.checked
+    assert "; risky: lost a piece in " in risky.checked

@@ -28,8 +28,7 @@ class ScatterPlan:
     # isolated pieces as groups of one (what the planner valued on 6-7 pieces)
     checked: str = ""               # how the strike fared with the cell's full primitive
     # ("" when not checked; see planning.scatter, 5.), and "risky: ..." when it lost a piece
-    # (or left one near the border) in an uncertainty sample (struck when no strike was
-    # safe, or with `singulate_first`)
+    # in an uncertainty sample (struck when no strike was safe, or with `singulate_first`)
 
     @property
     def predicted_isolated(self) -> list[str]:

@@ -17,9 +17,9 @@
    slide the spread the formation needs (capped below the speed that would slide it out of
    the open space); roll out; raise the speed from the error between the desired and the
    predicted minimum gap (the gap grows about as v^2: v <- v sqrt(g*/g), limited to
-   x1.15..x1.8), bisect back when a piece is lost (or rests near the workspace border:
-   within `border_m` plus `border_per_slide` of its predicted slide, `BorderRule`) or the arm
-   refuses the speed; stop when the desired gap (clearance + margin) is reached.
+   x1.15..x1.8), bisect back when a piece is lost (or rests within `border_m` of the
+   workspace border) or the arm refuses the speed; stop when the desired gap (clearance +
+   margin) is reached.
 4. The feedback search runs in the scene's own virtual world (the paper's single
    prediction), built from lattice-refined poses (`planning.lattice`: a packed group's pieces
    snapped onto their common cube lattice, ~0.07 mm from the truth instead of ~0.4 mm): a
@@ -30,8 +30,7 @@
    estimate, poses jittered by the perception noise, the cube pitch spread by
    `pitch_spread_m` around the modelled one (vision reports solid cubes of the nominal edge;
    the modelled piece has a `cube_joint_m` joint between its cubes, as the cell's pieces).
-   The winner: no piece lost or left near the border in any sample (nor within 10 % of a
-   speed that lost one), then
+   The winner: no piece lost in any sample (nor within 10 % of a speed that lost one), then
    singulating every piece in the scene's world, then the best mean outcome — isolated
    pieces, a bonus for all of them, the minimum gap up to the desired one. With
    `singulate_first` (a tree that fails on a cluster as on a lost piece: `scatter_once`) the
@@ -118,10 +117,7 @@ class ScatterOptions:
                                       # edge + joint (vision reports solid edge-size cubes)
     pitch_spread_m: float = 0.001     # the samples' pitch spread around that (full width)
     border_m: float = 0.03            # a predicted rest this close to the workspace border
-                                      # counts as half lost, and the strike as risky
-    border_per_slide: float = 0.1     # ... plus this share of how far the piece slid in the
-                                      # rollout (`BorderRule`): the slide's error under a
-                                      # friction error of `param_spread`
+                                      # counts as half lost
     tip_height_m: float = 0.004       # fingertips above the table while striking
     min_speed_mps: float = 0.15
     spread_per_piece: float = 2.0     # seed: the struck piece slides this many desired gaps
@@ -305,52 +301,24 @@ def _select(cands: list[StrikeCandidate], k: int) -> list[StrikeCandidate]:
 # Speed search and scoring
 
 
-@dataclass(frozen=True)
-class BorderRule:
-    """Where a predicted rest counts as the next to be lost under a small error: a piece's
-    centre of mass within `margin_m` plus `per_slide` times the distance it slid in the
-    rollout (from `start_xy_m`, its perceived centre of mass) of the workspace border.
-
-    Why the slide: a piece's slide scales with the strike's energy over its friction, so the
-    error of the estimated parameters moves a far-sliding piece the furthest (a relative
-    friction error e moves it by about e times its slide). Measured at reality gap 0.2 in the
-    two campaign runs that lost a piece to a strike (hybrid random-7-s0-flat seed 1, three-c
-    seed 0): P was predicted to slide 9.2 cm and rest 3.2 cm inside the border and slid
-    16.3 cm; L, 25.2 cm and 1.3 cm, slid 44 cm. A quarter of the slide instead of a tenth
-    also gave up four-a's singulating strike at gap 0 (T: 23 cm to 6.2 cm inside)."""
-
-    lo_m: np.ndarray                  # (2,) workspace corner, smallest x, y
-    hi_m: np.ndarray                  # (2,) largest
-    margin_m: float
-    per_slide: float = 0.0
-    start_xy_m: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @classmethod
-    def of(cls, cfg: CellConfig, pieces: list[PerceivedPiece], opts: ScatterOptions
-           ) -> BorderRule:
-        """The rule of `opts` in `cfg`'s workspace for strikes on `pieces`."""
-        return cls(np.asarray(cfg.workspace.min_m, float), np.asarray(cfg.workspace.max_m, float),
-                   opts.border_m, opts.border_per_slide,
-                   {pc.letter: pc.centroid_m[:2] for pc in pieces})
-
-    def risk(self, r: RolloutResult) -> int:
-        """Pieces (not lost) that rest within the rule's margin of the border."""
-        risky = 0
-        for b in r.blocks:
-            if b["piece"] in r.lost:
-                continue
-            com = np.asarray(b["cubes"], float).mean(axis=0)[:2]
-            start = self.start_xy_m.get(b["piece"])
-            slide = float(np.linalg.norm(com - start)) if start is not None else 0.0
-            m = self.margin_m + self.per_slide * slide
-            risky += int(np.any(com < self.lo_m + m) or np.any(com > self.hi_m - m))
-        return risky
+def border_risk(r: RolloutResult, cfg: CellConfig, border_m: float) -> int:
+    """Pieces (not lost) whose predicted centre of mass rests within `border_m` of the
+    workspace border: the next to be lost under a small error."""
+    lo = np.asarray(cfg.workspace.min_m) + border_m
+    hi = np.asarray(cfg.workspace.max_m) - border_m
+    risky = 0
+    for b in r.blocks:
+        if b["piece"] in r.lost:
+            continue
+        com = np.asarray(b["cubes"], float).mean(axis=0)[:2]
+        risky += int(np.any(com < lo) or np.any(com > hi))
+    return risky
 
 
 def outcome_value(r: RolloutResult, n_pieces: int, desired_gap_m: float,
-                  border: BorderRule | None = None) -> float:
+                  cfg: CellConfig | None = None, border_m: float = 0.0) -> float:
     """How good a predicted outcome is (-inf when the strike was refused): a heavy penalty per
-    lost piece and half of it per piece at rest near the workspace border (`border`), plus
+    lost piece and half of it per piece at rest near the workspace border, plus
 
     - up to SMALL_FORMATION pieces, where one strike can singulate them: the isolated
       pieces, a bonus for all of them and the minimum gap up to the desired one;
@@ -363,7 +331,7 @@ def outcome_value(r: RolloutResult, n_pieces: int, desired_gap_m: float,
     if not r.ok:
         return -math.inf
     done = not r.lost and len(r.isolated) == n_pieces
-    risk = border.risk(r) if border is not None else 0
+    risk = border_risk(r, cfg, border_m) if cfg is not None and border_m > 0 else 0
     penalty = LOST_PENALTY * len(r.lost) + 0.5 * LOST_PENALTY * risk
     if n_pieces > SMALL_FORMATION:
         return len(r.groups) + 0.1 * len(r.isolated) + (1.0 if done else 0.0) - penalty
@@ -380,7 +348,8 @@ class _Search:
     cap: float
     desired: float
     n_pieces: int
-    border: BorderRule
+    cfg: CellConfig
+    border_m: float
     v_ok: float = 0.0
     v_bad: float = math.inf
     v_lost_seen: float = math.inf     # lowest speed at which a rollout lost a piece
@@ -396,7 +365,7 @@ class _Search:
         self.history.append((round(v, 3), round(r.min_gap_m, 4), len(r.isolated), len(r.lost)))
         if r.lost:
             self.v_lost_seen = min(self.v_lost_seen, v)
-        if not r.ok or r.lost or self.border.risk(r):
+        if not r.ok or r.lost or border_risk(r, self.cfg, self.border_m):
             self.v_bad = min(self.v_bad, v)
             nxt = 0.5 * (self.v_ok + v) if self.v_ok > 0 else 0.7 * v
         else:
@@ -677,22 +646,21 @@ class _Arm:
     search: _Search
     result: RolloutResult
     values: dict[int, float] = field(default_factory=dict)   # sample index -> value
-    losses: int = 0          # samples that lost a piece or left one near the border
+    losses: int = 0                                           # samples that lost a piece
     nominal_done: bool = False        # singulates every piece in the scene's virtual world
 
     @property
     def mean(self) -> float:
         return float(np.mean(list(self.values.values()))) if self.values else -math.inf
 
-    def record(self, sample: int, r: RolloutResult, value: float, border: BorderRule) -> None:
-        """Add one sample's outcome (a piece resting near the border counts as a loss)."""
+    def record(self, sample: int, r: RolloutResult, value: float) -> None:
+        """Add one sample's outcome."""
         self.values[sample] = value
-        self.losses += int(bool(r.lost) or not r.ok or bool(border.risk(r)))
+        self.losses += int(bool(r.lost) or not r.ok)
 
     def key(self) -> tuple[bool, bool, float, int]:
-        """Ranking: no piece lost or left near the border in any sample (and not within 10 %
-        of a speed that lost one) first, then singulating in the scene's own virtual world,
-        then the mean value."""
+        """Ranking: no piece lost in any sample (and not within 10 % of a speed that lost
+        one) first, then singulating in the scene's own virtual world, then the mean value."""
         safe = (self.losses == 0 and self.result.strike.speed_mps
                 <= LOSS_SPEED_MARGIN * self.search.v_lost_seen)
         return (safe, self.nominal_done, self.mean, len(self.values))
@@ -716,14 +684,13 @@ def rank_order(key: tuple, singulate_first: bool) -> tuple:
 
 
 def _verified(order: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
-              pool: RolloutWorkers, n_pieces: int, border: BorderRule
+              pool: RolloutWorkers, n_pieces: int
               ) -> tuple[tuple[_Arm, RolloutResult] | None, int, str]:
     """The best-ranked of the first `opts.verify` safe strikes (any, with
     `opts.singulate_first`) that singulate in the scene's world which also singulates, losing
-    nothing and leaving nothing near the border, when the scene's world runs the cell's full
-    primitive (transit from where the arm is, settle, line, retract) instead of the planning
-    line: that arm and its full rollout, or None; the rollouts run; and what the check found,
-    for the plan's `checked`.
+    nothing, when the scene's world runs the cell's full primitive (transit from where the arm
+    is, settle, line, retract) instead of the planning line: that arm and its full rollout, or
+    None; the rollouts run; and what the check found, for the plan's `checked`.
 
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
@@ -739,7 +706,7 @@ def _verified(order: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     results = pool.run([RolloutJob(spec, a.result.strike, "full", tag="verify")
                         for a in todo])
     for k, (a, r) in enumerate(zip(todo, results, strict=True)):
-        if r.ok and not r.lost and len(r.isolated) == n_pieces and not border.risk(r):
+        if r.ok and not r.lost and len(r.isolated) == n_pieces:
             return (a, r), len(results), (f"checked with the full strike: number {k + 1} of "
                                           f"{len(todo)} singulates")
     return None, len(results), f"checked with the full strike: none of {len(todo)} singulates"
@@ -765,10 +732,8 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     # are uncertainty samples around it.
     samples = [spec] + [perturbed_spec(spec, opts, rng) for _ in range(opts.samples)]
 
-    border = BorderRule.of(cfg, pieces, opts)
-
     def value(r: RolloutResult) -> float:
-        return outcome_value(r, n, desired, border)
+        return outcome_value(r, n, desired, cfg, opts.border_m)
 
     # Phase 1: the paper's feedback routine, candidates side by side, in the scene's virtual
     # world (sample 0): on a packed formation the outcome is chaotic, so only the exact
@@ -786,7 +751,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
             continue
         v_seed, v_open = seed_speed(c, pieces, params, desired, opts.spread_per_piece)
         v0 = min(max(min(v_seed, 0.8 * v_open), opts.min_speed_mps), cap)
-        search = _Search(c, v0, cap, desired, n, border)
+        search = _Search(c, v0, cap, desired, n, cfg, opts.border_m)
         search.v_bad = max(1.2 * v_open, 1.15 * v0)
         searches.append(search)
     for _ in range(opts.iterations):
@@ -799,7 +764,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         for s, r in zip(active, results, strict=True):
             if r.ok:
                 arm = _Arm(s, r, nominal_done=not r.lost and len(r.isolated) == n)
-                arm.record(0, r, value(r), border)
+                arm.record(0, r, value(r))
                 arms.append(arm)
             s.update(r, opts.min_speed_mps, opts.step_range)
     arms = [a for a in arms if math.isfinite(a.mean)]
@@ -831,7 +796,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         if not jobs:
             break
         for (a, i), r in zip(owners, pool.run(jobs), strict=True):
-            a.record(i, r, value(r), border)
+            a.record(i, r, value(r))
             if r.lost:
                 a.search.v_lost_seen = min(a.search.v_lost_seen, r.strike.speed_mps)
         used += len(jobs)
@@ -852,7 +817,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
         order = list(dict.fromkeys([chosen, *eliminated, *by_rank]))
-        verified, ran, checked = _verified(order, samples[0], opts, pool, n, border)
+        verified, ran, checked = _verified(order, samples[0], opts, pool, n)
         used += ran
         if verified is not None:
             chosen, best = verified
@@ -860,8 +825,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
         else:                  # singulates on the planning line only: not a found strike
             key = (key[0], False, *key[2:])
     if not key[0]:         # struck although risky (no safe strike, or `singulate_first`): say why
-        why = (f"lost a piece, or left one near the border, in {chosen.losses} of "
-               f"{len(chosen.values)} samples"
+        why = (f"lost a piece in {chosen.losses} of {len(chosen.values)} samples"
                if chosen.losses else "within 10 % of a speed that lost a piece")
         checked = "; ".join(t for t in (checked, f"risky: {why}") if t)
     described = []
