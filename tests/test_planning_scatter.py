@@ -284,12 +284,27 @@ def test_strike_lines_do_not_depend_on_the_order_of_the_pieces():
     assert ("T", 0) in found[0] and ("L", -180) in found[0]   # each struck along the row
 
 
-def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatch):
+def near_border(r: RolloutResult, letter: str) -> RolloutResult:
+    """`r` with `letter`'s piece moved to rest 1 cm inside the workspace's -x edge (within
+    `ScatterOptions.border_m`), nothing else changed."""
+    blocks = [dict(b) for b in r.blocks]
+    for b in blocks:
+        if b["piece"] == letter:
+            cubes = np.asarray(b["cubes"], float)
+            cubes[:, 0] += CFG.workspace.min_m[0] + 0.01 - cubes[:, 0].mean()
+            b["cubes"] = cubes.tolist()
+    return replace(r, blocks=blocks)
+
+
+@pytest.mark.parametrize("fault", ["cluster", "border"])
+def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatch, fault):
     """A small formation's singulating strikes are re-checked with the cell's full primitive
     (transit, settle, line) in the scene's world, best-ranked first: the first that also
     singulates there is struck, and its full rollout is the plan's prediction. Here the full
     rollout of the first is made to leave every piece together (on random-4-s19 and -s21 at
-    reality gap 0 the cell did so); when every check fails, the best strike on the line is
+    reality gap 0 the cell did so), or to rest the struck piece within the border margin (at
+    gap 0.2 three-c's strike threw L, predicted so by the full rollout, out of view); when
+    every check fails, the best strike on the line is
     still planned (the tree strikes once). Rollouts run in this process, so that the test's
     stand-in for the full rollout is the one the planner calls."""
     original = VirtualWorld.rollout
@@ -310,6 +325,8 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
             _full.append(strike)
             if len(_full) > _n:
                 return r
+            if fault == "border":
+                return near_border(r, strike.piece)
             return replace(r, groups=[sorted(k for g in r.groups for k in g)])
 
         monkeypatch.setattr(VirtualWorld, "rollout", rollout)
@@ -327,7 +344,7 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
             assert same(planned, full[1]) and not same(planned, full[0])
             assert plan.checked == (f"checked with the full strike: number 2 of {len(full)} "
                                     "singulates")
-        else:                                          # every check left a cluster
+        else:                                  # every check left a cluster or a risk
             assert same(planned, full[0])              # the best on the line
             assert plan.checked == (f"checked with the full strike: none of {len(full)} "
                                     "singulates")

@@ -39,7 +39,8 @@
    world (at most VERIFIED; with `singulate_first` risky ones too) are rolled out again there
    with the cell's full strike primitive (transit from where the arm is, settle, line)
    instead of the planning line, which starts the arm at rest on the line; the first that
-   singulates that way too is struck (`_verified`).
+   singulates that way too, losing nothing and resting nothing within `border_m` of the
+   workspace border, is struck (`_verified`).
    When none does, the search counts as finding no singulating strike (and is widened).
 6. The plan reports the rollout of the chosen strike in the scene's virtual world as its
    prediction (the full primitive's, when it was verified).
@@ -684,13 +685,15 @@ def rank_order(key: tuple, singulate_first: bool) -> tuple:
 
 
 def _verified(order: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
-              pool: RolloutWorkers, n_pieces: int
+              pool: RolloutWorkers, n_pieces: int, cfg: CellConfig
               ) -> tuple[tuple[_Arm, RolloutResult] | None, int, str]:
     """The best-ranked of the first `opts.verify` safe strikes (any, with
     `opts.singulate_first`) that singulate in the scene's world which also singulates, losing
-    nothing, when the scene's world runs the cell's full primitive (transit from where the arm
-    is, settle, line, retract) instead of the planning line: that arm and its full rollout, or
-    None; the rollouts run; and what the check found, for the plan's `checked`.
+    nothing and resting nothing within `opts.border_m` of the workspace border (as the speed
+    search holds its rollouts to), when the scene's world runs the cell's full primitive
+    (transit from where the arm is, settle, line, retract) instead of the planning line: that
+    arm and its full rollout, or None; the rollouts run; and what the check found, for the
+    plan's `checked`.
 
     Why: the planning line starts the arm at rest on the strike line, the cell's primitive
     after its transit and a 0.3 s settle, and on a packed formation that residue moves the
@@ -706,7 +709,8 @@ def _verified(order: list[_Arm], spec: WorldSpec, opts: ScatterOptions,
     results = pool.run([RolloutJob(spec, a.result.strike, "full", tag="verify")
                         for a in todo])
     for k, (a, r) in enumerate(zip(todo, results, strict=True)):
-        if r.ok and not r.lost and len(r.isolated) == n_pieces:
+        if (r.ok and not r.lost and len(r.isolated) == n_pieces
+                and not border_risk(r, cfg, opts.border_m)):
             return (a, r), len(results), (f"checked with the full strike: number {k + 1} of "
                                           f"{len(todo)} singulates")
     return None, len(results), f"checked with the full strike: none of {len(todo)} singulates"
@@ -817,7 +821,7 @@ def _plan(vw: VirtualWorld, cfg: CellConfig, params: PhysicalParams, opts: Scatt
     if opts.verify > 0 and chosen.nominal_done:
         # Ranked as the halving left them: the winner, the last dropped, ..., then the rest.
         order = list(dict.fromkeys([chosen, *eliminated, *by_rank]))
-        verified, ran, checked = _verified(order, samples[0], opts, pool, n)
+        verified, ran, checked = _verified(order, samples[0], opts, pool, n, cfg)
         used += ran
         if verified is not None:
             chosen, best = verified
