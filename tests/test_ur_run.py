@@ -38,10 +38,13 @@ def test_whole_hybrid_run_through_the_fake_controller(tmp_path):
         return UrCell(inputs.cfg, camera=twin, gripper=twin.gripper,
                       state_listeners=[twin.observe])
 
-    # time_scale 2: the twin's physics keeps up with the controller even on a loaded machine
-    # (at 5 it did not, the polls grew 0.1-0.6 s apart, and a strike mis-interpolated from
-    # two or three samples sometimes threw T out of the workspace)
-    with FakeUr(time_scale=2.0):
+    # time_scale 1 (real time): the twin rebuilds the strike from the polls of the joints, so
+    # the denser they are the more faithful it is. At 5 the polls grew 0.1-0.6 s apart and a
+    # strike mis-interpolated from two or three samples sometimes threw T out of the
+    # workspace; at 2 (polls up to 0.08 s apart) the 0.97 m/s strike on L left T at y 0.21-0.31
+    # m in 11 runs, out of the workspace (y < 0.245) in 3 of them, once out of view; at 1, at
+    # y 0.293-0.300 in 4
+    with FakeUr(time_scale=1.0):
         result = run(RunOptions(tree="hybrid", formation="three-a", backend="ur",
                                 cell=ur_cell_file(tmp_path), summary=tmp_path / "s.json",
                                 recording=tmp_path / "r.rrd", max_ticks=6000),
