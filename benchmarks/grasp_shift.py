@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+from soma_bt.bench.judge import check_pick
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.run import Inputs, RunOptions, run
-from soma_bt.soma.distance import geometry_from_block, piece_distance
 
 SHIPPED = ("three-a,three-b,three-c,four-a,four-b,four-c,"
            "seven-a,seven-b,seven-c,seven-d,seven-e")
@@ -49,10 +49,10 @@ def _centre(blocks: list[dict], letter: str) -> np.ndarray:
 
 
 def _nearest_m(blocks: list[dict], letter: str, size_m: float) -> float:
-    """Distance from `letter` to the nearest other piece in `blocks` (inf when alone)."""
-    geoms = {b["piece"]: geometry_from_block(b, size_m) for b in blocks}
-    return min((piece_distance(geoms[letter], g) for k, g in geoms.items() if k != letter),
-               default=float("inf"))
+    """Distance from `letter` to the nearest other piece in `blocks` (inf when alone), as the
+    bench's judge measures a pick (`check_pick`)."""
+    d = check_pick({"piece": letter, "table": {"blocks": blocks}}, size_m, 0.0).distance_m
+    return float("inf") if d is None else d
 
 
 def shifts(tree: str, formation: str, seed: int, gap: float) -> list[dict]:

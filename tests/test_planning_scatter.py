@@ -304,9 +304,9 @@ def test_a_strike_that_singulates_only_on_the_planning_line_gives_way(monkeypatc
     rollout of the first is made to leave every piece together (on random-4-s19 and -s21 at
     reality gap 0 the cell did so), or to rest the struck piece within the border margin (at
     gap 0.2 three-c's strike threw L, predicted so by the full rollout, out of view); when
-    every check fails, the best strike on the line is
-    still planned (the tree strikes once). Rollouts run in this process, so that the test's
-    stand-in for the full rollout is the one the planner calls."""
+    every check fails, the best strike on the line is still planned (the tree strikes once).
+    Rollouts run in this process, so that the test's stand-in for the full rollout is the one
+    the planner calls."""
     original = VirtualWorld.rollout
     cell = formation_cell("three-a")
     try:
