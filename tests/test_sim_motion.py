@@ -109,6 +109,25 @@ def test_isolated_piece_is_picked_and_placed_in_the_bin(cell):
     assert centres[:, 2].max() < CFG.bin.wall_height_m + S
 
 
+@pytest.mark.parametrize("piece", ["L", "V", "T"])
+def test_the_close_of_a_pick_barely_moves_the_piece(cell, piece):
+    """The fingers close on a piece at the grasp speed: the pad that reaches it first shoves it
+    by less than 0.4 mm; at the finger speed these moved 0.66-0.74 mm (and 0.94 mm, the median
+    over the picks of whole runs), which ate into vision's isolation margin (README, The
+    gripper's close)."""
+    world, robot = cell
+    _add(world, piece, 0.0, 0.45)
+    world.settle(0.3)
+    cubes = world.cube_centres(piece)
+    cube = cubes[np.argmax(cubes[:, 0])]   # the +x end cube: free on both sides along y
+    before = world.cube_centres(piece).mean(axis=0)
+    at_grasp = []
+    m = mo.pick(world, robot, np.array([cube[0], cube[1], 0.02]), math.pi / 2, 0.045,
+                on_grasp=lambda _: at_grasp.append(world.cube_centres(piece).mean(axis=0)))
+    assert m.run() is mo.MotionStatus.SUCCEEDED, m.error
+    assert np.linalg.norm((at_grasp[0] - before)[:2]) < 0.4e-3
+
+
 def test_pick_touching_a_neighbour_fails_and_does_not_drag_it(cell):
     world, robot = cell
     _add(world, "T", 0.0, 0.45)

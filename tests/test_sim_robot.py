@@ -108,6 +108,17 @@ def test_gripper_moves_at_the_finger_speed(client, robot):
     assert np.allclose(robot.finger_positions(), 0.04, atol=1e-3)
 
 
+def test_gripper_moves_at_a_given_speed(client, robot):
+    """`speed_mps` replaces the finger speed (a pick closes at the grasp speed)."""
+    robot.reset_joints(robot.default_home_q(), opening_m=0.08)
+    speed = robot.gripper.grasp_speed_mps
+    robot.command_gripper(0.0, speed_mps=speed)
+    for _ in range(48):  # 0.2 s
+        p.stepSimulation(physicsClientId=client)
+    assert robot.gripper_opening() == pytest.approx(0.08 - 2 * speed * 0.2, rel=0.05)
+    assert np.allclose(robot.finger_velocities(), -speed, rtol=0.05)
+
+
 def test_ik_tcp_with_base_offset_and_yaw(client):
     robot = SimRobot(client, (0.05, -0.02, 0.0), -0.3, camera_in_flange=CAMERA)
     rng = np.random.default_rng(2)

@@ -18,7 +18,7 @@ from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.safety import SafetyEnvelope, SafetyError
 from soma_bt.cell.ur.backend import UrCell, ur_config_problems
 from soma_bt.cell.ur.camera import SimulatedCamera
-from soma_bt.cell.ur.gripper import GripperReading
+from soma_bt.cell.ur.gripper import GripperReading, speed_register
 from soma_bt.soma.formation import load_formation
 
 # These tests talk to the fake UR controller in real time on the standard UR ports
@@ -285,11 +285,14 @@ def test_pick_and_place_with_the_robotiq_gripper(rig, cell):
     assert cell.held == "T"
     assert m.run(60) is MotionStatus.SUCCEEDED, m.error
     assert m.result["grip_opening_m"] == pytest.approx(0.025, abs=1e-3)
+    # closed on the piece at the grasp speed, not the gripper's full speed
+    assert cell.gripper.get("SPE") == speed_register(cell.geometry.grasp_speed_mps) == 20
     assert cell.held == "T"
     with pytest.raises(CellFault, match="already holding T"):
         cell.pick("V", grasp, 0.0, 0.05)
     m = cell.place()
     assert m.run(60) is MotionStatus.SUCCEEDED, m.error
+    assert cell.gripper.get("SPE") == 255            # opened at the configured speed
     assert cell.held is None
     b = cell.config.bin
     assert np.allclose(cell.tcp_position(), [b.centre_m[0], b.centre_m[1], 0.15], atol=1e-3)
@@ -321,7 +324,7 @@ def test_the_fingers_open_during_the_transit_and_the_descent_waits_for_them(rig,
 class _StuckFingers:
     """A gripper that takes commands and never reports having stopped."""
 
-    def command(self, opening_m: float) -> None:
+    def command(self, opening_m: float, speed_mps: float | None = None) -> None:
         self.commanded = opening_m
 
     def reading(self) -> GripperReading:

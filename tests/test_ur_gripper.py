@@ -16,7 +16,7 @@ from soma_bt.cell.config import CellConfig
 from soma_bt.cell.fake_ur.launcher import FakeUr
 from soma_bt.cell.ur.backend import UrCell
 from soma_bt.cell.ur.camera import SimulatedCamera
-from soma_bt.cell.ur.gripper import RobotiqGripper, ToolIoGripper
+from soma_bt.cell.ur.gripper import RobotiqGripper, ToolIoGripper, speed_register
 
 # These tests talk to the fake UR controller in real time on the standard UR ports
 # (ur_rtde cannot change them): `make test` runs them alone, one at a time.
@@ -78,6 +78,26 @@ def test_robotiq_grip_force_maps_20_to_235_newtons_onto_0_to_255():
     assert register(20.0) == 0 and register(235.0) == 255
     assert register(60.0) == round(255 * 40 / 215)
     assert register(5.0) == 0 and register(250.0) == 255          # clamped to the device
+
+
+def test_robotiq_finger_speed_maps_20_to_150_mm_per_s_onto_0_to_255():
+    assert speed_register(0.02) == 0 and speed_register(0.15) == 255
+    assert speed_register(0.03) == round(255 * 10 / 130)
+    assert speed_register(0.001) == 0 and speed_register(0.5) == 255   # clamped to the device
+
+
+def test_robotiq_moves_at_a_given_speed_then_at_its_own_again():
+    with FakeUr.off_standard_ports() as fake:
+        g = RobotiqGripper("127.0.0.1", fake.gripper_port, stroke_m=0.085, force_n=60.0)
+        try:
+            g.activate(timeout_s=3.0)
+            g.command(0.0, speed_mps=0.03)
+            assert g.get("SPE") == speed_register(0.03)
+            wait_still(g)
+            g.command(0.085)
+            assert g.get("SPE") == 255
+        finally:
+            g.close()
 
 
 def test_robotiq_half_activated_gripper_is_reset_before_activation():

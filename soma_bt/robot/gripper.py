@@ -15,7 +15,14 @@ import numpy as np
 
 @dataclass(frozen=True)
 class GripperGeometry:
-    """Sizes (m), masses (kg), force (N) and speed (m/s) of the gripper and its fingers."""
+    """Sizes (m), masses (kg), force (N) and speeds (m/s) of the gripper and its fingers.
+
+    The fingers open and close at `finger_speed_mps`, but close on a piece to grasp it at
+    `grasp_speed_mps` (a 2F-85 takes 0.02-0.15 m/s): the pad that reaches the piece first shoves
+    it towards the other, and at the full speed that shove moved the picked piece by 0.94 mm
+    (median of 56 picks; 1.48 mm at most) and brought it up to 1.06 mm closer to its nearest
+    neighbour, a large part of the isolation margin (`benchmarks/grasp_shift.py`; README,
+    The gripper's close). At 0.03 m/s: 0.20 mm and 0.29 mm, for 0.27 s more per pick."""
 
     stroke_m: float = 0.085
     body_size_m: tuple[float, float, float] = (0.085, 0.050, 0.090)
@@ -24,6 +31,7 @@ class GripperGeometry:
     finger_mass_kg: float = 0.05
     max_force_n: float = 60.0
     finger_speed_mps: float = 0.15
+    grasp_speed_mps: float = 0.03    # each finger's speed when it closes on a piece (see below)
     tcp_above_tip_m: float = 0.015
 
     @property

@@ -395,14 +395,20 @@ def wait_gripper(m: SimMotion, max_time_s: float = 1.0, min_time_s: float = 0.05
             return
 
 
-def close_on(m: SimMotion, target: str, force_n: float | None, max_time_s: float = 1.0) -> Body:
-    """Close the fingers at the finger speed (force limit `force_n`) until both pads touch
-    `target` (then the fingers stop there: the pads press no harder than needed, which keeps
-    pybullet's contacts between light pieces and strong motors stable) or they stall. A pad
-    that springs off the piece as they stop (a bounce: seen on a P standing on its edges, held
-    by one pad 1 mm away) closes on again, as a real gripper keeps squeezing."""
+def close_on(m: SimMotion, target: str, force_n: float | None,
+             max_time_s: float | None = None) -> Body:
+    """Close the fingers at the grasp speed (`GripperGeometry.grasp_speed_mps`, force limit
+    `force_n`) until both pads touch `target` (then the fingers stop there: the pads press no
+    harder than needed, which keeps pybullet's contacts between light pieces and strong
+    motors stable) or they stall, within `max_time_s` (default: time to close from fully open,
+    and half a second). A pad that springs off the piece as they stop (a bounce: seen on a P
+    standing on its edges, held by one pad 1 mm away) closes on again, as a real gripper keeps
+    squeezing."""
     robot = m.robot
-    robot.command_gripper(0.0, force_n)
+    speed = robot.gripper.grasp_speed_mps
+    if max_time_s is None:
+        max_time_s = robot.gripper.finger_travel_m / speed + 0.5
+    robot.command_gripper(0.0, force_n, speed)
     m.ref.hold()
     still = 0
     steps = int(max_time_s / m.ref.dt)
@@ -416,7 +422,7 @@ def close_on(m: SimMotion, target: str, force_n: float | None, max_time_s: float
             steps -= 4
             if _both_pads_touch(m, target):
                 return
-            robot.command_gripper(0.0, force_n)
+            robot.command_gripper(0.0, force_n, speed)
             continue
         still = still + 1 if np.max(np.abs(robot.finger_velocities())) < 2e-3 else 0
         if still >= 6:

@@ -165,16 +165,18 @@ class SimRobot:
             positionGains=[g.arm_position_gain] * 6, velocityGains=[g.arm_velocity_gain] * 6,
             physicsClientId=self.client)
 
-    def command_gripper(self, opening_m: float, force_n: float | None = None) -> None:
-        """Drive both fingers towards an opening between the pads, at the finger speed, pushing
-        with at most `force_n` each (default: the maximum grip force)."""
+    def command_gripper(self, opening_m: float, force_n: float | None = None,
+                        speed_mps: float | None = None) -> None:
+        """Drive both fingers towards an opening between the pads, each at `speed_mps` (default:
+        the finger speed), pushing with at most `force_n` each (default: the maximum grip
+        force)."""
         target = self.gripper.finger_position_m(opening_m)
+        speed = self.gripper.finger_speed_mps if speed_mps is None else speed_mps
         force = self.gripper.max_force_n if force_n is None else min(force_n,
                                                                      self.gripper.max_force_n)
         for j in self.finger_joints:
             p.setJointMotorControl2(self.body_id, j, p.POSITION_CONTROL, targetPosition=target,
-                                    targetVelocity=0.0, force=force,
-                                    maxVelocity=self.gripper.finger_speed_mps,
+                                    targetVelocity=0.0, force=force, maxVelocity=speed,
                                     positionGain=self.gains.finger_position_gain,
                                     velocityGain=self.gains.finger_velocity_gain,
                                     physicsClientId=self.client)

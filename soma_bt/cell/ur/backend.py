@@ -172,6 +172,7 @@ class _Grip:
     expect_object: bool = False
     wait: bool = True
     sent_at: float | None = None
+    speed_mps: float | None = None   # per finger (None: the gripper's configured speed)
 
 
 @dataclass
@@ -276,7 +277,7 @@ class UrMotion:
         cell = self._cell
         if isinstance(step, _Grip):
             if step.opening_m is not None:
-                cell.gripper.command(step.opening_m)
+                cell.gripper.command(step.opening_m, step.speed_mps)
             step.sent_at = time.monotonic()
             return
         if step.kind == "linear":
@@ -571,7 +572,8 @@ class UrCell:
         """The controller steps of a shared route (`paths.*_legs`), one per leg."""
         return [self._linear(leg.pose, leg.speed_mps, leg.accel_mps2, leg.label)
                 if leg.pose is not None
-                else _Grip(leg.opening_m, leg.label, expect_object=leg.grasp, wait=leg.wait)
+                else _Grip(leg.opening_m, leg.label, expect_object=leg.grasp, wait=leg.wait,
+                           speed_mps=self.geometry.grasp_speed_mps if leg.grasp else None)
                 for leg in legs]
 
     def _reachable(self, steps: list[_Move | _Grip], kind: str) -> str | None:

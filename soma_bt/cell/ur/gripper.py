@@ -13,7 +13,9 @@
   RTDEIOInterface in the link process): no feedback but the output bit itself, a fixed
   actuation time, no object detection.
 
-`command()` starts a move and returns at once; `reading()` says whether it still moves.
+`command()` starts a move and returns at once, at the gripper's speed or, for a grasp, at the
+finger speed it is given (`GripperGeometry.grasp_speed_mps`: slower shoves the piece less as
+the first pad reaches it); `reading()` says whether it still moves.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Protocol
 from soma_bt.cell.base import CellFault
 
 ROBOTIQ_MIN_FORCE_N, ROBOTIQ_MAX_FORCE_N = 20.0, 235.0   # 2F-85: 20 ... 235 N over FOR 0 ... 255
+ROBOTIQ_MIN_SPEED_MPS, ROBOTIQ_MAX_SPEED_MPS = 0.02, 0.15  # 2F-85: 20 ... 150 mm/s, SPE 0 ... 255
 ROBOTIQ_MIN_TRAVEL = 100         # calibrated open ... closed span below this: not a 2F-85
 TOOL_IO_ACTUATION_S = 0.6        # a pneumatic / electric gripper switched by a tool output
 TOOL_OUTPUT_BIT = 16             # actual_digital_output_bits: tool outputs from bit 16
@@ -51,8 +54,9 @@ class Gripper(Protocol):
         """Make the gripper ready (raises CellFault)."""
         ...
 
-    def command(self, opening_m: float) -> None:
-        """Start moving the fingers to an opening (0 = closed); returns at once."""
+    def command(self, opening_m: float, speed_mps: float | None = None) -> None:
+        """Start moving the fingers to an opening (0 = closed), each at `speed_mps` where the
+        gripper can be told (default: its configured speed); returns at once."""
         ...
 
     def reading(self) -> GripperReading:
@@ -180,10 +184,12 @@ class RobotiqGripper:
         fraction = (self.closed_position - position) / span
         return self.stroke_m * min(max(fraction, 0.0), 1.0)
 
-    def command(self, opening_m: float) -> None:
-        """Move to the opening at the configured speed and force."""
+    def command(self, opening_m: float, speed_mps: float | None = None) -> None:
+        """Move to the opening at the configured force, at `speed_mps` per finger (default:
+        the configured speed register)."""
         pos = self.position_of(opening_m)
-        self._set(POS=pos, SPE=self.speed, FOR=self.force, GTO=1)
+        speed = self.speed if speed_mps is None else speed_register(speed_mps)
+        self._set(POS=pos, SPE=speed, FOR=self.force, GTO=1)
         self._requested, self._commanded_at = pos, time.monotonic()
 
     def reading(self) -> GripperReading:
@@ -211,6 +217,13 @@ def force_register(force_n: float) -> int:
     return round(255 * min(max(fraction, 0.0), 1.0))
 
 
+def speed_register(speed_mps: float) -> int:
+    """SPE register (0 ... 255) of a 2F-85 finger speed (0.02 ... 0.15 m/s; clamped)."""
+    fraction = ((speed_mps - ROBOTIQ_MIN_SPEED_MPS)
+                / (ROBOTIQ_MAX_SPEED_MPS - ROBOTIQ_MIN_SPEED_MPS))
+    return round(255 * min(max(fraction, 0.0), 1.0))
+
+
 class ToolIoGripper:
     """A gripper closed by setting one tool digital output (see the module docstring)."""
 
@@ -229,8 +242,9 @@ class ToolIoGripper:
         """Nothing to activate; the output must be readable."""
         self._read_bits()
 
-    def command(self, opening_m: float) -> None:
-        """Close (output high) for an opening below half the stroke, else open (low)."""
+    def command(self, opening_m: float, speed_mps: float | None = None) -> None:
+        """Close (output high) for an opening below half the stroke, else open (low); at the
+        gripper's own speed (an output cannot set one: `speed_mps` is not used)."""
         level = opening_m < self.stroke_m / 2.0
         if self._set_output(self.output, level) is False:
             raise CellFault(f"gripper: setting tool output {self.output} failed")

@@ -62,13 +62,14 @@ class TwinGripper:
         """Nothing to activate."""
         self.commanded_at = self.twin.world.sim_time_s - MIN_GRIP_TIME_S
 
-    def command(self, opening_m: float) -> None:
-        """Open (releasing a held piece) or close on whatever lies between the pads."""
+    def command(self, opening_m: float, speed_mps: float | None = None) -> None:
+        """Open (releasing a held piece) or close on whatever lies between the pads, each
+        finger at `speed_mps` (default: the finger speed)."""
         robot = self.twin.robot
         self.closing = opening_m < robot.gripper_opening() - 1e-4
         if not self.closing and robot.held_piece is not None:
             self.twin.release()
-        robot.command_gripper(opening_m, self.twin.config.gripper.grip_force_n)
+        robot.command_gripper(opening_m, self.twin.config.gripper.grip_force_n, speed_mps)
         self.commanded_at = self.twin.world.sim_time_s
 
     def step(self) -> None:
