@@ -113,8 +113,8 @@ def test_isolated_piece_is_picked_and_placed_in_the_bin(cell):
 def test_the_close_of_a_pick_barely_moves_the_piece(cell, piece):
     """The fingers close on a piece at the grasp speed: the pad that reaches it first shoves it
     by less than 0.4 mm; at the finger speed these moved 0.66-0.74 mm (and 0.94 mm, the median
-    over the picks of whole runs), which ate into vision's isolation margin (README, The
-    gripper's close)."""
+    over the picks of whole runs), which ate into vision's isolation margin (README,
+    Benchmarks, `grasp_shift.py`)."""
     world, robot = cell
     _add(world, piece, 0.0, 0.45)
     world.settle(0.3)

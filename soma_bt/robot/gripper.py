@@ -18,11 +18,11 @@ class GripperGeometry:
     """Sizes (m), masses (kg), force (N) and speeds (m/s) of the gripper and its fingers.
 
     The fingers open and close at `finger_speed_mps`, but close on a piece to grasp it at
-    `grasp_speed_mps` (a 2F-85 takes 0.02-0.15 m/s): the pad that reaches the piece first shoves
-    it towards the other, and at the full speed that shove moved the picked piece by 0.94 mm
-    (median of 56 picks; 1.48 mm at most) and brought it up to 1.06 mm closer to its nearest
-    neighbour, a large part of the isolation margin (`benchmarks/grasp_shift.py`; README,
-    The gripper's close). At 0.03 m/s: 0.20 mm and 0.29 mm, for 0.27 s more per pick."""
+    `grasp_speed_mps` (a 2F-85 takes 0.02-0.15 m/s): the pad that reaches the piece first
+    shoves it, and at the full speed (0.63 mm per physics step) that moved the picked piece by
+    0.94 mm (median of 56 picks; 1.48 mm at most) and brought it up to 1.06 mm closer to its
+    nearest neighbour, most of vision's isolation margin (`benchmarks/grasp_shift.py`; README,
+    Benchmarks). At 0.03 m/s: 0.20 mm and 0.29 mm, for 0.26 s more per pick."""
 
     stroke_m: float = 0.085
     body_size_m: tuple[float, float, float] = (0.085, 0.050, 0.090)
