@@ -120,7 +120,7 @@ def test_the_close_of_a_pick_barely_moves_the_piece(cell, piece):
     world.settle(0.3)
     cubes = world.cube_centres(piece)
     cube = cubes[np.argmax(cubes[:, 0])]   # the +x end cube: free on both sides along y
-    before = world.cube_centres(piece).mean(axis=0)
+    before = cubes.mean(axis=0)
     at_grasp = []
     m = mo.pick(world, robot, np.array([cube[0], cube[1], 0.02]), math.pi / 2, 0.045,
                 on_grasp=lambda _: at_grasp.append(world.cube_centres(piece).mean(axis=0)))

@@ -211,17 +211,19 @@ class RobotiqGripper:
                 self._sock = None
 
 
+def _register(value: float, lo: float, hi: float) -> int:
+    """A Robotiq register (0 ... 255) spanning lo ... hi linearly (clamped)."""
+    return round(255 * min(max((value - lo) / (hi - lo), 0.0), 1.0))
+
+
 def force_register(force_n: float) -> int:
     """FOR register (0 ... 255) of a 2F-85 grip force (20 ... 235 N; clamped)."""
-    fraction = (force_n - ROBOTIQ_MIN_FORCE_N) / (ROBOTIQ_MAX_FORCE_N - ROBOTIQ_MIN_FORCE_N)
-    return round(255 * min(max(fraction, 0.0), 1.0))
+    return _register(force_n, ROBOTIQ_MIN_FORCE_N, ROBOTIQ_MAX_FORCE_N)
 
 
 def speed_register(speed_mps: float) -> int:
     """SPE register (0 ... 255) of a 2F-85 finger speed (0.02 ... 0.15 m/s; clamped)."""
-    fraction = ((speed_mps - ROBOTIQ_MIN_SPEED_MPS)
-                / (ROBOTIQ_MAX_SPEED_MPS - ROBOTIQ_MIN_SPEED_MPS))
-    return round(255 * min(max(fraction, 0.0), 1.0))
+    return _register(speed_mps, ROBOTIQ_MIN_SPEED_MPS, ROBOTIQ_MAX_SPEED_MPS)
 
 
 class ToolIoGripper:
