@@ -112,6 +112,10 @@ class ScatterOptions:
     search_share: float = 0.5         # share of the budget for the feedback search
     samples: int = 8                  # uncertainty samples (0: plan on the estimate alone)
     param_spread: float = 0.1         # relative half-width of the parameter samples
+    # The samples' pose and pitch noise is wider than the simulated camera's error after the
+    # lattice refinement (0.058 mm RMS per axis, 0.0012 rad): kept, as the conservative side
+    # for a real camera; samples with the measured noise changed little (docs/experiments.md,
+    # "Risky strikes and the uncertainty samples, measured").
     pose_sigma_m: float = 0.0005      # perceived-position noise of the samples (per axis)
     yaw_sigma_rad: float = 0.004      # perceived-yaw noise of the samples
     cube_joint_m: float = 0.0005      # modelled joint between a piece's cubes: pitch =
