@@ -28,18 +28,31 @@ import json
 from strike_grid import formation_of
 from strike_truth import shown
 
-from soma_bt.cell.config import CellConfig
+from soma_bt.bench.campaign import BUILT_IN_CELL, row_cell
+from soma_bt.cell.config import CellConfig, load_cell_config
 from soma_bt.cell.sim.cell import SimCell
 from soma_bt.physics.params import load_params, nominal_params
+from soma_bt.planning.plans import ScatterPlan
 from soma_bt.planning.scatter import ScatterOptions, plan_scatter
 from soma_bt.planning.workers import RolloutWorkers
 from soma_bt.vision.scene import perceive
 
 
-def replan(row: dict, pool: RolloutWorkers) -> str:
-    """One miss's line of the report."""
-    cfg = CellConfig()
+def plan_cell(row: dict) -> CellConfig:
+    """The cell a campaign row ran on (`row_cell`), at the row's reality gap."""
+    name, _ = row_cell(row)
+    cfg = load_cell_config(None if name == BUILT_IN_CELL else name)
     cfg.reality.gap = float(row["gap"])
+    return cfg
+
+
+def plan_again(row: dict, pool: RolloutWorkers) -> ScatterPlan | None:
+    """A campaign row's first strike planned again from the same look, nothing struck: the
+    cell built as the run built it (its cell, formation, seed, reality gap), the arm at the
+    scan pose as after the tree's first `Capture`, and the planner called as `PlanScatter`
+    calls it (the row's parameters; `singulate_first` for scatter_once, as its tree sets it).
+    None when the planner finds no strike."""
+    cfg = plan_cell(row)
     params = nominal_params(cfg)
     if row.get("params", "nominal") != "nominal":
         params = load_params(row["params"], params)
@@ -47,10 +60,16 @@ def replan(row: dict, pool: RolloutWorkers) -> str:
     try:
         cell.move_to_scan().run()          # as the tree's Capture: the look it plans on
         scene = perceive(cell.capture(), cfg)
-        plan = plan_scatter(scene, cfg, params, cell.tcp_position(), workers=pool,
-                            options=ScatterOptions(singulate_first=True))
+        return plan_scatter(scene, cfg, params, cell.tcp_position(), workers=pool,
+                            options=ScatterOptions(
+                                singulate_first=row["tree"] == "scatter_once"))
     finally:
         cell.close()
+
+
+def replan(row: dict, pool: RolloutWorkers) -> str:
+    """One miss's line of the report."""
+    plan = plan_again(row, pool)
     head = f"{row['formation']} seed {row['seed']} gap {row['gap']}:"
     if plan is None:
         return f"{head} no strike planned | cell {shown(row['groups_after_scatter'])}"
