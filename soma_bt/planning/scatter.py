@@ -25,7 +25,8 @@
    snapped onto their common cube lattice, ~0.07 mm from the truth instead of ~0.4 mm): a
    strike on a packed formation is chaotic, and only the exact scene predicts which speed
    separates which pieces (measured: with refined poses the prediction matches the cell's
-   outcome at reality gap 0). Robustness, beyond the paper: the best (candidate, speed) arms
+   outcome at reality gap 0). Robustness, beyond the paper (up to five pieces; on 6-7 the
+   whole budget goes to the search, `effective_options`): the best (candidate, speed) arms
    then go through successive halving on uncertainty samples — parameters drawn around the
    estimate, poses jittered by the perception noise, the cube pitch spread by
    `pitch_spread_m` around the modelled one (vision reports solid cubes of the nominal edge;
@@ -611,13 +612,17 @@ def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
       in narrow bands (measured on four-c: 7 of 237 candidate x speed rollouts on a 0.1 m/s
       grid), so the feedback search takes finer steps (x1.06..x1.35) over 6 rounds with 70 %
       of a 100-rollout budget (their rollouts are cheap: ~4 s per decision).
-    - 6-7 pieces: 36 rollouts, three quarters of them for the feedback search (9 candidate
-      strikes of 3 rounds each; the rest checks the best on uncertainty samples), the strikes
-      valued by the groups they leave (`outcome_value`). Against 18 rollouts split in halves
-      (3 candidates) valued by the isolated pieces, on 35 seven-piece formations at reality
-      gap 0 on the AMD EPYC: the strikes left 3.00 groups instead of 2.21, hybrid pushed 4.66
+    - 6-7 pieces: 36 rollouts, all for the feedback search in the scene's world (12
+      candidate strikes of 3 rounds each; no uncertainty samples), the strikes valued by the
+      groups they leave (`outcome_value`). Against 18 rollouts split in halves (3
+      candidates) valued by the isolated pieces, on 35 seven-piece formations at reality gap
+      0 on the AMD EPYC: the strikes left 3.00 groups instead of 2.21, hybrid pushed 4.66
       times instead of 5.29, and singulation_s fell 42.6 -> 40.3 s although planning took
-      1.3 s more per run.
+      1.3 s more per run. The samples had the last quarter until `5aca3a6` (9 candidates),
+      halving the best two arms on four samples each: they rarely changed the strike, and
+      ranking without their safety gate changed 4 of 45 runs; spent on 3 more candidates,
+      the 45 formations of `--random 40` at gap 0 pushed 3.16 instead of 3.40 times (paired
+      -0.24 +- 0.15; docs/experiments.md, "Risky strikes and the uncertainty samples").
     - Five pieces: 160 / n rollouts."""
     if opts.rollouts:
         return opts
@@ -625,7 +630,7 @@ def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
         return replace(opts, rollouts=100, iterations=6, search_share=0.7,
                        step_range=(1.06, 1.35), verify=VERIFIED)
     if n_pieces >= 6:
-        return replace(opts, rollouts=36, search_share=0.75)
+        return replace(opts, rollouts=36, search_share=1.0)
     return replace(opts, rollouts=int(160 / max(n_pieces, 1)))
 
 
