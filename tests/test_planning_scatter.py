@@ -134,6 +134,25 @@ def test_plan_is_safe_reachable_and_explained(pool):
         cell.close()
 
 
+def test_a_seven_piece_decision_spends_its_rollouts_on_the_search(pool):
+    """seven-a with the default budget: 36 rollouts at most, all in the scene's own world,
+    on up to 12 candidate strikes (the samples rarely changed a 7-piece strike; 3 more
+    candidates pushed less: docs/experiments.md, "Risky strikes and the uncertainty
+    samples, measured"). At the former split, 9 candidates and the best two arms on four
+    samples each, this fails."""
+    cell = formation_cell("seven-a")
+    try:
+        plan = plan_scatter(perceived(cell), CFG, nominal_params(CFG), cell.tcp_position(),
+                            workers=pool)
+    finally:
+        cell.close()
+    assert plan is not None and plan.rollouts <= 36
+    assert 9 < len(plan.candidates) <= 12
+    arms = [a for d in plan.candidates for a in d["arms"]]
+    assert 0 < len(arms) <= plan.rollouts and all(a["samples"] == 1 for a in arms)
+    assert sum(d["chosen"] for d in plan.candidates) == 1
+
+
 def test_no_plan_when_nothing_is_clustered(pool):
     from test_planning_helpers import cell_with
     cell = cell_with(CFG, [("V", -0.08, 0.45, 0.0), ("T", 0.06, 0.45, 0.3)])
