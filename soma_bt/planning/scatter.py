@@ -618,7 +618,7 @@ def effective_options(opts: ScatterOptions, n_pieces: int) -> ScatterOptions:
       candidates) valued by the isolated pieces, on 35 seven-piece formations at reality gap
       0 on the AMD EPYC: the strikes left 3.00 groups instead of 2.21, hybrid pushed 4.66
       times instead of 5.29, and singulation_s fell 42.6 -> 40.3 s although planning took
-      1.3 s more per run. The samples had the last quarter until `5aca3a6` (9 candidates),
+      1.3 s more per run. The samples had the last quarter before `a1a5451` (9 candidates),
       halving the best two arms on four samples each: they rarely changed the strike, and
       ranking without their safety gate changed 4 of 45 runs; spent on 3 more candidates,
       the 45 formations of `--random 40` at gap 0 pushed 3.16 instead of 3.40 times (paired
